@@ -1,0 +1,30 @@
+# Quick start: `make demo` (set up, run the main job) and `make test` (set up, run every test).
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+FIXTURES ?= ../shared/fixtures
+
+.PHONY: setup demo test lint bench clean
+
+$(BIN)/semmap: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	@touch $@
+
+setup: $(BIN)/semmap
+
+demo: setup
+	$(BIN)/semmap import paper $(FIXTURES)/paper-map1 --out out/paper-map1
+	$(BIN)/semmap rgbd $(FIXTURES)/redwood-rgbd --out out/redwood-map
+
+test: setup
+	$(BIN)/ruff check engine app tests
+	$(BIN)/mypy
+	$(BIN)/pytest
+
+bench: setup
+	$(BIN)/semmap bench engine --json out/bench-engine.json
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,134 @@
+"""``semmap bench engine``: observation extraction + registration per frame, detector excluded.
+
+Frames are 640x480 renders of a corridor with 10 detectable objects (exact depth and masks from
+:mod:`engine.synthetic`), pre-rendered so only the engine is timed. The baseline, timed on the same
+frames in the same run, is one full-frame back-projection of the depth image into the map frame:
+the smallest job any RGB-D mapper does per frame, so ``ratio_to_baseline`` is comparable across
+machines where absolute milliseconds are not.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from engine.camera import CameraIntrinsics
+from engine.detections import Detections
+from engine.observation import extract_observations
+from engine.registration import Registrar, View
+from engine.synthetic import Box, camera_pose, oracle_detections, render
+from engine.transforms import F64, transform_points
+
+_OBJECTS: list[tuple[str, tuple[float, float, float], tuple[float, float, float]]] = [
+    # class, centre (x, y, z), size (lx, ly, lz): along a corridor's left (+y) and right (-y) walls
+    ("door", (4.0, 1.45, 1.0), (0.9, 0.06, 2.0)),
+    ("rubbish_bin", (3.0, -1.25, 0.35), (0.4, 0.4, 0.7)),
+    ("rubbish_bin", (3.5, -1.25, 0.35), (0.4, 0.4, 0.7)),
+    ("bench", (5.2, -1.2, 0.23), (1.6, 0.45, 0.46)),
+    ("fire_extinguisher", (2.6, 1.38, 0.65), (0.18, 0.18, 0.55)),
+    ("fire_hydrant", (5.6, 1.35, 1.1), (0.7, 0.2, 0.8)),
+    ("evacuation_box", (3.3, 1.38, 1.3), (0.5, 0.15, 0.4)),
+    ("door", (6.8, -1.47, 1.0), (0.9, 0.06, 2.0)),
+    ("rubbish_bin", (6.2, 1.2, 0.3), (0.35, 0.35, 0.6)),
+    ("fire_extinguisher", (4.8, -1.38, 0.5), (0.16, 0.16, 0.5)),
+]
+
+
+def bench_scene() -> list[Box]:
+    """The benchmark corridor: walls at y = +-1.5 m, an end wall, and the 10 objects."""
+    boxes = [
+        Box((5.0, 1.55, 1.5), (14.0, 0.1, 3.0)),
+        Box((5.0, -1.55, 1.5), (14.0, 0.1, 3.0)),
+        Box((10.0, 0.0, 1.5), (0.1, 3.2, 3.0)),
+    ]
+    boxes += [Box(c, s, 0.0, name, i + 1) for i, (name, c, s) in enumerate(_OBJECTS)]
+    return boxes
+
+
+@dataclass(frozen=True)
+class BenchFrame:
+    stamp_ns: int
+    T_map_camera: F64
+    depth_m: np.ndarray[Any, np.dtype[np.float32]]
+    detections: Detections
+
+
+def make_frames(n_frames: int, progress: Callable[[int, int], None] | None = None) -> tuple[CameraIntrinsics, list[BenchFrame]]:
+    """Render ``n_frames`` views walking slowly down the corridor at 30 Hz."""
+    K = CameraIntrinsics.from_fov(640, 480, math.radians(60.0))
+    boxes = bench_scene()
+    frames = []
+    for k in range(n_frames):
+        x = -0.8 + 0.01 * k
+        yaw = 0.04 * math.sin(k / 7.0)
+        T = camera_pose(x, 0.0, yaw, height=1.2, pitch=0.12)
+        depth, ids = render(boxes, K, T)
+        frames.append(BenchFrame(k * 33_333_333, T, depth, oracle_detections(ids, boxes)))
+        if progress:
+            progress(k + 1, n_frames)
+    return K, frames
+
+
+def _pctl(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def run_engine_bench(
+    n_frames: int = 30, rounds: int = 10, progress: Callable[[int, int], None] | None = None
+) -> dict[str, Any]:
+    """Time extraction + registration over ``rounds`` passes of ``n_frames`` frames; returns the JSON."""
+    cv2.setNumThreads(1)
+    pinned = None
+    if hasattr(os, "sched_setaffinity"):
+        cpu = sorted(os.sched_getaffinity(0))[0]
+        os.sched_setaffinity(0, {cpu})
+        pinned = cpu
+    K, frames = make_frames(n_frames, progress)
+    instances = [len(f.detections) for f in frames]
+    per_frame, extract_ms, register_ms, baseline_ms = [], [], [], []
+    landmarks = 0
+    for _ in range(rounds):
+        reg = Registrar()
+        for f in frames:
+            t0 = time.perf_counter()
+            transform_points(f.T_map_camera, K.backproject_image(f.depth_m))
+            t1 = time.perf_counter()
+            obs, _rej = extract_observations(f.detections, f.depth_m, K, f.T_map_camera, f.stamp_ns)
+            t2 = time.perf_counter()
+            reg.step(f.stamp_ns, obs, View(K, f.T_map_camera, f.depth_m))
+            t3 = time.perf_counter()
+            baseline_ms.append((t1 - t0) * 1e3)
+            extract_ms.append((t2 - t1) * 1e3)
+            register_ms.append((t3 - t2) * 1e3)
+            per_frame.append((t3 - t1) * 1e3)
+        landmarks = len(reg.landmarks())
+    median = statistics.median(per_frame)
+    base = statistics.median(baseline_ms)
+    return {
+        "bench": "engine",
+        "frames_per_s": 1e3 / median,
+        "median_ms": median,
+        "p95_ms": _pctl(per_frame, 95),
+        "extract_median_ms": statistics.median(extract_ms),
+        "register_median_ms": statistics.median(register_ms),
+        "baseline": "full-frame back-projection of the 640x480 depth image into the map frame",
+        "baseline_median_ms": base,
+        "ratio_to_baseline": median / base,
+        "target_frames_per_s": 200.0,
+        "meets_target": 1e3 / median >= 200.0,
+        "frames_timed": len(per_frame),
+        "instances_per_frame_median": statistics.median(instances),
+        "landmarks": landmarks,
+        "image": [K.width, K.height],
+        "cpu_pinned": pinned,
+        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+    }

@@ -1,0 +1,119 @@
+"""Footprints: rotated rectangles in the map's x-y plane (what the 2D map draws for a landmark).
+
+``yaw`` is the direction of the long side (``length >= width``), radians in (-pi/2, pi/2].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from engine.errors import InputError
+
+F64 = NDArray[np.float64]
+
+# Overlap tests treat thinner sides as this thick: a door seen head-on is a line in x-y.
+MIN_SIDE_FOR_OVERLAP_M = 0.05
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """A rotated rectangle: centre ``(cx, cy)`` metres, ``length >= width`` metres, ``yaw`` radians."""
+
+    cx: float
+    cy: float
+    length: float
+    width: float
+    yaw: float
+
+    @classmethod
+    def from_points_xy(cls, xy: ArrayLike) -> Footprint:
+        """The true minimum-area rectangle around points (N, 2) (``cv2.minAreaRect`` on their hull)."""
+        pts = np.ascontiguousarray(xy, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
+            raise InputError(f"footprint needs points of shape (N, 2), N >= 1, got {pts.shape}")
+        (cx, cy), (w, h), angle = cv2.minAreaRect(pts)
+        return cls.from_cv(float(cx), float(cy), float(w), float(h), float(angle))
+
+    @classmethod
+    def from_cv(cls, cx: float, cy: float, w: float, h: float, angle_deg: float) -> Footprint:
+        """From OpenCV's ``RotatedRect`` (side ``w`` along ``angle_deg``)."""
+        yaw = math.radians(angle_deg)
+        length, width = w, h
+        if h > w:
+            length, width = h, w
+            yaw += math.pi / 2
+        return cls(cx, cy, length, width, _wrap_half_pi(yaw))
+
+    @property
+    def area(self) -> float:
+        return self.length * self.width
+
+    @property
+    def centre(self) -> F64:
+        return np.array([self.cx, self.cy])
+
+    def corners(self) -> F64:
+        """The four corners (4, 2), counter-clockwise."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        hl, hw = self.length / 2, self.width / 2
+        local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+        R = np.array([[c, -s], [s, c]])
+        out: F64 = local @ R.T + self.centre
+        return out
+
+    def _cv(self, min_side: float) -> tuple[tuple[float, float], tuple[float, float], float]:
+        return (
+            (self.cx, self.cy),
+            (max(self.length, min_side), max(self.width, min_side)),
+            math.degrees(self.yaw),
+        )
+
+    def intersection_area(self, other: Footprint, min_side: float = MIN_SIDE_FOR_OVERLAP_M) -> float:
+        """Area (m^2) shared with ``other``; sides thinner than ``min_side`` count as ``min_side``."""
+        reach = (max(self.length, min_side) + max(other.length, min_side)) / 2
+        if abs(self.cx - other.cx) > reach or abs(self.cy - other.cy) > reach:
+            return 0.0
+        kind, pts = cv2.rotatedRectangleIntersection(self._cv(min_side), other._cv(min_side))
+        if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
+            return 0.0
+        return float(cv2.contourArea(cv2.convexHull(pts)))
+
+    def padded_area(self, min_side: float = MIN_SIDE_FOR_OVERLAP_M) -> float:
+        return max(self.length, min_side) * max(self.width, min_side)
+
+    def iou(self, other: Footprint, min_side: float = MIN_SIDE_FOR_OVERLAP_M) -> float:
+        """Intersection over union of the two rectangles (thin sides padded to ``min_side``)."""
+        inter = self.intersection_area(other, min_side)
+        if inter <= 0.0:
+            return 0.0
+        return inter / (self.padded_area(min_side) + other.padded_area(min_side) - inter)
+
+    def io_min(self, other: Footprint, min_side: float = MIN_SIDE_FOR_OVERLAP_M) -> float:
+        """Intersection over the smaller rectangle's area: 1 when one lies inside the other."""
+        inter = self.intersection_area(other, min_side)
+        if inter <= 0.0:
+            return 0.0
+        return inter / min(self.padded_area(min_side), other.padded_area(min_side))
+
+    def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
+        """Which points (N, 2) lie inside the rectangle."""
+        p = np.atleast_2d(np.asarray(xy, dtype=np.float64)) - self.centre
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        along = p[:, 0] * c + p[:, 1] * s
+        across = -p[:, 0] * s + p[:, 1] * c
+        return np.asarray((np.abs(along) <= self.length / 2 + 1e-9) & (np.abs(across) <= self.width / 2 + 1e-9))
+
+
+def _wrap_half_pi(yaw: float) -> float:
+    """Wrap an undirected axis angle into (-pi/2, pi/2]."""
+    y = math.fmod(yaw, math.pi)
+    if y > math.pi / 2:
+        y -= math.pi
+    elif y <= -math.pi / 2:
+        y += math.pi
+    return y

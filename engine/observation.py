@@ -1,0 +1,326 @@
+"""Observations: one detected instance turned into map-frame geometry.
+
+mask + depth + intrinsics + ``T_map_camera`` -> eroded mask -> flying pixels dropped -> the
+object's own depth cluster -> back-projected -> map frame -> voxel-downsampled, bounded points
+-> minimum-area footprint, height range, centroid, viewing distance/angle and a quality weight.
+Everything works on the instance's bounding-box crop, so cost scales with the object, not the image.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from engine.camera import CameraIntrinsics, check_depth_shape
+from engine.detections import Detections
+from engine.errors import InputError, ObservationRejected, RejectReason
+from engine.footprint import Footprint
+from engine.transforms import F64, as_transform
+
+F32 = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """Tuning of observation extraction; defaults suit a 640x480 RGB-D camera indoors."""
+
+    erode_px: int = 3
+    """Mask erosion radius in pixels: mask edges carry background and mixed depth."""
+    flying_abs_m: float = 0.05
+    flying_rel: float = 0.03
+    """A pixel is "flying" when a valid 4-neighbour's depth differs by more than abs + rel * z."""
+    cluster_gap_abs_m: float = 0.10
+    cluster_gap_rel: float = 0.03
+    """Sorted depths split into clusters at gaps larger than abs + rel * z; the largest cluster wins."""
+    min_points: int = 30
+    """Minimum supporting pixels after cleaning."""
+    max_pixels: int = 1500
+    """Pixels sampled per instance (evenly strided) before back-projection."""
+    voxel_m: float = 0.03
+    max_points: int = 400
+    """Points kept per observation after voxel downsampling (evenly subsampled beyond)."""
+    min_extent_m: float = 0.02
+    """An observation whose footprint's long side is shorter than this is degenerate."""
+    weight_far_m: float = 3.0
+    """Beyond this distance the quality weight decays (depth noise grows with z^2)."""
+
+    def __post_init__(self) -> None:
+        if self.erode_px < 0 or self.min_points < 3 or self.max_pixels < self.min_points:
+            raise InputError(f"invalid ObservationConfig: {self}")
+        if self.voxel_m <= 0 or self.max_points < 3 or self.min_extent_m < 0:
+            raise InputError(f"invalid ObservationConfig: {self}")
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """One instance seen in one frame, in the map frame.
+
+    - ``points_map``: float32 (N, 3), metres, map frame, voxel-downsampled (N <= max_points).
+    - ``centroid``: float64 (3,), mean of ``points_map``.
+    - ``footprint``: minimum-area rectangle of the points' x-y.
+    - ``z_min``, ``z_max``: height range of the points, metres (map z up).
+    - ``distance_m``: camera centre to centroid; ``view_angle_rad``: angle between the optical axis
+      and the ray to the centroid (NaN for both when there was no camera, e.g. imported points).
+    - ``weight``: quality in (0, 1]: score, decayed with distance and off-axis angle.
+    """
+
+    class_name: str
+    score: float
+    stamp_ns: int
+    points_map: F32
+    centroid: F64
+    footprint: Footprint
+    z_min: float
+    z_max: float
+    distance_m: float = math.nan
+    view_angle_rad: float = math.nan
+    weight: float = 1.0
+    detection_index: int = -1
+    n_pixels: int = field(default=0)
+
+    @property
+    def size(self) -> float:
+        """Characteristic size (m): the footprint's long side, or the height if that is larger."""
+        return max(self.footprint.length, self.z_max - self.z_min)
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """An instance that did not become an observation, and why."""
+
+    detection_index: int
+    class_name: str
+    reason: RejectReason
+    detail: str
+
+
+def _check_frame(depth_m: F32, intrinsics: CameraIntrinsics, T_map_camera: ArrayLike) -> F64:
+    if not isinstance(depth_m, np.ndarray) or depth_m.dtype != np.float32:
+        raise InputError(f"depth_m must be decoded float32 metres (see engine.depth.decode_depth), got {type(depth_m)}")
+    check_depth_shape(depth_m, intrinsics)
+    return as_transform(T_map_camera, "T_map_camera")
+
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
+def _flying(d: F32, cfg: ObservationConfig) -> NDArray[np.bool_]:
+    """Pixels whose depth jumps against a valid 8-neighbour (mixed foreground/background)."""
+    hi = cv2.dilate(d, _K3)
+    lo = cv2.erode(np.where(d > 0, d, np.float32(np.inf)), _K3)
+    jump = np.maximum(hi - d, d - lo)
+    return np.asarray(jump > cfg.flying_abs_m + cfg.flying_rel * d)
+
+
+def _largest_depth_cluster(z: F32, cfg: ObservationConfig) -> tuple[float, float]:
+    """``[lo, hi]`` depth bounds of the most populated gap-separated cluster (nearest on ties)."""
+    zs = np.sort(z)
+    gaps = np.flatnonzero(np.diff(zs) > cfg.cluster_gap_abs_m + cfg.cluster_gap_rel * zs[:-1])
+    if gaps.size == 0:
+        return float(zs[0]), float(zs[-1])
+    starts = np.concatenate(([0], gaps + 1))
+    ends = np.concatenate((gaps, [len(zs) - 1]))
+    k = int(np.argmax(ends - starts))
+    return float(zs[starts[k]]), float(zs[ends[k]])
+
+
+def voxel_downsample(points: F64 | F32, voxel_m: float, max_points: int) -> F32:
+    """Mean point per occupied voxel (edge ``voxel_m``), then at most ``max_points`` evenly chosen."""
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32)
+    _, inverse, counts = np.unique(voxel_keys(points, voxel_m), return_inverse=True, return_counts=True)
+    out = np.empty((len(counts), 3), np.float64)
+    for axis in range(3):
+        out[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=len(counts))
+    out /= counts[:, None]
+    if len(out) > max_points:
+        out = out[np.linspace(0, len(out) - 1, max_points).astype(np.intp)]
+    return out.astype(np.float32)
+
+
+_KEY_OFFSET = 1 << 20  # voxel indices in [-2^20, 2^20): +-42 km at 4 cm, +-31 km at 3 cm
+
+
+def voxel_keys(points: NDArray[np.floating[Any]], voxel_m: float) -> NDArray[np.int64]:
+    """One int64 key per point (N, 3) for its voxel of edge ``voxel_m``."""
+    idx = np.floor(points * (1.0 / voxel_m)).astype(np.int64) + _KEY_OFFSET
+    return (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+
+
+def observation_from_points(
+    class_name: str,
+    points_map: ArrayLike,
+    stamp_ns: int,
+    score: float = 1.0,
+    camera_T_map: F64 | None = None,
+    config: ObservationConfig = ObservationConfig(),
+    detection_index: int = -1,
+    n_pixels: int = 0,
+) -> Observation:
+    """An observation from map-frame points (N, 3) already cleaned of background.
+
+    ``camera_T_map`` here is ``T_map_camera`` of the view (for distance, angle and weight); omit
+    it for points from another system. Raises :class:`ObservationRejected` on degenerate input.
+    """
+    P = np.asarray(points_map, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InputError(f"points_map: expected shape (N, 3), got {P.shape}")
+    P = P[np.isfinite(P).all(axis=1)]
+    if len(P) == 0:
+        raise ObservationRejected(RejectReason.TOO_FEW_POINTS, "no finite points")
+    return _observation(class_name, P, stamp_ns, score, camera_T_map, config, detection_index, n_pixels)
+
+
+def _observation(
+    class_name: str,
+    P: F64,
+    stamp_ns: int,
+    score: float,
+    camera_T_map: F64 | None,
+    config: ObservationConfig,
+    detection_index: int,
+    n_pixels: int,
+) -> Observation:
+    pts = voxel_downsample(P, config.voxel_m, config.max_points)
+    footprint = Footprint.from_points_xy(pts[:, :2])
+    if footprint.length < config.min_extent_m:
+        raise ObservationRejected(
+            RejectReason.DEGENERATE_EXTENT,
+            f"footprint {footprint.length:.3f} m < {config.min_extent_m} m from {len(P)} points",
+        )
+    centroid = pts.astype(np.float64).sum(axis=0) / len(pts)
+    distance = angle = math.nan
+    weight = float(score)
+    if camera_T_map is not None:
+        ray = centroid - camera_T_map[:3, 3]
+        distance = float(np.linalg.norm(ray))
+        axis = camera_T_map[:3, 2]
+        angle = float(math.acos(max(-1.0, min(1.0, float(ray @ axis) / max(distance, 1e-9)))))
+        decay = math.exp(-max(0.0, distance - config.weight_far_m) / config.weight_far_m)
+        weight = float(score) * decay * max(math.cos(angle), 0.25)
+    return Observation(
+        class_name=class_name,
+        score=float(score),
+        stamp_ns=stamp_ns,
+        points_map=pts,
+        centroid=centroid,
+        footprint=footprint,
+        z_min=float(pts[:, 2].min()),
+        z_max=float(pts[:, 2].max()),
+        distance_m=distance,
+        view_angle_rad=angle,
+        weight=max(weight, 1e-3),
+        detection_index=detection_index,
+        n_pixels=n_pixels,
+    )
+
+
+def observe_instance(
+    mask: NDArray[np.bool_],
+    box_xyxy: ArrayLike | None,
+    class_name: str,
+    score: float,
+    depth_m: F32,
+    intrinsics: CameraIntrinsics,
+    T_map_camera: F64,
+    stamp_ns: int,
+    config: ObservationConfig = ObservationConfig(),
+    detection_index: int = -1,
+) -> Observation:
+    """One instance mask (H, W) bool -> :class:`Observation`, or :class:`ObservationRejected`.
+
+    ``depth_m`` is decoded float32 metres (0 = no reading); ``T_map_camera`` a validated 4x4.
+    """
+    H, W = depth_m.shape
+    if mask.shape != (H, W):
+        raise InputError(f"mask shape {mask.shape} differs from depth shape {(H, W)}")
+    if box_xyxy is None:
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        x0, y0, x1, y1 = x, y, x + w, y + h
+    else:
+        b = np.asarray(box_xyxy, dtype=np.float64).reshape(4)
+        x0, y0 = max(int(math.floor(b[0])), 0), max(int(math.floor(b[1])), 0)
+        x1, y1 = min(int(math.ceil(b[2])), W), min(int(math.ceil(b[3])), H)
+    if x1 <= x0 or y1 <= y0:
+        raise ObservationRejected(RejectReason.EMPTY_MASK, "empty box")
+    # One pixel of context so the flying-pixel test sees the neighbours outside the box.
+    cx0, cy0, cx1, cy1 = max(x0 - 1, 0), max(y0 - 1, 0), min(x1 + 1, W), min(y1 + 1, H)
+    m = mask[cy0:cy1, cx0:cx1]
+    n_mask = int(np.count_nonzero(m))
+    if n_mask == 0:
+        raise ObservationRejected(RejectReason.EMPTY_MASK, "mask has no pixels")
+    if config.erode_px > 0:
+        k = 2 * config.erode_px + 1
+        eroded = cv2.erode(m.view(np.uint8), np.ones((k, k), np.uint8), borderValue=0).view(bool)
+        if np.count_nonzero(eroded) >= config.min_points:
+            m = eroded
+    d = depth_m[cy0:cy1, cx0:cx1]
+    sel = m & (d > 0)
+    if not sel.any():
+        raise ObservationRejected(RejectReason.NO_VALID_DEPTH, f"none of {n_mask} mask pixels has depth")
+    sel &= ~_flying(d, config)
+    vs, us = np.nonzero(sel)
+    if len(vs) < config.min_points:
+        raise ObservationRejected(
+            RejectReason.TOO_FEW_POINTS, f"{len(vs)} valid pixels after cleaning < {config.min_points}"
+        )
+    if len(vs) > config.max_pixels:
+        step = len(vs) / config.max_pixels
+        take = (np.arange(config.max_pixels) * step).astype(np.intp)
+        vs, us = vs[take], us[take]
+    z = d[vs, us]
+    lo, hi = _largest_depth_cluster(z, config)
+    keep = (z >= lo) & (z <= hi)
+    if int(np.count_nonzero(keep)) < config.min_points:
+        raise ObservationRejected(
+            RejectReason.TOO_FEW_POINTS, f"{int(np.count_nonzero(keep))} pixels in the object's depth cluster"
+        )
+    vs, us, z = vs[keep] + cy0, us[keep] + cx0, z[keep].astype(np.float64)
+    xn, yn = intrinsics.ray_maps()
+    pc = np.empty((len(z), 3))
+    pc[:, 0] = xn[vs, us] * z
+    pc[:, 1] = yn[vs, us] * z
+    pc[:, 2] = z
+    pm = pc @ T_map_camera[:3, :3].T + T_map_camera[:3, 3]
+    return _observation(class_name, pm, stamp_ns, score, T_map_camera, config, detection_index, len(z))
+
+
+def extract_observations(
+    detections: Detections,
+    depth_m: F32,
+    intrinsics: CameraIntrinsics,
+    T_map_camera: ArrayLike,
+    stamp_ns: int,
+    config: ObservationConfig = ObservationConfig(),
+) -> tuple[list[Observation], list[Rejection]]:
+    """Every detection of one frame -> observations, plus a counted reason for each rejected one."""
+    T = _check_frame(depth_m, intrinsics, T_map_camera)
+    if len(detections) and detections.masks.shape[1:] != depth_m.shape:
+        raise InputError(f"masks are {detections.masks.shape[1:]} but depth is {depth_m.shape}")
+    observations: list[Observation] = []
+    rejections: list[Rejection] = []
+    for i in range(len(detections)):
+        name = detections.class_names[i]
+        try:
+            observations.append(
+                observe_instance(
+                    detections.masks[i],
+                    detections.xyxy[i],
+                    name,
+                    float(detections.scores[i]),
+                    depth_m,
+                    intrinsics,
+                    T,
+                    stamp_ns,
+                    config,
+                    i,
+                )
+            )
+        except ObservationRejected as exc:
+            rejections.append(Rejection(i, name, exc.reason, exc.detail))
+    return observations, rejections

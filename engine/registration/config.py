@@ -1,0 +1,100 @@
+"""Registration settings: the continuous-frame constraint, association gates, evidence weights."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from types import MappingProxyType
+
+from engine.classes import CLASSES
+from engine.errors import InputError
+
+
+@dataclass(frozen=True)
+class ClassPolicy:
+    """Per-class rules of the continuous-frame dynamic constraint and association."""
+
+    confirm_hits: int = 3
+    """N: a track becomes a landmark once matched in at least N ..."""
+    confirm_window: int = 5
+    """... of the last M frames (M). A tentative track unmatched for M frames expires."""
+    gate_m: float = 0.30
+    """An observation may match a track when its centroid lies within this distance of the track's
+    footprint (or the track's centroid within this distance of the observation's footprint)."""
+    max_length_m: float = 3.0
+    """A match must not stretch the fused footprint's long side beyond this (keeps neighbours apart)."""
+
+    def __post_init__(self) -> None:
+        if not (1 <= self.confirm_hits <= self.confirm_window):
+            raise InputError(f"need 1 <= confirm_hits <= confirm_window, got {self.confirm_hits}/{self.confirm_window}")
+        if self.gate_m <= 0 or self.max_length_m <= 0:
+            raise InputError(f"gate_m and max_length_m must be positive, got {self.gate_m}, {self.max_length_m}")
+
+
+# Longest plausible footprint per class (real objects, with margin for depth noise).
+_MAX_LENGTH = {
+    "door": 2.6,
+    "rubbish_bin": 0.9,
+    "bench": 3.2,
+    "fire_extinguisher": 0.9,
+    "fire_hydrant": 1.6,
+    "evacuation_box": 1.2,
+}
+
+DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
+    {name: ClassPolicy(max_length_m=_MAX_LENGTH[name]) for name in CLASSES}
+)
+
+
+@dataclass(frozen=True)
+class RegistrarConfig:
+    """Everything the :class:`~engine.registration.Registrar` can be tuned with.
+
+    Confidence is kept in log-odds: each match adds ``hit_logodds * weight``, each frame in which a
+    confirmed landmark should have been seen but was not subtracts ``miss_logodds``; below
+    ``retire_logodds`` it is retired. With the defaults a landmark at full confidence is retired
+    after about 12 frames of clear view without a detection.
+    """
+
+    policies: Mapping[str, ClassPolicy] = field(default_factory=lambda: DEFAULT_POLICIES)
+    voxel_m: float = 0.04
+    """Voxel edge of each landmark's accumulated points."""
+    max_points: int = 1500
+    """Voxels kept per landmark (least-seen dropped first)."""
+    hit_logodds: float = 0.85
+    miss_logodds: float = 0.4
+    max_logodds: float = 3.5
+    retire_logodds: float = -1.0
+    min_visible_fraction: float = 0.6
+    """A miss counts only when this fraction of the landmark's sample points is in view and unoccluded."""
+    visible_min_range_m: float = 0.4
+    visible_max_range_m: float = 4.0
+    occlusion_tol_m: float = 0.20
+    merge_overlap: float = 0.5
+    """A track about to be confirmed whose footprint lies this much (intersection over the smaller)
+    inside a landmark of its class joins that landmark instead of becoming a duplicate."""
+
+    def __post_init__(self) -> None:
+        missing = [c for c in CLASSES if c not in self.policies]
+        if missing:
+            raise InputError(f"RegistrarConfig.policies lacks classes {missing}")
+        if self.voxel_m <= 0 or self.max_points < 8 or self.miss_logodds <= 0 or self.hit_logodds <= 0:
+            raise InputError(f"invalid RegistrarConfig: {self}")
+        if not (self.retire_logodds < 0 < self.max_logodds):
+            raise InputError("need retire_logodds < 0 < max_logodds")
+
+    def policy(self, class_name: str) -> ClassPolicy:
+        return self.policies[class_name]
+
+    def with_policy(self, class_name: str, **changes: float | int) -> RegistrarConfig:
+        """A copy with one class's policy changed, e.g. ``cfg.with_policy("door", confirm_hits=5)``."""
+        if class_name not in CLASSES:
+            raise InputError(f"unknown class {class_name!r}; known classes: {', '.join(CLASSES)}")
+        policies = dict(self.policies)
+        policies[class_name] = replace(policies[class_name], **changes)  # type: ignore[arg-type]
+        return replace(self, policies=MappingProxyType(policies))
+
+    def with_all_policies(self, **changes: float | int) -> RegistrarConfig:
+        """A copy with the same change applied to every class's policy."""
+        policies = {name: replace(p, **changes) for name, p in self.policies.items()}  # type: ignore[arg-type]
+        return replace(self, policies=MappingProxyType(policies))

@@ -1,0 +1,194 @@
+"""Landmarks (the product), their events, and the mutable track behind each one."""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from engine.footprint import Footprint
+from engine.observation import Observation, voxel_keys
+
+F64 = NDArray[np.float64]
+
+class LandmarkState(enum.StrEnum):
+    TENTATIVE = "tentative"
+    """Seen, not yet consistently enough to be on the map (never persisted)."""
+    CONFIRMED = "confirmed"
+    RETIRED = "retired"
+    """Was on the map; repeatedly not seen where it should have been."""
+
+
+class EventKind(enum.StrEnum):
+    CREATED = "created"
+    UPDATED = "updated"
+    RETIRED = "retired"
+
+
+@dataclass(frozen=True)
+class Landmark:
+    """An immutable snapshot of one registered object.
+
+    ``id`` is stable and persistent for confirmed landmarks (1, 2, ...); a tentative track's
+    snapshot carries ``id = -track_id``. ``footprint`` is the minimum-area rectangle of the fused
+    points' x-y; ``z_min``/``z_max`` their height range (metres, map frame); ``centroid`` their mean.
+    """
+
+    id: int
+    class_name: str
+    state: LandmarkState
+    footprint: Footprint
+    z_min: float
+    z_max: float
+    centroid: tuple[float, float, float]
+    confidence: float
+    n_observations: int
+    n_missed: int
+    first_seen_ns: int
+    last_seen_ns: int
+    mean_score: float
+
+    @property
+    def height(self) -> float:
+        return self.z_max - self.z_min
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        """Footprint centre at mid-height: the object's centre, not its seen surface's mean."""
+        return (self.footprint.cx, self.footprint.cy, (self.z_min + self.z_max) / 2)
+
+
+@dataclass(frozen=True)
+class LandmarkEvent:
+    """A change to the map: ``kind`` of ``landmark`` (snapshot after the change) at ``stamp_ns``."""
+
+    kind: EventKind
+    landmark: Landmark
+    stamp_ns: int
+    frame_index: int
+    reason: str = ""
+
+
+class Track:
+    """Mutable registration state of one tentative or confirmed object (internal to the registrar)."""
+
+    __slots__ = (
+        "track_id", "landmark_id", "class_name", "state", "hits", "last_hit_frame", "keys", "sums",
+        "counts", "footprint", "centroid", "z_min", "z_max", "logodds", "n_observations", "n_missed",
+        "first_seen_ns", "last_seen_ns", "score_sum",
+    )  # fmt: skip
+
+    def __init__(self, track_id: int, class_name: str, frame_index: int, stamp_ns: int) -> None:
+        self.track_id = track_id
+        self.landmark_id = 0
+        self.class_name = class_name
+        self.state = LandmarkState.TENTATIVE
+        self.hits: deque[int] = deque(maxlen=64)
+        self.last_hit_frame = frame_index
+        self.keys = np.zeros(0, np.int64)
+        self.sums = np.zeros((0, 3))
+        self.counts = np.zeros(0)
+        self.footprint = Footprint(0.0, 0.0, 0.0, 0.0, 0.0)
+        self.centroid = np.zeros(3)
+        self.z_min = self.z_max = 0.0
+        self.logodds = 0.0
+        self.n_observations = 0
+        self.n_missed = 0
+        self.first_seen_ns = stamp_ns
+        self.last_seen_ns = stamp_ns
+        self.score_sum = 0.0
+
+    def hits_in_window(self, frame_index: int, window: int) -> int:
+        return sum(1 for f in self.hits if f > frame_index - window)
+
+    def add_points(self, points: NDArray[Any], weight: float, voxel_m: float, max_points: int) -> None:
+        """Accumulate points (N, 3) into the voxel store with ``weight`` each, then refit geometry."""
+        keys = voxel_keys(points, voxel_m)
+        all_keys = np.concatenate((self.keys, keys))
+        uniq, inverse = np.unique(all_keys, return_inverse=True)
+        n_old = len(self.keys)
+        sums = np.zeros((len(uniq), 3))
+        counts = np.bincount(inverse[:n_old], weights=self.counts, minlength=len(uniq)).astype(np.float64)
+        counts += np.bincount(inverse[n_old:], minlength=len(uniq)) * weight
+        for axis in range(3):
+            sums[:, axis] = np.bincount(inverse[:n_old], weights=self.sums[:, axis], minlength=len(uniq))
+            sums[:, axis] += np.bincount(inverse[n_old:], weights=points[:, axis] * weight, minlength=len(uniq))
+        if len(uniq) > max_points:
+            keep = np.sort(np.argpartition(-counts, max_points)[:max_points])
+            uniq, sums, counts = uniq[keep], sums[keep], counts[keep]
+        self.keys, self.sums, self.counts = uniq, sums, counts
+        self.refit()
+
+    def points(self) -> F64:
+        """The fused points (K, 3): one weighted mean per voxel."""
+        out: F64 = self.sums / self.counts[:, None]
+        return out
+
+    def refit(self) -> None:
+        pts = self.points()
+        self.footprint = Footprint.from_points_xy(pts[:, :2])
+        self.centroid = (self.sums.sum(axis=0) / self.counts.sum()).astype(np.float64)
+        self.z_min = float(pts[:, 2].min())
+        self.z_max = float(pts[:, 2].max())
+
+    def observe(self, obs: Observation, frame_index: int, cfg_hit: float, cfg_max: float) -> None:
+        self.hits.append(frame_index)
+        self.last_hit_frame = frame_index
+        self.n_observations += 1
+        self.n_missed = 0
+        self.score_sum += obs.score
+        self.last_seen_ns = max(self.last_seen_ns, obs.stamp_ns)
+        self.first_seen_ns = min(self.first_seen_ns, obs.stamp_ns)
+        self.logodds = min(self.logodds + cfg_hit * obs.weight, cfg_max)
+
+    @property
+    def confidence(self) -> float:
+        return 1.0 / (1.0 + math.exp(-self.logodds))
+
+    def snapshot(self) -> Landmark:
+        c = self.centroid
+        return Landmark(
+            id=self.landmark_id if self.state is not LandmarkState.TENTATIVE else -self.track_id,
+            class_name=self.class_name,
+            state=self.state,
+            footprint=self.footprint,
+            z_min=self.z_min,
+            z_max=self.z_max,
+            centroid=(float(c[0]), float(c[1]), float(c[2])),
+            confidence=self.confidence,
+            n_observations=self.n_observations,
+            n_missed=self.n_missed,
+            first_seen_ns=self.first_seen_ns,
+            last_seen_ns=self.last_seen_ns,
+            mean_score=self.score_sum / max(self.n_observations, 1),
+        )
+
+    def visibility_samples(self) -> F64:
+        """Points (7, 3) the camera should see if the object is there: centre and inner corners."""
+        fp = self.footprint
+        inner = (fp.corners() - fp.centre) * 0.6 + fp.centre
+        zm = (self.z_min + self.z_max) / 2
+        h = self.z_max - self.z_min
+        pts = [[fp.cx, fp.cy, zm], [fp.cx, fp.cy, self.z_min + 0.25 * h], [fp.cx, fp.cy, self.z_max - 0.25 * h]]
+        pts += [[x, y, zm] for x, y in inner]
+        return np.asarray(pts)
+
+    def to_state(self) -> dict[str, Any]:
+        return {
+            "id": self.landmark_id,
+            "class_name": self.class_name,
+            "state": self.state.value,
+            "logodds": self.logodds,
+            "n_observations": self.n_observations,
+            "n_missed": self.n_missed,
+            "first_seen_ns": self.first_seen_ns,
+            "last_seen_ns": self.last_seen_ns,
+            "score_sum": self.score_sum,
+            "points": self.points().round(4).tolist(),
+            "weights": self.counts.round(4).tolist(),
+        }

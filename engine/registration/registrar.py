@@ -1,0 +1,328 @@
+"""The continuous-frame dynamic constraint: per-frame observations in, unique landmarks out.
+
+Per frame:
+1. associate the frame's observations one-to-one (Hungarian) with live tracks of their class,
+   gated by distance to the track's footprint and by the fused footprint's plausible size;
+2. matched tracks fuse the observation's points; a tentative track matched in N of the last M
+   frames is confirmed (or joins the landmark it duplicates); unmatched observations start tracks;
+3. tentative tracks unmatched for M frames expire (a one-frame false positive never reaches the map);
+4. negative evidence: a confirmed landmark in view, unoccluded and in range, but not matched, loses
+   confidence and is retired below a threshold.
+Every change to a confirmed landmark is returned as a :class:`LandmarkEvent`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from engine.camera import CameraIntrinsics
+from engine.classes import CLASSES
+from engine.errors import InputError
+from engine.footprint import MIN_SIDE_FOR_OVERLAP_M, Footprint
+from engine.observation import Observation, voxel_keys
+from engine.registration.config import RegistrarConfig
+from engine.registration.landmark import EventKind, Landmark, LandmarkEvent, LandmarkState, Track
+from engine.transforms import F64, as_transform, invert_transform
+
+STATE_VERSION = 1
+_GATED = 1e6
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """What the camera saw in this frame, for negative evidence: ``depth_m`` float32 (H, W)."""
+
+    intrinsics: CameraIntrinsics
+    T_map_camera: F64
+    depth_m: NDArray[np.float32] | None = None
+
+
+def _distance_to_rect(px: float, py: float, fp: Footprint) -> float:
+    c, s = math.cos(fp.yaw), math.sin(fp.yaw)
+    dx, dy = px - fp.cx, py - fp.cy
+    along = abs(dx * c + dy * s) - max(fp.length, MIN_SIDE_FOR_OVERLAP_M) / 2
+    across = abs(-dx * s + dy * c) - max(fp.width, MIN_SIDE_FOR_OVERLAP_M) / 2
+    return math.hypot(max(along, 0.0), max(across, 0.0))
+
+
+def _union_length(a: Footprint, b: Footprint) -> float:
+    pts = np.ascontiguousarray(np.concatenate((a.corners(), b.corners())), dtype=np.float32)
+    (_, _), (w, h), _ = cv2.minAreaRect(pts)
+    return float(max(w, h))
+
+
+class Registrar:
+    """Turns a stream of per-frame observations into unique, persistent landmarks."""
+
+    def __init__(self, config: RegistrarConfig | None = None) -> None:
+        self.config = config or RegistrarConfig()
+        self._tracks: list[Track] = []
+        self._retired: list[Track] = []
+        self._next_track_id = 1
+        self._next_landmark_id = 1
+        self.frame_index = 0
+        self.stats = {"frames": 0, "observations": 0, "tracks_started": 0, "tracks_expired": 0, "merged": 0}
+
+    # ---------------------------------------------------------------- queries
+    def landmarks(self, include_retired: bool = False) -> list[Landmark]:
+        """Snapshots of the confirmed (and optionally retired) landmarks, by id."""
+        tracks = [t for t in self._tracks if t.state is LandmarkState.CONFIRMED]
+        if include_retired:
+            tracks += self._retired
+        return sorted((t.snapshot() for t in tracks), key=lambda lm: lm.id)
+
+    def tentative(self) -> list[Landmark]:
+        """Snapshots of the tentative tracks (not on the map; for viewers)."""
+        return [t.snapshot() for t in self._tracks if t.state is LandmarkState.TENTATIVE]
+
+    def landmark_points(self, landmark_id: int) -> F64:
+        """Fused points (K, 3), map frame, of one landmark."""
+        for t in self._tracks + self._retired:
+            if t.landmark_id == landmark_id and t.state is not LandmarkState.TENTATIVE:
+                return t.points()
+        raise KeyError(landmark_id)
+
+    # ---------------------------------------------------------------- the frame step
+    def step(self, stamp_ns: int, observations: Sequence[Observation], view: View | None = None) -> list[LandmarkEvent]:
+        """Register one frame's observations; ``view`` enables negative evidence. Returns the events."""
+        for obs in observations:
+            if obs.class_name not in CLASSES:
+                raise InputError(f"observation class {obs.class_name!r} unknown; known: {', '.join(CLASSES)}")
+        self.frame_index += 1
+        frame = self.frame_index
+        self.stats["frames"] += 1
+        self.stats["observations"] += len(observations)
+        events: list[LandmarkEvent] = []
+        cfg = self.config
+
+        pairs = self._associate(observations)
+        matched_tracks: set[int] = set()
+        matched_obs: set[int] = set()
+        for i, j in pairs:
+            track, obs = self._tracks[j], observations[i]
+            matched_tracks.add(id(track))
+            matched_obs.add(i)
+            track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
+            track.add_points(obs.points_map, obs.weight, cfg.voxel_m, cfg.max_points)
+            if track.state is LandmarkState.CONFIRMED:
+                events.append(LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, frame, "observed"))
+            else:
+                pol = cfg.policy(track.class_name)
+                if track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits:
+                    events.append(self._confirm(track, stamp_ns, frame))
+
+        for i, obs in enumerate(observations):
+            if i in matched_obs:
+                continue
+            track = Track(self._next_track_id, obs.class_name, frame, obs.stamp_ns)
+            self._next_track_id += 1
+            self.stats["tracks_started"] += 1
+            track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
+            track.add_points(obs.points_map, obs.weight, cfg.voxel_m, cfg.max_points)
+            matched_tracks.add(id(track))
+            self._tracks.append(track)
+            pol = cfg.policy(track.class_name)
+            if pol.confirm_hits <= 1:
+                events.append(self._confirm(track, stamp_ns, frame))
+
+        alive: list[Track] = []
+        for track in self._tracks:
+            if track.state is LandmarkState.TENTATIVE:
+                window = cfg.policy(track.class_name).confirm_window
+                if frame - track.last_hit_frame >= window:
+                    self.stats["tracks_expired"] += 1
+                    continue
+            elif track.state is LandmarkState.RETIRED:
+                continue
+            alive.append(track)
+        self._tracks = alive
+
+        if view is not None:
+            events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
+        return events
+
+    def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent:
+        cfg = self.config
+        host = self._duplicate_of(track)
+        if host is not None:
+            host.add_points(track.points(), float(track.counts.mean()), cfg.voxel_m, cfg.max_points)
+            host.n_observations += track.n_observations
+            host.score_sum += track.score_sum
+            host.last_seen_ns = max(host.last_seen_ns, track.last_seen_ns)
+            host.logodds = min(host.logodds + track.logodds, cfg.max_logodds)
+            host.n_missed = 0
+            host.hits.extend(track.hits)
+            track.state = LandmarkState.RETIRED  # dropped from the live list at the end of the step
+            self.stats["merged"] += 1
+            return LandmarkEvent(EventKind.UPDATED, host.snapshot(), stamp_ns, frame, "merged_duplicate")
+        track.state = LandmarkState.CONFIRMED
+        track.landmark_id = self._next_landmark_id
+        self._next_landmark_id += 1
+        return LandmarkEvent(EventKind.CREATED, track.snapshot(), stamp_ns, frame, "confirmed")
+
+    def _duplicate_of(self, track: Track) -> Track | None:
+        best, best_overlap = None, self.config.merge_overlap
+        for other in self._tracks:
+            if other.state is not LandmarkState.CONFIRMED or other.class_name != track.class_name:
+                continue
+            overlap = track.footprint.io_min(other.footprint)
+            if overlap >= best_overlap:
+                best, best_overlap = other, overlap
+        return best
+
+    def _associate(self, observations: Sequence[Observation]) -> list[tuple[int, int]]:
+        """One-to-one (observation index, track index) pairs that pass the gates."""
+        if not observations or not self._tracks:
+            return []
+        cfg = self.config
+        tracks = self._tracks
+        t_xy = np.array([t.footprint.centre for t in tracks])
+        t_reach = np.array([t.footprint.length / 2 for t in tracks])
+        t_cls = np.array([t.class_name for t in tracks])
+        cost = np.full((len(observations), len(tracks)), _GATED)
+        any_pair = False
+        for i, obs in enumerate(observations):
+            pol = cfg.policy(obs.class_name)
+            ox, oy = float(obs.centroid[0]), float(obs.centroid[1])
+            near = np.hypot(t_xy[:, 0] - ox, t_xy[:, 1] - oy) <= t_reach + obs.footprint.length / 2 + pol.gate_m + 0.05
+            for j in np.flatnonzero(near & (t_cls == obs.class_name)):
+                track = tracks[j]
+                fp = track.footprint
+                d = min(
+                    _distance_to_rect(ox, oy, fp),
+                    _distance_to_rect(float(track.centroid[0]), float(track.centroid[1]), obs.footprint),
+                )
+                if d > pol.gate_m:
+                    continue
+                if _union_length(fp, obs.footprint) > pol.max_length_m:
+                    continue
+                iou = fp.iou(obs.footprint)
+                tentative = 0.25 if track.state is LandmarkState.TENTATIVE else 0.0
+                cost[i, j] = d / pol.gate_m + (1.0 - iou) + tentative
+                any_pair = True
+        if not any_pair:
+            return []
+        rows, cols = linear_sum_assignment(cost)
+        return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if cost[r, c] < _GATED]
+
+    def _negative_evidence(self, view: View, matched: set[int], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
+        cfg = self.config
+        candidates = [t for t in self._tracks if t.state is LandmarkState.CONFIRMED and id(t) not in matched]
+        if not candidates:
+            return []
+        T_map_camera = as_transform(view.T_map_camera, "view.T_map_camera")
+        cam = T_map_camera[:3, 3]
+        centres = np.array([t.centroid for t in candidates])
+        reach = cfg.visible_max_range_m + np.array([t.footprint.length for t in candidates])
+        near = np.linalg.norm(centres - cam, axis=1) <= reach
+        if not near.any():
+            return []
+        T_camera_map = invert_transform(T_map_camera)
+        events: list[LandmarkEvent] = []
+        for k in np.flatnonzero(near):
+            track = candidates[k]
+            samples = track.visibility_samples()
+            pc = samples @ T_camera_map[:3, :3].T + T_camera_map[:3, 3]
+            vis = view.intrinsics.visible(
+                pc, view.depth_m, cfg.visible_min_range_m, cfg.visible_max_range_m, cfg.occlusion_tol_m
+            )
+            if vis.mean() < cfg.min_visible_fraction:
+                continue
+            track.logodds -= cfg.miss_logodds
+            track.n_missed += 1
+            if track.logodds < cfg.retire_logodds:
+                track.state = LandmarkState.RETIRED
+                self._tracks.remove(track)
+                self._retired.append(track)
+                events.append(LandmarkEvent(EventKind.RETIRED, track.snapshot(), stamp_ns, frame, "not_seen"))
+            else:
+                events.append(LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, frame, "missed"))
+        return events
+
+    # ---------------------------------------------------------------- persistence
+    def export_state(self) -> dict[str, Any]:
+        """JSON-serialisable state: confirmed and retired landmarks with their fused points, id counter."""
+        return {
+            "version": STATE_VERSION,
+            "next_landmark_id": self._next_landmark_id,
+            "frame_index": self.frame_index,
+            "landmarks": [t.to_state() for t in self._tracks if t.state is LandmarkState.CONFIRMED]
+            + [t.to_state() for t in self._retired],
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any], config: RegistrarConfig | None = None) -> Registrar:
+        """A registrar that continues from :meth:`export_state` (tentative tracks start afresh)."""
+        if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
+            got = state.get("version") if isinstance(state, dict) else type(state).__name__
+            raise InputError(f"registrar state version {got!r} unsupported; expected {STATE_VERSION}")
+        reg = cls(config)
+        try:
+            for item in state["landmarks"]:
+                reg._restore_track(item)
+            reg._next_landmark_id = max(
+                int(state["next_landmark_id"]),
+                1 + max((t.landmark_id for t in reg._tracks + reg._retired), default=0),
+            )
+            reg.frame_index = int(state.get("frame_index", 0))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"registrar state is malformed: {exc!r}") from exc
+        return reg
+
+    def _restore_track(self, item: dict[str, Any]) -> None:
+        pts = np.asarray(item["points"], dtype=np.float64).reshape(-1, 3)
+        weights = np.asarray(item.get("weights") or np.ones(len(pts)), dtype=np.float64)
+        if len(pts) == 0 or len(weights) != len(pts) or not np.all(np.isfinite(pts)):
+            raise InputError(f"landmark {item.get('id')}: needs finite points with one weight each")
+        name = str(item["class_name"])
+        if name not in CLASSES:
+            raise InputError(f"landmark {item.get('id')}: unknown class {name!r}")
+        track = Track(self._next_track_id, name, self.frame_index, int(item["first_seen_ns"]))
+        self._next_track_id += 1
+        track.landmark_id = int(item["id"])
+        track.state = LandmarkState(item.get("state", "confirmed"))
+        track.logodds = float(item.get("logodds", self.config.max_logodds))
+        track.n_observations = int(item.get("n_observations", 1))
+        track.n_missed = int(item.get("n_missed", 0))
+        track.last_seen_ns = int(item.get("last_seen_ns", track.first_seen_ns))
+        track.score_sum = float(item.get("score_sum", track.n_observations))
+        keys = voxel_keys(pts, self.config.voxel_m)
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        track.keys = uniq
+        track.counts = np.bincount(inverse, weights=weights, minlength=len(uniq))
+        track.sums = np.stack(
+            [np.bincount(inverse, weights=pts[:, a] * weights, minlength=len(uniq)) for a in range(3)], axis=1
+        )
+        track.refit()
+        (self._retired if track.state is LandmarkState.RETIRED else self._tracks).append(track)
+
+    def seed(self, landmarks: Iterable[Landmark]) -> None:
+        """Add confirmed landmarks known only by their box (e.g. imported): their ids are kept."""
+        for lm in landmarks:
+            if any(t.landmark_id == lm.id for t in self._tracks + self._retired):
+                raise InputError(f"landmark id {lm.id} already present")
+            corners = lm.footprint.corners()
+            pts = np.concatenate(
+                [np.column_stack([corners, np.full(4, lm.z_min)]), np.column_stack([corners, np.full(4, lm.z_max)])]
+            )
+            self._restore_track(
+                {
+                    "id": lm.id,
+                    "class_name": lm.class_name,
+                    "state": "confirmed",
+                    "logodds": self.config.max_logodds,
+                    "n_observations": lm.n_observations,
+                    "first_seen_ns": lm.first_seen_ns,
+                    "last_seen_ns": lm.last_seen_ns,
+                    "points": pts.tolist(),
+                }
+            )
+            self._next_landmark_id = max(self._next_landmark_id, lm.id + 1)
