@@ -37,7 +37,7 @@ class GridConfig:
     grow_m: float = 4.0
     """The grid grows in chunks of this many metres when points fall outside it."""
     occupied_thresh: float = 0.65
-    free_thresh: float = 0.25
+    free_thresh: float = 0.196
 
     def __post_init__(self) -> None:
         if self.resolution <= 0 or self.stride < 1 or self.bin_rad <= 0 or self.max_range_m <= 0:

@@ -51,7 +51,7 @@ class OccupancyMap:
     resolution: float
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     occupied_thresh: float = 0.65
-    free_thresh: float = 0.25
+    free_thresh: float = 0.196
     frame_id: str = "map"
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -173,6 +173,11 @@ class OccupancyMap:
             raise MapFormatError(f"cannot write map image {image_path}")
         yaml_path = stem.with_name(stem.name + ".yaml")
         ox, oy, yaw = self.origin
+        free_thresh = self.free_thresh
+        if m is MapMode.TRINARY and free_thresh > _UNKNOWN_OCC:
+            # Nav2 reads pixel 205 (unknown) as occ = 0.196: with a larger free_thresh it would load
+            # as free. The pixels are already classified, so a lower threshold changes nothing else.
+            free_thresh = _TRINARY_FREE_THRESH
         yaml_path.write_text(
             f"image: {image_path.name}\n"
             f"mode: {m.value}\n"
@@ -180,10 +185,13 @@ class OccupancyMap:
             f"origin: [{ox!r}, {oy!r}, {yaw!r}]\n"
             "negate: 0\n"
             f"occupied_thresh: {self.occupied_thresh!r}\n"
-            f"free_thresh: {self.free_thresh!r}\n"
+            f"free_thresh: {free_thresh!r}\n"
         )
         return yaml_path
 
+
+_UNKNOWN_OCC = 1.0 - 205 / 255  # 0.19608: what Nav2 computes for a trinary "unknown" pixel
+_TRINARY_FREE_THRESH = 0.196
 
 _YAML_FIELDS = {"image", "resolution", "origin", "negate", "occupied_thresh", "free_thresh", "mode"}
 

@@ -1,0 +1,258 @@
+"""The ``semmap`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from app.progress import Progress
+
+_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_FIXTURES = _ROOT.parent / "shared" / "fixtures"
+
+
+def _write_json(path: str | None, payload: Any) -> None:
+    if path:
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(payload, indent=2) + "\n")
+        print(f"wrote {p}")
+
+
+def _landmark_dict(lm: Any) -> dict[str, Any]:
+    fp = lm.footprint
+    return {
+        "id": lm.id,
+        "class": lm.class_name,
+        "state": lm.state.value,
+        "footprint": {"cx": fp.cx, "cy": fp.cy, "length": fp.length, "width": fp.width, "yaw": fp.yaw},
+        "z_min": lm.z_min,
+        "z_max": lm.z_max,
+        "confidence": lm.confidence,
+        "n_observations": lm.n_observations,
+    }
+
+
+# ---------------------------------------------------------------------------- bench
+def cmd_bench_engine(args: argparse.Namespace) -> int:
+    from engine.bench import run_engine_bench
+
+    progress = Progress("render frames", args.frames, enabled=not args.quiet)
+    result = run_engine_bench(args.frames, args.rounds, progress)
+    print(
+        f"engine (extract + register, 640x480, {result['instances_per_frame_median']:.0f} instances/frame, "
+        f"one core, {result['frames_timed']} frames timed)\n"
+        f"  median {result['median_ms']:.2f} ms  p95 {result['p95_ms']:.2f} ms  "
+        f"-> {result['frames_per_s']:.0f} frames/s (target >= {result['target_frames_per_s']:.0f}: "
+        f"{'met' if result['meets_target'] else 'NOT met'})\n"
+        f"  stages: extract {result['extract_median_ms']:.2f} ms, register {result['register_median_ms']:.2f} ms\n"
+        f"  baseline ({result['baseline']}): median {result['baseline_median_ms']:.2f} ms; "
+        f"ratio engine/baseline {result['ratio_to_baseline']:.2f}"
+    )
+    _write_json(args.json, result)
+    return 0
+
+
+# ---------------------------------------------------------------------------- import paper
+def cmd_import_paper(args: argparse.Namespace) -> int:
+    from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
+    from engine.occupancy import OccupancyMap
+
+    folder = Path(args.folder)
+    grid = OccupancyMap.load(folder / "map.yaml")
+    counts = grid.counts()
+    print(
+        f"map {folder / 'map.yaml'}: {grid.width}x{grid.height} cells @ {grid.resolution} m, origin {grid.origin}, "
+        f"free {counts['free']}, occupied {counts['occupied']}, unknown {counts['unknown']}"
+    )
+    paper = load_paper_rectangles(folder / "semantic_rectangles.yaml")
+    points = load_paper_markers(folder / "semantic_markers.yaml")
+    reg, stats = register_markers(points, args.points_per_observation)
+    ours = reg.landmarks()
+    print(
+        f"raw points {stats['raw_points']} -> {stats['observations']} observations "
+        f"({args.points_per_observation} consecutive points each; rejected {stats['rejected'] or 'none'}) "
+        f"-> {stats['landmarks']} landmarks (paper: {len(paper)}); RER {stats['rer']:.3f}"
+    )
+    rows = compare_with_paper(ours, paper)
+    print(f"{'paper':<18} {'class':<18} {'semmap id':>9} {'centre dist m':>14} {'footprint IoU':>14}")
+    for r in rows:
+        sid = r.get("semmap_id", "-")
+        dist = f"{r['centre_distance_m']:.3f}" if "centre_distance_m" in r else "-"
+        iou = f"{r['footprint_iou']:.3f}" if "footprint_iou" in r else "-"
+        print(f"{r['paper_label']:<18} {r['class']:<18} {sid!s:>9} {dist:>14} {iou:>14}")
+    unmatched = len(ours) - sum(1 for r in rows if "semmap_id" in r)
+    if unmatched:
+        print(f"{unmatched} semmap landmark(s) have no paper counterpart")
+    result = {"map": counts, "stats": stats, "comparison": rows, "landmarks": [_landmark_dict(lm) for lm in ours]}
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        grid.save(out / "map")
+        (out / "registrar_state.json").write_text(json.dumps(reg.export_state()) + "\n")
+        _write_json(str(out / "landmarks.json"), result)
+    _write_json(args.json, result)
+    return 0
+
+
+# ---------------------------------------------------------------------------- rgbd folder
+def cmd_rgbd(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from engine.consistency import cloud_agreement
+    from engine.io import load_rgbd_folder
+    from engine.occupancy import GridConfig, LogOddsGrid
+    from engine.transforms import transform_from_xyz_rpy, transform_points
+
+    K, frames_iter = load_rgbd_folder(args.folder)
+    frames = list(frames_iter)
+    up_rotation = {"z": (0.0, 0.0), "y": (math.pi / 2, 0.0), "-y": (-math.pi / 2, 0.0)}[args.up]
+    T_map_world = transform_from_xyz_rpy(0, 0, 0, up_rotation[0], up_rotation[1], 0.0)
+    poses = [T_map_world @ f.T_world_camera for f in frames]
+    clouds = [transform_points(T, K.backproject_image(f.depth_m, 4)) for T, f in zip(poses, frames, strict=True)]
+    floor = float(np.percentile(np.concatenate(clouds)[:, 2], 1)) if args.floor_z is None else args.floor_z
+    shift = np.eye(4)
+    shift[2, 3] = -floor
+    poses = [shift @ T for T in poses]
+    clouds = [c - [0.0, 0.0, floor] for c in clouds]
+    print(f"{len(frames)} frames from {args.folder} ({K.width}x{K.height}, fx={K.fx}); floor at z={floor:.3f} m")
+    report: dict[str, Any] = {"frames": len(frames), "floor_z": floor, "pairs": []}
+    for i in range(len(frames) - 1):
+        a = cloud_agreement(clouds[i], K, frames[i + 1].depth_m, poses[i + 1])
+        report["pairs"].append(
+            {"a": i, "b": i + 1, "overlap": a.overlap_fraction, "median_nn_m": a.median_m, "p90_nn_m": a.p90_m}
+        )
+        print(
+            f"  frames {i}->{i + 1}: overlap {a.overlap_fraction:.1%}, nearest-neighbour median "
+            f"{a.median_m * 1000:.1f} mm, p90 {a.p90_m * 1000:.1f} mm"
+        )
+    grid = LogOddsGrid(GridConfig(resolution=args.resolution, max_range_m=6.0))
+    progress = Progress("occupancy", len(frames))
+    for k, (T, f) in enumerate(zip(poses, frames, strict=True)):
+        grid.integrate(f.depth_m, K, T)
+        progress(k + 1)
+    occ = grid.to_occupancy_map()
+    report["occupancy"] = occ.counts()
+    print(f"occupancy grid {occ.width}x{occ.height} @ {occ.resolution} m: {occ.counts()}")
+    if args.out:
+        out = Path(args.out)
+        path = occ.save(out / "map")
+        print(f"wrote {path}")
+        _write_json(str(out / "report.json"), report)
+    return 0
+
+
+# ---------------------------------------------------------------------------- map info
+def cmd_map_info(args: argparse.Namespace) -> int:
+    from engine.occupancy import OccupancyMap
+
+    m = OccupancyMap.load(args.yaml)
+    info = {
+        "width": m.width,
+        "height": m.height,
+        "resolution": m.resolution,
+        "origin": list(m.origin),
+        "size_m": [m.width * m.resolution, m.height * m.resolution],
+        "cells": m.counts(),
+    }
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        print(
+            f"{args.yaml}: {m.width}x{m.height} cells @ {m.resolution} m "
+            f"({info['size_m'][0]:.2f} x {info['size_m'][1]:.2f} m), origin {m.origin}; cells {info['cells']}"
+        )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="semmap",
+        description="semmap: semantic landmark maps for indoor service robots.",
+    )
+    parser.add_argument("--version", action="version", version="semmap 0.1.0")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    bench = sub.add_parser("bench", help="benchmarks (print medians and ratios, write JSON)")
+    bench_sub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    be = bench_sub.add_parser(
+        "engine", help="observation extraction + registration per 640x480 frame with 10 instances (one core)"
+    )
+    be.add_argument("--json", metavar="PATH", help="write the result as JSON here")
+    be.add_argument("--frames", type=int, default=30, help="distinct frames rendered (default 30)")
+    be.add_argument("--rounds", type=int, default=10, help="passes over the frames, fresh registrar each (default 10)")
+    be.add_argument("--quiet", action="store_true", help="no progress bar")
+    be.set_defaults(func=cmd_bench_engine)
+
+    imp = sub.add_parser("import", help="import landmarks and maps from other systems")
+    imp_sub = imp.add_subparsers(dest="source", required=True, metavar="SOURCE")
+    ip = imp_sub.add_parser(
+        "paper",
+        help="the source paper's saved map folder: map.yaml, semantic_rectangles.yaml, semantic_markers.yaml",
+        description="Load the paper's occupancy map and 6 landmarks, register its 610 raw points with semmap's "
+        "registrar, and compare the result with the paper's landmarks.",
+    )
+    ip.add_argument(
+        "folder",
+        nargs="?",
+        default=str(DEFAULT_FIXTURES / "paper-map1"),
+        help="map folder (default: ../shared/fixtures/paper-map1)",
+    )
+    ip.add_argument("--out", metavar="DIR", help="write map.yaml/.pgm, landmarks.json, registrar_state.json here")
+    ip.add_argument("--json", metavar="PATH", help="write the comparison as JSON here")
+    ip.add_argument(
+        "--points-per-observation", type=int, default=10, help="consecutive raw points per observation (default 10)"
+    )
+    ip.set_defaults(func=cmd_import_paper)
+
+    rg = sub.add_parser(
+        "rgbd",
+        help="an Open3D-style RGB-D folder: check pose consistency, build an occupancy grid",
+        description="Back-project every frame with its trajectory pose, report how well consecutive frames agree, "
+        "and build a log-odds occupancy grid saved as map_server files.",
+    )
+    rg.add_argument(
+        "folder", nargs="?", default=str(DEFAULT_FIXTURES / "redwood-rgbd"), help="folder (default: redwood fixture)"
+    )
+    rg.add_argument("--out", metavar="DIR", help="write map.yaml/.pgm and report.json here")
+    rg.add_argument(
+        "--up", choices=["z", "y", "-y"], default="y", help="world axis that points up (Open3D/Redwood: y; ROS: z)"
+    )
+    rg.add_argument("--floor-z", type=float, default=None, help="floor height in the world (default: 1st percentile)")
+    rg.add_argument("--resolution", type=float, default=0.05, help="grid cell size in metres (default 0.05)")
+    rg.set_defaults(func=cmd_rgbd)
+
+    mp = sub.add_parser("map", help="occupancy map files")
+    mp_sub = mp.add_subparsers(dest="map_command", required=True, metavar="ACTION")
+    mi = mp_sub.add_parser("info", help="size, origin and cell counts of a map_server YAML")
+    mi.add_argument("yaml")
+    mi.add_argument("--json", action="store_true")
+    mi.set_defaults(func=cmd_map_info)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from engine.errors import SemmapError
+
+    try:
+        return int(args.func(args))
+    except SemmapError as exc:
+        print(f"semmap: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"semmap: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("semmap: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Behaviour of the whole engine path (render -> observe -> register) on exact box worlds."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from engine import EventKind, Registrar, RegistrarConfig, TransformBuffer, extract_observations
+from engine.synthetic import Box, camera_pose, oracle_detections, render
+from engine.transforms import transform_from_xyz_rpy
+from tests.engine.scene import K_SMALL, WALL, arc, bin_at, drive, view_frame
+
+
+def test_two_views_of_one_bin_make_one_landmark() -> None:
+    world = [WALL, bin_at(3.0, 0.2, 1)]
+    reg = Registrar()
+    # Two different viewpoints: from the left, then from the right of the bin.
+    poses = [camera_pose(0.0, 1.0, -0.3)] * 4 + [camera_pose(0.5, -1.0, 0.35)] * 4
+    events = drive(reg, world, poses)
+    lms = reg.landmarks()
+    assert len(lms) == 1
+    assert lms[0].class_name == "rubbish_bin"
+    assert lms[0].n_observations == 8
+    assert math.dist(lms[0].position[:2], (3.0, 0.2)) < 0.1
+    assert sum(e.kind is EventKind.CREATED for e in events) == 1
+
+
+def test_bins_half_a_metre_apart_stay_two() -> None:
+    world = [WALL, bin_at(3.0, -0.25, 1), bin_at(3.0, 0.25, 2)]
+    reg = Registrar()
+    drive(reg, world, arc(10))
+    lms = reg.landmarks()
+    assert len(lms) == 2
+    ys = sorted(lm.position[1] for lm in lms)
+    assert abs(ys[0] + 0.25) < 0.08 and abs(ys[1] - 0.25) < 0.08
+    for lm in lms:
+        assert lm.footprint.length < 0.6  # neither swallowed its neighbour
+
+
+def test_bin_seen_alone_first_does_not_swallow_its_neighbour() -> None:
+    a, b = bin_at(3.0, -0.25, 1), bin_at(3.0, 0.25, 2)
+    reg = Registrar()
+    drive(reg, [WALL, a], arc(6))  # only bin 1 exists (is detected) at first
+    drive(reg, [WALL, a, b], arc(6), start_ns=10**9)
+    assert len(reg.landmarks()) == 2
+
+
+def test_one_frame_false_positive_never_registers() -> None:
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    reg = Registrar()
+    poses = arc(12)
+    events = []
+    for k, T in enumerate(poses):
+        obs, view, _ = view_frame(world, T, k * 100_000_000)
+        if k == 5:  # one phantom bench, one frame only
+            ghost_world = [WALL, Box((2.0, -1.0, 0.25), (1.5, 0.45, 0.5), 0.0, "bench", 9)]
+            ghost, _, _ = view_frame(ghost_world, T, k * 100_000_000)
+            obs = obs + [o for o in ghost if o.class_name == "bench"]
+            assert any(o.class_name == "bench" for o in obs)
+        events += reg.step(k * 100_000_000, obs, view)
+    assert [lm.class_name for lm in reg.landmarks()] == ["rubbish_bin"]
+    assert not any(e.landmark.class_name == "bench" for e in events)
+    assert reg.tentative() == []  # the phantom's track expired
+
+
+def test_removed_object_is_retired() -> None:
+    bin1 = bin_at(3.0, 0.0, 1)
+    reg = Registrar()
+    drive(reg, [WALL, bin1], arc(6))
+    assert len(reg.landmarks()) == 1
+    events = drive(reg, [WALL], arc(20), start_ns=10**9)  # the bin is gone; the wall behind shows through
+    assert reg.landmarks() == []
+    retired = [e for e in events if e.kind is EventKind.RETIRED]
+    assert len(retired) == 1 and retired[0].landmark.id == 1
+    assert [lm.id for lm in reg.landmarks(include_retired=True)] == [1]
+
+
+def test_occluded_landmark_is_not_retired() -> None:
+    bin1 = bin_at(3.0, 0.0, 1)
+    reg = Registrar()
+    drive(reg, [WALL, bin1], arc(6))
+    # A person-sized occluder stands between camera and bin: no detection, but no negative evidence.
+    occluder = Box((1.8, 0.0, 0.9), (0.4, 1.2, 1.8))
+    drive(reg, [WALL, bin1, occluder], arc(20), start_ns=10**9)
+    lms = reg.landmarks()
+    assert len(lms) == 1 and lms[0].n_missed == 0
+
+
+def test_landmark_out_of_view_is_not_retired() -> None:
+    reg = Registrar()
+    drive(reg, [WALL, bin_at(3.0, 0.0, 1)], arc(6))
+    away = [camera_pose(0.0, 0.0, math.pi)] * 20  # looking the other way
+    drive(reg, [WALL, bin_at(3.0, 0.0, 1)], away, start_ns=10**9, detect=False)
+    assert len(reg.landmarks()) == 1
+
+
+def test_pose_is_taken_at_image_stamp() -> None:
+    """The robot drives at 1 m/s; TF arrives at 10 Hz; the image is stamped between two samples."""
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    buf = TransformBuffer()
+    T_base_camera = transform_from_xyz_rpy(0.1, 0.0, 1.1, 0.0, 0.15, 0.0) @ camera_pose(0, 0, 0, height=0.0, pitch=0.0)
+    buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
+    buf.add("map", "odom", 0, np.eye(4), static=True)
+    for k in range(11):
+        buf.add("odom", "base_link", k * 100_000_000, transform_from_xyz_rpy(k * 0.1, 0.0, 0.0, 0.0, 0.0, 0.0))
+    stamp = 450_000_000  # robot truly at x = 0.45
+    true_T = transform_from_xyz_rpy(0.45, 0, 0, 0, 0, 0) @ T_base_camera
+    depth, ids = render(world, K_SMALL, true_T)
+    det = oracle_detections(ids, world)
+    at_stamp = buf.lookup("map", "camera_optical", stamp)
+    latest = buf.lookup("map", "camera_optical", 1_000_000_000)
+    obs_ok, _ = extract_observations(det, depth, K_SMALL, at_stamp, stamp)
+    obs_latest, _ = extract_observations(det, depth, K_SMALL, latest, stamp)
+    np.testing.assert_allclose(at_stamp, true_T, atol=1e-9)
+    obs_true, _ = extract_observations(det, depth, K_SMALL, true_T, stamp)
+    np.testing.assert_allclose(obs_ok[0].centroid, obs_true[0].centroid, atol=1e-6)
+    shift = obs_latest[0].centroid - obs_true[0].centroid
+    assert abs(shift[0] - 0.55) < 0.01  # what "latest TF" does: the bin lands 0.55 m too far
+
+
+def test_confirmation_rule_is_configurable_per_class() -> None:
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    strict = RegistrarConfig().with_policy("rubbish_bin", confirm_hits=5, confirm_window=5)
+    reg = Registrar(strict)
+    drive(reg, world, arc(4))
+    assert reg.landmarks() == []
+    drive(reg, world, arc(1), start_ns=10**9)
+    assert len(reg.landmarks()) == 1
+
+
+def test_state_round_trip_keeps_ids_and_registers_nothing_twice() -> None:
+    world = [WALL, bin_at(3.0, -0.6, 1), bin_at(3.0, 0.6, 2)]
+    reg = Registrar()
+    drive(reg, world, arc(8))
+    before = {lm.id: lm for lm in reg.landmarks()}
+    assert len(before) == 2
+    restored = Registrar.from_state(reg.export_state())
+    assert {lm.id for lm in restored.landmarks()} == set(before)
+    for lm in restored.landmarks():
+        assert math.dist(lm.position[:2], before[lm.id].position[:2]) < 0.01
+    events = drive(restored, world + [bin_at(4.5, 1.5, 3)], arc(8), start_ns=10**9)
+    ids = sorted(lm.id for lm in restored.landmarks())
+    assert ids == [1, 2, 3]  # the new bin gets a fresh id, the old ones are matched
+    assert [e.landmark.id for e in events if e.kind is EventKind.CREATED] == [3]
