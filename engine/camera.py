@@ -130,22 +130,42 @@ class CameraIntrinsics:
         if cached is not None:
             return cached  # type: ignore[no-any-return]
         u, v = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
+        xn = (u - self.cx) / self.fx
+        yn = (v - self.cy) / self.fy
         if self.has_distortion:
-            import cv2
-
-            pix = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-            if self.distortion_model == "equidistant":
-                und = cv2.fisheye.undistortPoints(pix, self.K, np.asarray(self.distortion[:4]))
-            else:
-                und = cv2.undistortPoints(pix, self.K, np.asarray(self.distortion))
-            xn = und[:, 0, 0].reshape(self.height, self.width)
-            yn = und[:, 0, 1].reshape(self.height, self.width)
-        else:
-            xn = (u - self.cx) / self.fx
-            yn = (v - self.cy) / self.fy
+            xn, yn = self._undistort(xn, yn)
         rays = (xn.astype(np.float32), yn.astype(np.float32))
         self._cache["rays"] = rays
         return rays
+
+    def _coeffs(self) -> list[float]:
+        return list(self.distortion) + [0.0] * (8 - len(self.distortion))
+
+    def _distort(self, xn: F64, yn: F64) -> tuple[F64, F64]:
+        """Normalised undistorted -> distorted coordinates (plumb_bob / rational_polynomial / equidistant)."""
+        k = self._coeffs()
+        if self.distortion_model == "equidistant":
+            r = np.hypot(xn, yn)
+            th = np.arctan(r)
+            th_d = th * (1 + k[0] * th**2 + k[1] * th**4 + k[2] * th**6 + k[3] * th**8)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(r > 1e-12, th_d / r, 1.0)
+            return xn * scale, yn * scale
+        k1, k2, p1, p2, k3, k4, k5, k6 = k[:8]
+        r2 = xn * xn + yn * yn
+        radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+        xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+        yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        return xd, yd
+
+    def _undistort(self, xd: F64, yd: F64, iterations: int = 30) -> tuple[F64, F64]:
+        """Inverse of :meth:`_distort` by fixed-point iteration (converges for real lenses)."""
+        x, y = xd.copy(), yd.copy()
+        for _ in range(iterations):
+            ex, ey = self._distort(x, y)
+            x = x + (xd - ex)
+            y = y + (yd - ey)
+        return x, y
 
     def backproject(self, u: ArrayLike, v: ArrayLike, z: ArrayLike) -> F64:
         """Camera-frame points (N, 3) of integer pixels ``(u, v)`` at planar depth ``z`` (metres)."""
@@ -180,15 +200,8 @@ class CameraIntrinsics:
         with np.errstate(divide="ignore", invalid="ignore"):
             xn = np.where(z > 0, P[:, 0] / z, np.nan)
             yn = np.where(z > 0, P[:, 1] / z, np.nan)
-        if self.has_distortion and self.distortion_model != "equidistant":
-            k = list(self.distortion) + [0.0] * (8 - len(self.distortion))
-            k1, k2, p1, p2, k3 = k[0], k[1], k[2], k[3], k[4]
-            k4, k5, k6 = k[5], k[6], k[7]
-            r2 = xn * xn + yn * yn
-            radial = (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
-            xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-            yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-            xn, yn = xd, yd
+        if self.has_distortion:
+            xn, yn = self._distort(xn, yn)
         return self.fx * xn + self.cx, self.fy * yn + self.cy, z
 
     def visible(

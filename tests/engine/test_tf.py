@@ -1,0 +1,63 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from engine import ExtrapolationError, FramesNotConnectedError, InputError, TransformBuffer, TransformError
+from engine.transforms import transform_from_xyz_rpy
+
+
+def _buffer() -> TransformBuffer:
+    buf = TransformBuffer()
+    buf.add("map", "odom", 0, transform_from_xyz_rpy(1.0, 0, 0, 0, 0, 0), static=True)
+    buf.add("odom", "base_link", 1_000_000_000, transform_from_xyz_rpy(0.0, 0, 0, 0, 0, 0))
+    buf.add("odom", "base_link", 2_000_000_000, transform_from_xyz_rpy(2.0, 0, 0, 0, 0, 1.0))
+    buf.add("base_link", "camera_optical", 0, transform_from_xyz_rpy(0.1, 0, 1.0, 0, 0, 0), static=True)
+    return buf
+
+
+def test_chain_is_composed_and_interpolated_at_the_stamp() -> None:
+    T = _buffer().lookup("map", "camera_optical", 1_500_000_000)
+    expected = (
+        transform_from_xyz_rpy(1.0, 0, 0, 0, 0, 0)
+        @ transform_from_xyz_rpy(1.0, 0, 0, 0, 0, 0.5)
+        @ transform_from_xyz_rpy(0.1, 0, 1.0, 0, 0, 0)
+    )
+    np.testing.assert_allclose(T, expected, atol=1e-9)
+
+
+def test_lookup_in_the_other_direction_is_the_inverse() -> None:
+    buf = _buffer()
+    a = buf.lookup("map", "camera_optical", 1_200_000_000)
+    b = buf.lookup("camera_optical", "map", 1_200_000_000)
+    np.testing.assert_allclose(a @ b, np.eye(4), atol=1e-9)
+
+
+def test_stamp_outside_window_says_the_available_range() -> None:
+    with pytest.raises(ExtrapolationError, match=r"outside the buffered window \[1\.0+, 2\.0+\]"):
+        _buffer().lookup("map", "camera_optical", 2_500_000_000)
+
+
+def test_unconnected_frames_are_named() -> None:
+    buf = _buffer()
+    buf.add("world", "elevator", 0, np.eye(4), static=True)
+    with pytest.raises(FramesNotConnectedError, match="not connected"):
+        buf.lookup("map", "elevator", 1_500_000_000)
+    with pytest.raises(FramesNotConnectedError, match="unknown.*known frames"):
+        buf.lookup("map", "lidar", 1_500_000_000)
+
+
+def test_second_parent_and_bad_transform_are_refused() -> None:
+    buf = _buffer()
+    with pytest.raises(InputError, match="already has parent"):
+        buf.add("map", "base_link", 1_000_000_000, np.eye(4))
+    with pytest.raises(TransformError):
+        buf.add("odom", "base_link", 3_000_000_000, np.full((4, 4), np.nan))
+
+
+def test_old_samples_are_pruned_beyond_the_cache() -> None:
+    buf = TransformBuffer(cache_ns=1_000_000_000)
+    for k in range(50):
+        buf.add("odom", "base_link", k * 100_000_000, transform_from_xyz_rpy(0.1 * k, 0, 0, 0, 0, 0))
+    assert buf.can_transform("odom", "base_link", 4_500_000_000)
+    assert not buf.can_transform("odom", "base_link", 1_000_000_000)
