@@ -66,22 +66,47 @@ class Footprint:
         out: F64 = local @ R.T + self.centre
         return out
 
-    def _cv(self, min_side: float) -> tuple[tuple[float, float], tuple[float, float], float]:
-        return (
-            (self.cx, self.cy),
-            (max(self.length, min_side), max(self.width, min_side)),
-            math.degrees(self.yaw),
-        )
+    def _padded_corners(self, min_side: float) -> list[tuple[float, float]]:
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        hl, hw = max(self.length, min_side) / 2, max(self.width, min_side) / 2
+        return [
+            (self.cx + c * x - s * y, self.cy + s * x + c * y) for x, y in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))
+        ]
 
     def intersection_area(self, other: Footprint, min_side: float = MIN_SIDE_FOR_OVERLAP_M) -> float:
         """Area (m^2) shared with ``other``; sides thinner than ``min_side`` count as ``min_side``."""
         reach = (max(self.length, min_side) + max(other.length, min_side)) / 2
         if abs(self.cx - other.cx) > reach or abs(self.cy - other.cy) > reach:
             return 0.0
-        kind, pts = cv2.rotatedRectangleIntersection(self._cv(min_side), other._cv(min_side))
-        if kind == cv2.INTERSECT_NONE or pts is None or len(pts) < 3:
-            return 0.0
-        return float(cv2.contourArea(cv2.convexHull(pts)))
+        # Sutherland-Hodgman clipping of two convex quadrilaterals (cv2.rotatedRectangleIntersection
+        # misreports coincident edges, e.g. two equal rectangles).
+        poly = self._padded_corners(min_side)
+        clip = other._padded_corners(min_side)
+        for i in range(4):
+            ax, ay = clip[i]
+            bx, by = clip[(i + 1) % 4]
+            ex, ey = bx - ax, by - ay
+            out: list[tuple[float, float]] = []
+            n = len(poly)
+            for k in range(n):
+                px, py = poly[k]
+                qx, qy = poly[(k + 1) % n]
+                sp = ex * (py - ay) - ey * (px - ax)
+                sq = ex * (qy - ay) - ey * (qx - ax)
+                if sp >= 0:
+                    out.append((px, py))
+                if (sp >= 0) != (sq >= 0):
+                    t = sp / (sp - sq)
+                    out.append((px + t * (qx - px), py + t * (qy - py)))
+            poly = out
+            if len(poly) < 3:
+                return 0.0
+        area = 0.0
+        for k in range(len(poly)):
+            x0, y0 = poly[k]
+            x1, y1 = poly[(k + 1) % len(poly)]
+            area += x0 * y1 - x1 * y0
+        return abs(area) / 2
 
     def padded_area(self, min_side: float = MIN_SIDE_FOR_OVERLAP_M) -> float:
         return max(self.length, min_side) * max(self.width, min_side)

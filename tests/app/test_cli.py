@@ -1,0 +1,65 @@
+"""The command line as a user runs it: real subprocesses, real fixture files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from engine import OccupancyMap
+
+
+def semmap(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, check=check, timeout=300
+    )
+
+
+def test_help_lists_the_commands() -> None:
+    out = semmap("--help").stdout
+    for word in ("bench", "import", "rgbd", "map"):
+        assert word in out
+
+
+def test_import_paper_registers_six_landmarks_and_writes_files(fixtures: Path, tmp_path: Path) -> None:
+    out = semmap("import", "paper", str(fixtures / "paper-map1"), "--out", str(tmp_path))
+    assert "-> 6 landmarks (paper: 6)" in out.stdout
+    result = json.loads((tmp_path / "landmarks.json").read_text())
+    assert len(result["landmarks"]) == 6 and len(result["comparison"]) == 6
+    saved = OccupancyMap.load(tmp_path / "map.yaml")
+    original = OccupancyMap.load(fixtures / "paper-map1" / "map.yaml")
+    assert (saved.data == original.data).all()
+    state = json.loads((tmp_path / "registrar_state.json").read_text())
+    assert state["version"] == 1 and len(state["landmarks"]) == 6
+
+
+def test_rgbd_builds_a_map_from_real_frames(fixtures: Path, tmp_path: Path) -> None:
+    out = semmap("rgbd", str(fixtures / "redwood-rgbd"), "--out", str(tmp_path))
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["frames"] == 5 and all(p["median_nn_m"] < 0.01 for p in report["pairs"])
+    info = json.loads(semmap("map", "info", str(tmp_path / "map.yaml"), "--json").stdout)
+    assert info["cells"]["occupied"] > 100 and info["cells"]["free"] > 200
+    assert "occupancy grid" in out.stdout
+
+
+@pytest.mark.slow
+def test_bench_engine_writes_the_documented_json(tmp_path: Path) -> None:
+    path = tmp_path / "bench.json"
+    semmap("bench", "engine", "--frames", "4", "--rounds", "2", "--quiet", "--json", str(path))
+    result = json.loads(path.read_text())
+    for key in ("frames_per_s", "median_ms", "p95_ms", "baseline_median_ms", "ratio_to_baseline"):
+        assert result[key] > 0
+    assert result["instances_per_frame_median"] == 10 and result["frames_timed"] == 8
+
+
+def test_bad_input_gets_a_clear_error_and_exit_code(tmp_path: Path) -> None:
+    bad = semmap("map", "info", str(tmp_path / "missing.yaml"), check=False)
+    assert bad.returncode == 2 and "cannot read map YAML" in bad.stderr and "Traceback" not in bad.stderr
+    (tmp_path / "m.yaml").write_text("image: m.pgm\n")
+    bad = semmap("map", "info", str(tmp_path / "m.yaml"), check=False)
+    assert bad.returncode == 2 and "missing required fields" in bad.stderr
+    bad = semmap("import", "paper", str(tmp_path), check=False)
+    assert bad.returncode == 2 and "semmap: error" in bad.stderr
