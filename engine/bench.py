@@ -62,7 +62,9 @@ class BenchFrame:
     detections: Detections
 
 
-def make_frames(n_frames: int, progress: Callable[[int, int], None] | None = None) -> tuple[CameraIntrinsics, list[BenchFrame]]:
+def make_frames(
+    n_frames: int, progress: Callable[[int, int], None] | None = None
+) -> tuple[CameraIntrinsics, list[BenchFrame]]:
     """Render ``n_frames`` views walking slowly down the corridor at 30 Hz."""
     K = CameraIntrinsics.from_fov(640, 480, math.radians(60.0))
     boxes = bench_scene()

@@ -45,11 +45,15 @@ class CameraIntrinsics:
     def __post_init__(self) -> None:
         values = (self.fx, self.fy, self.cx, self.cy)
         if not all(np.isfinite(values)):
-            raise CalibrationError(f"intrinsics contain NaN or Inf: fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
+            raise CalibrationError(
+                f"intrinsics contain NaN or Inf: fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}"
+            )
         if self.width <= 0 or self.height <= 0:
             raise CalibrationError(f"image size must be positive, got {self.width}x{self.height}")
         if self.fx <= 0 or self.fy <= 0:
-            raise CalibrationError(f"focal lengths must be positive (uncalibrated camera?), got fx={self.fx} fy={self.fy}")
+            raise CalibrationError(
+                f"focal lengths must be positive (uncalibrated camera?), got fx={self.fx} fy={self.fy}"
+            )
         if not (0 <= self.cx <= self.width and 0 <= self.cy <= self.height):
             raise CalibrationError(
                 f"principal point ({self.cx}, {self.cy}) lies outside the {self.width}x{self.height} image"

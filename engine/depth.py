@@ -74,7 +74,8 @@ def encode_depth(depth_m: F32, encoding: str | DepthEncoding) -> NDArray[Any]:
     enc = DepthEncoding.parse(encoding)
     d = np.asarray(depth_m, dtype=np.float32)
     if enc is DepthEncoding.MM_16UC1:
-        return np.clip(np.rint(d * 1000.0), 0, 65535).astype(np.uint16)
+        mm: NDArray[np.uint16] = np.clip(np.rint(d * 1000.0), 0, 65535).astype(np.uint16)
+        return mm
     out = d.copy()
     out[out <= 0] = np.nan
     return out

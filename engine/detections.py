@@ -71,6 +71,4 @@ class Detections:
 
     def __getitem__(self, index: int | slice | Sequence[int] | NDArray[np.intp]) -> Detections:
         idx = np.atleast_1d(np.arange(len(self))[index])
-        return Detections(
-            tuple(self.class_names[i] for i in idx), self.scores[idx], self.xyxy[idx], self.masks[idx]
-        )
+        return Detections(tuple(self.class_names[i] for i in idx), self.scores[idx], self.xyxy[idx], self.masks[idx])

@@ -69,10 +69,10 @@ __all__ = [
     "ExtrapolationError",
     "FramesNotConnectedError",
     "InputError",
-    "TransformLookupError",
     "MapFormatError",
     "ObservationRejected",
     "RejectReason",
     "SemmapError",
     "TransformError",
+    "TransformLookupError",
 ]

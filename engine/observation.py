@@ -149,7 +149,8 @@ _KEY_OFFSET = 1 << 20  # voxel indices in [-2^20, 2^20): +-42 km at 4 cm, +-31 k
 def voxel_keys(points: NDArray[np.floating[Any]], voxel_m: float) -> NDArray[np.int64]:
     """One int64 key per point (N, 3) for its voxel of edge ``voxel_m``."""
     idx = np.floor(points * (1.0 / voxel_m)).astype(np.int64) + _KEY_OFFSET
-    return (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+    keys: NDArray[np.int64] = (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+    return keys
 
 
 def observation_from_points(
@@ -244,8 +245,8 @@ def observe_instance(
         x0, y0, x1, y1 = x, y, x + w, y + h
     else:
         b = np.asarray(box_xyxy, dtype=np.float64).reshape(4)
-        x0, y0 = max(int(math.floor(b[0])), 0), max(int(math.floor(b[1])), 0)
-        x1, y1 = min(int(math.ceil(b[2])), W), min(int(math.ceil(b[3])), H)
+        x0, y0 = max(math.floor(b[0]), 0), max(math.floor(b[1]), 0)
+        x1, y1 = min(math.ceil(b[2]), W), min(math.ceil(b[3]), H)
     if x1 <= x0 or y1 <= y0:
         raise ObservationRejected(RejectReason.EMPTY_MASK, "empty box")
     # One pixel of context so the flying-pixel test sees the neighbours outside the box.

@@ -68,7 +68,9 @@ class TransformBuffer:
             raise InputError(f"frame {child!r} already has parent {edge.parent!r}; refusing second parent {parent!r}")
         elif edge.static != static:
             kind = "static" if edge.static else "dynamic"
-            raise InputError(f"edge {parent} -> {child} is {kind}; cannot add a {'static' if static else 'dynamic'} sample")
+            raise InputError(
+                f"edge {parent} -> {child} is {kind}; cannot add a {'static' if static else 'dynamic'} sample"
+            )
         if static:
             edge.stamps = [stamp_ns]
             edge.transforms = [T]

@@ -76,6 +76,6 @@ def load_rgbd_folder(
             color = cv2.imread(str(root / color_name), cv2.IMREAD_COLOR)
             if raw is None or color is None:
                 raise InputError(f"{root}: cannot read {depth_name} or {color_name}")
-            yield RGBDFrame(i, color, decode_depth(raw, DepthEncoding.MM_16UC1, valid), T)
+            yield RGBDFrame(i, np.asarray(color, dtype=np.uint8), decode_depth(raw, DepthEncoding.MM_16UC1, valid), T)
 
     return K, frames()

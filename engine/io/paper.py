@@ -119,7 +119,9 @@ def load_paper_markers(path: str | Path) -> list[MarkerPoint]:
         for m in _markers(path):
             stamp = m.get("header", {}).get("stamp", {"sec": 0, "nanosec": 0})
             out.append(
-                MarkerPoint(canonical_class(str(m["ns"])), str(m["ns"]), int(m["id"]), _xyz(m["pose"]["position"]), to_ns(stamp))
+                MarkerPoint(
+                    canonical_class(str(m["ns"])), str(m["ns"]), int(m["id"]), _xyz(m["pose"]["position"]), to_ns(stamp)
+                )
             )
     except (KeyError, TypeError, ValueError) as exc:
         raise MapFormatError(f"{path}: malformed marker: {exc!r}") from exc

@@ -57,7 +57,9 @@ class OccupancyMap:
 
     def __post_init__(self) -> None:
         if self.data.ndim != 2 or self.data.dtype != np.int8:
-            raise MapFormatError(f"occupancy data must be int8 (height, width), got {self.data.dtype} {self.data.shape}")
+            raise MapFormatError(
+                f"occupancy data must be int8 (height, width), got {self.data.dtype} {self.data.shape}"
+            )
         if not (self.resolution > 0 and math.isfinite(self.resolution)):
             raise MapFormatError(f"resolution must be a positive number of metres per cell, got {self.resolution}")
         if not (0.0 <= self.free_thresh < self.occupied_thresh <= 1.0):
@@ -218,7 +220,7 @@ def image_to_cells(
                 channels.append(alpha.astype(np.float64))
     else:
         raise MapFormatError(f"map image must be grey, RGB or RGBA, got shape {img.shape}")
-    shade = sum(channels) / len(channels) / scale
+    shade: NDArray[np.float64] = np.mean(np.stack(channels), axis=0) / scale
     occ = shade if negate else 1.0 - shade
     out = np.full(shade.shape, UNKNOWN, np.int8)
     if mode is MapMode.TRINARY:
@@ -238,7 +240,9 @@ def image_to_cells(
     return np.ascontiguousarray(out[::-1])
 
 
-def cells_to_image(data: NDArray[np.int8], mode: MapMode, occupied_thresh: float, free_thresh: float) -> NDArray[np.uint8]:
+def cells_to_image(
+    data: NDArray[np.int8], mode: MapMode, occupied_thresh: float, free_thresh: float
+) -> NDArray[np.uint8]:
     """Nav2's cell -> pixel rule (8-bit); input OccupancyGrid-ordered, output image-ordered."""
     d = data[::-1].astype(np.int16)
     unknown = (d < 0) | (d > 100)

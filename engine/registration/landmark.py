@@ -16,6 +16,7 @@ from engine.observation import Observation, voxel_keys
 
 F64 = NDArray[np.float64]
 
+
 class LandmarkState(enum.StrEnum):
     TENTATIVE = "tentative"
     """Seen, not yet consistently enough to be on the map (never persisted)."""
@@ -78,9 +79,25 @@ class Track:
     """Mutable registration state of one tentative or confirmed object (internal to the registrar)."""
 
     __slots__ = (
-        "track_id", "landmark_id", "class_name", "state", "hits", "last_hit_frame", "keys", "sums",
-        "counts", "footprint", "centroid", "z_min", "z_max", "logodds", "n_observations", "n_missed",
-        "first_seen_ns", "last_seen_ns", "score_sum",
+        "centroid",
+        "class_name",
+        "counts",
+        "first_seen_ns",
+        "footprint",
+        "hits",
+        "keys",
+        "landmark_id",
+        "last_hit_frame",
+        "last_seen_ns",
+        "logodds",
+        "n_missed",
+        "n_observations",
+        "score_sum",
+        "state",
+        "sums",
+        "track_id",
+        "z_max",
+        "z_min",
     )  # fmt: skip
 
     def __init__(self, track_id: int, class_name: str, frame_index: int, stamp_ns: int) -> None:
@@ -90,9 +107,9 @@ class Track:
         self.state = LandmarkState.TENTATIVE
         self.hits: deque[int] = deque(maxlen=64)
         self.last_hit_frame = frame_index
-        self.keys = np.zeros(0, np.int64)
-        self.sums = np.zeros((0, 3))
-        self.counts = np.zeros(0)
+        self.keys: NDArray[np.int64] = np.zeros(0, np.int64)
+        self.sums: NDArray[np.float64] = np.zeros((0, 3))
+        self.counts: NDArray[np.float64] = np.zeros(0)
         self.footprint = Footprint(0.0, 0.0, 0.0, 0.0, 0.0)
         self.centroid = np.zeros(3)
         self.z_min = self.z_max = 0.0

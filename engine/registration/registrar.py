@@ -296,8 +296,8 @@ class Registrar:
         track.score_sum = float(item.get("score_sum", track.n_observations))
         keys = voxel_keys(pts, self.config.voxel_m)
         uniq, inverse = np.unique(keys, return_inverse=True)
-        track.keys = uniq
-        track.counts = np.bincount(inverse, weights=weights, minlength=len(uniq))
+        track.keys = uniq.astype(np.int64)
+        track.counts = np.bincount(inverse, weights=weights, minlength=len(uniq)).astype(np.float64)
         track.sums = np.stack(
             [np.bincount(inverse, weights=pts[:, a] * weights, minlength=len(uniq)) for a in range(3)], axis=1
         )

@@ -79,7 +79,9 @@ def test_16uc1_millimetres_with_zero_as_no_reading() -> None:
 def test_32fc1_metres_with_nan_and_inf_as_no_reading() -> None:
     raw = np.array([[np.nan, 1.25, np.inf, -np.inf, 0.1]], np.float32)
     np.testing.assert_allclose(decode_depth(raw, "32FC1"), [[0, 1.25, 0, 0, 0]])
-    np.testing.assert_allclose(decode_depth(encode_depth(decode_depth(raw, "32FC1"), "32FC1"), "32FC1"), [[0, 1.25, 0, 0, 0]])
+    np.testing.assert_allclose(
+        decode_depth(encode_depth(decode_depth(raw, "32FC1"), "32FC1"), "32FC1"), [[0, 1.25, 0, 0, 0]]
+    )
 
 
 @pytest.mark.parametrize(

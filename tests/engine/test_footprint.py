@@ -9,9 +9,7 @@ from hypothesis import strategies as st
 from engine import Footprint
 
 
-@given(
-    st.floats(0.2, 3.0), st.floats(0.05, 1.0), st.floats(-math.pi, math.pi), st.floats(-10, 10), st.floats(-10, 10)
-)
+@given(st.floats(0.2, 3.0), st.floats(0.05, 1.0), st.floats(-math.pi, math.pi), st.floats(-10, 10), st.floats(-10, 10))
 def test_min_area_rectangle_recovers_a_sampled_rectangle(a: float, b: float, yaw: float, cx: float, cy: float) -> None:
     truth = Footprint(cx, cy, max(a, b), min(a, b), yaw)
     rng = np.random.default_rng(0)

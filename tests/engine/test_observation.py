@@ -63,13 +63,11 @@ def test_foreground_occluder_inside_the_mask_is_rejected() -> None:
     # A thin pole in front of a door, the detector's door mask covers the pole too.
     door = Box((4.0, 0.0, 1.0), (0.06, 0.9, 2.0), 0.0, "door", 1)
     pole = Box((2.0, 0.0, 1.0), (0.1, 0.1, 2.0))
-    depth, ids = render([WALL, door, pole], K_SMALL, T0)
-    clear, _ = render([WALL, door], K_SMALL, T0)
+    depth, _ = render([WALL, door, pole], K_SMALL, T0)
     _, ids_clear = render([WALL, door], K_SMALL, T0)
     mask = ids_clear == 1
     o = observe_instance(mask, None, "door", 0.9, depth, K_SMALL, T0, 0)
     assert o.points_map[:, 0].min() > 3.9  # none of the pole's points at x = 2
-    assert clear is not None
 
 
 def test_flying_pixels_at_depth_edges_are_dropped() -> None:
@@ -135,7 +133,9 @@ def test_bad_frames_get_specific_errors() -> None:
     with pytest.raises(TransformError, match="orthonormal"):
         extract_observations(det, depth, K_SMALL, np.diag([1.0, 2.0, 1.0, 1.0]), 0)
     with pytest.raises(InputError, match="masks"):
-        extract_observations(Detections.from_masks(["door"], [0.5], np.ones((1, 100, 100), bool)), depth, K_SMALL, T0, 0)
+        extract_observations(
+            Detections.from_masks(["door"], [0.5], np.ones((1, 100, 100), bool)), depth, K_SMALL, T0, 0
+        )
     with pytest.raises(InputError, match="unknown classes"):
         Detections.from_masks(["sofa"], [0.5], np.ones((1, 240, 320), bool))
     with pytest.raises(InputError, match="scores"):

@@ -60,9 +60,15 @@ def test_world_to_cell_respects_origin_and_rotation() -> None:
     ("yaml_text", "message"),
     [
         ("image: x.pgm\nresolution: 0.05\n", "missing required fields"),
-        ("image: nope.pgm\nresolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: 0.65\nfree_thresh: 0.2\n", "cannot read"),
+        (
+            "image: nope.pgm\nresolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: 0.65\nfree_thresh: 0.2\n",
+            "cannot read",
+        ),
         ("image: x.pgm\nresolution: 0.05\norigin: [0, 0]\noccupied_thresh: 0.65\nfree_thresh: 0.2\n", "origin"),
-        ("image: x.pgm\nresolution: 0.05\norigin: [0,0,0]\noccupied_thresh: 0.6\nfree_thresh: 0.2\nmode: odd\n", "mode"),
+        (
+            "image: x.pgm\nresolution: 0.05\norigin: [0,0,0]\noccupied_thresh: 0.6\nfree_thresh: 0.2\nmode: odd\n",
+            "mode",
+        ),
         ("[1, 2", "cannot read map YAML"),
     ],
 )

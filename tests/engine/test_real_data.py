@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -16,7 +17,7 @@ def test_consecutive_redwood_frames_agree_in_the_world(fixtures: Path) -> None:
     K, frames_iter = load_rgbd_folder(fixtures / "redwood-rgbd")
     frames = list(frames_iter)
     assert len(frames) == 5
-    for a, b in zip(frames, frames[1:], strict=False):
+    for a, b in itertools.pairwise(frames):
         pa = transform_points(a.T_world_camera, K.backproject_image(a.depth_m, 4))
         good = cloud_agreement(pa, K, b.depth_m, b.T_world_camera)
         assert good.overlap_fraction > 0.9
@@ -35,7 +36,9 @@ def test_paper_rectangles_are_read_as_six_landmarks(fixtures: Path) -> None:
     ]  # fmt: skip
     door = next(p.landmark for p in paper if p.label == "door")
     assert door.class_name == "door"
-    assert math.isclose(door.footprint.cx, 4.1347, abs_tol=1e-3) and math.isclose(door.footprint.length, 1.037, abs_tol=1e-3)
+    assert math.isclose(door.footprint.cx, 4.1347, abs_tol=1e-3) and math.isclose(
+        door.footprint.length, 1.037, abs_tol=1e-3
+    )
 
 
 def test_raw_paper_points_register_into_the_papers_six_objects(fixtures: Path) -> None:

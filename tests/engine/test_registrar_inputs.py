@@ -18,7 +18,11 @@ def test_malformed_state_is_refused_with_the_reason() -> None:
         Registrar.from_state({"version": 99})
     with pytest.raises(InputError, match="malformed"):
         Registrar.from_state({"version": 1, "next_landmark_id": 1})
-    state = {"version": 1, "next_landmark_id": 2, "landmarks": [{"id": 1, "class_name": "sofa", "first_seen_ns": 0, "points": [[0, 0, 0]]}]}
+    state = {
+        "version": 1,
+        "next_landmark_id": 2,
+        "landmarks": [{"id": 1, "class_name": "sofa", "first_seen_ns": 0, "points": [[0, 0, 0]]}],
+    }
     with pytest.raises(InputError, match="unknown class"):
         Registrar.from_state(state)
     state["landmarks"][0].update(class_name="door", points=[[np.nan, 0, 0]])  # type: ignore[index]

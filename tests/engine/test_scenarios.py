@@ -139,7 +139,7 @@ def test_state_round_trip_keeps_ids_and_registers_nothing_twice() -> None:
     assert {lm.id for lm in restored.landmarks()} == set(before)
     for lm in restored.landmarks():
         assert math.dist(lm.position[:2], before[lm.id].position[:2]) < 0.01
-    events = drive(restored, world + [bin_at(4.5, 1.5, 3)], arc(8), start_ns=10**9)
+    events = drive(restored, [*world, bin_at(4.5, 1.5, 3)], arc(8), start_ns=10**9)
     ids = sorted(lm.id for lm in restored.landmarks())
     assert ids == [1, 2, 3]  # the new bin gets a fresh id, the old ones are matched
     assert [e.landmark.id for e in events if e.kind is EventKind.CREATED] == [3]

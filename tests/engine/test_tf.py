@@ -43,7 +43,7 @@ def test_unconnected_frames_are_named() -> None:
     buf.add("world", "elevator", 0, np.eye(4), static=True)
     with pytest.raises(FramesNotConnectedError, match="not connected"):
         buf.lookup("map", "elevator", 1_500_000_000)
-    with pytest.raises(FramesNotConnectedError, match="unknown.*known frames"):
+    with pytest.raises(FramesNotConnectedError, match=r"unknown.*known frames"):
         buf.lookup("map", "lidar", 1_500_000_000)
 
 

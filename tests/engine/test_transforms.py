@@ -55,7 +55,9 @@ def test_inverse_composes_to_identity(T: np.ndarray) -> None:
 def test_composition_is_associative_and_maps_points(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> None:
     np.testing.assert_allclose(compose(compose(A, B), C), compose(A, compose(B, C)), atol=1e-8)
     p = np.array([[0.3, -1.2, 2.0]])
-    np.testing.assert_allclose(transform_points(compose(A, B), p), transform_points(A, transform_points(B, p)), atol=1e-8)
+    np.testing.assert_allclose(
+        transform_points(compose(A, B), p), transform_points(A, transform_points(B, p)), atol=1e-8
+    )
 
 
 @given(quaternions())
@@ -92,7 +94,7 @@ def test_ros_pose_round_trip() -> None:
     pose = ros_pose_from_transform(T)
     assert set(pose) == {"position", "orientation"}
     np.testing.assert_allclose(transform_from_ros_pose(pose), T, atol=1e-12)
-    p, q = pq_from_transform(T)
+    p, _q = pq_from_transform(T)
     np.testing.assert_allclose(p, [1.0, -2.0, 0.5])
 
 
@@ -114,7 +116,9 @@ def test_bad_transforms_are_refused(bad: object, message: str) -> None:
 
 def test_bad_poses_are_refused() -> None:
     with pytest.raises(TransformError, match="NaN"):
-        transform_from_ros_pose({"position": {"x": math.nan, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}})
+        transform_from_ros_pose(
+            {"position": {"x": math.nan, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}
+        )
     with pytest.raises(TransformError, match="zero norm"):
         transform_from_ros_pose({"position": {"x": 0, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 0}})
     with pytest.raises(TransformError, match="expected"):
