@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -56,6 +57,10 @@ class Footprint:
     @property
     def centre(self) -> F64:
         return np.array([self.cx, self.cy])
+
+    @functools.cached_property
+    def _corners(self) -> F64:
+        return self.corners()
 
     def corners(self) -> F64:
         """The four corners (4, 2), counter-clockwise."""

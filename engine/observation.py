@@ -8,6 +8,7 @@ Everything works on the instance's bounding-box crop, so cost scales with the ob
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,9 +40,10 @@ class ObservationConfig:
     """Sorted depths split into clusters at gaps larger than abs + rel * z; the largest cluster wins."""
     min_points: int = 30
     """Minimum supporting pixels after cleaning."""
-    max_pixels: int = 1500
+    max_pixels: int = 800
     """Pixels sampled per instance (evenly strided) before back-projection."""
-    voxel_m: float = 0.03
+    voxel_m: float = 0.04
+    """Voxel edge of the observation's points; equal to the registrar's so it can reuse the keys."""
     max_points: int = 400
     """Points kept per observation after voxel downsampling (evenly subsampled beyond)."""
     min_extent_m: float = 0.02
@@ -82,6 +84,9 @@ class Observation:
     weight: float = 1.0
     detection_index: int = -1
     n_pixels: int = field(default=0)
+    voxel_m: float = 0.0
+    voxel_keys: NDArray[np.int64] | None = None
+    """Sorted unique voxel key of each point (see :func:`voxel_keys`), so fusion need not regroup."""
 
     @property
     def size(self) -> float:
@@ -109,12 +114,21 @@ def _check_frame(depth_m: F32, intrinsics: CameraIntrinsics, T_map_camera: Array
 _K3 = np.ones((3, 3), np.uint8)
 
 
-def _flying(d: F32, cfg: ObservationConfig) -> NDArray[np.bool_]:
-    """Pixels whose depth jumps against a valid 8-neighbour (mixed foreground/background)."""
+@functools.cache
+def _kernel(radius: int) -> NDArray[np.uint8]:
+    return np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+
+
+def _flying(d: F32, cfg: ObservationConfig, step: int = 1) -> NDArray[np.bool_]:
+    """Pixels whose depth jumps against a valid 8-neighbour (mixed foreground/background).
+
+    On a grid sampled every ``step`` pixels the tolerance grows with ``step``: sloped surfaces
+    change depth in proportion to the pixel distance, a flying pixel's jump does not.
+    """
     hi = cv2.dilate(d, _K3)
     lo = cv2.erode(np.where(d > 0, d, np.float32(np.inf)), _K3)
     jump = np.maximum(hi - d, d - lo)
-    return np.asarray(jump > cfg.flying_abs_m + cfg.flying_rel * d)
+    return np.asarray(jump > (cfg.flying_abs_m + cfg.flying_rel * d) * step)
 
 
 def _largest_depth_cluster(z: F32, cfg: ObservationConfig) -> tuple[float, float]:
@@ -129,18 +143,33 @@ def _largest_depth_cluster(z: F32, cfg: ObservationConfig) -> tuple[float, float
     return float(zs[starts[k]]), float(zs[ends[k]])
 
 
+def group_by_key(keys: NDArray[np.int64], values: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Sorted unique keys, per-key sums of ``values`` (N, C) and per-key counts.
+
+    A sort and one ``reduceat``: cheaper than ``np.unique(return_inverse=True)`` + bincounts.
+    """
+    order = np.argsort(keys)
+    sk = keys[order]
+    starts = np.flatnonzero(np.concatenate(([True], sk[1:] != sk[:-1])))
+    sums = np.add.reduceat(values[order], starts, axis=0)
+    counts = np.diff(np.append(starts, len(sk))).astype(np.float64)
+    return sk[starts], sums, counts
+
+
 def voxel_downsample(points: F64 | F32, voxel_m: float, max_points: int) -> F32:
     """Mean point per occupied voxel (edge ``voxel_m``), then at most ``max_points`` evenly chosen."""
-    if len(points) == 0:
-        return np.zeros((0, 3), np.float32)
-    _, inverse, counts = np.unique(voxel_keys(points, voxel_m), return_inverse=True, return_counts=True)
-    out = np.empty((len(counts), 3), np.float64)
-    for axis in range(3):
-        out[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=len(counts))
-    out /= counts[:, None]
+    return _voxelise(np.asarray(points, dtype=np.float64), voxel_m, max_points)[0]
+
+
+def _voxelise(P: F64, voxel_m: float, max_points: int) -> tuple[F32, NDArray[np.int64]]:
+    if len(P) == 0:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
+    keys, sums, counts = group_by_key(voxel_keys(P, voxel_m), P)
+    out = sums / counts[:, None]
     if len(out) > max_points:
-        out = out[np.linspace(0, len(out) - 1, max_points).astype(np.intp)]
-    return out.astype(np.float32)
+        take = np.linspace(0, len(out) - 1, max_points).astype(np.intp)
+        out, keys = out[take], keys[take]
+    return out.astype(np.float32), keys
 
 
 _KEY_OFFSET = 1 << 20  # voxel indices in [-2^20, 2^20): +-42 km at 4 cm, +-31 km at 3 cm
@@ -187,7 +216,7 @@ def _observation(
     detection_index: int,
     n_pixels: int,
 ) -> Observation:
-    pts = voxel_downsample(P, config.voxel_m, config.max_points)
+    pts, keys = _voxelise(P, config.voxel_m, config.max_points)
     footprint = Footprint.from_points_xy(pts[:, :2])
     if footprint.length < config.min_extent_m:
         raise ObservationRejected(
@@ -218,6 +247,8 @@ def _observation(
         weight=max(weight, 1e-3),
         detection_index=detection_index,
         n_pixels=n_pixels,
+        voxel_m=config.voxel_m,
+        voxel_keys=keys,
     )
 
 
@@ -249,46 +280,50 @@ def observe_instance(
         x1, y1 = min(math.ceil(b[2]), W), min(math.ceil(b[3]), H)
     if x1 <= x0 or y1 <= y0:
         raise ObservationRejected(RejectReason.EMPTY_MASK, "empty box")
-    # One pixel of context so the flying-pixel test sees the neighbours outside the box.
-    cx0, cy0, cx1, cy1 = max(x0 - 1, 0), max(y0 - 1, 0), min(x1 + 1, W), min(y1 + 1, H)
-    m = mask[cy0:cy1, cx0:cx1]
+    # Large instances are sampled on a regular pixel grid (stride ``step``) so that every stage
+    # below costs O(max_pixels), not O(mask area); one grid cell of context around the box lets the
+    # flying-pixel test see the neighbours outside it.
+    step = max(1, math.isqrt(((x1 - x0) * (y1 - y0)) // (2 * config.max_pixels)))
+    cx0, cy0 = max(x0 - step, 0), max(y0 - step, 0)
+    cx1, cy1 = min(x1 + step, W), min(y1 + step, H)
+    m = mask[cy0:cy1:step, cx0:cx1:step]
     n_mask = int(np.count_nonzero(m))
     if n_mask == 0:
         raise ObservationRejected(RejectReason.EMPTY_MASK, "mask has no pixels")
-    if config.erode_px > 0:
-        k = 2 * config.erode_px + 1
-        eroded = cv2.erode(m.view(np.uint8), np.ones((k, k), np.uint8), borderValue=0).view(bool)
+    r = config.erode_px // step  # on a coarse grid the flying-pixel test already strips the rim
+    if r > 0:
+        eroded = cv2.erode(m.view(np.uint8), _kernel(r), borderValue=0).view(bool)
         if np.count_nonzero(eroded) >= config.min_points:
             m = eroded
-    d = depth_m[cy0:cy1, cx0:cx1]
+    d = depth_m[cy0:cy1:step, cx0:cx1:step]
     sel = m & (d > 0)
     if not sel.any():
         raise ObservationRejected(RejectReason.NO_VALID_DEPTH, f"none of {n_mask} mask pixels has depth")
-    sel &= ~_flying(d, config)
+    sel &= ~_flying(d, config, step)
     vs, us = np.nonzero(sel)
     if len(vs) < config.min_points:
         raise ObservationRejected(
             RejectReason.TOO_FEW_POINTS, f"{len(vs)} valid pixels after cleaning < {config.min_points}"
         )
     if len(vs) > config.max_pixels:
-        step = len(vs) / config.max_pixels
-        take = (np.arange(config.max_pixels) * step).astype(np.intp)
+        take = np.linspace(0, len(vs) - 1, config.max_pixels).astype(np.intp)
         vs, us = vs[take], us[take]
     z = d[vs, us]
     lo, hi = _largest_depth_cluster(z, config)
     keep = (z >= lo) & (z <= hi)
-    if int(np.count_nonzero(keep)) < config.min_points:
-        raise ObservationRejected(
-            RejectReason.TOO_FEW_POINTS, f"{int(np.count_nonzero(keep))} pixels in the object's depth cluster"
-        )
-    vs, us, z = vs[keep] + cy0, us[keep] + cx0, z[keep].astype(np.float64)
+    n_keep = int(np.count_nonzero(keep))
+    if n_keep < config.min_points:
+        raise ObservationRejected(RejectReason.TOO_FEW_POINTS, f"{n_keep} pixels in the object's depth cluster")
+    vs = vs[keep] * step + cy0
+    us = us[keep] * step + cx0
+    z64 = z[keep].astype(np.float64)
     xn, yn = intrinsics.ray_maps()
-    pc = np.empty((len(z), 3))
-    pc[:, 0] = xn[vs, us] * z
-    pc[:, 1] = yn[vs, us] * z
-    pc[:, 2] = z
+    pc = np.empty((len(z64), 3))
+    pc[:, 0] = xn[vs, us] * z64
+    pc[:, 1] = yn[vs, us] * z64
+    pc[:, 2] = z64
     pm = pc @ T_map_camera[:3, :3].T + T_map_camera[:3, 3]
-    return _observation(class_name, pm, stamp_ns, score, T_map_camera, config, detection_index, len(z))
+    return _observation(class_name, pm, stamp_ns, score, T_map_camera, config, detection_index, n_keep)
 
 
 def extract_observations(

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from engine.footprint import Footprint
-from engine.observation import Observation, voxel_keys
+from engine.observation import Observation, group_by_key, voxel_keys
 
 F64 = NDArray[np.float64]
 
@@ -123,22 +123,54 @@ class Track:
     def hits_in_window(self, frame_index: int, window: int) -> int:
         return sum(1 for f in self.hits if f > frame_index - window)
 
+    def add_observation(self, obs: Observation, voxel_m: float, max_points: int) -> None:
+        """Fuse an observation's voxels, each with the observation's weight."""
+        if obs.voxel_keys is not None and obs.voxel_m == voxel_m:
+            w = obs.weight
+            self._merge(obs.voxel_keys, obs.points_map.astype(np.float64) * w, np.full(len(obs.voxel_keys), w), max_points)
+        else:
+            self.add_points(obs.points_map, obs.weight, voxel_m, max_points)
+
     def add_points(self, points: NDArray[Any], weight: float, voxel_m: float, max_points: int) -> None:
-        """Accumulate points (N, 3) into the voxel store with ``weight`` each, then refit geometry."""
-        keys = voxel_keys(points, voxel_m)
-        all_keys = np.concatenate((self.keys, keys))
-        uniq, inverse = np.unique(all_keys, return_inverse=True)
-        n_old = len(self.keys)
-        sums = np.zeros((len(uniq), 3))
-        counts = np.bincount(inverse[:n_old], weights=self.counts, minlength=len(uniq)).astype(np.float64)
-        counts += np.bincount(inverse[n_old:], minlength=len(uniq)) * weight
-        for axis in range(3):
-            sums[:, axis] = np.bincount(inverse[:n_old], weights=self.sums[:, axis], minlength=len(uniq))
-            sums[:, axis] += np.bincount(inverse[n_old:], weights=points[:, axis] * weight, minlength=len(uniq))
-        if len(uniq) > max_points:
-            keep = np.sort(np.argpartition(-counts, max_points)[:max_points])
-            uniq, sums, counts = uniq[keep], sums[keep], counts[keep]
-        self.keys, self.sums, self.counts = uniq, sums, counts
+        """Accumulate points (N, 3) into the voxel store with ``weight`` each, then refit geometry.
+
+        ``keys`` stays sorted and unique: new voxels are merged in after one searchsorted, so the
+        cost is the new points' sort plus a linear merge, not a re-sort of everything stored.
+        """
+        P = np.asarray(points, dtype=np.float64)
+        new_keys, new_sums, new_counts = group_by_key(voxel_keys(P, voxel_m), P)
+        self._merge(new_keys, new_sums * weight, new_counts * weight, max_points)
+
+    def _merge(
+        self, new_keys: NDArray[np.int64], new_sums: NDArray[np.float64], new_counts: NDArray[np.float64], max_points: int
+    ) -> None:
+        """Merge sorted unique voxels (keys, weighted sums (n, 3), weights) into the store, refit."""
+        K = len(self.keys)
+        if K:
+            pos = np.searchsorted(self.keys, new_keys)
+            hit = pos < K
+            hit[hit] = self.keys[pos[hit]] == new_keys[hit]
+            self.counts[pos[hit]] += new_counts[hit]
+            self.sums[pos[hit]] += new_sums[hit]
+            miss = ~hit
+            m = int(np.count_nonzero(miss))
+            if m:
+                # Merge the sorted misses into the sorted store in one pass.
+                dest = pos[miss] + np.arange(m)
+                old = np.ones(K + m, bool)
+                old[dest] = False
+                keys = np.empty(K + m, np.int64)
+                counts = np.empty(K + m)
+                sums = np.empty((K + m, 3))
+                keys[old], keys[dest] = self.keys, new_keys[miss]
+                counts[old], counts[dest] = self.counts, new_counts[miss]
+                sums[old], sums[dest] = self.sums, new_sums[miss]
+                self.keys, self.counts, self.sums = keys, counts, sums
+        else:
+            self.keys, self.counts, self.sums = new_keys, new_counts, new_sums
+        if len(self.keys) > max_points:
+            keep = np.sort(np.argpartition(-self.counts, max_points)[:max_points])
+            self.keys, self.sums, self.counts = self.keys[keep], self.sums[keep], self.counts[keep]
         self.refit()
 
     def points(self) -> F64:

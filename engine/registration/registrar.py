@@ -54,7 +54,7 @@ def _distance_to_rect(px: float, py: float, fp: Footprint) -> float:
 
 
 def _union_length(a: Footprint, b: Footprint) -> float:
-    pts = np.ascontiguousarray(np.concatenate((a.corners(), b.corners())), dtype=np.float32)
+    pts = np.concatenate((a._corners, b._corners)).astype(np.float32)
     (_, _), (w, h), _ = cv2.minAreaRect(pts)
     return float(max(w, h))
 
@@ -111,7 +111,7 @@ class Registrar:
             matched_tracks.add(id(track))
             matched_obs.add(i)
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
-            track.add_points(obs.points_map, obs.weight, cfg.voxel_m, cfg.max_points)
+            track.add_observation(obs, cfg.voxel_m, cfg.max_points)
             if track.state is LandmarkState.CONFIRMED:
                 events.append(LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, frame, "observed"))
             else:
@@ -126,7 +126,7 @@ class Registrar:
             self._next_track_id += 1
             self.stats["tracks_started"] += 1
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
-            track.add_points(obs.points_map, obs.weight, cfg.voxel_m, cfg.max_points)
+            track.add_observation(obs, cfg.voxel_m, cfg.max_points)
             matched_tracks.add(id(track))
             self._tracks.append(track)
             pol = cfg.policy(track.class_name)
@@ -188,11 +188,12 @@ class Registrar:
         t_reach = np.array([t.footprint.length / 2 for t in tracks])
         t_cls = np.array([t.class_name for t in tracks])
         cost = np.full((len(observations), len(tracks)), _GATED)
-        any_pair = False
+        pairs: list[tuple[int, int, float]] = []
         for i, obs in enumerate(observations):
             pol = cfg.policy(obs.class_name)
             ox, oy = float(obs.centroid[0]), float(obs.centroid[1])
-            near = np.hypot(t_xy[:, 0] - ox, t_xy[:, 1] - oy) <= t_reach + obs.footprint.length / 2 + pol.gate_m + 0.05
+            reach = t_reach + obs.footprint.length / 2 + pol.gate_m + 0.05
+            near = np.hypot(t_xy[:, 0] - ox, t_xy[:, 1] - oy) <= reach
             for j in np.flatnonzero(near & (t_cls == obs.class_name)):
                 track = tracks[j]
                 fp = track.footprint
@@ -202,16 +203,29 @@ class Registrar:
                 )
                 if d > pol.gate_m:
                     continue
-                if _union_length(fp, obs.footprint) > pol.max_length_m:
+                # The union's long side is at most centre distance + both half-diagonals; only
+                # when that bound exceeds the class limit is the exact union worth computing.
+                ofp = obs.footprint
+                bound = math.hypot(fp.cx - ofp.cx, fp.cy - ofp.cy) + (
+                    math.hypot(fp.length, fp.width) + math.hypot(ofp.length, ofp.width)
+                ) / 2
+                if bound > pol.max_length_m and _union_length(fp, ofp) > pol.max_length_m:
                     continue
-                iou = fp.iou(obs.footprint)
                 tentative = 0.25 if track.state is LandmarkState.TENTATIVE else 0.0
-                cost[i, j] = d / pol.gate_m + (1.0 - iou) + tentative
-                any_pair = True
-        if not any_pair:
+                pairs.append((i, int(j), d / pol.gate_m + tentative))
+        if not pairs:
             return []
-        rows, cols = linear_sum_assignment(cost)
-        return [(int(r), int(c)) for r, c in zip(rows, cols, strict=True) if cost[r, c] < _GATED]
+        # Footprint overlap only matters where there is a choice to make: a row or column with two
+        # or more candidates. Unambiguous pairs skip the polygon clipping.
+        rows = np.bincount([p[0] for p in pairs], minlength=len(observations))
+        cols = np.bincount([p[1] for p in pairs], minlength=len(tracks))
+        for i, j, c in pairs:
+            iou = 0.0
+            if rows[i] > 1 or cols[j] > 1:
+                iou = tracks[j].footprint.iou(observations[i].footprint)
+            cost[i, j] = c + (1.0 - iou)
+        r_idx, c_idx = linear_sum_assignment(cost)
+        return [(int(r), int(c)) for r, c in zip(r_idx, c_idx, strict=True) if cost[r, c] < _GATED]
 
     def _negative_evidence(self, view: View, matched: set[int], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
         cfg = self.config
