@@ -143,7 +143,9 @@ def _largest_depth_cluster(z: F32, cfg: ObservationConfig) -> tuple[float, float
     return float(zs[starts[k]]), float(zs[ends[k]])
 
 
-def group_by_key(keys: NDArray[np.int64], values: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+def group_by_key(
+    keys: NDArray[np.int64], values: NDArray[np.float64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """Sorted unique keys, per-key sums of ``values`` (N, C) and per-key counts.
 
     A sort and one ``reduceat``: cheaper than ``np.unique(return_inverse=True)`` + bincounts.

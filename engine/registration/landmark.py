@@ -127,7 +127,9 @@ class Track:
         """Fuse an observation's voxels, each with the observation's weight."""
         if obs.voxel_keys is not None and obs.voxel_m == voxel_m:
             w = obs.weight
-            self._merge(obs.voxel_keys, obs.points_map.astype(np.float64) * w, np.full(len(obs.voxel_keys), w), max_points)
+            self._merge(
+                obs.voxel_keys, obs.points_map.astype(np.float64) * w, np.full(len(obs.voxel_keys), w), max_points
+            )
         else:
             self.add_points(obs.points_map, obs.weight, voxel_m, max_points)
 
@@ -142,7 +144,11 @@ class Track:
         self._merge(new_keys, new_sums * weight, new_counts * weight, max_points)
 
     def _merge(
-        self, new_keys: NDArray[np.int64], new_sums: NDArray[np.float64], new_counts: NDArray[np.float64], max_points: int
+        self,
+        new_keys: NDArray[np.int64],
+        new_sums: NDArray[np.float64],
+        new_counts: NDArray[np.float64],
+        max_points: int,
     ) -> None:
         """Merge sorted unique voxels (keys, weighted sums (n, 3), weights) into the store, refit."""
         K = len(self.keys)

@@ -194,7 +194,8 @@ class Registrar:
             ox, oy = float(obs.centroid[0]), float(obs.centroid[1])
             reach = t_reach + obs.footprint.length / 2 + pol.gate_m + 0.05
             near = np.hypot(t_xy[:, 0] - ox, t_xy[:, 1] - oy) <= reach
-            for j in np.flatnonzero(near & (t_cls == obs.class_name)):
+            for jj in np.flatnonzero(near & (t_cls == obs.class_name)):
+                j = int(jj)
                 track = tracks[j]
                 fp = track.footprint
                 d = min(
@@ -206,24 +207,25 @@ class Registrar:
                 # The union's long side is at most centre distance + both half-diagonals; only
                 # when that bound exceeds the class limit is the exact union worth computing.
                 ofp = obs.footprint
-                bound = math.hypot(fp.cx - ofp.cx, fp.cy - ofp.cy) + (
-                    math.hypot(fp.length, fp.width) + math.hypot(ofp.length, ofp.width)
-                ) / 2
+                bound = (
+                    math.hypot(fp.cx - ofp.cx, fp.cy - ofp.cy)
+                    + (math.hypot(fp.length, fp.width) + math.hypot(ofp.length, ofp.width)) / 2
+                )
                 if bound > pol.max_length_m and _union_length(fp, ofp) > pol.max_length_m:
                     continue
                 tentative = 0.25 if track.state is LandmarkState.TENTATIVE else 0.0
-                pairs.append((i, int(j), d / pol.gate_m + tentative))
+                pairs.append((i, j, d / pol.gate_m + tentative))
         if not pairs:
             return []
         # Footprint overlap only matters where there is a choice to make: a row or column with two
         # or more candidates. Unambiguous pairs skip the polygon clipping.
         rows = np.bincount([p[0] for p in pairs], minlength=len(observations))
         cols = np.bincount([p[1] for p in pairs], minlength=len(tracks))
-        for i, j, c in pairs:
+        for oi, tj, c in pairs:
             iou = 0.0
-            if rows[i] > 1 or cols[j] > 1:
-                iou = tracks[j].footprint.iou(observations[i].footprint)
-            cost[i, j] = c + (1.0 - iou)
+            if rows[oi] > 1 or cols[tj] > 1:
+                iou = tracks[tj].footprint.iou(observations[oi].footprint)
+            cost[oi, tj] = c + (1.0 - iou)
         r_idx, c_idx = linear_sum_assignment(cost)
         return [(int(r), int(c)) for r, c in zip(r_idx, c_idx, strict=True) if cost[r, c] < _GATED]
 
