@@ -84,6 +84,8 @@ class Observation:
     weight: float = 1.0
     detection_index: int = -1
     n_pixels: int = field(default=0)
+    view_dir_xy: tuple[float, float] = (0.0, 0.0)
+    """Unit vector (x, y) from the camera to the centroid; (0, 0) when there was no camera."""
     voxel_m: float = 0.0
     voxel_keys: NDArray[np.int64] | None = None
     """Sorted unique voxel key of each point (see :func:`voxel_keys`), so fusion need not regroup."""
@@ -228,8 +230,12 @@ def _observation(
     centroid = pts.astype(np.float64).sum(axis=0) / len(pts)
     distance = angle = math.nan
     weight = float(score)
+    view_dir = (0.0, 0.0)
     if camera_T_map is not None:
         ray = centroid - camera_T_map[:3, 3]
+        flat = math.hypot(float(ray[0]), float(ray[1]))
+        if flat > 1e-9:
+            view_dir = (float(ray[0]) / flat, float(ray[1]) / flat)
         distance = float(np.linalg.norm(ray))
         axis = camera_T_map[:3, 2]
         angle = float(math.acos(max(-1.0, min(1.0, float(ray @ axis) / max(distance, 1e-9)))))
@@ -249,6 +255,7 @@ def _observation(
         weight=max(weight, 1e-3),
         detection_index=detection_index,
         n_pixels=n_pixels,
+        view_dir_xy=view_dir,
         voxel_m=config.voxel_m,
         voxel_keys=keys,
     )

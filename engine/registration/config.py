@@ -23,6 +23,9 @@ class ClassPolicy:
     footprint (or the track's centroid within this distance of the observation's footprint)."""
     max_length_m: float = 3.0
     """A match must not stretch the fused footprint's long side beyond this (keeps neighbours apart)."""
+    min_width_m: float = 0.0
+    """Amodal completion: a camera sees an object's front, not its back. A footprint thinner than
+    this typical depth is widened to it, away from where the object was seen from."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.confirm_hits <= self.confirm_window):
@@ -41,8 +44,19 @@ _MAX_LENGTH = {
     "evacuation_box": 1.2,
 }
 
+# Smallest plausible footprint width (depth from the wall) per class: door frame in a wall,
+# wall-mounted boxes, an extinguisher's diameter, a bin, a bench seat.
+_MIN_WIDTH = {
+    "door": 0.15,
+    "rubbish_bin": 0.28,
+    "bench": 0.36,
+    "fire_extinguisher": 0.13,
+    "fire_hydrant": 0.10,
+    "evacuation_box": 0.12,
+}
+
 DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
-    {name: ClassPolicy(max_length_m=_MAX_LENGTH[name]) for name in CLASSES}
+    {name: ClassPolicy(max_length_m=_MAX_LENGTH[name], min_width_m=_MIN_WIDTH[name]) for name in CLASSES}
 )
 
 

@@ -75,6 +75,29 @@ class LandmarkEvent:
     reason: str = ""
 
 
+CORE_FRACTION = 0.25
+EXTENT_QUANTILE = 0.02
+
+
+def _robust_rect(xy: NDArray[np.float64]) -> Footprint:
+    """Orientation of the minimum-area rectangle, extents from the 2 % / 98 % quantiles along it."""
+    fp = Footprint.from_points_xy(xy)
+    c, s = math.cos(fp.yaw), math.sin(fp.yaw)
+    d = xy - (fp.cx, fp.cy)
+    along = d[:, 0] * c + d[:, 1] * s
+    across = -d[:, 0] * s + d[:, 1] * c
+    (a0, a1), (b0, b1) = (
+        np.quantile(along, (EXTENT_QUANTILE, 1 - EXTENT_QUANTILE)),
+        np.quantile(across, (EXTENT_QUANTILE, 1 - EXTENT_QUANTILE)),
+    )
+    ma, mb = (a0 + a1) / 2, (b0 + b1) / 2
+    cx, cy = fp.cx + ma * c - mb * s, fp.cy + ma * s + mb * c
+    length, width = float(a1 - a0), float(b1 - b0)
+    if width > length:
+        return Footprint(float(cx), float(cy), width, length, fp.yaw + (math.pi / 2 if fp.yaw <= 0 else -math.pi / 2))
+    return Footprint(float(cx), float(cy), length, width, fp.yaw)
+
+
 class Track:
     """Mutable registration state of one tentative or confirmed object (internal to the registrar)."""
 
@@ -83,19 +106,23 @@ class Track:
         "class_name",
         "counts",
         "first_seen_ns",
+        "fitted",
         "footprint",
+        "gate_fp",
         "hits",
         "keys",
         "landmark_id",
         "last_hit_frame",
         "last_seen_ns",
         "logodds",
+        "min_width",
         "n_missed",
         "n_observations",
         "score_sum",
         "state",
         "sums",
         "track_id",
+        "view_sum",
         "z_max",
         "z_min",
     )  # fmt: skip
@@ -119,6 +146,10 @@ class Track:
         self.first_seen_ns = stamp_ns
         self.last_seen_ns = stamp_ns
         self.score_sum = 0.0
+        self.view_sum = np.zeros(2)
+        self.min_width = 0.0
+        self.fitted = self.footprint
+        self.gate_fp = self.footprint
 
     def hits_in_window(self, frame_index: int, window: int) -> int:
         return sum(1 for f in self.hits if f > frame_index - window)
@@ -185,11 +216,40 @@ class Track:
         return out
 
     def refit(self) -> None:
+        """Footprint, centroid and height range from the fused voxels, robust to their fringe.
+
+        Many views with pose and depth noise smear an object's surface; the extremes of all points
+        grow with the number of views. So the rectangle is fitted to the well-supported voxels
+        (weight >= ``CORE_FRACTION`` of the 90th percentile) and its extents are the
+        ``EXTENT_QUANTILE`` quantiles of their projections, not the extremes.
+        """
         pts = self.points()
-        self.footprint = Footprint.from_points_xy(pts[:, :2])
+        w = self.counts
+        # Association keeps the full extent: a door seen piecewise must still meet its pieces.
+        self.gate_fp = self.completed(Footprint.from_points_xy(pts[:, :2]))
+        if len(pts) >= 16:
+            core = w >= CORE_FRACTION * float(np.percentile(w, 90))
+            if int(np.count_nonzero(core)) >= 8:
+                pts, w = pts[core], w[core]
+        self.fitted = _robust_rect(pts[:, :2]) if len(pts) >= 16 else Footprint.from_points_xy(pts[:, :2])
+        self.footprint = self.completed(self.fitted)
         self.centroid = (self.sums.sum(axis=0) / self.counts.sum()).astype(np.float64)
-        self.z_min = float(pts[:, 2].min())
-        self.z_max = float(pts[:, 2].max())
+        z = pts[:, 2]
+        if len(z) >= 16:
+            lo, hi = np.quantile(z, (EXTENT_QUANTILE, 1 - EXTENT_QUANTILE))
+            self.z_min, self.z_max = float(lo), float(hi)
+        else:
+            self.z_min, self.z_max = float(z.min()), float(z.max())
+
+    def completed(self, fp: Footprint) -> Footprint:
+        """``fp`` widened to ``min_width`` on the far side from the mean viewing direction."""
+        if fp.width >= self.min_width:
+            return fp
+        ax, ay = -math.sin(fp.yaw), math.cos(fp.yaw)  # the short axis
+        along = float(self.view_sum[0] * ax + self.view_sum[1] * ay)
+        n = float(np.hypot(*self.view_sum))
+        shift = (self.min_width - fp.width) / 2 * (along / n if n > 1e-9 else 0.0)
+        return Footprint(fp.cx + ax * shift, fp.cy + ay * shift, max(fp.length, self.min_width), self.min_width, fp.yaw)
 
     def observe(self, obs: Observation, frame_index: int, cfg_hit: float, cfg_max: float) -> None:
         self.hits.append(frame_index)
@@ -200,6 +260,7 @@ class Track:
         self.last_seen_ns = max(self.last_seen_ns, obs.stamp_ns)
         self.first_seen_ns = min(self.first_seen_ns, obs.stamp_ns)
         self.logodds = min(self.logodds + cfg_hit * obs.weight, cfg_max)
+        self.view_sum += obs.view_dir_xy
 
     @property
     def confidence(self) -> float:
@@ -244,6 +305,7 @@ class Track:
             "first_seen_ns": self.first_seen_ns,
             "last_seen_ns": self.last_seen_ns,
             "score_sum": self.score_sum,
+            "view_sum": self.view_sum.round(4).tolist(),
             "points": self.points().round(4).tolist(),
             "weights": self.counts.round(4).tolist(),
         }

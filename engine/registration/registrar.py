@@ -123,6 +123,7 @@ class Registrar:
             if i in matched_obs:
                 continue
             track = Track(self._next_track_id, obs.class_name, frame, obs.stamp_ns)
+            track.min_width = cfg.policy(obs.class_name).min_width_m
             self._next_track_id += 1
             self.stats["tracks_started"] += 1
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
@@ -160,6 +161,7 @@ class Registrar:
             host.logodds = min(host.logodds + track.logodds, cfg.max_logodds)
             host.n_missed = 0
             host.hits.extend(track.hits)
+            host.view_sum += track.view_sum
             track.state = LandmarkState.RETIRED  # dropped from the live list at the end of the step
             self.stats["merged"] += 1
             return LandmarkEvent(EventKind.UPDATED, host.snapshot(), stamp_ns, frame, "merged_duplicate")
@@ -173,7 +175,7 @@ class Registrar:
         for other in self._tracks:
             if other.state is not LandmarkState.CONFIRMED or other.class_name != track.class_name:
                 continue
-            overlap = track.footprint.io_min(other.footprint)
+            overlap = track.gate_fp.io_min(other.gate_fp)
             if overlap >= best_overlap:
                 best, best_overlap = other, overlap
         return best
@@ -184,8 +186,8 @@ class Registrar:
             return []
         cfg = self.config
         tracks = self._tracks
-        t_xy = np.array([t.footprint.centre for t in tracks])
-        t_reach = np.array([t.footprint.length / 2 for t in tracks])
+        t_xy = np.array([t.gate_fp.centre for t in tracks])
+        t_reach = np.array([t.gate_fp.length / 2 for t in tracks])
         t_cls = np.array([t.class_name for t in tracks])
         cost = np.full((len(observations), len(tracks)), _GATED)
         pairs: list[tuple[int, int, float]] = []
@@ -197,7 +199,7 @@ class Registrar:
             for jj in np.flatnonzero(near & (t_cls == obs.class_name)):
                 j = int(jj)
                 track = tracks[j]
-                fp = track.footprint
+                fp = track.gate_fp
                 d = min(
                     _distance_to_rect(ox, oy, fp),
                     _distance_to_rect(float(track.centroid[0]), float(track.centroid[1]), obs.footprint),
@@ -224,7 +226,7 @@ class Registrar:
         for oi, tj, c in pairs:
             iou = 0.0
             if rows[oi] > 1 or cols[tj] > 1:
-                iou = tracks[tj].footprint.iou(observations[oi].footprint)
+                iou = tracks[tj].gate_fp.iou(observations[oi].footprint)
             cost[oi, tj] = c + (1.0 - iou)
         r_idx, c_idx = linear_sum_assignment(cost)
         return [(int(r), int(c)) for r, c in zip(r_idx, c_idx, strict=True) if cost[r, c] < _GATED]
@@ -310,6 +312,8 @@ class Registrar:
         track.n_missed = int(item.get("n_missed", 0))
         track.last_seen_ns = int(item.get("last_seen_ns", track.first_seen_ns))
         track.score_sum = float(item.get("score_sum", track.n_observations))
+        track.view_sum = np.asarray(item.get("view_sum", (0.0, 0.0)), dtype=np.float64).reshape(2)
+        track.min_width = self.config.policy(name).min_width_m
         keys = voxel_keys(pts, self.config.voxel_m)
         uniq, inverse = np.unique(keys, return_inverse=True)
         track.keys = uniq.astype(np.int64)

@@ -1,0 +1,187 @@
+"""``semmap eval``: drive the robot through generated buildings, map with every method, score.
+
+Per building (one seed): generate the world, plan the patrol, render each frame (320x240 by default:
+the registrar works on the same objects at either resolution and rendering is 4x cheaper), corrupt
+depth, detect with the oracle (ground-truth masks through the detector noise model), look the camera
+pose up in a TF buffer **at the image stamp** from the noisy TF chain, extract observations once, and
+feed them to every method. Ground truth counts the objects the noise-free oracle would have
+detected in at least ``min_gt_frames`` frames: an object the patrol never sees cannot be mapped.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from engine.classes import CLASSES
+from engine.errors import InputError
+from engine.eval.methods import METHODS, make_method
+from engine.eval.metrics import pool, public, score, score_by_class
+from engine.observation import extract_observations
+from engine.registration import View
+from engine.sim.noise import noise_preset, oracle_detect
+from engine.sim.robot import RobotConfig
+from engine.sim.run import make_run
+from engine.sim.world import generate_world
+from engine.tf import TransformBuffer
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
+    methods: tuple[str, ...] = ("semmap", "paper", "naive", "distance")
+    noise: str = "default"
+    detector: str = "oracle"
+    width: int = 320
+    height: int = 240
+    max_frames: int | None = None
+    min_gt_frames: int = 3
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad:
+            raise InputError(f"unknown methods {bad}; expected some of: {', '.join(METHODS)}")
+        noise_preset(self.noise)
+        if self.detector != "oracle":
+            raise InputError(f"detector {self.detector!r} is not available yet; expected: oracle")
+        if not self.seeds or any(s < 0 for s in self.seeds):
+            raise InputError(f"seeds must be non-negative integers, got {list(self.seeds)}")
+
+
+def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
+    """Map one building with every method; returns per-method landmarks' scores and timings."""
+    t0 = time.perf_counter()
+    world = generate_world(seed)
+    noise = noise_preset(cfg.noise)
+    robot = RobotConfig(width=cfg.width, height=cfg.height)
+    run = make_run(world, robot, noise, seed)
+    K = run.intrinsics
+    classes = {o.id: o.kind for o in world.objects if o.detectable}
+    distractors = {o.id for o in world.objects if not o.detectable}
+    det_rng = np.random.default_rng([seed, 2])
+    methods = [make_method(m) for m in cfg.methods]
+    buf = TransformBuffer(cache_ns=30_000_000_000)
+    buf.add("base_link", "camera_optical", 0, run.T_base_camera, static=True)
+    seen_frames: dict[int, int] = {}
+    min_px = max(int(noise.detector.min_pixels * (K.width * K.height) / (640 * 480)), 20)
+    raw = 0
+    raw_by_class: dict[str, int] = {}
+    render_s = map_s = 0.0
+    frames = 0
+    for frame in run.frames(shade=False, max_frames=cfg.max_frames):
+        t_render = time.perf_counter()
+        for e in frame.tf:
+            buf.add(e.parent, e.child, e.stamp_ns, e.T)
+        ids, counts = np.unique(frame.instance_ids, return_counts=True)
+        for i, n in zip(ids.tolist(), counts.tolist(), strict=True):
+            if i in classes and n >= min_px:
+                seen_frames[i] = seen_frames.get(i, 0) + 1
+        det = oracle_detect(frame.instance_ids, classes, noise.detector, det_rng, distractors)
+        t_map = time.perf_counter()
+        T = buf.lookup("map", "camera_optical", frame.stamp_ns)
+        obs, _rej = extract_observations(det, frame.depth_m, K, T, frame.stamp_ns)
+        raw += len(det)
+        for name in det.class_names:
+            raw_by_class[name] = raw_by_class.get(name, 0) + 1
+        view = View(K, T, frame.depth_m)
+        for m in methods:
+            m.step(frame.stamp_ns, obs, view)
+        t_end = time.perf_counter()
+        render_s += t_map - t_render
+        map_s += t_end - t_map
+        frames += 1
+    gt = [g for g in world.ground_truth() if seen_frames.get(g.id, 0) >= cfg.min_gt_frames]
+    out: dict[str, Any] = {
+        "seed": seed,
+        "frames": frames,
+        "gt_total": len(world.ground_truth()),
+        "gt_observable": len(gt),
+        "seconds": time.perf_counter() - t0,
+        "render_and_detect_s": render_s,
+        "map_s": map_s,
+        "methods": {},
+    }
+    for m in methods:
+        lms = m.landmarks()
+        out["methods"][m.name] = {
+            "overall": score(lms, gt, raw),
+            "per_class": score_by_class(lms, gt, raw_by_class),
+        }
+    return out
+
+
+def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Every seed (in parallel processes), pooled per method and per class."""
+    t0 = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    workers = max(1, min(cfg.workers, len(cfg.seeds), os.cpu_count() or 1))
+    if workers == 1:
+        for k, seed in enumerate(cfg.seeds):
+            results.append(run_building(seed, cfg))
+            if progress:
+                progress(k + 1, len(cfg.seeds))
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            futures = [ex.submit(run_building, s, replace(cfg, workers=1)) for s in cfg.seeds]
+            for k, fut in enumerate(futures):
+                results.append(fut.result())
+                if progress:
+                    progress(k + 1, len(cfg.seeds))
+    report: dict[str, Any] = {}
+    for name in cfg.methods:
+        overall = pool([r["methods"][name]["overall"] for r in results])
+        per_class = {}
+        for c in CLASSES:
+            parts = [r["methods"][name]["per_class"][c] for r in results if c in r["methods"][name]["per_class"]]
+            if parts:
+                per_class[c] = public(pool(parts))
+        overall = public(overall)
+        overall["frames"] = sum(r["frames"] for r in results)
+        overall["seconds"] = sum(r["seconds"] for r in results)
+        report[name] = {"overall": overall, "per_class": per_class}
+    peak_kb = max(
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    )
+    report["_run"] = {
+        "seeds": list(cfg.seeds),
+        "noise": cfg.noise,
+        "detector": cfg.detector,
+        "resolution": [cfg.width, cfg.height],
+        "frames": sum(r["frames"] for r in results),
+        "wall_s": time.perf_counter() - t0,
+        "render_and_detect_s": sum(r["render_and_detect_s"] for r in results),
+        "map_s": sum(r["map_s"] for r in results),
+        "peak_rss_mb": peak_kb / 1024,
+        "buildings": [{k: r[k] for k in ("seed", "frames", "gt_total", "gt_observable", "seconds")} for r in results],
+    }
+    return report
+
+
+def format_table(report: dict[str, Any], methods: Sequence[str]) -> str:
+    head = (
+        f"{'method':<9} {'class':<18} {'raw':>6} {'lm':>4} {'gt':>4} {'RER':>6} {'P':>6} {'R':>6} {'F1':>6} "
+        f"{'over':>4} {'err50':>6} {'err95':>6} {'IoU50':>6}"
+    )
+    lines = [head, "-" * len(head)]
+
+    def fmt(v: float | None) -> str:
+        return "   -  " if v is None else f"{v:6.3f}"
+
+    for name in methods:
+        rows = [("all", report[name]["overall"]), *list(report[name]["per_class"].items())]
+        for cls, r in rows:
+            lines.append(
+                f"{name:<9} {cls:<18} {r['raw_detections']:>6} {r['landmarks']:>4} {r['gt_objects']:>4} "
+                f"{r['rer']:6.3f} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} {r['oversegmented']:>4} "
+                f"{fmt(r['position_error_median_m'])} {fmt(r['position_error_p95_m'])} {fmt(r['footprint_iou_median'])}"
+            )
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,125 @@
+"""Scoring landmarks against ground truth: one-to-one matching, then the numbers DESIGN.md asks for."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from engine.classes import CLASSES
+from engine.eval.methods import MappedObject
+from engine.sim.world import GroundTruthObject
+
+MATCH_M = 0.5
+
+
+def match(
+    landmarks: Sequence[MappedObject], gt: Sequence[GroundTruthObject], radius: float = MATCH_M
+) -> list[tuple[int, int, float]]:
+    """Hungarian one-to-one matching, same class, footprint centres within ``radius``: (lm, gt, distance)."""
+    if not landmarks or not gt:
+        return []
+    L = np.array([[lm.footprint.cx, lm.footprint.cy] for lm in landmarks])
+    G = np.array([[g.footprint.cx, g.footprint.cy] for g in gt])
+    d = np.linalg.norm(L[:, None, :] - G[None, :, :], axis=2)
+    same = np.array([[lm.class_name == g.class_name for g in gt] for lm in landmarks])
+    cost = np.where(same & (d <= radius), d, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(r), int(c), float(d[r, c])) for r, c in zip(rows, cols, strict=True) if cost[r, c] < 1e6]
+
+
+def oversegmented(landmarks: Sequence[MappedObject], gt: Sequence[GroundTruthObject]) -> int:
+    """Ground-truth objects that are the nearest same-class object, within 0.5 m, of 2+ landmarks.
+
+    (Counting every landmark within 0.5 m would call two correctly mapped extinguishers 0.3 m apart
+    over-segmented; each landmark is charged to the one object it is nearest to.)
+    """
+    owners: dict[int, int] = {}
+    for lm in landmarks:
+        best, best_d = -1, MATCH_M
+        for j, g in enumerate(gt):
+            if g.class_name != lm.class_name:
+                continue
+            d = math.hypot(lm.footprint.cx - g.footprint.cx, lm.footprint.cy - g.footprint.cy)
+            if d <= best_d:
+                best, best_d = j, d
+        if best >= 0:
+            owners[best] = owners.get(best, 0) + 1
+    return sum(1 for n in owners.values() if n > 1)
+
+
+def score(landmarks: Sequence[MappedObject], gt: Sequence[GroundTruthObject], raw_detections: int) -> dict[str, Any]:
+    """Counts and rates for one set of landmarks (one method, one building or a pooled set)."""
+    pairs = match(landmarks, gt)
+    tp = len(pairs)
+    n_lm, n_gt = len(landmarks), len(gt)
+    precision = tp / n_lm if n_lm else 0.0
+    recall = tp / n_gt if n_gt else 0.0
+    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    over = oversegmented(landmarks, gt)
+    errors = [d for _, _, d in pairs]
+    ious = [landmarks[i].footprint.iou(gt[j].footprint) for i, j, _ in pairs]
+    return {
+        "raw_detections": raw_detections,
+        "landmarks": n_lm,
+        "gt_objects": n_gt,
+        "true_positives": tp,
+        "rer": (raw_detections - n_lm) / raw_detections if raw_detections else 0.0,
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+        "oversegmented": over,
+        "position_error_median_m": float(np.median(errors)) if errors else None,
+        "position_error_p95_m": float(np.percentile(errors, 95)) if errors else None,
+        "footprint_iou_median": float(np.median(ious)) if ious else None,
+        "_errors": errors,
+        "_ious": ious,
+    }
+
+
+def score_by_class(
+    landmarks: Sequence[MappedObject], gt: Sequence[GroundTruthObject], raw_by_class: dict[str, int]
+) -> dict[str, dict[str, Any]]:
+    out = {}
+    for name in CLASSES:
+        lms = [lm for lm in landmarks if lm.class_name == name]
+        gts = [g for g in gt if g.class_name == name]
+        if lms or gts or raw_by_class.get(name):
+            out[name] = score(lms, gts, raw_by_class.get(name, 0))
+    return out
+
+
+def pool(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Combine per-building scores: sums of counts, rates recomputed, medians over all matched pairs."""
+    raw = sum(p["raw_detections"] for p in parts)
+    n_lm = sum(p["landmarks"] for p in parts)
+    n_gt = sum(p["gt_objects"] for p in parts)
+    tp = sum(p["true_positives"] for p in parts)
+    errors = [e for p in parts for e in p["_errors"]]
+    ious = [i for p in parts for i in p["_ious"]]
+    precision = tp / n_lm if n_lm else 0.0
+    recall = tp / n_gt if n_gt else 0.0
+    return {
+        "raw_detections": raw,
+        "landmarks": n_lm,
+        "gt_objects": n_gt,
+        "true_positives": tp,
+        "rer": (raw - n_lm) / raw if raw else 0.0,
+        "precision": precision,
+        "recall": recall,
+        "f1": 2 * precision * recall / (precision + recall) if precision + recall else 0.0,
+        "oversegmented": sum(p["oversegmented"] for p in parts),
+        "position_error_median_m": float(np.median(errors)) if errors else None,
+        "position_error_p95_m": float(np.percentile(errors, 95)) if errors else None,
+        "footprint_iou_median": float(np.median(ious)) if ious else None,
+        "_errors": errors,
+        "_ious": ious,
+    }
+
+
+def public(result: dict[str, Any]) -> dict[str, Any]:
+    """Drop the private per-pair lists."""
+    return {k: v for k, v in result.items() if not k.startswith("_")}
