@@ -82,7 +82,7 @@ class Renderer:
         p = origins[ok] + dirs[ok] * hit["tfar"][ok, None]
         cell = np.floor(p * 25.0).astype(np.int64)
         noise = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)) % 1000 / 1000.0
-        shade: NDArray[np.float32] = ((self.ambient + diffuse) * (0.92 + 0.16 * noise)).astype(np.float32)
-        color[ok] = self.face_colors[prim[ok]] * shade[:, None]
+        intensity = ((self.ambient + diffuse) * (0.92 + 0.16 * noise)).astype(np.float32)
+        color[ok] = self.face_colors[prim[ok]] * intensity[:, None]
         rgb = np.clip(color * 255.0, 0, 255).astype(np.uint8).reshape(K.height, K.width, 3)
         return RenderedView(rgb, depth.reshape(K.height, K.width), ids.reshape(K.height, K.width))
