@@ -79,6 +79,14 @@ CORE_FRACTION = 0.25
 EXTENT_QUANTILE = 0.02
 
 
+def _trimmed_range(values: NDArray[np.float64]) -> tuple[float, float]:
+    """The ``EXTENT_QUANTILE`` and ``1 - EXTENT_QUANTILE`` order statistics (one partition)."""
+    n = len(values)
+    k = int(EXTENT_QUANTILE * (n - 1))
+    part = np.partition(values, (k, n - 1 - k))
+    return float(part[k]), float(part[n - 1 - k])
+
+
 def _robust_rect(xy: NDArray[np.float64]) -> Footprint:
     """Orientation of the minimum-area rectangle, extents from the 2 % / 98 % quantiles along it."""
     fp = Footprint.from_points_xy(xy)
@@ -86,10 +94,8 @@ def _robust_rect(xy: NDArray[np.float64]) -> Footprint:
     d = xy - (fp.cx, fp.cy)
     along = d[:, 0] * c + d[:, 1] * s
     across = -d[:, 0] * s + d[:, 1] * c
-    (a0, a1), (b0, b1) = (
-        np.quantile(along, (EXTENT_QUANTILE, 1 - EXTENT_QUANTILE)),
-        np.quantile(across, (EXTENT_QUANTILE, 1 - EXTENT_QUANTILE)),
-    )
+    a0, a1 = _trimmed_range(along)
+    b0, b1 = _trimmed_range(across)
     ma, mb = (a0 + a1) / 2, (b0 + b1) / 2
     cx, cy = fp.cx + ma * c - mb * s, fp.cy + ma * s + mb * c
     length, width = float(a1 - a0), float(b1 - b0)
@@ -215,7 +221,7 @@ class Track:
         out: F64 = self.sums / self.counts[:, None]
         return out
 
-    def refit(self) -> None:
+    def refit(self, full: bool = False) -> None:
         """Footprint, centroid and height range from the fused voxels, robust to their fringe.
 
         Many views with pose and depth noise smear an object's surface; the extremes of all points
@@ -225,21 +231,25 @@ class Track:
         """
         pts = self.points()
         w = self.counts
+        self.centroid = (self.sums.sum(axis=0) / w.sum()).astype(np.float64)
         # Association keeps the full extent: a door seen piecewise must still meet its pieces.
         self.gate_fp = self.completed(Footprint.from_points_xy(pts[:, :2]))
+        # The robust fit settles after a few views; refreshing it on every 4th one keeps the
+        # per-frame cost flat (``full`` forces it: restore, merge).
+        if not (full or self.n_observations <= 8 or self.n_observations % 4 == 0):
+            return
         if len(pts) >= 16:
-            core = w >= CORE_FRACTION * float(np.percentile(w, 90))
+            k = int(0.9 * (len(w) - 1))
+            core = w >= CORE_FRACTION * float(np.partition(w, k)[k])
             if int(np.count_nonzero(core)) >= 8:
-                pts, w = pts[core], w[core]
-        self.fitted = _robust_rect(pts[:, :2]) if len(pts) >= 16 else Footprint.from_points_xy(pts[:, :2])
-        self.footprint = self.completed(self.fitted)
-        self.centroid = (self.sums.sum(axis=0) / self.counts.sum()).astype(np.float64)
-        z = pts[:, 2]
-        if len(z) >= 16:
-            lo, hi = np.quantile(z, (EXTENT_QUANTILE, 1 - EXTENT_QUANTILE))
-            self.z_min, self.z_max = float(lo), float(hi)
+                pts = pts[core]
+        if len(pts) >= 16:
+            self.fitted = _robust_rect(pts[:, :2])
+            self.z_min, self.z_max = _trimmed_range(pts[:, 2])
         else:
-            self.z_min, self.z_max = float(z.min()), float(z.max())
+            self.fitted = Footprint.from_points_xy(pts[:, :2])
+            self.z_min, self.z_max = float(pts[:, 2].min()), float(pts[:, 2].max())
+        self.footprint = self.completed(self.fitted)
 
     def completed(self, fp: Footprint) -> Footprint:
         """``fp`` widened to ``min_width`` on the far side from the mean viewing direction."""

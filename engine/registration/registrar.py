@@ -321,7 +321,7 @@ class Registrar:
         track.sums = np.stack(
             [np.bincount(inverse, weights=pts[:, a] * weights, minlength=len(uniq)) for a in range(3)], axis=1
         )
-        track.refit()
+        track.refit(full=True)
         (self._retired if track.state is LandmarkState.RETIRED else self._tracks).append(track)
 
     def seed(self, landmarks: Iterable[Landmark]) -> None:
