@@ -147,6 +147,76 @@ def cmd_rgbd(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- eval
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one seed")
+    return values
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 320x240, got {text!r}") from None
+    if w < 64 or h < 48 or w * 3 != h * 4:
+        raise argparse.ArgumentTypeError(f"resolution must be 4:3 and at least 64x48, got {text!r}")
+    return w, h
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from engine.eval import EvalConfig, evaluate, format_table
+    from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
+
+    methods = tuple(m.strip() for m in args.method.split(",") if m.strip())
+    noises = [n.strip() for n in args.noise.split(",") if n.strip()]
+    w, h = args.resolution
+    full: dict[str, Any] = {}
+    sweep = []
+    for noise in noises:
+        cfg = EvalConfig(
+            seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
+            max_frames=args.frames, workers=args.workers,
+        )  # fmt: skip
+        progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
+        progress(0)
+        report = evaluate(cfg, progress)
+        run = report["_run"]
+        print(
+            f"\nnoise {noise!r}, detector {cfg.detector}, seeds {list(cfg.seeds)}, {w}x{h}: {run['frames']} frames, "
+            f"wall {run['wall_s']:.0f} s on {cfg.workers} worker(s); render+detect {run['render_and_detect_s']:.0f} s, "
+            f"mapping (all methods) {run['map_s']:.0f} s "
+            f"({run['frames'] / max(run['render_and_detect_s'], 1e-9):.0f} frames/s rendered); peak RSS {run['peak_rss_mb']:.0f} MB"
+        )
+        print(format_table(report, methods))
+        full[noise] = report
+        sweep.append((noise, {m: report[m]["overall"]["f1"] for m in methods}))
+    if len(sweep) > 1:
+        print("F1 by noise preset:")
+        print(f"{'noise':<10}" + "".join(f"{m:>10}" for m in methods))
+        for noise, f1s in sweep:
+            print(f"{noise:<10}" + "".join(f"{f1s[m]:>10.3f}" for m in methods))
+    paper_dir = DEFAULT_FIXTURES / "paper-map1"
+    if (paper_dir / "semantic_markers.yaml").exists():
+        reg, stats = register_markers(load_paper_markers(paper_dir / "semantic_markers.yaml"))
+        rows = compare_with_paper(reg.landmarks(), load_paper_rectangles(paper_dir / "semantic_rectangles.yaml"))
+        print(
+            f"\nthe paper's real map: its 610 raw points -> {stats['landmarks']} semmap landmarks "
+            f"(paper: {len(rows)}); centre distances "
+            + ", ".join(f"{r['paper_label']} {r.get('centre_distance_m', '-')}" for r in rows)
+        )
+        full["paper_map"] = {"stats": stats, "comparison": rows}
+    payload = full[noises[0]] if len(noises) == 1 and not args.json_all else full
+    if len(noises) == 1 and "paper_map" in full:
+        payload = {**full[noises[0]], "paper_map": full["paper_map"]}
+    _write_json(args.json, payload)
+    return 0
+
+
 # ---------------------------------------------------------------------------- map info
 def cmd_map_info(args: argparse.Namespace) -> int:
     from engine.occupancy import OccupancyMap
@@ -226,6 +296,24 @@ def build_parser() -> argparse.ArgumentParser:
     rg.add_argument("--floor-z", type=float, default=None, help="floor height in the world (default: 1st percentile)")
     rg.add_argument("--resolution", type=float, default=0.05, help="grid cell size in metres (default 0.05)")
     rg.set_defaults(func=cmd_rgbd)
+
+    ev = sub.add_parser(
+        "eval",
+        help="score semmap and baselines against ground truth in simulated buildings",
+        description="Drive the simulated robot through one generated building per seed, detect, map with every "
+        "method, and score against ground truth (one-to-one matching, same class, centroid within 0.5 m).",
+    )
+    ev.add_argument("--seeds", type=_int_list, default=(1, 2, 3, 4, 5), help="building seeds (default 1,2,3,4,5)")
+    ev.add_argument("--detector", default="oracle", help="oracle (ground-truth masks + detector noise)")
+    ev.add_argument("--method", default="semmap,paper,naive,distance", help="comma list of semmap,paper,naive,distance")
+    ev.add_argument("--noise", default="default", help="preset(s): none, default, harsh (comma list = sweep)")
+    ev.add_argument("--resolution", type=_resolution, default=(320, 240), help="render size (default 320x240)")
+    ev.add_argument("--frames", type=int, default=None, help="at most this many frames per building")
+    ev.add_argument("--workers", type=int, default=2, help="buildings mapped in parallel (default 2)")
+    ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
+    ev.add_argument("--json-all", action="store_true", help=argparse.SUPPRESS)
+    ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.set_defaults(func=cmd_eval)
 
     mp = sub.add_parser("map", help="occupancy map files")
     mp_sub = mp.add_subparsers(dest="map_command", required=True, metavar="ACTION")
