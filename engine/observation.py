@@ -31,7 +31,8 @@ class ObservationConfig:
     """Tuning of observation extraction; defaults suit a 640x480 RGB-D camera indoors."""
 
     erode_px: int = 3
-    """Mask erosion radius in pixels: mask edges carry background and mixed depth."""
+    """Mask erosion radius in pixels at 640x480 (scaled with the image width): mask edges carry
+    background and mixed depth."""
     flying_abs_m: float = 0.05
     flying_rel: float = 0.03
     """A pixel is "flying" when a valid 4-neighbour's depth differs by more than abs + rel * z."""
@@ -299,7 +300,8 @@ def observe_instance(
     n_mask = int(np.count_nonzero(m))
     if n_mask == 0:
         raise ObservationRejected(RejectReason.EMPTY_MASK, "mask has no pixels")
-    r = config.erode_px // step  # on a coarse grid the flying-pixel test already strips the rim
+    # erode_px is set for a 640-pixel-wide image; on a coarse grid the flying-pixel test strips the rim
+    r = max(1, round(config.erode_px * W / 640)) // step if config.erode_px > 0 else 0
     if r > 0:
         eroded = cv2.erode(m.view(np.uint8), _kernel(r), borderValue=0).view(bool)
         if np.count_nonzero(eroded) >= config.min_points:

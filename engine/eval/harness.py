@@ -13,13 +13,14 @@ from __future__ import annotations
 import os
 import resource
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
 from engine.errors import InputError
 from engine.eval.methods import METHODS, make_method
@@ -28,9 +29,11 @@ from engine.observation import extract_observations
 from engine.registration import View
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
-from engine.sim.run import make_run
-from engine.sim.world import generate_world
+from engine.sim.run import SimFrame, make_run
+from engine.sim.sequence import load_meta, replay
+from engine.sim.world import World, generate_world
 from engine.tf import TransformBuffer
+from engine.transforms import F64
 
 
 @dataclass(frozen=True)
@@ -58,25 +61,43 @@ class EvalConfig:
 
 def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
     """Map one building with every method; returns per-method landmarks' scores and timings."""
-    t0 = time.perf_counter()
     world = generate_world(seed)
     noise = noise_preset(cfg.noise)
     robot = RobotConfig(width=cfg.width, height=cfg.height)
     run = make_run(world, robot, noise, seed)
-    K = run.intrinsics
+    frames = run.frames(shade=False, max_frames=cfg.max_frames)
+    return map_and_score(world, frames, run.intrinsics, run.T_base_camera, cfg, seed)
+
+
+def replay_building(path: str, cfg: EvalConfig) -> dict[str, Any]:
+    """Map and score a recorded sequence (``semmap sim record``) without rendering anything."""
+    meta = load_meta(path)
+    world = generate_world(int(meta["world_seed"]))
+    K = CameraIntrinsics.from_camera_info(meta["camera_info"])
+    T_base_camera = np.asarray(meta["T_base_camera"], dtype=np.float64)
+    cfg = replace(cfg, noise=str(meta["noise"]), width=K.width, height=K.height)
+    return map_and_score(world, replay(path), K, T_base_camera, cfg, int(meta["run_seed"]))
+
+
+def map_and_score(
+    world: World, frames: Iterable[SimFrame], K: CameraIntrinsics, T_base_camera: F64, cfg: EvalConfig, seed: int
+) -> dict[str, Any]:
+    """Detect, look up the pose at each image stamp, extract observations, feed every method, score."""
+    t0 = time.perf_counter()
+    noise = noise_preset(cfg.noise)
     classes = {o.id: o.kind for o in world.objects if o.detectable}
     distractors = {o.id for o in world.objects if not o.detectable}
     det_rng = np.random.default_rng([seed, 2])
     methods = [make_method(m) for m in cfg.methods]
     buf = TransformBuffer(cache_ns=30_000_000_000)
-    buf.add("base_link", "camera_optical", 0, run.T_base_camera, static=True)
+    buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
     seen_frames: dict[int, int] = {}
     min_px = max(int(noise.detector.min_pixels * (K.width * K.height) / (640 * 480)), 20)
     raw = 0
     raw_by_class: dict[str, int] = {}
     render_s = map_s = 0.0
-    frames = 0
-    for frame in run.frames(shade=False, max_frames=cfg.max_frames):
+    n_frames = 0
+    for frame in frames:
         t_render = time.perf_counter()
         for e in frame.tf:
             buf.add(e.parent, e.child, e.stamp_ns, e.T)
@@ -97,11 +118,11 @@ def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
         t_end = time.perf_counter()
         render_s += t_map - t_render
         map_s += t_end - t_map
-        frames += 1
+        n_frames += 1
     gt = [g for g in world.ground_truth() if seen_frames.get(g.id, 0) >= cfg.min_gt_frames]
     out: dict[str, Any] = {
         "seed": seed,
-        "frames": frames,
+        "frames": n_frames,
         "gt_total": len(world.ground_truth()),
         "gt_observable": len(gt),
         "seconds": time.perf_counter() - t0,

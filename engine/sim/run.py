@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from engine.camera import CameraIntrinsics
+from engine.depth import decode_depth, encode_depth
 from engine.sim.noise import NoiseConfig, corrupt_depth
 from engine.sim.render import Renderer
 from engine.sim.robot import NS, RobotConfig, T_from_xyyaw, patrol, tf_chain
@@ -71,7 +72,8 @@ class SimRun:
             t_true = int(self.stamps_ns[k])
             T_true = np.asarray(_T_map_base_true(self.poses[k]) @ self.T_base_camera)
             view = renderer.render(K, T_true, shade)
-            depth = corrupt_depth(view.depth_m, self.noise.depth, rng)
+            # An Astra-like 16UC1 sensor: millimetre steps, readings in [0.2, 8] m.
+            depth = decode_depth(encode_depth(corrupt_depth(view.depth_m, self.noise.depth, rng), "16UC1"), "16UC1")
             upto = min(k + 3, len(self.stamps_ns))  # TF runs a little ahead of the image
             edges = []
             for j in range(published, upto):

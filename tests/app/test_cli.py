@@ -63,3 +63,43 @@ def test_bad_input_gets_a_clear_error_and_exit_code(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "missing required fields" in bad.stderr
     bad = semmap("import", "paper", str(tmp_path), check=False)
     assert bad.returncode == 2 and "semmap: error" in bad.stderr
+
+
+@pytest.mark.slow
+def test_sim_record_then_replay_scores_without_rendering(tmp_path: Path) -> None:
+    seq = tmp_path / "seq"
+    semmap("sim", "record", "--seed", "2", "--out", str(seq), "--frames", "40", "--resolution", "320x240")
+    meta = json.loads((seq / "meta.json").read_text())
+    assert meta["frames"] == 40 and meta["camera_info"]["width"] == 320
+    out = semmap("sim", "replay", str(seq), "--method", "semmap,naive", "--json", str(tmp_path / "r.json"))
+    assert "40 frames replayed" in out.stdout
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["naive"]["overall"]["landmarks"] >= report["semmap"]["overall"]["landmarks"]
+    again = semmap("sim", "record", "--seed", "2", "--out", str(seq), "--frames", "5", check=False)
+    assert again.returncode == 2 and "already holds" in again.stderr
+
+
+@pytest.mark.slow
+def test_sim_dataset_writes_yolo_seg_split_by_building(tmp_path: Path) -> None:
+    out = tmp_path / "ds"
+    semmap("sim", "dataset", "--out", str(out), "--images", "10", "--images-per-building", "4")
+    data = (out / "data.yaml").read_text()
+    assert "train: images/train" in data and "5: evacuation_box" in data
+    manifest = json.loads((out / "manifest.json").read_text())
+    train, val = manifest["splits"]["train"], manifest["splits"]["val"]
+    assert train["images"] + val["images"] == 10
+    assert not set(train["building_seeds"]) & set(val["building_seeds"])
+    labels = list((out / "labels" / "train").glob("*.txt"))
+    assert len(labels) == train["images"] == len(list((out / "images" / "train").glob("*.jpg")))
+    rows = [ln.split() for p in labels for ln in p.read_text().splitlines()]
+    assert rows and all(int(r[0]) in range(6) and len(r) >= 7 and len(r) % 2 == 1 for r in rows)
+    assert all(0.0 <= float(v) <= 1.0 for r in rows for v in r[1:])
+
+
+def test_eval_refuses_bad_arguments() -> None:
+    bad = semmap("eval", "--method", "semmap,magic", check=False)
+    assert bad.returncode == 2 and "unknown methods" in bad.stderr
+    bad = semmap("eval", "--seeds", "1,x", check=False)
+    assert bad.returncode == 2 and "comma-separated integers" in bad.stderr
+    bad = semmap("eval", "--resolution", "300x300", check=False)
+    assert bad.returncode == 2 and "4:3" in bad.stderr

@@ -34,3 +34,23 @@ def test_importing_the_whole_engine_loads_no_forbidden_module() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ENGINE.parent)
     assert out.stdout.strip() == ""
+
+
+def test_the_core_engine_never_imports_the_simulator_or_the_harness() -> None:
+    offenders = []
+    for path in ENGINE.rglob("*.py"):
+        rel = path.relative_to(ENGINE).parts
+        if rel[0] in ("sim", "eval"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (
+                isinstance(node, ast.ImportFrom)
+                and node.module
+                and node.module.startswith(("engine.sim", "engine.eval"))
+            ):
+                offenders.append(f"{path.name}: {node.module}")
+            if isinstance(node, ast.Import):
+                offenders += [
+                    f"{path.name}: {a.name}" for a in node.names if a.name.startswith(("engine.sim", "engine.eval"))
+                ]
+    assert offenders == []

@@ -116,7 +116,7 @@ def test_pose_is_taken_at_image_stamp() -> None:
     obs_true, _ = extract_observations(det, depth, K_SMALL, true_T, stamp)
     np.testing.assert_allclose(obs_ok[0].centroid, obs_true[0].centroid, atol=1e-6)
     shift = obs_latest[0].centroid - obs_true[0].centroid
-    assert abs(shift[0] - 0.55) < 0.01  # what "latest TF" does: the bin lands 0.55 m too far
+    assert abs(shift[0] - 0.55) < 0.03  # what "latest TF" does: the bin lands 0.55 m too far
 
 
 def test_confirmation_rule_is_configurable_per_class() -> None:

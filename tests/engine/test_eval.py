@@ -1,0 +1,78 @@
+"""Scoring and the baseline methods, on hand-made inputs and one short simulated run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from engine import Footprint, InputError, observation_from_points
+from engine.eval import DistanceMethod, EvalConfig, MappedObject, NaiveMethod, PaperMethod, run_building, score
+from engine.eval.metrics import oversegmented
+from engine.sim.world import GroundTruthObject
+
+
+def _gt(i: int, x: float, y: float, name: str = "rubbish_bin") -> GroundTruthObject:
+    return GroundTruthObject(i, name, Footprint(x, y, 0.4, 0.4, 0.0), 0.0, 0.7, 0.0)
+
+
+def _lm(x: float, y: float, name: str = "rubbish_bin") -> MappedObject:
+    return MappedObject(name, Footprint(x, y, 0.4, 0.4, 0.0), 0.0, 0.7)
+
+
+def _obs(x: float, y: float, stamp: int, name: str = "rubbish_bin"):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(stamp)
+    pts = np.column_stack([rng.uniform(-0.2, 0.2, 100) + x, rng.uniform(-0.2, 0.2, 100) + y, rng.uniform(0, 0.7, 100)])
+    return observation_from_points(name, pts, stamp)
+
+
+def test_perfect_map_scores_one_and_rer_counts_detections() -> None:
+    gt = [_gt(1, 0, 0), _gt(2, 3, 0)]
+    s = score([_lm(0.05, 0), _lm(3, 0.02)], gt, raw_detections=100)
+    assert (s["precision"], s["recall"], s["f1"], s["rer"]) == (1.0, 1.0, 1.0, 0.98)
+    assert s["position_error_median_m"] == pytest.approx(0.035)
+    assert 0.8 < s["footprint_iou_median"] < 0.9  # 5 cm and 2 cm shifts of 0.4 m squares
+
+
+def test_matching_is_one_to_one_same_class_within_half_a_metre() -> None:
+    gt = [_gt(1, 0, 0)]
+    assert score([_lm(0.6, 0)], gt, 10)["true_positives"] == 0  # too far
+    assert score([_lm(0, 0, "bench")], gt, 10)["true_positives"] == 0  # wrong class
+    s = score([_lm(0, 0), _lm(0.1, 0)], gt, 10)
+    assert s["true_positives"] == 1 and s["precision"] == 0.5 and s["oversegmented"] == 1
+
+
+def test_close_neighbours_mapped_once_each_are_not_oversegmented() -> None:
+    gt = [_gt(1, 0, 0), _gt(2, 0.3, 0)]  # two bins 0.3 m apart
+    assert oversegmented([_lm(0, 0), _lm(0.3, 0)], gt) == 0
+    assert oversegmented([_lm(0, 0), _lm(0.05, 0), _lm(0.3, 0)], gt) == 1
+
+
+def test_baselines_behave_as_specified() -> None:
+    naive, dist, paper = NaiveMethod(), DistanceMethod(), PaperMethod()
+    for k in range(50):  # 5 s at 10 Hz: two bins 1.5 m apart seen in every frame
+        stamp = k * 100_000_000
+        obs = [_obs(0, 0, 2 * k), _obs(1.5, 0, 2 * k + 1)]
+        for m in (naive, dist, paper):
+            m.step(stamp, obs, None)
+    assert len(naive.landmarks()) == 100  # every detection a landmark
+    assert len(dist.landmarks()) == 2  # merged within 1 m, the two bins stay apart
+    assert len(paper.landmarks()) == 1  # 2 m single-linkage clustering swallows the neighbour
+
+
+def test_eval_config_refuses_unknown_names() -> None:
+    with pytest.raises(InputError, match="unknown methods"):
+        EvalConfig(methods=("semmap", "magic"))
+    with pytest.raises(InputError, match="noise preset"):
+        EvalConfig(noise="loud")
+    with pytest.raises(InputError, match="oracle"):
+        EvalConfig(detector="yolo")
+
+
+@pytest.mark.slow
+def test_short_run_semmap_beats_the_baselines() -> None:
+    r = run_building(1, EvalConfig(seeds=(1,), max_frames=500, workers=1))
+    m = {k: v["overall"] for k, v in r["methods"].items()}
+    assert r["frames"] == 500 and m["semmap"]["gt_objects"] >= 5
+    assert m["semmap"]["f1"] >= 0.9 and m["semmap"]["oversegmented"] == 0
+    assert m["semmap"]["f1"] > m["paper"]["f1"] and m["semmap"]["f1"] > m["distance"]["f1"]
+    assert m["semmap"]["rer"] > 0.95 and m["naive"]["rer"] < 0.5

@@ -1,0 +1,145 @@
+"""The simulator: reproducible buildings, exact ground truth, planar depth, a patrol in free space."""
+
+from __future__ import annotations
+
+import math
+from itertools import combinations
+
+import numpy as np
+import pytest
+
+from engine import InputError
+from engine.camera import CameraIntrinsics
+from engine.classes import CLASSES
+from engine.sim import NoiseConfig, RobotConfig, generate_world, make_run, noise_preset, oracle_detect, patrol
+from engine.sim.noise import DepthNoise, corrupt_depth
+from engine.sim.render import Renderer
+from engine.sim.robot import T_from_xyyaw, tf_chain
+from engine.transforms import transform_points
+
+SEEDS = (1, 2, 3, 4, 5)
+
+
+@pytest.fixture(scope="module")
+def worlds():  # type: ignore[no-untyped-def]
+    return {s: generate_world(s) for s in SEEDS}
+
+
+def test_same_seed_same_building_other_seed_other_building() -> None:
+    a, b, c = generate_world(7), generate_world(7), generate_world(8)
+    np.testing.assert_array_equal(a.structure.vertices, b.structure.vertices)
+    assert [o.kind for o in a.objects] == [o.kind for o in b.objects]
+    assert a.width != c.width
+
+
+def test_buildings_have_realistic_sizes_and_every_class(worlds) -> None:  # type: ignore[no-untyped-def]
+    kinds = set()
+    close_pairs = 0
+    for w in worlds.values():
+        assert 20 <= w.width <= 60 and 1.8 <= w.corridor_y1 - w.corridor_y0 <= 3.0
+        gt = w.ground_truth()
+        kinds |= {g.class_name for g in gt}
+        for g, h in combinations(gt, 2):
+            if (
+                g.class_name == h.class_name
+                and math.dist(g.position[:2], h.position[:2]) < 1.5
+                and g.class_name != "door"
+            ):
+                close_pairs += 1
+        assert any(not o.detectable for o in w.objects)  # distractors exist
+    assert kinds == set(CLASSES)
+    assert close_pairs >= 3  # two bins side by side, a row of benches
+
+
+def test_exact_occupancy_marks_walls_objects_and_free_corridor(worlds) -> None:  # type: ignore[no-untyped-def]
+    w = worlds[1]
+    occ = w.occupancy()
+    yc = (w.corridor_y0 + w.corridor_y1) / 2
+    col, row = occ.world_to_cell([[w.lobby_w + 2.0, yc], [w.lobby_w + 2.0, w.corridor_y0], [-0.7, -0.7]])
+    assert occ.data[row[0], col[0]] == 0
+    assert occ.data[row[1], col[1]] == 100
+    assert occ.data[row[2], col[2]] == -1
+    bench = next(g for g in w.ground_truth() if g.class_name == "bench")
+    c, r = occ.world_to_cell([[bench.footprint.cx, bench.footprint.cy]])
+    assert occ.data[r[0], c[0]] == 100
+
+
+def test_depth_is_planar_and_ids_cover_their_objects(worlds) -> None:  # type: ignore[no-untyped-def]
+    w = worlds[1]
+    K = CameraIntrinsics.from_fov(320, 240, math.radians(60))
+    yc = (w.corridor_y0 + w.corridor_y1) / 2
+    cam_x = w.width - 1.2
+    # Level camera looking at the east wall: every pixel on that plane has the same planar depth.
+    T = T_from_xyyaw(cam_x, yc, 0.0) @ RobotConfig(pitch_rad=0.0).T_base_camera()
+    view = Renderer(w).render(K, T)
+    wall_depth = (w.width - 0.075) - (cam_x + 0.05)
+    centre, corner = view.depth_m[120, 160], view.depth_m[100, 130]
+    assert abs(centre - wall_depth) < 1e-3 and abs(corner - wall_depth) < 1e-3
+    # Pixels labelled with an object back-project inside (or on) that object's footprint.
+    T2 = T_from_xyyaw(w.lobby_w + 1.0, yc, 0.0) @ RobotConfig().T_base_camera()
+    v2 = Renderer(w).render(K, T2)
+    gt = {g.id: g for g in w.ground_truth()}
+    checked = 0
+    for oid in set(np.unique(v2.instance_ids).tolist()) & set(gt):
+        vs, us = np.nonzero(v2.instance_ids == oid)
+        pts = transform_points(T2, K.backproject(us, vs, v2.depth_m[vs, us]))
+        fp = gt[oid].footprint
+        grown = type(fp)(fp.cx, fp.cy, fp.length + 0.02, fp.width + 0.02, fp.yaw)
+        assert grown.contains(pts[:, :2]).mean() > 0.99
+        checked += 1
+    assert checked >= 3
+    assert v2.color.dtype == np.uint8 and v2.color.std() > 10
+
+
+def test_patrol_walks_free_space_at_walking_speed_and_enters_open_rooms(worlds) -> None:  # type: ignore[no-untyped-def]
+    w = worlds[2]
+    cfg = RobotConfig()
+    stamps, poses = patrol(w, cfg)
+    speed = np.hypot(*np.diff(poses[:, :2], axis=0).T) / np.diff(stamps) * 1e9
+    assert speed.max() <= cfg.speed_mps * 1.01 and speed.max() > 0.3
+    occ = w.occupancy()
+    col, row = occ.world_to_cell(poses[:, :2])
+    assert (occ.data[row, col] == 0).all()
+    for room in (r for r in w.rooms if r.door_open):
+        assert np.hypot(poses[:, 0] - room.centre[0], poses[:, 1] - room.centre[1]).min() < 0.2
+    far = np.flatnonzero(poses[:, 0] > w.width - 1.5)
+    assert len(far) and far.max() < len(poses) - 10  # it turns at the end and comes back
+
+
+def test_tf_chain_drifts_and_is_corrected(worlds) -> None:  # type: ignore[no-untyped-def]
+    w = worlds[1]
+    stamps, poses = patrol(w, RobotConfig())
+    rng = np.random.default_rng(0)
+    exact_map_odom, exact_odom = tf_chain(stamps, poses, None, rng)
+    np.testing.assert_allclose(exact_map_odom[100] @ exact_odom[100], T_from_xyyaw(*poses[100]), atol=1e-12)
+    T_mo, T_ob = tf_chain(stamps, poses, noise_preset("default").tf, rng)
+    est = np.array([(a @ b)[:2, 3] for a, b in zip(T_mo, T_ob, strict=True)])
+    err = np.hypot(*(est - poses[:, :2]).T)
+    odom_err = np.hypot(*(np.array([b[:2, 3] for b in T_ob]) - poses[:, :2]).T)
+    assert err.max() < 0.3 and np.median(err) < 0.05
+    assert odom_err[-1] > err[-1]  # odometry alone drifts; SLAM corrections pull it back
+
+
+def test_depth_noise_grows_with_distance_squared() -> None:
+    rng = np.random.default_rng(0)
+    near = corrupt_depth(np.full((200, 200), 1.0, np.float32), DepthNoise(0.0015, 0.0, 0.0), rng)
+    far = corrupt_depth(np.full((200, 200), 3.0, np.float32), DepthNoise(0.0015, 0.0, 0.0), rng)
+    assert abs(near.std() - 0.0015) < 0.0002 and abs(far.std() / near.std() - 9.0) < 0.6
+
+
+def test_oracle_without_noise_returns_the_true_masks(worlds) -> None:  # type: ignore[no-untyped-def]
+    w = worlds[1]
+    run = make_run(w, RobotConfig(width=320, height=240), noise_preset("none"), 1)
+    frame = next(f for f in run.frames(shade=False, max_frames=40) if f.index == 30)
+    classes = {o.id: o.kind for o in w.objects if o.detectable}
+    det = oracle_detect(frame.instance_ids, classes, noise_preset("none").detector, np.random.default_rng(0))
+    assert len(det) >= 1
+    for name, mask in zip(det.class_names, det.masks, strict=True):
+        ids = np.unique(frame.instance_ids[mask])
+        assert len(ids) == 1 and classes[int(ids[0])] == name
+
+
+def test_unknown_preset_is_refused() -> None:
+    with pytest.raises(InputError, match="none, default, harsh"):
+        noise_preset("loud")
+    assert isinstance(noise_preset("harsh"), NoiseConfig)
