@@ -54,23 +54,25 @@ def oversegmented(landmarks: Sequence[MappedObject], gt: Sequence[GroundTruthObj
 def score(landmarks: Sequence[MappedObject], gt: Sequence[GroundTruthObject], raw_detections: int) -> dict[str, Any]:
     """Counts and rates for one set of landmarks (one method, one building or a pooled set)."""
     pairs = match(landmarks, gt)
-    tp = len(pairs)
-    n_lm, n_gt = len(landmarks), len(gt)
-    precision = tp / n_lm if n_lm else 0.0
-    recall = tp / n_gt if n_gt else 0.0
-    f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
-    over = oversegmented(landmarks, gt)
     errors = [d for _, _, d in pairs]
     ious = [landmarks[i].footprint.iou(gt[j].footprint) for i, j, _ in pairs]
+    return _summary(raw_detections, len(landmarks), len(gt), len(pairs), oversegmented(landmarks, gt), errors, ious)
+
+
+def _summary(
+    raw: int, n_lm: int, n_gt: int, tp: int, over: int, errors: list[float], ious: list[float]
+) -> dict[str, Any]:
+    precision = tp / n_lm if n_lm else 0.0
+    recall = tp / n_gt if n_gt else 0.0
     return {
-        "raw_detections": raw_detections,
+        "raw_detections": raw,
         "landmarks": n_lm,
         "gt_objects": n_gt,
         "true_positives": tp,
-        "rer": (raw_detections - n_lm) / raw_detections if raw_detections else 0.0,
+        "rer": (raw - n_lm) / raw if raw else 0.0,
         "precision": precision,
         "recall": recall,
-        "f1": f1,
+        "f1": 2 * precision * recall / (precision + recall) if precision + recall else 0.0,
         "oversegmented": over,
         "position_error_median_m": float(np.median(errors)) if errors else None,
         "position_error_p95_m": float(np.percentile(errors, 95)) if errors else None,
@@ -94,30 +96,15 @@ def score_by_class(
 
 def pool(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Combine per-building scores: sums of counts, rates recomputed, medians over all matched pairs."""
-    raw = sum(p["raw_detections"] for p in parts)
-    n_lm = sum(p["landmarks"] for p in parts)
-    n_gt = sum(p["gt_objects"] for p in parts)
-    tp = sum(p["true_positives"] for p in parts)
-    errors = [e for p in parts for e in p["_errors"]]
-    ious = [i for p in parts for i in p["_ious"]]
-    precision = tp / n_lm if n_lm else 0.0
-    recall = tp / n_gt if n_gt else 0.0
-    return {
-        "raw_detections": raw,
-        "landmarks": n_lm,
-        "gt_objects": n_gt,
-        "true_positives": tp,
-        "rer": (raw - n_lm) / raw if raw else 0.0,
-        "precision": precision,
-        "recall": recall,
-        "f1": 2 * precision * recall / (precision + recall) if precision + recall else 0.0,
-        "oversegmented": sum(p["oversegmented"] for p in parts),
-        "position_error_median_m": float(np.median(errors)) if errors else None,
-        "position_error_p95_m": float(np.percentile(errors, 95)) if errors else None,
-        "footprint_iou_median": float(np.median(ious)) if ious else None,
-        "_errors": errors,
-        "_ious": ious,
-    }
+    return _summary(
+        sum(p["raw_detections"] for p in parts),
+        sum(p["landmarks"] for p in parts),
+        sum(p["gt_objects"] for p in parts),
+        sum(p["true_positives"] for p in parts),
+        sum(p["oversegmented"] for p in parts),
+        [e for p in parts for e in p["_errors"]],
+        [i for p in parts for i in p["_ious"]],
+    )
 
 
 def public(result: dict[str, Any]) -> dict[str, Any]:
