@@ -17,6 +17,7 @@ setup: $(BIN)/semmap
 demo: setup
 	$(BIN)/semmap import paper $(FIXTURES)/paper-map1 --out out/paper-map1
 	$(BIN)/semmap rgbd $(FIXTURES)/redwood-rgbd --out out/redwood-map
+	$(BIN)/semmap eval --seeds 1 --workers 1 --json out/eval-seed1.json
 
 test: setup
 	$(BIN)/ruff check engine app tests

@@ -97,8 +97,8 @@ def map_and_score(
     raw_by_class: dict[str, int] = {}
     render_s = map_s = 0.0
     n_frames = 0
+    t_render = time.perf_counter()  # time spent inside the frame source (rendering, or reading)
     for frame in frames:
-        t_render = time.perf_counter()
         for e in frame.tf:
             buf.add(e.parent, e.child, e.stamp_ns, e.T)
         ids, counts = np.unique(frame.instance_ids, return_counts=True)
@@ -119,6 +119,7 @@ def map_and_score(
         render_s += t_map - t_render
         map_s += t_end - t_map
         n_frames += 1
+        t_render = time.perf_counter()
     gt = [g for g in world.ground_truth() if seen_frames.get(g.id, 0) >= cfg.min_gt_frames]
     out: dict[str, Any] = {
         "seed": seed,

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from engine import EventKind, Registrar, RegistrarConfig, TransformBuffer, extract_observations
+from engine import EventKind, Footprint, Registrar, RegistrarConfig, TransformBuffer, extract_observations
 from engine.synthetic import Box, camera_pose, oracle_detections, render
 from engine.transforms import transform_from_xyz_rpy
 from tests.engine.scene import K_SMALL, WALL, arc, bin_at, drive, view_frame
@@ -143,3 +143,18 @@ def test_state_round_trip_keeps_ids_and_registers_nothing_twice() -> None:
     ids = sorted(lm.id for lm in restored.landmarks())
     assert ids == [1, 2, 3]  # the new bin gets a fresh id, the old ones are matched
     assert [e.landmark.id for e in events if e.kind is EventKind.CREATED] == [3]
+
+
+def test_fused_footprint_recovers_the_object_size() -> None:
+    """Views from both sides: the fused rectangle is close to the box's.
+
+    The far end of a low bench is seen at a grazing angle, where mask erosion costs the most, so
+    the length stays about 10 % short; the width is recovered.
+    """
+    bench = Box((3.0, 0.0, 0.25), (1.6, 0.5, 0.5), 0.0, "bench", 1)
+    reg = Registrar()
+    poses = [camera_pose(0.8, y, a) for y, a in ((-1.5, 0.5), (-0.5, 0.2), (0.5, -0.2), (1.5, -0.5))] * 3
+    drive(reg, [WALL, bench], poses)
+    (lm,) = reg.landmarks()
+    assert abs(lm.footprint.length - 1.6) < 0.2 and abs(lm.footprint.width - 0.5) < 0.06
+    assert lm.footprint.iou(Footprint(3.0, 0.0, 1.6, 0.5, 0.0)) > 0.8
