@@ -8,6 +8,9 @@ per stage::
     tf.TransformBuffer ─┘        (Detections ─▶ Observation)            (tracks ─▶ landmarks)
     occupancy.LogOddsGrid ◀── depth + pose;  occupancy.OccupancyMap ◀─▶ map_server YAML + PGM
 
+``engine.sim`` (simulated buildings, robot, sensors; needs ``embreex``) and ``engine.eval`` (scoring
+against its ground truth) sit beside the pipeline: they use it, it never imports them.
+
 Conventions (every geometry module follows them):
 
 - Frames follow REP-103/REP-105: ``map`` (z up) → ``odom`` → ``base_link`` (x forward, y left,

@@ -8,7 +8,6 @@ Everything works on the instance's bounding-box crop, so cost scales with the ob
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from dataclasses import dataclass, field
@@ -86,8 +85,6 @@ class Observation:
     weight: float = 1.0
     detection_index: int = -1
     n_pixels: int = field(default=0)
-    edge_margin_m: float = 0.0
-    """How far inside the true silhouette the points stop (mask erosion), metres at the object's depth."""
     view_dir_xy: tuple[float, float] = (0.0, 0.0)
     """Unit vector (x, y) from the camera to the centroid; (0, 0) when there was no camera."""
     voxel_m: float = 0.0
@@ -337,10 +334,7 @@ def observe_instance(
     pc[:, 1] = yn[vs, us] * z64
     pc[:, 2] = z64
     pm = pc @ T_map_camera[:3, :3].T + T_map_camera[:3, 3]
-    obs = _observation(class_name, pm, stamp_ns, score, T_map_camera, config, detection_index, n_keep)
-    # Erosion (r grid cells of ``step`` pixels) and pixel centres pull the points in from the edge.
-    margin = (r * step + 0.5) * float(np.median(z64)) / intrinsics.fx
-    return dataclasses.replace(obs, edge_margin_m=margin)
+    return _observation(class_name, pm, stamp_ns, score, T_map_camera, config, detection_index, n_keep)
 
 
 def extract_observations(

@@ -162,8 +162,6 @@ class Registrar:
             host.n_missed = 0
             host.hits.extend(track.hits)
             host.view_sum += track.view_sum
-            host.margin_sum += track.margin_sum
-            host.margin_w += track.margin_w
             track.state = LandmarkState.RETIRED  # dropped from the live list at the end of the step
             self.stats["merged"] += 1
             return LandmarkEvent(EventKind.UPDATED, host.snapshot(), stamp_ns, frame, "merged_duplicate")
@@ -316,7 +314,6 @@ class Registrar:
         track.score_sum = float(item.get("score_sum", track.n_observations))
         track.view_sum = np.asarray(item.get("view_sum", (0.0, 0.0)), dtype=np.float64).reshape(2)
         track.min_width = self.config.policy(name).min_width_m
-        track.margin_sum, track.margin_w = float(item.get("edge_margin_m", 0.0)), 1.0
         keys = voxel_keys(pts, self.config.voxel_m)
         uniq, inverse = np.unique(keys, return_inverse=True)
         track.keys = uniq.astype(np.int64)
