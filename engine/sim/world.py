@@ -160,9 +160,10 @@ class _Walls:
 
 
 def _partition(rng: np.random.Generator, x0: float, x1: float) -> list[float]:
+    """Room boundaries from x0 to x1, every room 3.5 to 7 m wide."""
     xs = [x0]
     while x1 - xs[-1] > 7.0:
-        xs.append(xs[-1] + float(rng.uniform(3.5, 6.5)))
+        xs.append(xs[-1] + float(rng.uniform(3.5, min(6.5, x1 - xs[-1] - 3.5))))
     xs.append(x1)
     return xs
 

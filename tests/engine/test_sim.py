@@ -32,6 +32,15 @@ def test_same_seed_same_building_other_seed_other_building() -> None:
     assert a.width != c.width
 
 
+def test_every_seed_builds_a_sane_floor() -> None:
+    for seed in range(60):
+        w = generate_world(seed)
+        widths = [r.x1 - r.x0 for r in w.rooms]
+        assert min(widths) >= 3.5 - 1e-9 and max(widths) <= 7.0 + 1e-9, seed
+        assert all(r.x0 + 0.4 < r.door_x < r.x1 - 0.4 for r in w.rooms), seed
+        assert len(w.ground_truth()) >= 10, seed
+
+
 def test_buildings_have_realistic_sizes_and_every_class(worlds) -> None:  # type: ignore[no-untyped-def]
     kinds = set()
     close_pairs = 0
