@@ -23,7 +23,7 @@ class ClassPolicy:
     footprint (or the track's centroid within this distance of the observation's footprint)."""
     max_length_m: float = 3.0
     """A match must not stretch the fused footprint's long side beyond this (keeps neighbours apart)."""
-    min_width_m: float = 0.0
+    depth_prior_m: float = 0.0
     """Amodal completion: a camera sees an object's front, not its back. A footprint thinner than
     this typical depth is widened to it, away from where the object was seen from."""
 
@@ -44,19 +44,21 @@ _MAX_LENGTH = {
     "evacuation_box": 1.2,
 }
 
-# Smallest plausible footprint width (depth from the wall) per class: door frame in a wall,
-# wall-mounted boxes, an extinguisher's diameter, a bin, a bench seat.
-_MIN_WIDTH = {
-    "door": 0.15,
-    "rubbish_bin": 0.28,
-    "bench": 0.36,
-    "fire_extinguisher": 0.13,
-    "fire_hydrant": 0.10,
-    "evacuation_box": 0.12,
+# Typical footprint depth per class (real objects): a door frame through a wall, a bin, a bench
+# seat, an extinguisher with its bracket, hose cabinets and kit boxes on walls. Chosen on simulated
+# buildings 6 and 7 (typical rather than minimum depths: median IoU 0.57/0.58 -> 0.62/0.69), never
+# on the reported buildings 1-5.
+_DEPTH_PRIOR = {
+    "door": 0.18,
+    "rubbish_bin": 0.36,
+    "bench": 0.42,
+    "fire_extinguisher": 0.17,
+    "fire_hydrant": 0.14,
+    "evacuation_box": 0.16,
 }
 
 DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
-    {name: ClassPolicy(max_length_m=_MAX_LENGTH[name], min_width_m=_MIN_WIDTH[name]) for name in CLASSES}
+    {name: ClassPolicy(max_length_m=_MAX_LENGTH[name], depth_prior_m=_DEPTH_PRIOR[name]) for name in CLASSES}
 )
 
 

@@ -123,7 +123,7 @@ class Registrar:
             if i in matched_obs:
                 continue
             track = Track(self._next_track_id, obs.class_name, frame, obs.stamp_ns)
-            track.min_width = cfg.policy(obs.class_name).min_width_m
+            track.min_width = cfg.policy(obs.class_name).depth_prior_m
             self._next_track_id += 1
             self.stats["tracks_started"] += 1
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
@@ -313,7 +313,7 @@ class Registrar:
         track.last_seen_ns = int(item.get("last_seen_ns", track.first_seen_ns))
         track.score_sum = float(item.get("score_sum", track.n_observations))
         track.view_sum = np.asarray(item.get("view_sum", (0.0, 0.0)), dtype=np.float64).reshape(2)
-        track.min_width = self.config.policy(name).min_width_m
+        track.min_width = self.config.policy(name).depth_prior_m
         keys = voxel_keys(pts, self.config.voxel_m)
         uniq, inverse = np.unique(keys, return_inverse=True)
         track.keys = uniq.astype(np.int64)
