@@ -161,12 +161,8 @@ def group_by_key(
     return sk[starts], sums, counts
 
 
-def voxel_downsample(points: F64 | F32, voxel_m: float, max_points: int) -> F32:
-    """Mean point per occupied voxel (edge ``voxel_m``), then at most ``max_points`` evenly chosen."""
-    return _voxelise(np.asarray(points, dtype=np.float64), voxel_m, max_points)[0]
-
-
 def _voxelise(P: F64, voxel_m: float, max_points: int) -> tuple[F32, NDArray[np.int64]]:
+    """Mean point per occupied voxel (edge ``voxel_m``), at most ``max_points`` evenly chosen, with keys."""
     if len(P) == 0:
         return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
     keys, sums, counts = group_by_key(voxel_keys(P, voxel_m), P)
