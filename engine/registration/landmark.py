@@ -87,9 +87,22 @@ def _trimmed_range(values: NDArray[np.float64]) -> tuple[float, float]:
     return float(part[k]), float(part[n - 1 - k])
 
 
+HULL_SAMPLE = 256
+
+
+def _outline_sample(xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """At most about ``HULL_SAMPLE`` of the stored points for rectangle fits.
+
+    Voxel keys sort by (x, y, z), so a regular stride drops voxels stacked above one another first:
+    the x-y outline, which is all a footprint fit sees, is almost untouched, at a fraction of the cost.
+    """
+    step = -(-len(xy) // HULL_SAMPLE)
+    return xy[::step] if step > 1 else xy
+
+
 def _robust_rect(xy: NDArray[np.float64]) -> Footprint:
     """Orientation of the minimum-area rectangle, extents from the 2 % / 98 % quantiles along it."""
-    fp = Footprint.from_points_xy(xy)
+    fp = Footprint.from_points_xy(_outline_sample(xy))
     c, s = math.cos(fp.yaw), math.sin(fp.yaw)
     d = xy - (fp.cx, fp.cy)
     along = d[:, 0] * c + d[:, 1] * s
@@ -234,7 +247,7 @@ class Track:
         w = self.counts
         self.centroid = (self.sums.sum(axis=0) / w.sum()).astype(np.float64)
         # Association keeps the full extent: a door seen piecewise must still meet its pieces.
-        self.gate_fp = self.completed(Footprint.from_points_xy(pts[:, :2]))
+        self.gate_fp = self.completed(Footprint.from_points_xy(_outline_sample(pts[:, :2])))
         # The robust fit settles after a few views; refreshing it on every 4th one keeps the
         # per-frame cost flat (``full`` forces it: restore, merge).
         if not (full or self.n_observations <= 8 or self.n_observations % 4 == 0):
