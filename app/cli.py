@@ -211,9 +211,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             + ", ".join(f"{r['paper_label']} {r.get('centre_distance_m', '-')}" for r in rows)
         )
         full["paper_map"] = {"stats": stats, "comparison": rows}
-    payload = full[noises[0]] if len(noises) == 1 and not args.json_all else full
-    if len(noises) == 1 and "paper_map" in full:
-        payload = {**full[noises[0]], "paper_map": full["paper_map"]}
+    # One preset: its report at the top level (plus the paper map); a sweep: one key per preset.
+    if len(noises) == 1:
+        payload = {**full[noises[0]], **({"paper_map": full["paper_map"]} if "paper_map" in full else {})}
+    else:
+        payload = full
     _write_json(args.json, payload)
     return 0
 
@@ -363,7 +365,6 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--frames", type=int, default=None, help="at most this many frames per building")
     ev.add_argument("--workers", type=int, default=2, help="buildings mapped in parallel (default 2)")
     ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
-    ev.add_argument("--json-all", action="store_true", help=argparse.SUPPRESS)
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)
 

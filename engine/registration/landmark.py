@@ -125,7 +125,6 @@ class Track:
         "class_name",
         "counts",
         "first_seen_ns",
-        "fitted",
         "footprint",
         "gate_fp",
         "hits",
@@ -168,7 +167,6 @@ class Track:
         self.score_sum = 0.0
         self.view_sum = np.zeros(2)
         self.min_width = 0.0
-        self.fitted = self.footprint
         self.gate_fp = self.footprint
 
     def hits_in_window(self, frame_index: int, window: int) -> int:
@@ -266,8 +264,7 @@ class Track:
         # Mask erosion pulls points in from the silhouette, pose and depth noise push them out; on
         # simulated patrols the two roughly cancel for small objects (an explicit erosion correction
         # measured worse: median IoU 0.557 against 0.593), so the fit is left as it is.
-        self.fitted = fp
-        self.footprint = self.completed(self.fitted)
+        self.footprint = self.completed(fp)
 
     def completed(self, fp: Footprint) -> Footprint:
         """``fp`` widened to ``min_width`` on the far side from the mean viewing direction."""

@@ -17,13 +17,13 @@ from engine.sim.mesh import Mesh, box, concat, cylinder
 Rng = np.random.Generator
 
 
-def _jitter(rng: Rng, rgb: tuple[float, float, float], amount: float = 0.06) -> tuple[float, float, float]:
+def jitter(rng: Rng, rgb: tuple[float, float, float], amount: float = 0.06) -> tuple[float, float, float]:
     c = np.clip(np.asarray(rgb) + rng.uniform(-amount, amount, 3), 0.0, 1.0)
     return (float(c[0]), float(c[1]), float(c[2]))
 
 
-def _pick(rng: Rng, options: list[tuple[float, float, float]]) -> tuple[float, float, float]:
-    return _jitter(rng, options[int(rng.integers(len(options)))])
+def pick(rng: Rng, options: list[tuple[float, float, float]]) -> tuple[float, float, float]:
+    return jitter(rng, options[int(rng.integers(len(options)))])
 
 
 RED = (0.78, 0.08, 0.07)
@@ -38,7 +38,7 @@ def fire_extinguisher(rng: Rng) -> Mesh:
     on_stand = rng.random() < 0.35
     z0 = rng.uniform(0.05, 0.12) if on_stand else rng.uniform(0.3, 1.2 - h * 0.5)
     y = r + 0.04
-    red = _jitter(rng, RED, 0.05)
+    red = jitter(rng, RED, 0.05)
     parts = [
         cylinder(r, h, (0.0, y, z0), red, 18),
         cylinder(r * 0.35, 0.07, (0.0, y, z0 + h), DARK, 10),
@@ -46,9 +46,9 @@ def fire_extinguisher(rng: Rng) -> Mesh:
         box((0.02, 0.02, h * 0.8), (r + 0.01, y, z0 + h * 0.5), DARK),
     ]
     if on_stand:
-        parts.append(box((2.4 * r + 0.04, 2.4 * r + 0.04, 0.03), (0.0, y, z0 - 0.015), _jitter(rng, METAL)))
+        parts.append(box((2.4 * r + 0.04, 2.4 * r + 0.04, 0.03), (0.0, y, z0 - 0.015), jitter(rng, METAL)))
     else:
-        parts.append(box((0.06, 0.04, 0.12), (0.0, 0.02, z0 + h * 0.6), _jitter(rng, METAL)))
+        parts.append(box((0.06, 0.04, 0.12), (0.0, 0.02, z0 + h * 0.6), jitter(rng, METAL)))
     return concat(parts)
 
 
@@ -57,8 +57,8 @@ def fire_hydrant(rng: Rng) -> Mesh:
     w, hgt = rng.uniform(0.6, 0.85), rng.uniform(0.65, 0.9)
     depth = rng.uniform(0.06, 0.12) if rng.random() < 0.4 else rng.uniform(0.16, 0.26)  # recessed or surface
     z0 = rng.uniform(0.15, 0.7)
-    red = _jitter(rng, RED, 0.06)
-    glass = _jitter(rng, (0.7, 0.8, 0.85), 0.05)
+    red = jitter(rng, RED, 0.06)
+    glass = jitter(rng, (0.7, 0.8, 0.85), 0.05)
     return concat(
         [
             box((w, depth, hgt), (0.0, depth / 2, z0 + hgt / 2), red),
@@ -72,8 +72,8 @@ def evacuation_box(rng: Rng) -> Mesh:
     """An emergency kit box on the wall with a label panel."""
     w, d, hgt = rng.uniform(0.38, 0.62), rng.uniform(0.12, 0.2), rng.uniform(0.3, 0.5)
     z0 = rng.uniform(0.9, 1.45)
-    body = _pick(rng, [(0.9, 0.45, 0.05), (0.1, 0.55, 0.25), (0.85, 0.15, 0.1), (0.95, 0.8, 0.1)])
-    label = _pick(rng, [(0.95, 0.95, 0.95), (0.1, 0.6, 0.2)])
+    body = pick(rng, [(0.9, 0.45, 0.05), (0.1, 0.55, 0.25), (0.85, 0.15, 0.1), (0.95, 0.8, 0.1)])
+    label = pick(rng, [(0.95, 0.95, 0.95), (0.1, 0.6, 0.2)])
     return concat(
         [
             box((w, d, hgt), (0.0, d / 2, z0 + hgt / 2), body),
@@ -86,8 +86,8 @@ def bench(rng: Rng) -> Mesh:
     """A seat on two or four legs, with or without a back."""
     length, depth = rng.uniform(1.2, 2.0), rng.uniform(0.38, 0.5)
     seat_h, t = rng.uniform(0.4, 0.47), rng.uniform(0.035, 0.06)
-    seat = _pick(rng, [(0.55, 0.38, 0.22), (0.35, 0.36, 0.4), (0.2, 0.3, 0.55), (0.7, 0.7, 0.68)])
-    leg = _jitter(rng, METAL if rng.random() < 0.6 else DARK)
+    seat = pick(rng, [(0.55, 0.38, 0.22), (0.35, 0.36, 0.4), (0.2, 0.3, 0.55), (0.7, 0.7, 0.68)])
+    leg = jitter(rng, METAL if rng.random() < 0.6 else DARK)
     y = depth / 2 + 0.05
     parts = [box((length, depth, t), (0.0, y, seat_h - t / 2), seat)]
     xs = [-length / 2 + 0.08, length / 2 - 0.08]
@@ -104,8 +104,8 @@ def bench(rng: Rng) -> Mesh:
 def rubbish_bin(rng: Rng) -> Mesh:
     """A cylinder or box bin with a lid and a dark opening."""
     hgt = rng.uniform(0.5, 0.9)
-    color = _pick(rng, [(0.4, 0.42, 0.45), (0.15, 0.45, 0.2), (0.15, 0.3, 0.6), (0.1, 0.1, 0.1), (0.7, 0.7, 0.72)])
-    lid = _jitter(rng, (color[0] * 0.7, color[1] * 0.7, color[2] * 0.7))
+    color = pick(rng, [(0.4, 0.42, 0.45), (0.15, 0.45, 0.2), (0.15, 0.3, 0.6), (0.1, 0.1, 0.1), (0.7, 0.7, 0.72)])
+    lid = jitter(rng, (color[0] * 0.7, color[1] * 0.7, color[2] * 0.7))
     if rng.random() < 0.5:
         r = rng.uniform(0.15, 0.25)
         y = r + 0.03
@@ -135,11 +135,11 @@ def door(rng: Rng, width: float, height: float, wall_t: float, open_: bool, lift
     returned separately: the landmark "door" is the doorway with its frame, not a panel standing
     a metre into the room. A closed door's leaf is part of the door; the second mesh is then empty.
     """
-    frame = _jitter(rng, METAL if lift else _pick(rng, [(0.92, 0.92, 0.9), (0.45, 0.3, 0.2), (0.5, 0.5, 0.52)]))
+    frame = jitter(rng, METAL if lift else pick(rng, [(0.92, 0.92, 0.9), (0.45, 0.3, 0.2), (0.5, 0.5, 0.52)]))
     leaf_c = (
-        _jitter(rng, (0.7, 0.72, 0.75))
+        jitter(rng, (0.7, 0.72, 0.75))
         if lift
-        else _pick(rng, [(0.62, 0.45, 0.3), (0.85, 0.85, 0.82), (0.35, 0.45, 0.6), (0.55, 0.2, 0.15)])
+        else pick(rng, [(0.62, 0.45, 0.3), (0.85, 0.85, 0.82), (0.35, 0.45, 0.6), (0.55, 0.2, 0.15)])
     )
     ft = 0.06
     parts = [
@@ -176,8 +176,8 @@ def door(rng: Rng, width: float, height: float, wall_t: float, open_: bool, lift
 # ---------------------------------------------------------------------------- distractors
 def plant_pot(rng: Rng) -> Mesh:
     r, h = rng.uniform(0.15, 0.3), rng.uniform(0.3, 0.55)
-    pot = _pick(rng, [(0.6, 0.3, 0.15), (0.85, 0.85, 0.8), (0.2, 0.2, 0.22)])
-    green = _jitter(rng, (0.15, 0.45, 0.15), 0.1)
+    pot = pick(rng, [(0.6, 0.3, 0.15), (0.85, 0.85, 0.8), (0.2, 0.2, 0.22)])
+    green = jitter(rng, (0.15, 0.45, 0.15), 0.1)
     y = r + 0.05
     return concat(
         [cylinder(r, h, (0.0, y, 0.0), pot, 14), cylinder(r * 1.4, rng.uniform(0.4, 0.9), (0.0, y, h), green, 8)]
@@ -186,7 +186,7 @@ def plant_pot(rng: Rng) -> Mesh:
 
 def chair(rng: Rng) -> Mesh:
     s = rng.uniform(0.4, 0.5)
-    c = _pick(rng, [(0.2, 0.2, 0.25), (0.6, 0.15, 0.1), (0.3, 0.4, 0.6), (0.8, 0.8, 0.78)])
+    c = pick(rng, [(0.2, 0.2, 0.25), (0.6, 0.15, 0.1), (0.3, 0.4, 0.6), (0.8, 0.8, 0.78)])
     y = s / 2 + 0.05
     parts = [box((s, s, 0.05), (0.0, y, 0.45), c), box((s, 0.04, 0.42), (0.0, y - s / 2 + 0.02, 0.68), c)]
     for dx in (-1, 1):
@@ -197,13 +197,13 @@ def chair(rng: Rng) -> Mesh:
 
 def sign(rng: Rng) -> Mesh:
     w, h = rng.uniform(0.3, 0.8), rng.uniform(0.15, 0.4)
-    c = _pick(rng, [(0.1, 0.5, 0.2), (0.95, 0.95, 0.95), (0.15, 0.25, 0.6), (0.9, 0.75, 0.1)])
+    c = pick(rng, [(0.1, 0.5, 0.2), (0.95, 0.95, 0.95), (0.15, 0.25, 0.6), (0.9, 0.75, 0.1)])
     return box((w, 0.02, h), (0.0, 0.01, rng.uniform(1.6, 2.2)), c)
 
 
 def radiator(rng: Rng) -> Mesh:
     w, h = rng.uniform(0.6, 1.4), rng.uniform(0.4, 0.6)
-    c = _jitter(rng, (0.93, 0.93, 0.9), 0.03)
+    c = jitter(rng, (0.93, 0.93, 0.9), 0.03)
     z0 = rng.uniform(0.1, 0.2)
     fins = [box((0.03, 0.08, h), (x, 0.06, z0 + h / 2), c) for x in np.arange(-w / 2, w / 2, 0.08)]
     return concat([box((w, 0.02, h), (0.0, 0.02, z0 + h / 2), c), *fins])

@@ -70,7 +70,8 @@ class SimRun:
         for i in range(n):
             k = i * per
             t_true = int(self.stamps_ns[k])
-            T_true = np.asarray(_T_map_base_true(self.poses[k]) @ self.T_base_camera)
+            x, y, yaw = (float(v) for v in self.poses[k])
+            T_true = T_from_xyyaw(x, y, yaw) @ self.T_base_camera
             view = renderer.render(K, T_true, shade)
             # An Astra-like 16UC1 sensor: millimetre steps, readings in [0.2, 8] m.
             depth = decode_depth(encode_depth(corrupt_depth(view.depth_m, self.noise.depth, rng), "16UC1"), "16UC1")
@@ -84,10 +85,6 @@ class SimRun:
             stamp = t_true + round(rng.normal(0.0, jitter) * NS) if jitter else t_true
             stamp = int(np.clip(stamp, self.stamps_ns[0], self.stamps_ns[upto - 1]))
             yield SimFrame(i, stamp, t_true, view.color, depth, view.instance_ids, T_true, edges)
-
-
-def _T_map_base_true(pose: NDArray[np.float64]) -> F64:
-    return T_from_xyyaw(float(pose[0]), float(pose[1]), float(pose[2]))
 
 
 def make_run(world: World, robot: RobotConfig, noise: NoiseConfig, seed: int) -> SimRun:

@@ -126,7 +126,7 @@ class _Walls:
     """Wall boxes with openings, collected as meshes and rectangles."""
 
     def __init__(self, rng: np.random.Generator, ceiling: float) -> None:
-        base = fam._pick(rng, [(0.86, 0.84, 0.78), (0.8, 0.8, 0.8), (0.9, 0.88, 0.84), (0.72, 0.76, 0.8)])
+        base = fam.pick(rng, [(0.86, 0.84, 0.78), (0.8, 0.8, 0.8), (0.9, 0.88, 0.84), (0.72, 0.76, 0.8)])
         self.rng, self.ceiling, self.base = rng, ceiling, base
         self.meshes: list[Mesh] = []
         self.rects: list[tuple[float, float, float, float]] = []
@@ -134,7 +134,7 @@ class _Walls:
     def _piece(self, x0: float, y0: float, x1: float, y1: float, z0: float, z1: float) -> None:
         if x1 - x0 < 1e-3 or y1 - y0 < 1e-3 or z1 - z0 < 1e-3:
             return
-        c = fam._jitter(self.rng, self.base, 0.03)
+        c = fam.jitter(self.rng, self.base, 0.03)
         self.meshes.append(box((x1 - x0, y1 - y0, z1 - z0), ((x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2), c))
         if z0 < 1.0:
             self.rects.append((x0, y0, x1, y1))
@@ -311,7 +311,7 @@ def generate_world(seed: int) -> World:
             False,
         )
 
-    floor_c = fam._pick(rng, [(0.55, 0.52, 0.48), (0.4, 0.42, 0.45), (0.7, 0.68, 0.6), (0.35, 0.3, 0.28)])
+    floor_c = fam.pick(rng, [(0.55, 0.52, 0.48), (0.4, 0.42, 0.45), (0.7, 0.68, 0.6), (0.35, 0.3, 0.28)])
     structure = concat(
         [
             box((width + 2, height + 2, 0.05), (width / 2, height / 2, -0.025), floor_c),
