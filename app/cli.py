@@ -398,6 +398,12 @@ def build_parser() -> argparse.ArgumentParser:
     mi.add_argument("yaml")
     mi.add_argument("--json", action="store_true")
     mi.set_defaults(func=cmd_map_info)
+
+    from app.cli_model import add_model_commands
+    from app.cli_service import add_service_commands
+
+    add_model_commands(sub)
+    add_service_commands(sub)
     return parser
 
 
