@@ -1,0 +1,139 @@
+"""Train MS-YOLO or the YOLOv8n-seg baseline with ultralytics' trainer (run in the training venv).
+
+    PYTHONPATH=. .venv-train/bin/python -m models.train --arch msyolo --data out/dataset --imgsz 320 --epochs 30
+
+Writes ``<project>/<name>/`` (ultralytics layout: ``weights/best.pt``, ``results.csv``, plots) and a
+``curves.png`` of the loss and mAP curves. The recipe is ultralytics' defaults (SGD/AdamW auto, mosaic,
+HSV jitter, scale/translate crops, left-right flips) plus the paper's augmentations: brightness (``hsv_v``),
+random crop (``scale`` + ``translate``), rotation (``degrees``) and mirror flip (``fliplr``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+from pathlib import Path
+from typing import Any
+
+# The paper's augmentations on top of the trainer's defaults (see the module docstring and the model card).
+PAPER_AUGMENT: dict[str, float] = {
+    "hsv_v": 0.4,  # brightness
+    "scale": 0.5,  # random crop / zoom
+    "translate": 0.1,
+    "degrees": 15.0,  # rotation: +-15 degrees (arbitrary angle in that range; upright scenes)
+    "fliplr": 0.5,  # mirror flip
+}
+
+
+def make_trainer(arch: str, overrides: dict[str, Any]) -> Any:
+    from ultralytics.models.yolo.segment import SegmentationTrainer
+
+    from models.msyolo import MSYOLO_YAML, YOLOV8_SEG_YAML, MSYOLOSeg
+
+    class MSYOLOTrainer(SegmentationTrainer):  # type: ignore[misc]
+        def get_model(self, cfg: Any = None, weights: Any = None, verbose: bool = True) -> Any:
+            model = self.set_model_names_for_load(MSYOLOSeg(MSYOLO_YAML, nc=self.data["nc"], verbose=verbose))
+            if weights:
+                model.load(weights)
+            return model
+
+    if arch == "msyolo":
+        return MSYOLOTrainer(overrides={"model": str(MSYOLO_YAML), **overrides})
+    if arch == "yolov8n-seg":
+        return SegmentationTrainer(overrides={"model": str(YOLOV8_SEG_YAML), **overrides})
+    raise SystemExit(f"unknown --arch {arch!r}; choose msyolo or yolov8n-seg")
+
+
+def plot_curves(results_csv: Path, out_png: Path) -> None:
+    """Losses and mAP50 / mAP50-95 (box and mask) per epoch from ultralytics' results.csv."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with results_csv.open() as f:
+        rows = [{k.strip(): float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    if not rows:
+        return
+    ep = [r["epoch"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for key in ("train/box_loss", "train/seg_loss", "train/cls_loss", "val/box_loss", "val/seg_loss", "val/cls_loss"):
+        if key in rows[0]:
+            axes[0].plot(ep, [r[key] for r in rows], label=key)
+    axes[0].set_title("loss")
+    for key in ("metrics/mAP50(B)", "metrics/mAP50(M)", "metrics/mAP50-95(B)", "metrics/mAP50-95(M)"):
+        if key in rows[0]:
+            axes[1].plot(ep, [r[key] for r in rows], label=key)
+    axes[1].set_title("validation mAP (unseen buildings)")
+    for key in ("metrics/precision(M)", "metrics/recall(M)"):
+        if key in rows[0]:
+            axes[2].plot(ep, [r[key] for r in rows], label=key)
+    axes[2].set_title("mask precision / recall")
+    for ax in axes:
+        ax.set_xlabel("epoch")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="semmap model train", description=__doc__.split("\n")[0])
+    p.add_argument("--arch", choices=["msyolo", "yolov8n-seg"], default="msyolo")
+    p.add_argument("--data", required=True, help="dataset folder holding data.yaml (semmap sim dataset)")
+    p.add_argument("--imgsz", type=int, default=320)
+    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--project", default="runs/train")
+    p.add_argument("--name", default=None, help="run folder name (default: the arch)")
+    p.add_argument("--close-mosaic", type=int, default=3)
+    p.add_argument("--patience", type=int, default=100)
+    p.add_argument("--fraction", type=float, default=1.0, help="share of the training images to use (smoke runs)")
+    p.add_argument("--val", action=argparse.BooleanOptionalAction, default=True,
+                   help="validate every epoch (--no-val: only after the last)")
+    a = p.parse_args(argv)
+    data_yaml = Path(a.data) / "data.yaml" if Path(a.data).is_dir() else Path(a.data)
+    if not data_yaml.exists():
+        raise SystemExit(f"semmap: error: no data.yaml at {data_yaml}")
+
+    import torch
+
+    torch.set_num_threads(a.threads)
+    os.environ.setdefault("OMP_NUM_THREADS", str(a.threads))
+    name = a.name or a.arch
+    overrides: dict[str, Any] = {
+        "data": str(data_yaml.resolve()),
+        "imgsz": a.imgsz,
+        "epochs": a.epochs,
+        "batch": a.batch,
+        "workers": a.workers,
+        "device": "cpu",
+        "project": str(Path(a.project).resolve()),
+        "name": name,
+        "exist_ok": True,
+        "pretrained": False,
+        "amp": False,
+        "plots": True,
+        "val": a.val,
+        "close_mosaic": a.close_mosaic,
+        "patience": a.patience,
+        "fraction": a.fraction,
+        "seed": 0,
+        "deterministic": False,
+        **PAPER_AUGMENT,
+    }
+    trainer = make_trainer(a.arch, overrides)
+    trainer.train()
+    save_dir = Path(trainer.save_dir)
+    if (save_dir / "results.csv").exists():
+        plot_curves(save_dir / "results.csv", save_dir / "curves.png")
+    print(f"trained {a.arch}: {save_dir / 'weights' / 'best.pt'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
