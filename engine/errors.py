@@ -63,6 +63,10 @@ class MapFormatError(InputError):
     """A map_server YAML/image pair or a landmark file cannot be read."""
 
 
+class ModelError(SemmapError):
+    """A detector model file is missing, corrupt, or not the kind of model expected."""
+
+
 __all__ = [
     "CalibrationError",
     "DepthError",
@@ -70,6 +74,7 @@ __all__ = [
     "FramesNotConnectedError",
     "InputError",
     "MapFormatError",
+    "ModelError",
     "ObservationRejected",
     "RejectReason",
     "SemmapError",
