@@ -1,0 +1,330 @@
+"""The ONNX instance-segmentation detector: colour image in, :class:`engine.detections.Detections` out.
+
+Runs an ultralytics-style YOLOv8-seg export (MS-YOLO or YOLOv8n-seg, FP32 or INT8 QDQ) with
+onnxruntime only: no torch, no ultralytics. The model has one float32 input ``(1, 3, S, S)`` (RGB,
+0-1, letterboxed with grey 114 like ultralytics) and two outputs:
+
+- ``output0`` (1, 4 + nc + nm, A): per anchor ``cx, cy, w, h`` in input pixels, ``nc`` class scores
+  (already sigmoid), ``nm`` mask coefficients;
+- ``output1`` (1, nm, S/4, S/4): mask prototypes.
+
+Class names and the input size come from the model's metadata (``names`` / ``imgsz`` as ultralytics
+writes them, or the ``semmap_classes`` / ``semmap_imgsz`` JSON keys that ``semmap model export`` adds).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from engine.classes import canonical_class
+from engine.detections import Detections
+from engine.errors import InputError, ModelError
+
+F32 = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class Letterbox:
+    """How an image was fitted into the square model input: ``input = image * scale + (pad_x, pad_y)``."""
+
+    scale: float
+    pad_x: int
+    pad_y: int
+    width: int  # the original image's size
+    height: int
+
+
+def letterbox(image: NDArray[np.uint8], size: int) -> tuple[NDArray[np.uint8], Letterbox]:
+    """Resize ``image`` (H, W, 3) keeping its aspect ratio and pad it to (size, size) with grey 114.
+
+    Same arithmetic as ultralytics' ``LetterBox(auto=False)`` so a model sees what it was validated on.
+    """
+    h, w = image.shape[:2]
+    r = min(size / h, size / w)
+    nw, nh = round(w * r), round(h * r)
+    dw, dh = (size - nw) / 2, (size - nh) / 2
+    top, bottom = round(dh - 0.1), round(dh + 0.1)
+    left, right = round(dw - 0.1), round(dw + 0.1)
+    resized = image if (nw, nh) == (w, h) else cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR)
+    out = cv2.copyMakeBorder(resized, top, bottom, left, right, cv2.BORDER_CONSTANT, value=(114, 114, 114))
+    return np.asarray(out, dtype=np.uint8), Letterbox(r, left, top, w, h)
+
+
+def xywh_to_xyxy(xywh: F32) -> F32:
+    """(n, 4) centre-size boxes to (n, 4) corner boxes."""
+    out = np.empty_like(xywh)
+    half = xywh[:, 2:4] / 2
+    out[:, :2] = xywh[:, :2] - half
+    out[:, 2:] = xywh[:, :2] + half
+    return out
+
+
+def box_iou_batch(a: F32, b: F32) -> F32:
+    """IoU of every box in ``a`` (N, 4) with every box in ``b`` (M, 4), xyxy: (N, M)."""
+    area_a = np.clip(a[:, 2] - a[:, 0], 0, None) * np.clip(a[:, 3] - a[:, 1], 0, None)
+    area_b = np.clip(b[:, 2] - b[:, 0], 0, None) * np.clip(b[:, 3] - b[:, 1], 0, None)
+    lt = np.maximum(a[:, None, :2], b[None, :, :2])
+    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
+    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0).astype(np.float32)
+
+
+def nms_class_aware(xyxy: F32, scores: F32, class_ids: NDArray[np.intp], iou: float) -> NDArray[np.intp]:
+    """Greedy non-maximum suppression within each class; indices kept, best score first.
+
+    A box is dropped when it overlaps a higher-scoring box **of the same class** by more than ``iou``;
+    boxes of different classes never suppress each other.
+    """
+    order = np.argsort(-scores, kind="stable")
+    keep: list[int] = []
+    suppressed = np.zeros(len(order), dtype=bool)
+    ious = box_iou_batch(xyxy[order], xyxy[order])
+    same = class_ids[order][:, None] == class_ids[order][None, :]
+    for i in range(len(order)):
+        if suppressed[i]:
+            continue
+        keep.append(int(order[i]))
+        suppressed |= (ious[i] > iou) & same[i]
+    return np.asarray(keep, dtype=np.intp)
+
+
+def masks_from_prototypes(
+    coefficients: F32, prototypes: F32, xyxy_input: F32, lb: Letterbox, input_size: int
+) -> NDArray[np.bool_]:
+    """Instance masks at the original image's resolution.
+
+    ``coefficients`` (n, nm) times ``prototypes`` (nm, Hp, Wp) gives mask logits on the model input's
+    grid; each is cut to the un-padded image area, resized (bilinear) to (height, width), thresholded at
+    logit 0 (probability 0.5) and cropped to its box (``xyxy_input`` (n, 4), model-input pixels), as
+    ultralytics does. Returns bool (n, height, width).
+    """
+    n = len(coefficients)
+    out = np.zeros((n, lb.height, lb.width), dtype=bool)
+    if n == 0:
+        return out
+    nm, hp, wp = prototypes.shape
+    logits = (coefficients @ prototypes.reshape(nm, -1)).reshape(n, hp, wp)
+    down = hp / input_size
+    # the image's area on the prototype grid
+    x0 = lb.pad_x * down
+    y0 = lb.pad_y * down
+    x1 = (lb.pad_x + lb.width * lb.scale) * down
+    y1 = (lb.pad_y + lb.height * lb.scale) * down
+    # affine map prototype grid -> image pixels, so cv2.warpAffine samples only what the image needs
+    sx, sy = (x1 - x0) / lb.width, (y1 - y0) / lb.height
+    M = np.array([[sx, 0, x0 + 0.5 * sx - 0.5], [0, sy, y0 + 0.5 * sy - 0.5]], dtype=np.float64)
+    boxes = _boxes_to_image(xyxy_input, lb)
+    for i in range(n):
+        bx0, by0, bx1, by1 = boxes[i]
+        c0, r0 = int(np.floor(bx0)), int(np.floor(by0))
+        c1, r1 = int(np.ceil(bx1)), int(np.ceil(by1))
+        c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, lb.width), min(r1, lb.height)
+        if c1 <= c0 or r1 <= r0:
+            continue
+        Mi = M.copy()
+        Mi[:, 2] += Mi[:, :2] @ np.array([c0, r0], dtype=np.float64)
+        roi = cv2.warpAffine(
+            logits[i], Mi, (c1 - c0, r1 - r0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        # pixel centres inside the (fractional) box
+        cols = np.arange(c0, c1) + 0.5
+        rows = np.arange(r0, r1) + 0.5
+        inside = ((rows >= by0) & (rows < by1))[:, None] & ((cols >= bx0) & (cols < bx1))[None, :]
+        out[i, r0:r1, c0:c1] = (roi > 0) & inside
+    return out
+
+
+def _boxes_to_image(xyxy_input: F32, lb: Letterbox) -> F32:
+    """Model-input boxes to original-image pixels, clipped to the image."""
+    b = xyxy_input.astype(np.float32, copy=True)
+    b[:, [0, 2]] = (b[:, [0, 2]] - lb.pad_x) / lb.scale
+    b[:, [1, 3]] = (b[:, [1, 3]] - lb.pad_y) / lb.scale
+    b[:, [0, 2]] = np.clip(b[:, [0, 2]], 0, lb.width)
+    b[:, [1, 3]] = np.clip(b[:, [1, 3]], 0, lb.height)
+    return b
+
+
+@dataclass(frozen=True)
+class RawDetections:
+    """Decoded, NMS-filtered instances in model-input pixels, before masks are made."""
+
+    xyxy: F32  # (n, 4) model-input pixels
+    scores: F32  # (n,)
+    class_ids: NDArray[np.intp]  # (n,)
+    coefficients: F32  # (n, nm)
+
+
+def decode(
+    output0: F32, nc: int, conf: float = 0.25, iou: float = 0.7, max_det: int = 100, max_candidates: int = 3000
+) -> RawDetections:
+    """YOLOv8-seg head output ``(1, 4 + nc + nm, A)`` to instances: best class per anchor, score >= ``conf``,
+    class-aware NMS at ``iou``, at most ``max_det`` (best first)."""
+    if output0.ndim != 3 or output0.shape[0] != 1 or output0.shape[1] < 4 + nc:
+        raise InputError(f"output0: expected (1, 4 + {nc} + nm, anchors), got {output0.shape}")
+    pred = output0[0].T  # (A, 4 + nc + nm)
+    cls_scores = pred[:, 4 : 4 + nc]
+    class_ids = np.argmax(cls_scores, axis=1)
+    scores = cls_scores[np.arange(len(pred)), class_ids]
+    cand = np.flatnonzero(scores >= conf)
+    if len(cand) > max_candidates:
+        cand = cand[np.argsort(-scores[cand], kind="stable")[:max_candidates]]
+    xyxy = xywh_to_xyxy(pred[cand, :4].astype(np.float32))
+    keep = nms_class_aware(xyxy, scores[cand].astype(np.float32), class_ids[cand], iou)[:max_det]
+    return RawDetections(
+        xyxy=xyxy[keep],
+        scores=scores[cand][keep].astype(np.float32),
+        class_ids=class_ids[cand][keep].astype(np.intp),
+        coefficients=pred[cand][keep, 4 + nc :].astype(np.float32),
+    )
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the model file says about itself."""
+
+    path: str
+    class_names: tuple[str, ...]  # semmap class per model class id
+    input_size: int  # square input side, pixels
+    num_masks: int
+    metadata: Mapping[str, str]
+
+
+def _metadata_classes(meta: Mapping[str, str]) -> list[str]:
+    if "semmap_classes" in meta:
+        names = json.loads(meta["semmap_classes"])
+        if not isinstance(names, list):
+            raise ValueError("semmap_classes is not a JSON list")
+        return [str(n) for n in names]
+    if "names" in meta:
+        parsed = ast.literal_eval(meta["names"])
+        if isinstance(parsed, dict):
+            return [str(parsed[k]) for k in sorted(parsed)]
+        if isinstance(parsed, list | tuple):
+            return [str(n) for n in parsed]
+    raise ValueError("no class names (metadata key 'semmap_classes' or 'names')")
+
+
+def _metadata_imgsz(meta: Mapping[str, str], input_shape: Sequence[Any]) -> int:
+    raw: Any = None
+    if "semmap_imgsz" in meta:
+        raw = json.loads(meta["semmap_imgsz"])
+    elif "imgsz" in meta:
+        raw = ast.literal_eval(meta["imgsz"])
+    sizes = [int(v) for v in (raw if isinstance(raw, list | tuple) else [raw])] if raw is not None else []
+    shape_hw = [d for d in input_shape[2:4] if isinstance(d, int)]
+    if not sizes:
+        sizes = shape_hw
+    if len(set(sizes)) != 1:
+        raise ValueError(f"expected a square input size, got {sizes or list(input_shape)}")
+    if shape_hw and shape_hw != [sizes[0], sizes[0]]:
+        raise ValueError(f"metadata imgsz {sizes[0]} disagrees with the input shape {list(input_shape)}")
+    return sizes[0]
+
+
+class OnnxDetector:
+    """YOLOv8-seg ONNX model on onnxruntime. Call it with an RGB uint8 image (H, W, 3).
+
+    ``threads`` is onnxruntime's intra-op thread count (1 keeps one core free for mapping); ``conf`` is
+    the minimum class score, ``iou`` the same-class NMS overlap, ``max_det`` the most instances kept.
+    Raises :class:`engine.errors.ModelError` for a missing, corrupt or wrongly shaped model.
+    """
+
+    def __init__(
+        self, path: str | Path, threads: int = 1, conf: float = 0.25, iou: float = 0.7, max_det: int = 100
+    ) -> None:
+        if threads < 1:
+            raise InputError(f"threads must be >= 1, got {threads}")
+        if not 0.0 <= conf <= 1.0 or not 0.0 <= iou <= 1.0:
+            raise InputError(f"conf and iou must be in [0, 1], got conf={conf}, iou={iou}")
+        self.conf, self.iou, self.max_det = conf, iou, max_det
+        p = Path(path)
+        if not p.is_file():
+            raise ModelError(f"detector model: expected an .onnx file, {str(p)!r} does not exist")
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
+            raise ModelError(f"detector model {str(p)!r} is not a loadable ONNX model: {e}") from e
+        self.info = self._read_info(p)
+        self.input_name = self.session.get_inputs()[0].name
+
+    def _read_info(self, p: Path) -> ModelInfo:
+        inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
+        if len(inputs) != 1 or len(outputs) != 2:
+            raise ModelError(
+                f"detector model {str(p)!r}: expected a YOLOv8-seg export (1 input, 2 outputs: detections and "
+                f"mask prototypes), got {len(inputs)} inputs and {len(outputs)} outputs"
+            )
+        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        try:
+            raw_names = _metadata_classes(meta)
+            names = tuple(canonical_class(n) for n in raw_names)
+            size = _metadata_imgsz(meta, inputs[0].shape)
+        except (ValueError, SyntaxError, InputError) as e:
+            raise ModelError(f"detector model {str(p)!r}: bad metadata: {e}") from e
+        s0, s1 = outputs[0].shape, outputs[1].shape
+        nm = s1[1] if len(s1) == 4 and isinstance(s1[1], int) else None
+        if nm is None or len(s0) != 3 or (isinstance(s0[1], int) and s0[1] != 4 + len(names) + nm):
+            raise ModelError(
+                f"detector model {str(p)!r}: outputs {s0} and {s1} do not fit {len(names)} classes "
+                "(expected (1, 4 + classes + masks, anchors) and (1, masks, H/4, W/4))"
+            )
+        return ModelInfo(str(p), names, size, int(nm), meta)
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        return self.info.class_names
+
+    @property
+    def input_size(self) -> int:
+        return self.info.input_size
+
+    def preprocess(self, image: NDArray[np.uint8]) -> tuple[F32, Letterbox]:
+        """RGB uint8 (H, W, 3) to the model's float32 (1, 3, S, S) input and the letterbox used."""
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise InputError(f"image: expected RGB uint8 (H, W, 3), got {image.dtype} {image.shape}")
+        boxed, lb = letterbox(image, self.input_size)
+        x = np.ascontiguousarray(boxed.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
+        return x, lb
+
+    def run(self, x: F32) -> tuple[F32, F32]:
+        """Raw model outputs for a preprocessed input."""
+        out0, out1 = self.session.run(None, {self.input_name: x})
+        return np.asarray(out0, np.float32), np.asarray(out1, np.float32)
+
+    def __call__(self, image: NDArray[np.uint8]) -> Detections:
+        x, lb = self.preprocess(image)
+        out0, protos = self.run(x)
+        raw = decode(out0, len(self.class_names), self.conf, self.iou, self.max_det)
+        if len(raw.scores) == 0:
+            return Detections.empty(lb.height, lb.width)
+        masks = masks_from_prototypes(raw.coefficients, protos[0], raw.xyxy, lb, self.input_size)
+        return Detections(
+            tuple(self.class_names[i] for i in raw.class_ids),
+            np.clip(raw.scores, 0.0, 1.0).astype(np.float32),
+            _boxes_to_image(raw.xyxy, lb),
+            masks,
+        )
+
+
+def load_detector(path: str | Path, threads: int = 1, conf: float = 0.25) -> OnnxDetector:
+    """The detector the service and ``semmap eval --detector PATH.onnx`` run."""
+    return OnnxDetector(path, threads=threads, conf=conf)

@@ -1,0 +1,157 @@
+"""The ONNX detector: decode, NMS, mask cropping, metadata, bad model files (tiny hand-built ONNX graphs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from engine.detector import (
+    Letterbox,
+    OnnxDetector,
+    decode,
+    letterbox,
+    masks_from_prototypes,
+    nms_class_aware,
+)
+from engine.errors import ModelError
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+S = 32  # model input side
+NAMES = ["door", "bench"]
+
+
+def _head_output() -> np.ndarray:
+    """(1, 4 + 2 classes + 2 masks, 5 anchors), hand-written."""
+    anchors = [
+        # cx, cy, w, h, door, bench, coef0, coef1
+        [8, 8, 8, 8, 0.9, 0.0, 1, 0],  # kept: best door
+        [9, 8, 8, 8, 0.8, 0.0, 1, 0],  # IoU 56/72 = 0.78 with the first door: suppressed
+        [9, 8, 8, 8, 0.0, 0.7, 0, 1],  # same box, other class: kept (class-aware NMS)
+        [16, 24, 8, 8, 0.6, 0.0, 1, 0],  # door straddling the prototype's +/- edge at x = 16
+        [24, 24, 4, 4, 0.1, 0.05, 1, 1],  # below the score threshold
+    ]
+    return np.asarray(anchors, np.float32).T[None]
+
+
+def _prototypes() -> np.ndarray:
+    """(1, 2, 8, 8): prototype 0 is +1 on the left half of the input and -1 on the right; prototype 1 is +1."""
+    p = np.ones((1, 2, S // 4, S // 4), np.float32)
+    p[0, 0, :, S // 8 :] = -1
+    return p
+
+
+def _model(path: Path, metadata: dict[str, str] | None = None, outputs: int = 2) -> Path:
+    """An ONNX graph with the YOLOv8-seg interface whose outputs are the constants above (+ 0 * mean(input))."""
+    zero = helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])
+    nodes = [
+        helper.make_node("ReduceMean", ["images"], ["mean"], keepdims=0),
+        helper.make_node("Mul", ["mean", "zero"], ["nothing"]),
+        helper.make_node("Add", ["head", "nothing"], ["output0"]),
+        helper.make_node("Add", ["protos", "nothing"], ["output1"]),
+    ]
+    outs = [
+        helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 8, 5]),
+        helper.make_tensor_value_info("output1", TensorProto.FLOAT, [1, 2, S // 4, S // 4]),
+    ][:outputs]
+    graph = helper.make_graph(
+        nodes,
+        "tiny_yolo_seg",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, S, S])],
+        outs,
+        initializer=[
+            zero,
+            numpy_helper.from_array(_head_output(), "head"),
+            numpy_helper.from_array(_prototypes(), "protos"),
+        ],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    meta = {"names": "{0: 'door', 1: 'bench'}", "imgsz": f"[{S}, {S}]"} if metadata is None else metadata
+    for k, v in meta.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.save(model, str(path))
+    return path
+
+
+def test_decode_keeps_best_box_per_class_and_drops_low_scores() -> None:
+    raw = decode(_head_output(), nc=2, conf=0.25, iou=0.7)
+    assert raw.scores.tolist() == pytest.approx([0.9, 0.7, 0.6])
+    assert raw.class_ids.tolist() == [0, 1, 0]
+    np.testing.assert_allclose(raw.xyxy, [[4, 4, 12, 12], [5, 4, 13, 12], [12, 20, 20, 28]])
+    np.testing.assert_allclose(raw.coefficients, [[1, 0], [0, 1], [1, 0]])
+
+
+def test_nms_suppresses_overlaps_within_a_class_only() -> None:
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [1, 0, 11, 10], [20, 20, 30, 30]], np.float32)
+    scores = np.array([0.5, 0.9, 0.8, 0.3], np.float32)
+    classes = np.array([0, 0, 1, 0], np.intp)
+    assert nms_class_aware(boxes, scores, classes, iou=0.5).tolist() == [1, 2, 3]
+    # with a looser threshold nothing overlaps enough (IoU of the two class-0 boxes is 90/110 = 0.82)
+    assert nms_class_aware(boxes, scores, classes, iou=0.9).tolist() == [1, 2, 0, 3]
+
+
+def test_mask_is_the_prototype_cut_to_its_box() -> None:
+    lb = Letterbox(scale=1.0, pad_x=0, pad_y=0, width=S, height=S)
+    coef = np.array([[1, 0], [0, 1]], np.float32)
+    boxes = np.array([[12, 20, 20, 28], [5, 4, 13, 12]], np.float32)
+    masks = masks_from_prototypes(coef, _prototypes()[0], boxes, lb, S)
+    want0 = np.zeros((S, S), bool)
+    want0[20:28, 12:16] = True  # the box, left of the prototype's sign change at x = 16
+    want1 = np.zeros((S, S), bool)
+    want1[4:12, 5:13] = True  # prototype 1 is positive everywhere: the whole box
+    np.testing.assert_array_equal(masks[0], want0)
+    np.testing.assert_array_equal(masks[1], want1)
+
+
+def test_letterbox_matches_ultralytics_arithmetic() -> None:
+    img = np.zeros((480, 640, 3), np.uint8)
+    boxed, lb = letterbox(img, 320)
+    assert boxed.shape == (320, 320, 3)
+    assert (lb.scale, lb.pad_x, lb.pad_y) == (0.5, 0, 40)
+    assert boxed[0, 0].tolist() == [114, 114, 114] and boxed[40, 0].tolist() == [0, 0, 0]
+
+
+def test_tiny_model_end_to_end_on_a_letterboxed_frame(tmp_path: Path) -> None:
+    det = OnnxDetector(_model(tmp_path / "tiny.onnx"), threads=1)
+    assert det.class_names == ("door", "bench") and det.input_size == S and det.info.num_masks == 2
+    # a 64 x 32 frame: scale 0.5 into the 32 x 32 input, 8 grey rows above and below
+    out = det(np.zeros((32, 64, 3), np.uint8))
+    assert out.class_names == ("door", "bench", "door")
+    np.testing.assert_allclose(out.scores, [0.9, 0.7, 0.6], rtol=1e-6)
+    # input boxes minus the padding, divided by the scale; the third is clipped to the frame's bottom
+    np.testing.assert_allclose(out.xyxy, [[8, 0, 24, 8], [10, 0, 26, 8], [24, 24, 40, 32]])
+    assert out.masks.shape == (3, 32, 64)
+    want = np.zeros((32, 64), bool)
+    want[24:32, 24:32] = True  # input x < 16 is frame x < 32
+    np.testing.assert_array_equal(out.masks[2], want)
+
+
+def test_metadata_round_trip_with_semmap_keys(tmp_path: Path) -> None:
+    meta = {"semmap_classes": '["fire_extinguisher", "evacuation_box"]', "semmap_imgsz": str(S)}
+    det = OnnxDetector(_model(tmp_path / "m.onnx", meta))
+    assert det.class_names == ("fire_extinguisher", "evacuation_box")
+    assert det.info.metadata["semmap_imgsz"] == str(S)
+
+
+def test_missing_or_corrupt_model_file_is_a_model_error(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="does not exist"):
+        OnnxDetector(tmp_path / "nope.onnx")
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"this is not a protobuf" * 10)
+    with pytest.raises(ModelError, match="not a loadable ONNX model"):
+        OnnxDetector(bad)
+
+
+def test_wrong_model_shape_or_metadata_is_a_model_error(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="1 input, 2 outputs"):
+        OnnxDetector(_model(tmp_path / "one.onnx", outputs=1))
+    with pytest.raises(ModelError, match="unknown class"):
+        OnnxDetector(_model(tmp_path / "cls.onnx", {"names": "{0: 'cat', 1: 'dog'}"}))
+    with pytest.raises(ModelError, match="no class names"):
+        OnnxDetector(_model(tmp_path / "none.onnx", {}))
+    with pytest.raises(ModelError, match="do not fit 3 classes"):
+        OnnxDetector(_model(tmp_path / "n3.onnx", {"names": "['door', 'bench', 'door_1']"}))
