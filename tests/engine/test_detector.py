@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from engine.detector import (
+from engine.detect.onnx_detector import (
     Letterbox,
     OnnxDetector,
     decode,
