@@ -100,17 +100,19 @@ def main(argv: list[str] | None = None) -> int:
               "   @320 conv / +matmul / thop")
         for arch in ("msyolo", "yolov8n-seg"):
             r = result[arch]
+            g = [r[f"gflops_{k}_{s}"] for s in (640, 320) for k in ("conv", "conv_matmul", "thop")]
             print(f"{arch:<12} {r['params_m']:7.3f}M {r['params_fused_m']:7.3f}M {r['paper']['params_m']:6.3f}M   "
-                  f"{r['gflops_conv_640']:10.2f} / {r['gflops_conv_matmul_640']:7.2f} / {r['gflops_thop_640']:5.2f}"
-                  f"  {r['paper']['gflops_640']:5.1f}   {r['gflops_conv_320']:9.2f} / {r['gflops_conv_matmul_320']:7.2f}"
-                  f" / {r['gflops_thop_320']:5.2f}")
+                  f"{g[0]:10.2f} / {g[1]:7.2f} / {g[2]:5.2f}  {r['paper']['gflops_640']:5.1f}   "
+                  f"{g[3]:9.2f} / {g[4]:7.2f} / {g[5]:5.2f}")
             print(f"{'':<12} parameters by part: {r['params_by_part']}")
         u = result["notes"]["unused_mobilenetv4_layers"]
         m = result["msyolo"]
-        print(f"MobileNetV4 layers after the 128-ch stage (1x1 128->960, 1x1 960->1280), left out here as the issue says: "
-              f"{u['params'] / 1e6:.3f} M parameters, {u['gflops_640']:.2f} GFLOPs at 640; with them MS-YOLO would be "
-              f"{(m['params_fused'] + u['params']) / 1e6:.3f} M (fused) and {m['gflops_conv_640'] + u['gflops_640']:.2f} "
-              f"conv GFLOPs (paper: {m['paper']['params_m']} M / {m['paper']['gflops_640']} G)")
+        with_params = (m["params_fused"] + u["params"]) / 1e6
+        with_gflops = m["gflops_conv_640"] + u["gflops_640"]
+        print(f"MobileNetV4 layers after the 128-ch stage (1x1 128->960, 1x1 960->1280), left out as the issue says: "
+              f"{u['params'] / 1e6:.3f} M parameters, {u['gflops_640']:.2f} GFLOPs at 640; with them MS-YOLO would "
+              f"be {with_params:.3f} M (fused) and {with_gflops:.2f} conv GFLOPs "
+              f"(paper: {m['paper']['params_m']} M / {m['paper']['gflops_640']} G)")
     if a.json_path:
         Path(a.json_path).write_text(json.dumps(result, indent=2) + "\n")
     return 0

@@ -1,0 +1,145 @@
+"""Export a trained checkpoint to ONNX: FP32 and INT8 QDQ (training venv: torch, ultralytics, onnxruntime).
+
+    PYTHONPATH=. .venv-train/bin/python -m models.export --weights runs/train/msyolo/weights/best.pt \\
+        --data out/dataset --imgsz 320 --out models/weights/msyolo-320
+
+writes ``<out>.onnx`` (FP32, opset 17, static 1x3xSxS) and ``<out>-int8.onnx``: static QDQ quantisation with
+unsigned 8-bit activations and per-channel signed 8-bit weights, calibrated (min-max) on letterboxed
+training images. Both carry ultralytics' metadata (``names``, ``imgsz``, ``stride``, ``task``) plus
+``semmap_classes`` / ``semmap_imgsz`` / ``semmap_precision`` that :class:`engine.detect.OnnxDetector` reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _set_metadata(path: Path, extra: dict[str, str]) -> None:
+    import onnx
+
+    model = onnx.load(str(path))
+    props = {p.key: p.value for p in model.metadata_props}
+    props.update(extra)
+    del model.metadata_props[:]
+    for k, v in props.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.save(model, str(path))
+
+
+def export_fp32(weights: Path, imgsz: int, out: Path) -> Path:
+    """ultralytics' ONNX export (opset 17, static shape, no simplifier), renamed to ``out``."""
+    from ultralytics import YOLO
+
+    import models.msyolo  # noqa: F401  (the checkpoint pickles models.msyolo.MSYOLOSeg)
+
+    model = YOLO(str(weights), task="segment")
+    f = Path(model.export(format="onnx", imgsz=imgsz, opset=17, dynamic=False, simplify=False, half=False,
+                          batch=1, device="cpu"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(f), out)
+    names = model.names
+    classes = [str(names[k]) for k in sorted(names)]
+    _set_metadata(out, {"semmap_classes": json.dumps(classes), "semmap_imgsz": str(imgsz), "semmap_precision": "fp32"})
+    return out
+
+
+def calibration_images(data_dir: Path, n: int, seed: int = 0) -> list[Path]:
+    imgs = sorted((data_dir / "images" / "train").glob("*.jpg"))
+    if not imgs:
+        raise SystemExit(f"semmap: error: no training images under {data_dir / 'images' / 'train'} to calibrate on")
+    random.Random(seed).shuffle(imgs)
+    return imgs[:n]
+
+
+class _Reader:
+    """onnxruntime CalibrationDataReader over letterboxed RGB training images."""
+
+    def __init__(self, images: list[Path], imgsz: int, input_name: str) -> None:
+        self.images, self.imgsz, self.input_name = images, imgsz, input_name
+        self._it: Iterator[dict[str, Any]] = self._gen()
+
+    def _gen(self) -> Iterator[dict[str, Any]]:
+        import cv2
+
+        from engine.detect.onnx_detector import letterbox
+
+        for p in self.images:
+            bgr = cv2.imread(str(p))
+            boxed, _ = letterbox(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.imgsz)
+            x = np.ascontiguousarray(boxed.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
+            yield {self.input_name: x}
+
+    def get_next(self) -> dict[str, Any] | None:
+        return next(self._it, None)
+
+    def rewind(self) -> None:
+        self._it = self._gen()
+
+
+def attention_matmuls(path: Path) -> list[str]:
+    """Names of the MatMul nodes (the SHViT attention products) in an exported graph."""
+    import onnx
+
+    return [n.name for n in onnx.load(str(path)).graph.node if n.op_type == "MatMul"]
+
+
+def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int = 200,
+                quantize_attention: bool = False) -> Path:
+    """Static QDQ INT8 (uint8 activations, per-channel int8 weights), min-max calibrated on training images."""
+    import onnxruntime as ort
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = Path(tmp) / "pre.onnx"
+        quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+        input_name = ort.InferenceSession(str(pre), providers=["CPUExecutionProvider"]).get_inputs()[0].name
+        reader = _Reader(calibration_images(data_dir, n_calib), imgsz, input_name)
+        exclude = [] if quantize_attention else attention_matmuls(pre)
+        quantize_static(
+            str(pre), str(out), reader,
+            quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+            calibrate_method=CalibrationMethod.MinMax,
+            nodes_to_exclude=exclude,
+            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+        )
+    _set_metadata(out, {"semmap_precision": "int8-qdq", "semmap_calibration_images": str(n_calib),
+                        "semmap_float_nodes": json.dumps(exclude)})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="semmap model export", description=__doc__.split("\n")[0])
+    p.add_argument("--weights", required=True, help="ultralytics checkpoint (best.pt)")
+    p.add_argument("--data", required=True, help="dataset folder (its training images calibrate INT8)")
+    p.add_argument("--imgsz", type=int, default=320)
+    p.add_argument("--out", required=True, help="output path without suffix: writes OUT.onnx and OUT-int8.onnx")
+    p.add_argument("--calib-images", type=int, default=200)
+    p.add_argument("--no-int8", action="store_true")
+    p.add_argument("--quantize-attention", action="store_true",
+                   help="also quantise the attention MatMuls (default: left in float)")
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    fp32 = export_fp32(Path(a.weights), a.imgsz, out.with_name(out.name + ".onnx"))
+    print(f"FP32: {fp32} ({fp32.stat().st_size / 1e6:.1f} MB)")
+    if not a.no_int8:
+        q = export_int8(fp32, Path(a.data), a.imgsz, out.with_name(out.name + "-int8.onnx"), a.calib_images,
+                        a.quantize_attention)
+        print(f"INT8 QDQ: {q} ({q.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
