@@ -312,6 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--rounds", type=int, default=10, help="passes over the frames, fresh registrar each (default 10)")
     be.add_argument("--quiet", action="store_true", help="no progress bar")
     be.set_defaults(func=cmd_bench_engine)
+    from app.bench_ingest import add_bench_ingest
+
+    add_bench_ingest(bench_sub)
 
     imp = sub.add_parser("import", help="import landmarks and maps from other systems")
     imp_sub = imp.add_subparsers(dest="source", required=True, metavar="SOURCE")

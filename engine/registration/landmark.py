@@ -23,6 +23,8 @@ class LandmarkState(enum.StrEnum):
     CONFIRMED = "confirmed"
     RETIRED = "retired"
     """Was on the map; repeatedly not seen where it should have been."""
+    DELETED = "deleted"
+    """Removed by an operator: kept (with its points) so the same object is not registered again."""
 
 
 class EventKind(enum.StrEnum):
@@ -53,6 +55,10 @@ class Landmark:
     first_seen_ns: int
     last_seen_ns: int
     mean_score: float
+    detected_class: str = ""
+    """The class the detector sees it as (``class_name`` is the operator's label where one was given)."""
+    verified: bool = False
+    """Pinned by an operator: never retired by negative evidence."""
 
     @property
     def height(self) -> float:
@@ -129,6 +135,7 @@ class Track:
         "gate_fp",
         "hits",
         "keys",
+        "label",
         "landmark_id",
         "last_hit_frame",
         "last_seen_ns",
@@ -137,6 +144,7 @@ class Track:
         "min_width",
         "n_missed",
         "n_observations",
+        "pinned",
         "score_sum",
         "state",
         "sums",
@@ -168,6 +176,8 @@ class Track:
         self.view_sum = np.zeros(2)
         self.min_width = 0.0
         self.gate_fp = self.footprint
+        self.label: str | None = None
+        self.pinned = False
 
     def hits_in_window(self, frame_index: int, window: int) -> int:
         return sum(1 for f in self.hits if f > frame_index - window)
@@ -295,7 +305,7 @@ class Track:
         c = self.centroid
         return Landmark(
             id=self.landmark_id if self.state is not LandmarkState.TENTATIVE else -self.track_id,
-            class_name=self.class_name,
+            class_name=self.label or self.class_name,
             state=self.state,
             footprint=self.footprint,
             z_min=self.z_min,
@@ -307,6 +317,8 @@ class Track:
             first_seen_ns=self.first_seen_ns,
             last_seen_ns=self.last_seen_ns,
             mean_score=self.score_sum / max(self.n_observations, 1),
+            detected_class=self.class_name,
+            verified=self.pinned,
         )
 
     def visibility_samples(self) -> F64:
@@ -333,4 +345,6 @@ class Track:
             "view_sum": self.view_sum.round(4).tolist(),
             "points": self.points().round(4).tolist(),
             "weights": self.counts.round(4).tolist(),
+            "label": self.label,
+            "pinned": self.pinned,
         }

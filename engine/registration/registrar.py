@@ -66,10 +66,18 @@ class Registrar:
         self.config = config or RegistrarConfig()
         self._tracks: list[Track] = []
         self._retired: list[Track] = []
+        self._deleted: list[Track] = []
         self._next_track_id = 1
         self._next_landmark_id = 1
         self.frame_index = 0
-        self.stats = {"frames": 0, "observations": 0, "tracks_started": 0, "tracks_expired": 0, "merged": 0}
+        self.stats = {
+            "frames": 0,
+            "observations": 0,
+            "tracks_started": 0,
+            "tracks_expired": 0,
+            "merged": 0,
+            "suppressed": 0,
+        }
 
     # ---------------------------------------------------------------- queries
     def landmarks(self, include_retired: bool = False) -> list[Landmark]:
@@ -117,7 +125,9 @@ class Registrar:
             else:
                 pol = cfg.policy(track.class_name)
                 if track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits:
-                    events.append(self._confirm(track, stamp_ns, frame))
+                    event = self._confirm(track, stamp_ns, frame)
+                    if event is not None:
+                        events.append(event)
 
         for i, obs in enumerate(observations):
             if i in matched_obs:
@@ -132,7 +142,9 @@ class Registrar:
             self._tracks.append(track)
             pol = cfg.policy(track.class_name)
             if pol.confirm_hits <= 1:
-                events.append(self._confirm(track, stamp_ns, frame))
+                event = self._confirm(track, stamp_ns, frame)
+                if event is not None:
+                    events.append(event)
 
         alive: list[Track] = []
         for track in self._tracks:
@@ -150,9 +162,14 @@ class Registrar:
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
         return events
 
-    def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent:
+    def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent | None:
         cfg = self.config
-        host = self._duplicate_of(track)
+        if self._duplicate_of(track, self._deleted) is not None:
+            # An operator deleted this object: its re-detections never reach the map again.
+            track.state = LandmarkState.RETIRED
+            self.stats["suppressed"] += 1
+            return None
+        host = self._duplicate_of(track, self._tracks)
         if host is not None:
             host.add_points(track.points(), float(track.counts.mean()), cfg.voxel_m, cfg.max_points)
             host.n_observations += track.n_observations
@@ -170,10 +187,12 @@ class Registrar:
         self._next_landmark_id += 1
         return LandmarkEvent(EventKind.CREATED, track.snapshot(), stamp_ns, frame, "confirmed")
 
-    def _duplicate_of(self, track: Track) -> Track | None:
+    def _duplicate_of(self, track: Track, among: Sequence[Track]) -> Track | None:
         best, best_overlap = None, self.config.merge_overlap
-        for other in self._tracks:
-            if other.state is not LandmarkState.CONFIRMED or other.class_name != track.class_name:
+        for other in among:
+            if other.state not in (LandmarkState.CONFIRMED, LandmarkState.DELETED):
+                continue
+            if other.class_name != track.class_name:
                 continue
             overlap = track.gate_fp.io_min(other.gate_fp)
             if overlap >= best_overlap:
@@ -233,7 +252,9 @@ class Registrar:
 
     def _negative_evidence(self, view: View, matched: set[int], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
         cfg = self.config
-        candidates = [t for t in self._tracks if t.state is LandmarkState.CONFIRMED and id(t) not in matched]
+        candidates = [
+            t for t in self._tracks if t.state is LandmarkState.CONFIRMED and id(t) not in matched and not t.pinned
+        ]
         if not candidates:
             return []
         T_map_camera = as_transform(view.T_map_camera, "view.T_map_camera")
@@ -266,6 +287,26 @@ class Registrar:
         return events
 
     # ---------------------------------------------------------------- persistence
+    def landmark_record(self, landmark_id: int) -> dict[str, Any]:
+        """One landmark's full state as :meth:`from_state` reads it, with numpy arrays (for a database)."""
+        t = self._find(landmark_id, deleted=True)
+        return {
+            "id": t.landmark_id,
+            "class_name": t.class_name,
+            "state": t.state.value,
+            "logodds": t.logodds,
+            "n_observations": t.n_observations,
+            "n_missed": t.n_missed,
+            "first_seen_ns": t.first_seen_ns,
+            "last_seen_ns": t.last_seen_ns,
+            "score_sum": t.score_sum,
+            "view_sum": t.view_sum.copy(),
+            "points": t.points(),
+            "weights": t.counts.copy(),
+            "label": t.label,
+            "pinned": t.pinned,
+        }
+
     def export_state(self) -> dict[str, Any]:
         """JSON-serialisable state: confirmed and retired landmarks with their fused points, id counter."""
         return {
@@ -273,7 +314,8 @@ class Registrar:
             "next_landmark_id": self._next_landmark_id,
             "frame_index": self.frame_index,
             "landmarks": [t.to_state() for t in self._tracks if t.state is LandmarkState.CONFIRMED]
-            + [t.to_state() for t in self._retired],
+            + [t.to_state() for t in self._retired]
+            + [t.to_state() for t in self._deleted],
         }
 
     @classmethod
@@ -288,7 +330,7 @@ class Registrar:
                 reg._restore_track(item)
             reg._next_landmark_id = max(
                 int(state["next_landmark_id"]),
-                1 + max((t.landmark_id for t in reg._tracks + reg._retired), default=0),
+                1 + max((t.landmark_id for t in reg._tracks + reg._retired + reg._deleted), default=0),
             )
             reg.frame_index = int(state.get("frame_index", 0))
         except (KeyError, TypeError, ValueError) as exc:
@@ -297,7 +339,8 @@ class Registrar:
 
     def _restore_track(self, item: dict[str, Any]) -> None:
         pts = np.asarray(item["points"], dtype=np.float64).reshape(-1, 3)
-        weights = np.asarray(item.get("weights") or np.ones(len(pts)), dtype=np.float64)
+        raw_weights = item.get("weights")
+        weights = np.asarray(np.ones(len(pts)) if raw_weights is None else raw_weights, dtype=np.float64).reshape(-1)
         if len(pts) == 0 or len(weights) != len(pts) or not np.all(np.isfinite(pts)):
             raise InputError(f"landmark {item.get('id')}: needs finite points with one weight each")
         name = str(item["class_name"])
@@ -314,6 +357,11 @@ class Registrar:
         track.score_sum = float(item.get("score_sum", track.n_observations))
         track.view_sum = np.asarray(item.get("view_sum", (0.0, 0.0)), dtype=np.float64).reshape(2)
         track.min_width = self.config.policy(name).depth_prior_m
+        label = item.get("label")
+        if label is not None and label not in CLASSES:
+            raise InputError(f"landmark {item.get('id')}: unknown label {label!r}")
+        track.label = label
+        track.pinned = bool(item.get("pinned", False))
         keys = voxel_keys(pts, self.config.voxel_m)
         uniq, inverse = np.unique(keys, return_inverse=True)
         track.keys = uniq.astype(np.int64)
@@ -322,12 +370,19 @@ class Registrar:
             [np.bincount(inverse, weights=pts[:, a] * weights, minlength=len(uniq)) for a in range(3)], axis=1
         )
         track.refit(full=True)
-        (self._retired if track.state is LandmarkState.RETIRED else self._tracks).append(track)
+        self._list_for(track.state).append(track)
+
+    def _list_for(self, state: LandmarkState) -> list[Track]:
+        if state is LandmarkState.RETIRED:
+            return self._retired
+        if state is LandmarkState.DELETED:
+            return self._deleted
+        return self._tracks
 
     def seed(self, landmarks: Iterable[Landmark]) -> None:
         """Add confirmed landmarks known only by their box (e.g. imported): their ids are kept."""
         for lm in landmarks:
-            if any(t.landmark_id == lm.id for t in self._tracks + self._retired):
+            if any(t.landmark_id == lm.id for t in self._tracks + self._retired + self._deleted):
                 raise InputError(f"landmark id {lm.id} already present")
             corners = lm.footprint.corners()
             pts = np.concatenate(
@@ -346,3 +401,105 @@ class Registrar:
                 }
             )
             self._next_landmark_id = max(self._next_landmark_id, lm.id + 1)
+
+    # ---------------------------------------------------------------- operator corrections
+    def _find(self, landmark_id: int, *, deleted: bool = False) -> Track:
+        pool = self._tracks + self._retired + (self._deleted if deleted else [])
+        for t in pool:
+            if t.landmark_id == landmark_id and t.state is not LandmarkState.TENTATIVE:
+                return t
+        raise InputError(f"landmark {landmark_id} is not on this map")
+
+    def relabel(self, landmark_id: int, class_name: str, stamp_ns: int = 0) -> LandmarkEvent:
+        """The operator says what it is. Association keeps using the detector's class (the detector
+        will go on calling it that), the map shows the label."""
+        if class_name not in CLASSES:
+            raise InputError(f"unknown class {class_name!r}; known classes: {', '.join(CLASSES)}")
+        track = self._find(landmark_id)
+        track.label = None if class_name == track.class_name else class_name
+        return LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, self.frame_index, "relabelled")
+
+    def verify(self, landmark_id: int, verified: bool = True, stamp_ns: int = 0) -> LandmarkEvent:
+        """Pin (or unpin) a landmark: pinned ones are never retired by negative evidence. Verifying
+        a retired landmark puts it back on the map."""
+        track = self._find(landmark_id)
+        track.pinned = verified
+        if verified and track.state is LandmarkState.RETIRED:
+            self._retired.remove(track)
+            track.state = LandmarkState.CONFIRMED
+            track.logodds = self.config.max_logodds
+            track.n_missed = 0
+            self._tracks.append(track)
+        return LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, self.frame_index, "verified")
+
+    def delete(self, landmark_id: int, stamp_ns: int = 0) -> LandmarkEvent:
+        """Remove a landmark (a false positive). Its points stay, so re-detections of the same object
+        are absorbed instead of registered again."""
+        track = self._find(landmark_id)
+        self._list_for(track.state).remove(track)
+        track.state = LandmarkState.DELETED
+        self._deleted.append(track)
+        return LandmarkEvent(EventKind.RETIRED, track.snapshot(), stamp_ns, self.frame_index, "deleted")
+
+    def merge(self, keep_id: int, other_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
+        """Two landmarks are one object: ``other`` is fused into ``keep`` and leaves the map."""
+        if keep_id == other_id:
+            raise InputError(f"cannot merge landmark {keep_id} with itself")
+        keep, other = self._find(keep_id), self._find(other_id)
+        cfg = self.config
+        keep.add_points(other.points(), float(other.counts.mean()), cfg.voxel_m, cfg.max_points)
+        keep.n_observations += other.n_observations
+        keep.score_sum += other.score_sum
+        keep.first_seen_ns = min(keep.first_seen_ns, other.first_seen_ns)
+        keep.last_seen_ns = max(keep.last_seen_ns, other.last_seen_ns)
+        keep.view_sum += other.view_sum
+        keep.refit(full=True)
+        self._list_for(other.state).remove(other)
+        other.state = LandmarkState.RETIRED
+        self._retired.append(other)
+        self.stats["merged"] += 1
+        return [
+            LandmarkEvent(EventKind.UPDATED, keep.snapshot(), stamp_ns, self.frame_index, f"merged:{other_id}"),
+            LandmarkEvent(EventKind.RETIRED, other.snapshot(), stamp_ns, self.frame_index, f"merged_into:{keep_id}"),
+        ]
+
+    def split(self, landmark_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
+        """One landmark is two objects side by side: its points are split in two along the footprint's
+        long axis (two-means on the projection); both halves become landmarks with new ids."""
+        track = self._find(landmark_id)
+        pts, w = track.points(), track.counts
+        fp = track.footprint
+        axis = np.array([math.cos(fp.yaw), math.sin(fp.yaw)])
+        proj = pts[:, :2] @ axis
+        lo, hi = float(np.quantile(proj, 0.25)), float(np.quantile(proj, 0.75))
+        for _ in range(20):
+            side = np.abs(proj - lo) > np.abs(proj - hi)
+            if side.all() or not side.any():
+                break
+            lo, hi = float(proj[~side].mean()), float(proj[side].mean())
+        if int(side.sum()) < 4 or int((~side).sum()) < 4:
+            raise InputError(f"landmark {landmark_id} has too few points ({len(pts)}) to split")
+        events: list[LandmarkEvent] = []
+        for part in (~side, side):
+            new = Track(self._next_track_id, track.class_name, self.frame_index, track.first_seen_ns)
+            self._next_track_id += 1
+            new.label, new.pinned = track.label, track.pinned
+            new.min_width = track.min_width
+            new.state = LandmarkState.CONFIRMED
+            new.landmark_id = self._next_landmark_id
+            self._next_landmark_id += 1
+            new.logodds = track.logodds
+            new.n_observations = track.n_observations
+            new.score_sum = track.score_sum
+            new.last_seen_ns = track.last_seen_ns
+            new.view_sum = track.view_sum.copy()
+            # The voxel store is sorted by key, so any subset of it still is.
+            new.keys, new.sums, new.counts = track.keys[part].copy(), track.sums[part].copy(), w[part].copy()
+            new.refit(full=True)
+            self._tracks.append(new)
+            events.append(LandmarkEvent(EventKind.CREATED, new.snapshot(), stamp_ns, self.frame_index, "split"))
+        self._list_for(track.state).remove(track)
+        track.state = LandmarkState.RETIRED
+        self._retired.append(track)
+        events.append(LandmarkEvent(EventKind.RETIRED, track.snapshot(), stamp_ns, self.frame_index, "split"))
+        return events

@@ -1,0 +1,265 @@
+"""What every route shares: the error shape, the response models, authentication dependencies."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from fastapi import Depends, Request
+from pydantic import BaseModel, Field
+
+from app.auth import Principal
+from app.service import Service
+
+
+class ApiError(Exception):
+    """An error a person can act on: ``status`` 4xx, a machine-readable ``code`` and a message."""
+
+    def __init__(self, status: int, code: str, message: str, detail: Any = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+        self.detail = detail
+
+
+class ErrorBody(BaseModel):
+    code: str = Field(description="machine-readable, e.g. not_found, invalid_input, unauthorized")
+    message: str = Field(description="what went wrong and what to do about it")
+    detail: Any = None
+
+
+class ErrorOut(BaseModel):
+    error: ErrorBody
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    text = {
+        400: "Bad input",
+        401: "Missing or unknown API key",
+        403: "The key's role does not allow this",
+        404: "Not found",
+        409: "Conflicts with the current state",
+        413: "Upload too large",
+        422: "Request failed validation",
+        503: "Not ready",
+    }
+    return {s: {"model": ErrorOut, "description": text.get(s, "Error")} for s in (401, 403, 422, *statuses)}
+
+
+# ------------------------------------------------------------------ models
+class Footprint(BaseModel):
+    cx: float = Field(description="centre x, metres, map frame")
+    cy: float
+    length: float = Field(description="long side, metres")
+    width: float = Field(description="short side, metres")
+    yaw: float = Field(description="direction of the long side, radians")
+
+
+class MapCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=120, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$")
+    description: str = ""
+
+
+class MapOut(BaseModel):
+    id: int
+    name: str
+    description: str
+    frame_id: str
+    resolution: float | None
+    origin: list[float] = Field(description="[x, y, yaw] of the lower-left cell, map_server convention")
+    width: int
+    height: int
+    has_grid: bool
+    landmarks: int = Field(description="confirmed landmarks")
+    created_at: datetime
+    updated_at: datetime
+
+
+class HistoryOut(BaseModel):
+    id: int
+    at: datetime
+    stamp_ns: int
+    kind: str
+    actor: str
+    session_id: int | None
+    detail: dict[str, Any]
+
+
+class LandmarkOut(BaseModel):
+    id: int
+    map_id: int
+    engine_id: int
+    class_name: str
+    detected_class: str
+    state: str
+    verified: bool
+    footprint: Footprint
+    z_min: float
+    z_max: float
+    height: float
+    confidence: float
+    mean_score: float
+    n_observations: int
+    n_missed: int
+    first_seen_ns: int
+    last_seen_ns: int
+    notes: str
+    session_id: int | None
+    created_at: datetime
+    updated_at: datetime
+
+
+class LandmarkDetail(LandmarkOut):
+    history: list[HistoryOut]
+
+
+class LandmarkPatch(BaseModel):
+    class_name: str | None = Field(default=None, description="relabel: one of the known classes")
+    verified: bool | None = Field(default=None, description="pin as verified (never retired automatically)")
+    notes: str | None = Field(default=None, max_length=2000)
+
+
+class MergeIn(BaseModel):
+    other: int = Field(description="id of the landmark to merge into this one (it leaves the map)")
+
+
+class EventOut(BaseModel):
+    kind: str
+    id: int | None
+    engine_id: int
+    map_id: int
+    class_: str = Field(alias="class")
+    state: str
+    reason: str
+    footprint: Footprint
+    z_min: float
+    z_max: float
+    confidence: float
+
+
+class LatencyOut(BaseModel):
+    p50: float | None
+    p95: float | None
+    p99: float | None
+
+
+class RobotOut(BaseModel):
+    id: str
+    name: str
+    connected: bool
+    last_seen_at: datetime | None
+    map_id: int | None = None
+    session_id: int | None = None
+    queued: int | None = None
+    frames_received: int = 0
+    frames_processed: int = 0
+    frames_dropped: int = 0
+    frames_rejected: int = 0
+    frames_duplicate: int = 0
+    detections: int = 0
+    observations: int = 0
+    landmark_events: int = 0
+    fps: float = 0.0
+    latency_ms: LatencyOut | None = None
+    stage_ms_p50: dict[str, float] = {}
+    pose: list[float] | None = Field(default=None, description="[x, y, yaw] of the camera, map frame")
+
+
+class SessionOut(BaseModel):
+    id: int
+    robot_id: str
+    map_id: int
+    started_at: datetime
+    ended_at: datetime | None
+    last_seq: int
+    frames_received: int
+    frames_processed: int
+    frames_dropped: int
+    frames_rejected: int
+    detections: int
+    landmarks_created: int
+    raw_detections_per_landmark: float | None = Field(
+        description="detections / landmarks created (how much the registrar condenses the raw stream)"
+    )
+
+
+class KeyCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=120)
+    role: str = Field(pattern="^(robot|operator|admin)$")
+    robot_id: str | None = None
+    map_id: int | None = None
+
+
+class KeyOut(BaseModel):
+    id: int
+    name: str
+    role: str
+    robot_id: str | None
+    map_id: int | None
+    created_at: datetime
+    revoked_at: datetime | None
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="the key itself: shown this once, store it now")
+
+
+class Health(BaseModel):
+    status: str
+    version: str
+    uptime_s: float
+
+
+class Ready(BaseModel):
+    ready: bool
+    database: str
+    schema_revision: str
+    detector: str
+    robots_connected: int
+    dev_mode: bool
+
+
+class ViewerOut(BaseModel):
+    enabled: bool
+    url: str | None
+    port: int | None
+
+
+# ------------------------------------------------------------------ dependencies
+def get_service(request: Request) -> Service:
+    svc: Service = request.app.state.service
+    return svc
+
+
+def api_key_of(headers: Any, query: Any) -> str | None:
+    auth = headers.get("authorization")
+    if auth and auth.lower().startswith("bearer "):
+        return str(auth[7:].strip())
+    key = headers.get("x-api-key") or query.get("api_key")
+    return str(key) if key else None
+
+
+def principal(request: Request) -> Principal:
+    keys = request.app.state.service.keys
+    key = api_key_of(request.headers, request.query_params)
+    p: Principal | None = keys.principal(key)
+    if p is None:
+        if key:
+            raise ApiError(401, "unauthorized", "this API key is unknown or revoked")
+        raise ApiError(401, "unauthorized", "send an API key: 'Authorization: Bearer KEY' or 'X-API-Key: KEY'")
+    return p
+
+
+def require(role: str) -> Any:
+    def check(p: Principal = Depends(principal)) -> Principal:
+        if not p.can(role):
+            raise ApiError(403, "forbidden", f"a {p.role!r} key may not do this (needs {role!r})")
+        return p
+
+    return Depends(check)
+
+
+READ = require("read")
+OPERATOR = require("operator")
+ADMIN = require("admin")

@@ -1,0 +1,653 @@
+"""REST under ``/api/v1``: maps, landmarks (with operator corrections), robots, sessions, keys, health."""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import func, select, text
+from sqlalchemy.orm import Session
+
+from app.api.common import (
+    ADMIN,
+    OPERATOR,
+    READ,
+    ApiError,
+    Health,
+    KeyCreate,
+    KeyCreated,
+    KeyOut,
+    LandmarkDetail,
+    LandmarkOut,
+    LandmarkPatch,
+    MapCreate,
+    MapOut,
+    MergeIn,
+    Ready,
+    RobotOut,
+    SessionOut,
+    ViewerOut,
+    error_responses,
+    get_service,
+)
+from app.auth import Principal, create_key, revoke
+from app.db.models import ApiKeyRow, LandmarkRow, MapRow, RobotRow, SessionRow
+from app.db.store import landmark_json, map_from_row, set_map_grid
+from app.service import Service
+from engine.classes import CLASSES
+from engine.errors import MapFormatError, SemmapError
+from engine.occupancy.mapio import OccupancyMap, cells_to_image
+from engine.registration import Registrar
+
+router = APIRouter(prefix="/api/v1")
+MAX_UPLOAD = 64 * 1024 * 1024
+VERSION = "0.1.0"
+
+
+# ------------------------------------------------------------------ helpers
+def _db(svc: Service = Depends(get_service)) -> Any:
+    with svc.sessions() as db:
+        yield db
+
+
+def find_map(db: Session, ref: str) -> MapRow:
+    row = db.get(MapRow, int(ref)) if ref.isdigit() else None
+    if row is None:
+        row = db.scalars(select(MapRow).where(MapRow.name == ref)).first()
+    if row is None:
+        names = db.scalars(select(MapRow.name).order_by(MapRow.name).limit(20)).all()
+        raise ApiError(404, "not_found", f"no map {ref!r}; maps: {', '.join(names) or '(none yet)'}")
+    return row
+
+
+def map_out(db: Session, row: MapRow) -> MapOut:
+    n = db.scalar(
+        select(func.count())
+        .select_from(LandmarkRow)
+        .where(LandmarkRow.map_id == row.id, LandmarkRow.state == "confirmed")
+    )
+    return MapOut(
+        id=row.id,
+        name=row.name,
+        description=row.description,
+        frame_id=row.frame_id,
+        resolution=row.resolution,
+        origin=[row.origin_x, row.origin_y, row.origin_yaw],
+        width=row.width,
+        height=row.height,
+        has_grid=row.cells is not None,
+        landmarks=int(n or 0),
+        created_at=row.created_at,
+        updated_at=row.updated_at,
+    )
+
+
+def _landmark(db: Session, landmark_id: int) -> LandmarkRow:
+    row = db.get(LandmarkRow, landmark_id)
+    if row is None:
+        raise ApiError(404, "not_found", f"no landmark {landmark_id}")
+    return row
+
+
+def _check_map_access(p: Principal, map_id: int) -> None:
+    if p.map_id is not None and p.map_id != map_id and p.role != "admin":
+        raise ApiError(403, "forbidden", f"this key is limited to map {p.map_id}")
+
+
+# ------------------------------------------------------------------ health
+@router.get("/health", response_model=Health, tags=["health"], summary="Liveness")
+def health(svc: Service = Depends(get_service)) -> Health:
+    return Health(status="ok", version=VERSION, uptime_s=round(time.time() - svc.started_at, 3))
+
+
+@router.get("/ready", response_model=Ready, tags=["health"], summary="Readiness", responses=error_responses(503))
+def ready(response: Response, svc: Service = Depends(get_service)) -> Ready:
+    from app.db.core import current_revision
+
+    ok, revision = True, ""
+    try:
+        with svc.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+        revision = current_revision(svc.engine) or ""
+        ok = revision == svc.schema
+    except Exception:
+        ok = False
+    if not ok:
+        response.status_code = 503
+    return Ready(
+        ready=ok,
+        database=svc.engine.url.render_as_string(hide_password=True),
+        schema_revision=revision,
+        detector=svc.detector_name,
+        robots_connected=len(svc.streams),
+        dev_mode=svc.keys.dev_mode,
+    )
+
+
+@router.get("/viewer", response_model=ViewerOut, tags=["health"], summary="Where the 3D view runs")
+def viewer(svc: Service = Depends(get_service), _p: Principal = READ) -> ViewerOut:
+    v = getattr(svc, "viewer", None)
+    if v is None:
+        return ViewerOut(enabled=False, url=None, port=None)
+    return ViewerOut(enabled=True, url=v.url, port=v.port)
+
+
+# ------------------------------------------------------------------ maps
+@router.get("/maps", response_model=list[MapOut], tags=["maps"], responses=error_responses())
+def list_maps(db: Session = Depends(_db), _p: Principal = READ) -> list[MapOut]:
+    return [map_out(db, r) for r in db.scalars(select(MapRow).order_by(MapRow.id))]
+
+
+@router.post("/maps", response_model=MapOut, status_code=201, tags=["maps"], responses=error_responses(409))
+def create_map(body: MapCreate, db: Session = Depends(_db), _p: Principal = ADMIN) -> MapOut:
+    if db.scalars(select(MapRow).where(MapRow.name == body.name)).first() is not None:
+        raise ApiError(409, "conflict", f"a map named {body.name!r} exists already")
+    row = MapRow(name=body.name, description=body.description)
+    db.add(row)
+    db.commit()
+    return map_out(db, row)
+
+
+def _read_upload(upload: UploadFile, what: str) -> bytes:
+    data = upload.file.read(MAX_UPLOAD + 1)
+    if len(data) > MAX_UPLOAD:
+        raise ApiError(413, "too_large", f"{what} is larger than {MAX_UPLOAD // (1024 * 1024)} MiB")
+    if not data:
+        raise ApiError(400, "invalid_input", f"{what} is empty")
+    return data
+
+
+def parse_map_upload(yaml_bytes: bytes, image_bytes: bytes, image_name: str) -> OccupancyMap:
+    """A map_server YAML + image, read exactly as Nav2 would (through the engine's loader)."""
+    import yaml
+
+    try:
+        meta = yaml.safe_load(yaml_bytes.decode("utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ApiError(400, "invalid_input", f"map YAML cannot be parsed: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ApiError(400, "invalid_input", "map YAML must be a mapping (map_server format)")
+    suffix = Path(image_name or str(meta.get("image", "map.pgm"))).suffix or ".pgm"
+    with tempfile.TemporaryDirectory() as tmp:
+        img = Path(tmp) / f"map{suffix}"
+        img.write_bytes(image_bytes)
+        meta["image"] = img.name
+        y = Path(tmp) / "map.yaml"
+        y.write_text(yaml.safe_dump(meta))
+        try:
+            return OccupancyMap.load(y)
+        except MapFormatError as exc:
+            raise ApiError(400, "invalid_map", str(exc).replace(str(Path(tmp)) + "/", "")) from exc
+
+
+@router.post(
+    "/maps/import",
+    response_model=MapOut,
+    status_code=201,
+    tags=["maps"],
+    summary="Import a map_server map (YAML + image); replaces the grid of an existing map of that name",
+    responses=error_responses(400, 413),
+)
+def import_map(
+    name: str = Form(..., min_length=1, max_length=120),
+    yaml_file: UploadFile = File(..., alias="yaml", description="map_server YAML"),
+    image: UploadFile = File(..., description="the PGM/PNG image the YAML names"),
+    description: str = Form(""),
+    db: Session = Depends(_db),
+    _p: Principal = ADMIN,
+) -> MapOut:
+    grid = parse_map_upload(_read_upload(yaml_file, "yaml"), _read_upload(image, "image"), image.filename or "")
+    row = db.scalars(select(MapRow).where(MapRow.name == name)).first()
+    if row is None:
+        row = MapRow(name=name, description=description)
+        db.add(row)
+    elif description:
+        row.description = description
+    set_map_grid(row, grid)
+    db.commit()
+    return map_out(db, row)
+
+
+@router.get("/maps/{map_ref}", response_model=MapOut, tags=["maps"], responses=error_responses(404))
+def get_map(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> MapOut:
+    return map_out(db, find_map(db, map_ref))
+
+
+@router.delete("/maps/{map_ref}", status_code=204, tags=["maps"], responses=error_responses(404, 409))
+def delete_map(
+    map_ref: str, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
+) -> Response:
+    row = find_map(db, map_ref)
+    busy = [s.robot_id for s in svc.streams.values() if s.map_id == row.id]
+    if busy:
+        raise ApiError(409, "conflict", f"robots {busy} are streaming to map {row.name!r}; stop them first")
+    db.delete(row)
+    db.commit()
+    svc.forget_map(row.id)
+    return Response(status_code=204)
+
+
+def _grid(row: MapRow) -> OccupancyMap:
+    grid = map_from_row(row)
+    if grid is None:
+        raise ApiError(
+            404, "no_grid", f"map {row.name!r} has no occupancy grid yet: import one (POST /api/v1/maps/import)"
+        )
+    return grid
+
+
+@router.get(
+    "/maps/{map_ref}/occupancy.png",
+    tags=["maps"],
+    responses={200: {"content": {"image/png": {}}}, **error_responses(404)},
+    response_class=Response,
+    summary="The occupancy grid as a PNG (north up: row 0 of the image is the top of the map)",
+)
+def occupancy_png(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> Response:
+    grid = _grid(find_map(db, map_ref))
+    img = cells_to_image(grid.data, _trinary(), grid.occupied_thresh, grid.free_thresh)
+    _ok, buf = cv2.imencode(".png", img)
+    return Response(buf.tobytes(), media_type="image/png")
+
+
+def _trinary() -> Any:
+    from engine.occupancy.mapio import MapMode
+
+    return MapMode.TRINARY
+
+
+@router.get(
+    "/maps/{map_ref}/export/map.yaml",
+    tags=["maps"],
+    response_class=Response,
+    responses={200: {"content": {"text/yaml": {}}}, **error_responses(404)},
+    summary="map_server YAML (its image: export/map.pgm)",
+)
+def export_yaml(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> Response:
+    grid = _grid(find_map(db, map_ref))
+    with tempfile.TemporaryDirectory() as tmp:
+        y = grid.save(Path(tmp) / "map")
+        return Response(y.read_text(), media_type="text/yaml")
+
+
+@router.get(
+    "/maps/{map_ref}/export/map.pgm",
+    tags=["maps"],
+    response_class=Response,
+    responses={200: {"content": {"image/x-portable-graymap": {}}}, **error_responses(404)},
+)
+def export_pgm(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> Response:
+    grid = _grid(find_map(db, map_ref))
+    with tempfile.TemporaryDirectory() as tmp:
+        grid.save(Path(tmp) / "map")
+        return Response((Path(tmp) / "map.pgm").read_bytes(), media_type="image/x-portable-graymap")
+
+
+# ------------------------------------------------------------------ landmarks
+def _parse_bbox(bbox: str | None) -> tuple[float, float, float, float] | None:
+    if not bbox:
+        return None
+    try:
+        x0, y0, x1, y1 = (float(v) for v in bbox.split(","))
+    except ValueError as exc:
+        raise ApiError(400, "invalid_input", f"bbox must be 'xmin,ymin,xmax,ymax' in metres, got {bbox!r}") from exc
+    if not all(math.isfinite(v) for v in (x0, y0, x1, y1)) or x0 > x1 or y0 > y1:
+        raise ApiError(400, "invalid_input", f"bbox needs finite xmin <= xmax and ymin <= ymax, got {bbox!r}")
+    return x0, y0, x1, y1
+
+
+def query_landmarks(
+    db: Session,
+    map_id: int,
+    class_name: str | None,
+    state: str | None,
+    bbox: str | None,
+    min_confidence: float | None,
+    since_ns: int | None,
+) -> list[LandmarkRow]:
+    q = select(LandmarkRow).where(LandmarkRow.map_id == map_id)
+    if class_name:
+        names = [c.strip() for c in class_name.split(",") if c.strip()]
+        bad = [c for c in names if c not in CLASSES]
+        if bad:
+            raise ApiError(400, "invalid_input", f"unknown class {bad}; known classes: {', '.join(CLASSES)}")
+        q = q.where(LandmarkRow.class_name.in_(names))
+    states = ("confirmed", "retired", "deleted", "all")
+    st = state or "confirmed"
+    if st not in states:
+        raise ApiError(400, "invalid_input", f"state must be one of {states}, got {st!r}")
+    if st != "all":
+        q = q.where(LandmarkRow.state == st)
+    box = _parse_bbox(bbox)
+    if box is not None:
+        q = q.where(LandmarkRow.cx.between(box[0], box[2]), LandmarkRow.cy.between(box[1], box[3]))
+    if min_confidence is not None:
+        q = q.where(LandmarkRow.confidence >= min_confidence)
+    if since_ns is not None:
+        q = q.where(LandmarkRow.last_seen_ns >= since_ns)
+    return list(db.scalars(q.order_by(LandmarkRow.id)))
+
+
+@router.get(
+    "/maps/{map_ref}/landmarks",
+    response_model=list[LandmarkOut],
+    tags=["landmarks"],
+    responses=error_responses(400, 404),
+)
+def list_landmarks(
+    map_ref: str,
+    class_name: str | None = Query(None, alias="class", description="class name(s), comma-separated"),
+    state: str | None = Query(None, description="confirmed (default), retired, deleted or all"),
+    bbox: str | None = Query(None, description="xmin,ymin,xmax,ymax in metres (footprint centre inside)"),
+    min_confidence: float | None = Query(None, ge=0, le=1),
+    since_ns: int | None = Query(None, description="last seen at or after this stamp (ns)"),
+    db: Session = Depends(_db),
+    p: Principal = READ,
+) -> list[dict[str, Any]]:
+    m = find_map(db, map_ref)
+    _check_map_access(p, m.id)
+    return [landmark_json(r) for r in query_landmarks(db, m.id, class_name, state, bbox, min_confidence, since_ns)]
+
+
+@router.get(
+    "/maps/{map_ref}/landmarks.geojson",
+    tags=["landmarks"],
+    responses={200: {"content": {"application/geo+json": {}}}, **error_responses(400, 404)},
+    response_class=Response,
+    summary="Landmark footprints as a GeoJSON FeatureCollection (map-frame metres, not WGS84)",
+)
+def landmarks_geojson(
+    map_ref: str,
+    class_name: str | None = Query(None, alias="class"),
+    state: str | None = Query(None),
+    db: Session = Depends(_db),
+    p: Principal = READ,
+) -> Response:
+    m = find_map(db, map_ref)
+    _check_map_access(p, m.id)
+    features = []
+    for r in query_landmarks(db, m.id, class_name, state, None, None, None):
+        c, s = math.cos(r.yaw), math.sin(r.yaw)
+        hl, hw = r.length / 2, r.width / 2
+        ring = [
+            [round(r.cx + c * a - s * b, 4), round(r.cy + s * a + c * b, 4)]
+            for a, b in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))
+        ]
+        props = {k: v for k, v in landmark_json(r).items() if k not in ("footprint", "created_at", "updated_at")}
+        props["yaw"] = r.yaw
+        features.append(
+            {"type": "Feature", "id": r.id, "geometry": {"type": "Polygon", "coordinates": [ring]}, "properties": props}
+        )
+    body = {
+        "type": "FeatureCollection",
+        "name": m.name,
+        "crs_note": f"coordinates are metres in the map frame {m.frame_id!r} of map {m.name!r}, not longitude/latitude",
+        "features": features,
+    }
+    return Response(json.dumps(body), media_type="application/geo+json")
+
+
+@router.get(
+    "/landmarks/{landmark_id}", response_model=LandmarkDetail, tags=["landmarks"], responses=error_responses(404)
+)
+def get_landmark(landmark_id: int, db: Session = Depends(_db), p: Principal = READ) -> dict[str, Any]:
+    row = _landmark(db, landmark_id)
+    _check_map_access(p, row.map_id)
+    out = landmark_json(row)
+    out["history"] = [
+        {
+            "id": h.id,
+            "at": h.at,
+            "stamp_ns": h.stamp_ns,
+            "kind": h.kind,
+            "actor": h.actor,
+            "session_id": h.session_id,
+            "detail": h.detail,
+        }
+        for h in row.history
+    ]
+    return out
+
+
+def _correct(svc: Service, map_id: int, landmark_id: int, actor: str, fn: Any) -> None:
+    worker = svc.map_worker(map_id)
+    try:
+        eid = worker.engine_id(landmark_id)
+    except KeyError as exc:
+        raise ApiError(404, "not_found", f"landmark {landmark_id} is not in map {map_id}'s engine") from exc
+    try:
+        worker.correct(lambda reg: fn(reg, eid), actor)
+    except SemmapError as exc:
+        raise ApiError(400, "invalid_input", str(exc)) from exc
+
+
+@router.patch(
+    "/landmarks/{landmark_id}",
+    response_model=LandmarkDetail,
+    tags=["landmarks"],
+    responses=error_responses(400, 404, 409),
+    summary="Operator corrections: relabel, pin as verified, notes",
+)
+async def patch_landmark(
+    landmark_id: int, body: LandmarkPatch, svc: Service = Depends(get_service), p: Principal = OPERATOR
+) -> dict[str, Any]:
+    def work() -> dict[str, Any]:
+        with svc.sessions() as db:
+            row = _landmark(db, landmark_id)
+            map_id, state = row.map_id, row.state
+        _check_map_access(p, map_id)
+        if state == "deleted":
+            raise ApiError(409, "conflict", f"landmark {landmark_id} was deleted")
+        actor = f"operator:{p.name}"
+        if body.class_name is not None:
+            if body.class_name not in CLASSES:
+                raise ApiError(400, "invalid_input", f"unknown class {body.class_name!r}; known: {', '.join(CLASSES)}")
+            _correct(svc, map_id, landmark_id, actor, lambda reg, eid: [reg.relabel(eid, body.class_name)])
+        if body.verified is not None:
+            _correct(svc, map_id, landmark_id, actor, lambda reg, eid: [reg.verify(eid, body.verified)])
+        if body.notes is not None:
+            from app.db.models import HistoryRow
+
+            with svc.sessions.begin() as db:
+                row = _landmark(db, landmark_id)
+                row.history.append(
+                    HistoryRow(kind="notes", actor=actor, detail={"before": row.notes, "after": body.notes})
+                )
+                row.notes = body.notes
+        with svc.sessions() as db:
+            return get_landmark(landmark_id, db, p)
+
+    return await run_in_threadpool(work)
+
+
+@router.delete(
+    "/landmarks/{landmark_id}",
+    status_code=204,
+    tags=["landmarks"],
+    responses=error_responses(404),
+    summary="Delete a false positive (the same object is not registered again)",
+)
+async def delete_landmark(landmark_id: int, svc: Service = Depends(get_service), p: Principal = OPERATOR) -> Response:
+    def work() -> None:
+        with svc.sessions() as db:
+            row = _landmark(db, landmark_id)
+            map_id, state = row.map_id, row.state
+        _check_map_access(p, map_id)
+        if state != "deleted":
+            _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: [reg.delete(eid)])
+
+    await run_in_threadpool(work)
+    return Response(status_code=204)
+
+
+@router.post(
+    "/landmarks/{landmark_id}/merge",
+    response_model=LandmarkDetail,
+    tags=["landmarks"],
+    responses=error_responses(400, 404),
+    summary="Merge another landmark into this one (two registrations of one object)",
+)
+async def merge_landmarks(
+    landmark_id: int, body: MergeIn, svc: Service = Depends(get_service), p: Principal = OPERATOR
+) -> dict[str, Any]:
+    def work() -> dict[str, Any]:
+        with svc.sessions() as db:
+            a, b = _landmark(db, landmark_id), _landmark(db, body.other)
+            if a.map_id != b.map_id:
+                raise ApiError(400, "invalid_input", f"landmarks {a.id} and {b.id} are on different maps")
+            map_id = a.map_id
+        _check_map_access(p, map_id)
+        worker = svc.map_worker(map_id)
+        try:
+            other = worker.engine_id(body.other)
+        except KeyError as exc:
+            raise ApiError(404, "not_found", f"landmark {body.other} is not in the engine") from exc
+        _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other))
+        with svc.sessions() as db:
+            return get_landmark(landmark_id, db, p)
+
+    return await run_in_threadpool(work)
+
+
+@router.post(
+    "/landmarks/{landmark_id}/split",
+    response_model=list[LandmarkOut],
+    tags=["landmarks"],
+    responses=error_responses(400, 404),
+    summary="Split a landmark that is two objects side by side (along its long side); returns the two new ones",
+)
+async def split_landmark(
+    landmark_id: int, svc: Service = Depends(get_service), p: Principal = OPERATOR
+) -> list[dict[str, Any]]:
+    def work() -> list[dict[str, Any]]:
+        with svc.sessions() as db:
+            map_id = _landmark(db, landmark_id).map_id
+        _check_map_access(p, map_id)
+        worker = svc.map_worker(map_id)
+        try:
+            eid = worker.engine_id(landmark_id)
+        except KeyError as exc:
+            raise ApiError(404, "not_found", f"landmark {landmark_id} is not in the engine") from exc
+        try:
+            events = worker.correct(lambda reg: reg.split(eid), f"operator:{p.name}")
+        except SemmapError as exc:
+            raise ApiError(400, "invalid_input", str(exc)) from exc
+        ids = [e["id"] for e in events if e["kind"] == "created"]
+        with svc.sessions() as db:
+            return [landmark_json(_landmark(db, i)) for i in ids]
+
+    return await run_in_threadpool(work)
+
+
+# ------------------------------------------------------------------ robots and sessions
+def _robot_out(svc: Service, row: RobotRow) -> RobotOut:
+    stats = svc.robot_stats(row.id) or {"connected": False}
+    return RobotOut(id=row.id, name=row.name, last_seen_at=row.last_seen_at, **stats)
+
+
+@router.get("/robots", response_model=list[RobotOut], tags=["robots"], responses=error_responses())
+def list_robots(
+    db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = READ
+) -> list[RobotOut]:
+    return [_robot_out(svc, r) for r in db.scalars(select(RobotRow).order_by(RobotRow.id))]
+
+
+@router.get("/robots/{robot_id}", response_model=RobotOut, tags=["robots"], responses=error_responses(404))
+def get_robot(
+    robot_id: str, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = READ
+) -> RobotOut:
+    row = db.get(RobotRow, robot_id)
+    if row is None:
+        raise ApiError(404, "not_found", f"no robot {robot_id!r} has connected yet")
+    return _robot_out(svc, row)
+
+
+def _session_out(s: SessionRow) -> SessionOut:
+    return SessionOut(
+        id=s.id,
+        robot_id=s.robot_id,
+        map_id=s.map_id,
+        started_at=s.started_at,
+        ended_at=s.ended_at,
+        last_seq=s.last_seq,
+        frames_received=s.frames_received,
+        frames_processed=s.frames_processed,
+        frames_dropped=s.frames_dropped,
+        frames_rejected=s.frames_rejected,
+        detections=s.detections,
+        landmarks_created=s.landmarks_created,
+        raw_detections_per_landmark=(s.detections / s.landmarks_created) if s.landmarks_created else None,
+    )
+
+
+@router.get("/sessions", response_model=list[SessionOut], tags=["robots"], responses=error_responses())
+def list_sessions(
+    robot: str | None = None, map_id: int | None = None, db: Session = Depends(_db), _p: Principal = READ
+) -> list[SessionOut]:
+    q = select(SessionRow).order_by(SessionRow.id)
+    if robot:
+        q = q.where(SessionRow.robot_id == robot)
+    if map_id is not None:
+        q = q.where(SessionRow.map_id == map_id)
+    return [_session_out(s) for s in db.scalars(q)]
+
+
+@router.get("/sessions/{session_id}", response_model=SessionOut, tags=["robots"], responses=error_responses(404))
+def get_session(session_id: int, db: Session = Depends(_db), _p: Principal = READ) -> SessionOut:
+    s = db.get(SessionRow, session_id)
+    if s is None:
+        raise ApiError(404, "not_found", f"no session {session_id}")
+    return _session_out(s)
+
+
+# ------------------------------------------------------------------ keys
+def _key_out(row: ApiKeyRow) -> dict[str, Any]:
+    return {
+        "id": row.id,
+        "name": row.name,
+        "role": row.role,
+        "robot_id": row.robot_id,
+        "map_id": row.map_id,
+        "created_at": row.created_at,
+        "revoked_at": row.revoked_at,
+    }
+
+
+@router.get("/keys", response_model=list[KeyOut], tags=["keys"], responses=error_responses())
+def list_keys(db: Session = Depends(_db), _p: Principal = ADMIN) -> list[dict[str, Any]]:
+    return [_key_out(r) for r in db.scalars(select(ApiKeyRow).order_by(ApiKeyRow.id))]
+
+
+@router.post("/keys", response_model=KeyCreated, status_code=201, tags=["keys"], responses=error_responses(400))
+def add_key(
+    body: KeyCreate, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
+) -> dict[str, Any]:
+    try:
+        row, key = create_key(db, body.name, body.role, body.robot_id, body.map_id)
+    except ValueError as exc:
+        raise ApiError(400, "invalid_input", str(exc)) from exc
+    db.commit()
+    svc.keys.invalidate()
+    return {**_key_out(row), "key": key}
+
+
+@router.delete("/keys/{key_id}", status_code=204, tags=["keys"], responses=error_responses(404))
+def delete_key(
+    key_id: int, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
+) -> Response:
+    if not revoke(db, key_id):
+        raise ApiError(404, "not_found", f"no key {key_id}")
+    db.commit()
+    svc.keys.invalidate()
+    return Response(status_code=204)
+
+
+_ = (np, Registrar)

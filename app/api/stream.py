@@ -1,0 +1,208 @@
+"""Websockets: the robot feed (``/api/v1/robots/{robot_id}/stream``, see :mod:`app.protocol`) and the
+dashboard's live events (``/api/v1/events``, JSON)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import re
+import time
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
+
+from app.api.common import api_key_of
+from app.auth import Principal
+from app.protocol import (
+    CLOSE_FORBIDDEN,
+    CLOSE_UNAUTHORIZED,
+    CLOSE_UNSUPPORTED,
+    PROTOCOL_VERSION,
+    ProtocolError,
+    error_message,
+    pack,
+    parse_hello,
+    parse_tf_edges,
+    unpack,
+)
+from app.service import RobotStream, Service
+
+log = logging.getLogger("semmap.stream")
+router = APIRouter()
+ROBOT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+
+
+def _auth(ws: WebSocket) -> Principal | None:
+    svc: Service = ws.app.state.service
+    p: Principal | None = svc.keys.principal(api_key_of(ws.headers, ws.query_params))
+    return p
+
+
+@router.websocket("/api/v1/robots/{robot_id}/stream")
+async def robot_stream(ws: WebSocket, robot_id: str) -> None:
+    svc: Service = ws.app.state.service
+    p = _auth(ws)
+    if p is None:
+        await ws.close(CLOSE_UNAUTHORIZED, "missing, unknown or revoked API key")
+        return
+    if not ROBOT_ID.match(robot_id):
+        await ws.close(CLOSE_FORBIDDEN, "robot id must be 1-64 letters, digits, '_', '-', '.'")
+        return
+    if not (p.role == "admin" or (p.role == "robot" and p.robot_id == robot_id)):
+        await ws.close(CLOSE_FORBIDDEN, f"this key may not stream as robot {robot_id!r}")
+        return
+    await ws.accept()
+    loop = asyncio.get_running_loop()
+    outbox: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
+
+    def send(msg: dict[str, Any]) -> None:  # thread-safe
+        with contextlib.suppress(RuntimeError):
+            loop.call_soon_threadsafe(outbox.put_nowait, msg)
+
+    async def sender() -> None:
+        while True:
+            msg = await outbox.get()
+            if msg is None:
+                return
+            if msg.get("type") == "error":
+                svc.metrics.errors.labels(str(msg.get("code"))).inc()
+            try:
+                await ws.send_bytes(pack(msg))
+            except Exception:
+                return
+
+    send_task = asyncio.create_task(sender())
+    stream: RobotStream | None = None
+    close_code, close_reason = 1000, ""
+    try:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            t_recv = time.perf_counter()
+            data = message.get("bytes")
+            if data is None:
+                close_code, close_reason = CLOSE_UNSUPPORTED, "text messages are not part of the protocol: send msgpack"
+                break
+            try:
+                msg = unpack(data)
+                kind = msg["type"]
+                if kind == "hello":
+                    if stream is not None:
+                        raise ProtocolError("hello_again", "hello was already accepted on this connection")
+                    stream = await _hello(svc, ws, p, robot_id, msg, send)
+                elif stream is None:
+                    raise ProtocolError("hello_required", f"send 'hello' before {kind!r}", msg.get("seq"))
+                elif kind == "frame":
+                    seq = msg.get("seq")
+                    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+                        raise ProtocolError("bad_frame", f"frame.seq must be a non-negative integer, got {seq!r}")
+                    if seq <= stream.last_seq:
+                        stream.stats.duplicates += 1
+                        send(
+                            {
+                                "type": "ack",
+                                "v": PROTOCOL_VERSION,
+                                "seq": seq,
+                                "status": "duplicate",
+                                "reason": f"seq <= {stream.last_seq}",
+                            }
+                        )
+                        continue
+                    # TF first, on receipt: a frame dropped from the queue must not take its TF with it.
+                    stream.add_tf(parse_tf_edges(msg.get("tf"), seq))
+                    stream.submit(seq, msg, t_recv)
+                elif kind == "tf":
+                    stream.add_tf(parse_tf_edges(msg.get("edges")))
+                elif kind == "bye":
+                    await run_in_threadpool(stream.close, True)
+                    await run_in_threadpool(svc.end_session, stream.session_id)
+                    close_reason = "session ended"
+                    break
+                else:
+                    raise ProtocolError(
+                        "unknown_type", f"message type {kind!r} unknown; expected hello, frame, tf, bye"
+                    )
+            except ProtocolError as exc:
+                if stream is not None and exc.seq is not None and exc.seq > stream.last_seq:
+                    stream.stats.rejected += 1
+                    send(
+                        {"type": "ack", "v": PROTOCOL_VERSION, "seq": exc.seq, "status": "rejected", "reason": exc.code}
+                    )
+                send(error_message(exc.code, str(exc), exc.seq))
+    except WebSocketDisconnect:
+        pass
+    finally:
+        if stream is not None:
+            await run_in_threadpool(stream.close, True)
+            svc.last_stats[robot_id] = {
+                "map_id": stream.map_id,
+                "session_id": stream.session_id,
+                **stream.stats.summary(),
+            }
+            if svc.streams.get(robot_id) is stream:
+                del svc.streams[robot_id]
+            svc.metrics.robots.set(len(svc.streams))
+        await outbox.put(None)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(send_task, 5.0)
+        with contextlib.suppress(Exception):
+            await ws.close(close_code, close_reason)
+
+
+async def _hello(
+    svc: Service, ws: WebSocket, p: Principal, robot_id: str, msg: dict[str, Any], send: Any
+) -> RobotStream:
+    hello = parse_hello(msg)
+    row = await run_in_threadpool(svc.map_by_name, hello.map_name)
+    if row is None:
+        raise ProtocolError(
+            "unknown_map",
+            f"no map named {hello.map_name!r}: create it first (POST /api/v1/maps or /api/v1/maps/import)",
+        )
+    if p.map_id is not None and p.map_id != row.id:
+        raise ProtocolError("forbidden_map", f"this key may stream to map {p.map_id} only, not {row.id}")
+    old = svc.streams.get(robot_id)
+    if old is not None:  # a reconnect that beat the old connection's timeout: the new one wins
+        await run_in_threadpool(old.close, True)
+    session, resumed = await run_in_threadpool(svc.open_session, robot_id, row.id, hello)
+    stream = await run_in_threadpool(RobotStream, svc, robot_id, hello, session, send)
+    svc.streams[robot_id] = stream
+    svc.metrics.robots.set(len(svc.streams))
+    send(
+        {
+            "type": "welcome",
+            "v": PROTOCOL_VERSION,
+            "session_id": session.id,
+            "map_id": row.id,
+            "last_seq": session.last_seq,
+            "resumed": resumed,
+            "queue_frames": svc.settings.queue_frames,
+            "detector": svc.detector_name,
+        }
+    )
+    log.info("robot %s: %s session %d on map %r", robot_id, "resumed" if resumed else "new", session.id, hello.map_name)
+    return stream
+
+
+@router.websocket("/api/v1/events")
+async def events(ws: WebSocket) -> None:
+    """Live map events for dashboards (JSON text): landmark changes and robot status."""
+    svc: Service = ws.app.state.service
+    p = _auth(ws)
+    if p is None or not p.can("read"):
+        await ws.close(CLOSE_UNAUTHORIZED, "this stream needs an operator or admin key (?api_key=...)")
+        return
+    await ws.accept()
+    q = svc.bus.subscribe()
+    try:
+        await ws.send_json({"type": "hello", "robots": list(svc.streams)})
+        while True:
+            msg = await q.get()
+            await ws.send_json(msg)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        svc.bus.unsubscribe(q)

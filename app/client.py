@@ -1,0 +1,348 @@
+"""The robot-side client: connect, say hello, stream frames at a target rate, collect acks, reconnect.
+
+Importable without a server and without FastAPI::
+
+    from app.client import RobotClient, stream_frames
+    async with RobotClient(url, "r1", hello) as client:
+        await stream_frames(client, frames, rate_hz=15)
+
+``frames`` yields ``frame`` messages (:func:`app.protocol.frame_message`) with increasing ``seq``.
+On a lost connection the client reconnects (with backoff), says hello again and continues after the
+server's ``last_seq``: a recorded sequence (``resend=True``) picks up with the first frame the server
+has not handled, a live robot just goes on with its newest frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import time
+import urllib.error
+import urllib.request
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import websockets
+from websockets.asyncio.client import ClientConnection
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from app.protocol import pack, unpack
+
+log = logging.getLogger("semmap.client")
+
+
+class ClientError(RuntimeError):
+    """The server refused us (bad key, bad hello) or cannot be reached."""
+
+
+@dataclass
+class ClientStats:
+    sent: int = 0
+    accepted: int = 0
+    dropped: int = 0
+    rejected: int = 0
+    duplicate: int = 0
+    reconnects: int = 0
+    events: list[dict[str, Any]] = field(default_factory=list)
+    errors: list[dict[str, Any]] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)
+    rtt_ms: list[float] = field(default_factory=list)
+
+
+class RobotClient:
+    def __init__(
+        self,
+        url: str,
+        robot_id: str,
+        hello: dict[str, Any],
+        api_key: str | None = None,
+        max_message_bytes: int = 64 * 1024 * 1024,
+        on_ack: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        base = url.rstrip("/")
+        self.url = base if "/api/v1/robots/" in base else f"{base}/api/v1/robots/{robot_id}/stream"
+        self.robot_id = robot_id
+        self.hello = hello
+        self.api_key = api_key
+        self.max_message_bytes = max_message_bytes
+        self.on_ack = on_ack
+        self.ws: ClientConnection | None = None
+        self.welcome: dict[str, Any] = {}
+        self.stats = ClientStats()
+        self.in_flight: dict[int, float] = {}
+        self._acked = asyncio.Event()
+        self._receiver: asyncio.Task[None] | None = None
+        self.closed_code: int | None = None
+        self.closed_reason = ""
+
+    async def __aenter__(self) -> RobotClient:
+        await self.connect()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close(bye=exc[0] is None)
+
+    @property
+    def last_seq(self) -> int:
+        return int(self.welcome.get("last_seq", -1))
+
+    async def connect(self) -> dict[str, Any]:
+        """Open the websocket, send hello, wait for welcome (raises ClientError on refusal)."""
+        headers = {"Authorization": f"Bearer {self.api_key}"} if self.api_key else None
+        try:
+            self.ws = await websockets.connect(
+                self.url, additional_headers=headers, max_size=self.max_message_bytes, compression=None, open_timeout=10
+            )
+        except InvalidStatus as exc:
+            raise ClientError(f"{self.url}: server answered HTTP {exc.response.status_code}") from exc
+        except OSError as exc:
+            raise ClientError(f"{self.url}: cannot connect: {exc}") from exc
+        await self.ws.send(pack(self.hello))
+        while True:
+            try:
+                raw = await asyncio.wait_for(self.ws.recv(), 30)
+            except ConnectionClosed as exc:
+                why = f"{exc.rcvd.code} {exc.rcvd.reason}" if exc.rcvd else "no close frame"
+                raise ClientError(f"server closed the connection: {why}") from exc
+            msg = unpack(raw if isinstance(raw, bytes) else raw.encode())
+            if msg["type"] == "welcome":
+                self.welcome = msg
+                break
+            if msg["type"] == "error":
+                raise ClientError(f"server refused hello: {msg.get('code')}: {msg.get('message')}")
+        self.in_flight.clear()
+        self._receiver = asyncio.create_task(self._receive())
+        return self.welcome
+
+    async def _receive(self) -> None:
+        assert self.ws is not None
+        try:
+            async for raw in self.ws:
+                if not isinstance(raw, bytes):
+                    continue
+                msg = unpack(raw)
+                if msg["type"] == "ack":
+                    self._on_ack(msg)
+                elif msg["type"] == "error":
+                    self.stats.errors.append(msg)
+                    log.warning("server error for seq %s: %s: %s", msg.get("seq"), msg.get("code"), msg.get("message"))
+        except ConnectionClosed as exc:
+            if exc.rcvd is not None:
+                self.closed_code, self.closed_reason = exc.rcvd.code, exc.rcvd.reason
+        finally:
+            self._acked.set()
+
+    def _on_ack(self, ack: dict[str, Any]) -> None:
+        seq = ack["seq"]
+        sent = self.in_flight.pop(seq, None)
+        status = ack.get("status")
+        st = self.stats
+        if status == "accepted":
+            st.accepted += 1
+            st.events.extend(ack.get("events") or [])
+            if ack.get("latency_ms") is not None:
+                st.latency_ms.append(float(ack["latency_ms"]))
+        elif status == "dropped":
+            st.dropped += 1
+        elif status == "rejected":
+            st.rejected += 1
+        elif status == "duplicate":
+            st.duplicate += 1
+        if sent is not None:
+            st.rtt_ms.append((time.perf_counter() - sent) * 1000.0)
+        if self.on_ack is not None:
+            self.on_ack(ack)
+        self._acked.set()
+
+    @property
+    def connected(self) -> bool:
+        return self.ws is not None and self._receiver is not None and not self._receiver.done()
+
+    async def send(self, message: dict[str, Any] | bytes, seq: int | None = None) -> None:
+        if self.ws is None:
+            raise ClientError("not connected")
+        data = message if isinstance(message, bytes) else pack(message)
+        if seq is None and isinstance(message, dict) and message.get("type") == "frame":
+            seq = int(message["seq"])
+        if seq is not None:
+            self.in_flight[seq] = time.perf_counter()
+            self.stats.sent += 1
+        await self.ws.send(data)
+
+    async def wait_window(self, window: int, timeout: float = 60.0) -> None:
+        """Block while ``window`` frames or more are unacknowledged."""
+        deadline = time.monotonic() + timeout
+        while len(self.in_flight) >= window and self.connected:
+            self._acked.clear()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise ClientError(f"no ack for {timeout:.0f} s ({len(self.in_flight)} frames in flight)")
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._acked.wait(), remaining)
+
+    async def drain(self, timeout: float = 60.0) -> None:
+        await self.wait_window(1, timeout)
+
+    async def close(self, bye: bool = True) -> None:
+        if self.ws is None:
+            return
+        with contextlib.suppress(Exception):
+            if bye and self.connected:
+                await self.drain(30.0)
+                await self.ws.send(pack({"type": "bye", "v": 1}))
+        with contextlib.suppress(Exception):
+            await self.ws.close()
+        if self._receiver is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self._receiver, 10)
+        self.ws = None
+
+
+async def stream_frames(
+    client: RobotClient,
+    frames: Iterable[dict[str, Any] | tuple[int, bytes]],
+    rate_hz: float | None = None,
+    window: int | None = 4,
+    resend: bool = True,
+    reconnect_s: float = 60.0,
+    progress: Callable[[int], None] | None = None,
+) -> ClientStats:
+    """Send every frame (a message, or ``(seq, packed bytes)``) at ``rate_hz`` (None: as fast as the
+    window allows), at most ``window`` unacknowledged (None: do not wait for acks, like a camera).
+    Reconnects for up to ``reconnect_s`` after a lost connection. Returns the client's stats."""
+    period = 1.0 / rate_hz if rate_hz else 0.0
+    next_t = time.perf_counter()
+
+    def seq_of(item: dict[str, Any] | tuple[int, bytes]) -> int:
+        return int(item[0]) if isinstance(item, tuple) else int(item["seq"])
+
+    source = iter(frames)
+    retry: deque[dict[str, Any] | tuple[int, bytes]] = deque()
+    unacked: dict[int, dict[str, Any] | tuple[int, bytes]] = {}  # sent, not yet acknowledged (for resend)
+    done = 0
+    while True:
+        item = retry.popleft() if retry else next(source, None)
+        if item is None:
+            break
+        seq = seq_of(item)
+        if seq <= client.last_seq:
+            continue
+        try:
+            if window is not None:
+                await client.wait_window(window)
+            if not client.connected:
+                raise ConnectionError(f"connection lost ({client.closed_code} {client.closed_reason})")
+            if period:
+                delay = next_t - time.perf_counter()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                next_t = max(next_t + period, time.perf_counter() - period)
+            if isinstance(item, tuple):
+                await client.send(item[1], seq)
+            else:
+                await client.send(item)
+            if resend:
+                unacked[seq] = item
+                if len(unacked) > 64:
+                    for k in [k for k in unacked if k not in client.in_flight]:
+                        del unacked[k]
+        except (ConnectionError, ConnectionClosed, ClientError, OSError) as exc:
+            lost = {k: v for k, v in unacked.items() if k in client.in_flight}
+            await _reconnect(client, reconnect_s, exc)
+            if resend:
+                # Frames the server had not handled when the connection went (this one included).
+                lost[seq] = item
+                retry = deque(v for k, v in sorted(lost.items()) if k > client.last_seq)
+                unacked.clear()
+            continue
+        done += 1
+        if progress is not None:
+            progress(done)
+    with contextlib.suppress(ClientError):
+        await client.drain()
+    return client.stats
+
+
+async def _reconnect(client: RobotClient, within_s: float, cause: BaseException) -> None:
+    deadline = time.monotonic() + within_s
+    delay = 0.2
+    log.warning("connection lost (%s); reconnecting", cause)
+    with contextlib.suppress(Exception):
+        await client.close(bye=False)
+    while True:
+        try:
+            await client.connect()
+            client.stats.reconnects += 1
+            log.warning(
+                "reconnected: session %s continues after seq %s", client.welcome.get("session_id"), client.last_seq
+            )
+            return
+        except ClientError as exc:
+            if time.monotonic() + delay > deadline:
+                raise ClientError(f"could not reconnect within {within_s:.0f} s: {exc}") from exc
+            await asyncio.sleep(delay)
+            delay = min(delay * 2, 2.0)
+
+
+# ------------------------------------------------------------------ REST (stdlib only)
+def _http_base(url: str) -> str:
+    base = url.split("/api/v1")[0].rstrip("/")
+    return base.replace("ws://", "http://", 1).replace("wss://", "https://", 1)
+
+
+def rest(
+    url: str,
+    method: str,
+    path: str,
+    api_key: str | None = None,
+    body: Any = None,
+    files: dict[str, tuple[str, bytes]] | None = None,
+    fields: dict[str, str] | None = None,
+) -> Any:
+    """A REST call to the service (JSON in/out; ``files`` + ``fields`` send multipart). Raises
+    ClientError with the server's error message on 4xx/5xx."""
+    headers = {"Accept": "application/json"}
+    if api_key:
+        headers["Authorization"] = f"Bearer {api_key}"
+    data = None
+    if files is not None:
+        boundary = uuid.uuid4().hex
+        parts = []
+        for name, value in (fields or {}).items():
+            parts.append(f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"\r\n\r\n{value}\r\n'.encode())
+        for name, (filename, content) in files.items():
+            parts.append(
+                f'--{boundary}\r\nContent-Disposition: form-data; name="{name}"; filename="{filename}"\r\n'
+                "Content-Type: application/octet-stream\r\n\r\n".encode()
+                + content
+                + b"\r\n"
+            )
+        data = b"".join(parts) + f"--{boundary}--\r\n".encode()
+        headers["Content-Type"] = f"multipart/form-data; boundary={boundary}"
+    elif body is not None:
+        data = json.dumps(body).encode()
+        headers["Content-Type"] = "application/json"
+    req = urllib.request.Request(_http_base(url) + path, data=data, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=30) as resp:
+            payload = resp.read()
+    except urllib.error.HTTPError as exc:
+        text = exc.read().decode(errors="replace")
+        try:
+            err = json.loads(text)["error"]
+            raise ClientError(f"{method} {path}: HTTP {exc.code} {err['code']}: {err['message']}") from exc
+        except (ValueError, KeyError, TypeError):
+            raise ClientError(f"{method} {path}: HTTP {exc.code}: {text[:300]}") from exc
+    except urllib.error.URLError as exc:
+        raise ClientError(f"{method} {path}: cannot reach {_http_base(url)}: {exc.reason}") from exc
+    if not payload:
+        return None
+    try:
+        return json.loads(payload)
+    except ValueError:
+        return payload

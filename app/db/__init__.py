@@ -1,0 +1,1 @@
+"""The landmark database (SQLAlchemy 2 + Alembic)."""

@@ -1,0 +1,111 @@
+"""The FastAPI application: ``create_app(settings)``; ``semmap serve`` runs it under uvicorn."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.api.common import ApiError
+from app.api.rest import VERSION
+from app.api.rest import router as rest_router
+from app.api.stream import router as stream_router
+from app.auth import is_loopback
+from app.service import Service
+from app.settings import Settings
+from engine.errors import SemmapError
+
+log = logging.getLogger("semmap")
+FRONTEND = Path(__file__).resolve().parent.parent / "frontend"
+
+
+class StartupError(RuntimeError):
+    """The service refuses to start (the message says why and what to do)."""
+
+
+def _error(status: int, code: str, message: str, detail: Any = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message, "detail": detail}}, status_code=status)
+
+
+def create_app(settings: Settings | None = None, service: Service | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        svc = service or await asyncio.to_thread(Service, settings)
+        if svc.keys.count() == 0:
+            if not is_loopback(settings.host):
+                svc.close()
+                raise StartupError(
+                    f"refusing to serve on {settings.host} without API keys: create one with "
+                    "`semmap keys create --role admin --name NAME` (same SEMMAP_DATABASE_URL), or bind to 127.0.0.1"
+                )
+            log.warning(
+                "LOCAL DEVELOPMENT MODE: no API keys configured; every request on %s is treated as admin. "
+                "Create keys with `semmap keys create` before exposing this service.",
+                settings.host,
+            )
+        svc.bus.bind(asyncio.get_running_loop())
+        app.state.service = svc
+        log.info(
+            "semmap %s: database %s (schema %s), detector %s",
+            VERSION,
+            svc.engine.url.render_as_string(),
+            svc.schema,
+            svc.detector_name,
+        )
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(svc.close)
+
+    app = FastAPI(
+        title="semmap",
+        version=VERSION,
+        summary="Semantic landmark maps for indoor service robots",
+        description="REST under /api/v1; robots stream over the websocket /api/v1/robots/{robot_id}/stream "
+        "(msgpack, see app/protocol.py); dashboards listen on /api/v1/events.",
+        lifespan=lifespan,
+    )
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        request.app.state.service.metrics.http_errors.labels(str(exc.status)).inc()
+        return _error(exc.status, exc.code, exc.message, exc.detail)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", "")} for e in exc.errors()]
+        where = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in errors[:5])
+        return _error(422, "invalid_input", f"request does not validate: {where}", errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return _error(exc.status_code, code, str(exc.detail))
+
+    @app.exception_handler(SemmapError)
+    async def _semmap(request: Request, exc: SemmapError) -> JSONResponse:
+        return _error(400, "invalid_input", str(exc))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return _error(500, "internal_error", f"the server failed: {exc!r} (this is a bug; the log has the details)")
+
+    app.include_router(rest_router)
+    app.include_router(stream_router)
+
+    @app.get("/metrics", include_in_schema=False)
+    def metrics(request: Request) -> Response:
+        return Response(request.app.state.service.metrics.render(), media_type="text/plain; version=0.0.4")
+
+    return app

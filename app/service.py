@@ -1,0 +1,530 @@
+"""The service's state: the database, one engine worker per map, one stream per connected robot.
+
+Threads: the event loop only receives, unpacks headers and queues; each connected robot has a
+worker thread that decodes, detects and registers its frames (registration holds the map's lock, so
+several robots can map one floor), writes the database and hands the ack back to the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.auth import Keys
+from app.db.core import make_engine, prepare, session_factory
+from app.db.models import MapRow, RobotRow, SessionRow, utcnow
+from app.db.store import EventWrite, load_map_landmarks, persist_events, registrar_state
+from app.metrics import Metrics
+from app.protocol import Frame, Hello, ProtocolError, decode_frame
+from app.settings import Settings
+from engine.detections import Detections
+from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
+from engine.pipeline import map_frame
+from engine.registration import LandmarkEvent, Registrar
+from engine.tf import TransformBuffer
+
+log = logging.getLogger("semmap.service")
+
+TF_WAIT_S = 0.25
+"""How long a frame waits for TF to reach its stamp before it is rejected."""
+
+
+class EventBus:
+    """Fan-out of map events to dashboard websockets (bounded per subscriber: slow ones miss events)."""
+
+    def __init__(self) -> None:
+        self._subs: set[asyncio.Queue[dict[str, Any]]] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def subscribe(self) -> asyncio.Queue[dict[str, Any]]:
+        q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=1000)
+        self._subs.add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue[dict[str, Any]]) -> None:
+        self._subs.discard(q)
+
+    def _deliver(self, message: dict[str, Any]) -> None:
+        for q in list(self._subs):
+            with contextlib.suppress(asyncio.QueueFull):
+                q.put_nowait(message)
+
+    def publish(self, message: dict[str, Any]) -> None:
+        """Thread-safe."""
+        if self._loop is None or not self._subs:
+            return
+        with contextlib.suppress(RuntimeError):  # loop closed at shutdown
+            self._loop.call_soon_threadsafe(self._deliver, message)
+
+
+def event_json(e: LandmarkEvent, db_id: int | None, map_id: int) -> dict[str, Any]:
+    lm = e.landmark
+    fp = lm.footprint
+    return {
+        "kind": e.kind.value,
+        "id": db_id,
+        "engine_id": lm.id,
+        "map_id": map_id,
+        "class": lm.class_name,
+        "state": lm.state.value,
+        "reason": e.reason,
+        "footprint": {"cx": fp.cx, "cy": fp.cy, "length": fp.length, "width": fp.width, "yaw": fp.yaw},
+        "z_min": lm.z_min,
+        "z_max": lm.z_max,
+        "confidence": lm.confidence,
+    }
+
+
+class MapWorker:
+    """One map's registrar, loaded from the database, and the lock that serialises it."""
+
+    def __init__(self, service: Service, map_id: int) -> None:
+        self.service = service
+        self.map_id = map_id
+        self.lock = threading.RLock()
+        with service.sessions() as db:
+            rows = load_map_landmarks(db, map_id)
+            self.registrar = Registrar.from_state(registrar_state(rows)) if rows else Registrar()
+            self.db_ids = {r.engine_id: r.id for r in rows}
+        self._flushed: dict[int, float] = {}
+        log.info("map %d: engine loaded %d stored landmarks", map_id, len(self.db_ids))
+
+    def _writes(self, events: list[LandmarkEvent]) -> list[EventWrite]:
+        now = time.monotonic()
+        every = self.service.settings.landmark_flush_s
+        writes = []
+        for e in events:
+            lid = e.landmark.id
+            due = (
+                e.kind.value != "updated"
+                or e.reason not in ("observed", "missed")
+                or lid not in self.db_ids
+                or now - self._flushed.get(lid, 0.0) >= every
+            )
+            record = self.registrar.landmark_record(lid) if due else None
+            if due:
+                self._flushed[lid] = now
+            writes.append(EventWrite(e.kind.value, e.landmark, e.reason, e.stamp_ns, record))
+        return writes
+
+    def commit_events(
+        self,
+        db: Session,
+        events: list[LandmarkEvent],
+        session_id: int | None,
+        actor: str = "engine",
+    ) -> list[dict[str, Any]]:
+        """Persist events (caller holds the lock and commits); returns them as JSON with database ids."""
+        rows = persist_events(db, self.map_id, session_id, self._writes(events), actor)
+        db.flush()
+        for engine_id, row in rows.items():
+            self.db_ids[engine_id] = row.id
+        return [event_json(e, self.db_ids.get(e.landmark.id), self.map_id) for e in events]
+
+    def flush_all(self) -> None:
+        """Save every landmark's current fused points (at shutdown)."""
+        with self.lock, self.service.sessions.begin() as db:
+            lms = self.registrar.landmarks(include_retired=True)
+            writes = [
+                EventWrite("updated", lm, "flush", lm.last_seen_ns, self.registrar.landmark_record(lm.id)) for lm in lms
+            ]
+            persist_events(db, self.map_id, None, writes)
+
+    def engine_id(self, db_id: int) -> int:
+        for eid, did in self.db_ids.items():
+            if did == db_id:
+                return eid
+        raise KeyError(db_id)
+
+    def correct(self, action: Callable[[Registrar], list[LandmarkEvent]], actor: str) -> list[dict[str, Any]]:
+        """Apply an operator correction to the registrar and the database, atomically for both views."""
+        with self.lock:
+            events = action(self.registrar)
+            with self.service.sessions.begin() as db:
+                out = self.commit_events(db, events, None, actor)
+        for e in out:
+            self.service.bus.publish({"type": "landmark", **e})
+        return out
+
+
+@dataclass
+class StreamStats:
+    received: int = 0
+    processed: int = 0
+    dropped: int = 0
+    rejected: int = 0
+    duplicates: int = 0
+    detections: int = 0
+    observations: int = 0
+    landmark_events: int = 0
+    latency_ms: deque[float] = field(default_factory=lambda: deque(maxlen=2000))
+    stage_ms: dict[str, deque[float]] = field(default_factory=dict)
+    processed_at: deque[float] = field(default_factory=lambda: deque(maxlen=300))
+    connected_at: float = field(default_factory=time.time)
+    last_frame_at: float | None = None
+    last_pose: list[float] | None = None
+
+    def stage(self, name: str, seconds: float) -> None:
+        self.stage_ms.setdefault(name, deque(maxlen=2000)).append(seconds * 1000.0)
+
+    def fps(self) -> float:
+        t = self.processed_at
+        if len(t) < 2 or t[-1] == t[0]:
+            return 0.0
+        return (len(t) - 1) / (t[-1] - t[0])
+
+    def summary(self) -> dict[str, Any]:
+        lat = np.asarray(self.latency_ms) if self.latency_ms else None
+        return {
+            "frames_received": self.received,
+            "frames_processed": self.processed,
+            "frames_dropped": self.dropped,
+            "frames_rejected": self.rejected,
+            "frames_duplicate": self.duplicates,
+            "detections": self.detections,
+            "observations": self.observations,
+            "landmark_events": self.landmark_events,
+            "fps": round(self.fps(), 2),
+            "latency_ms": {
+                "p50": float(np.percentile(lat, 50)) if lat is not None else None,
+                "p95": float(np.percentile(lat, 95)) if lat is not None else None,
+                "p99": float(np.percentile(lat, 99)) if lat is not None else None,
+            },
+            "stage_ms_p50": {k: float(np.median(v)) for k, v in self.stage_ms.items() if v},
+            "last_frame_at": self.last_frame_at,
+            "pose": self.last_pose,
+        }
+
+
+@dataclass
+class _Queued:
+    seq: int
+    msg: dict[str, Any]
+    t_recv: float
+
+
+class RobotStream:
+    """One connected robot: its bounded frame queue (latest wins), TF buffer and worker thread."""
+
+    def __init__(
+        self,
+        service: Service,
+        robot_id: str,
+        hello: Hello,
+        session: SessionRow,
+        send: Callable[[dict[str, Any]], None],
+    ) -> None:
+        self.service = service
+        self.robot_id = robot_id
+        self.hello = hello
+        self.session_id = session.id
+        self.map_id = session.map_id
+        self.map = service.map_worker(session.map_id)
+        self.last_seq = session.last_seq
+        self._send = send
+        # Counters carry on over reconnects (they are the session's).
+        self.stats = StreamStats(
+            received=session.frames_received,
+            processed=session.frames_processed,
+            dropped=session.frames_dropped,
+            rejected=session.frames_rejected,
+        )
+        self.tf = TransformBuffer(cache_ns=30_000_000_000)
+        self.tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
+        self.tf_lock = threading.Lock()
+        self._queue: deque[_Queued] = deque()
+        self._cond = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name=f"robot-{robot_id}", daemon=True)
+        self._thread.start()
+
+    # ----------------------------------------------------------- event-loop side
+    def add_tf(self, edges: list[Any]) -> None:
+        with self.tf_lock:
+            for e in edges:
+                self.tf.add(e.parent, e.child, e.stamp_ns, e.T)
+
+    def submit(self, seq: int, msg: dict[str, Any], t_recv: float) -> None:
+        """Queue a frame; a full queue drops its oldest frame (acked as dropped)."""
+        self.stats.received += 1
+        self.last_seq = max(self.last_seq, seq)
+        dropped = None
+        with self._cond:
+            if len(self._queue) >= self.service.settings.queue_frames:
+                dropped = self._queue.popleft()
+            self._queue.append(_Queued(seq, msg, t_recv))
+            self._cond.notify()
+        if dropped is not None:
+            self.stats.dropped += 1
+            self.service.metrics.frames.labels(self.robot_id, "dropped").inc()
+            self._send({"type": "ack", "v": 1, "seq": dropped.seq, "status": "dropped", "reason": "queue_full"})
+
+    @property
+    def queued(self) -> int:
+        return len(self._queue)
+
+    def close(self, drain: bool = True, timeout: float = 30.0) -> None:
+        """Stop the worker; ``drain`` first processes what is queued (acks go nowhere)."""
+        with self._cond:
+            if not drain:
+                self._queue.clear()
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(timeout)
+
+    # ----------------------------------------------------------- worker side
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._stop:
+                    self._cond.wait()
+                if not self._queue:
+                    return
+                item = self._queue.popleft()
+            try:
+                ack = self._process(item)
+            except Exception as exc:  # never let one frame kill the robot's worker
+                log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
+                ack = self._reject(item, "internal_error", f"the server failed on this frame: {exc!r}")
+            ack["latency_ms"] = round((time.perf_counter() - item.t_recv) * 1000.0, 3)
+            self.stats.latency_ms.append(ack["latency_ms"])
+            self.service.metrics.latency.observe(ack["latency_ms"] / 1000.0)
+            self._send(ack)
+
+    def _reject(self, item: _Queued, code: str, message: str) -> dict[str, Any]:
+        self.stats.rejected += 1
+        self.service.metrics.frames.labels(self.robot_id, "rejected").inc()
+        self._send({"type": "error", "v": 1, "seq": item.seq, "code": code, "message": message})
+        with contextlib.suppress(Exception), self.service.sessions.begin() as db:
+            self._update_session(db, item.seq, rejected=True)
+        return {"type": "ack", "v": 1, "seq": item.seq, "status": "rejected", "reason": code}
+
+    def _pose(self, frame: Frame) -> np.ndarray:
+        if frame.T_map_camera is not None:
+            return frame.T_map_camera
+        h = self.hello
+        deadline = time.monotonic() + TF_WAIT_S
+        while True:
+            try:
+                with self.tf_lock:
+                    return self.tf.lookup(h.fixed_frame, h.camera_frame, frame.stamp_ns)
+            except ExtrapolationError:
+                if time.monotonic() >= deadline or self._stop:
+                    raise
+                time.sleep(0.01)
+
+    def _process(self, item: _Queued) -> dict[str, Any]:
+        st = self.stats
+        t0 = time.perf_counter()
+        try:
+            frame = decode_frame(item.msg, self.hello)
+        except ProtocolError as exc:
+            return self._reject(item, exc.code, str(exc))
+        t1 = time.perf_counter()
+        st.stage("decode", t1 - t0)
+        try:
+            T = self._pose(frame)
+        except TransformLookupError as exc:
+            return self._reject(item, "no_tf", f"no pose for the image stamp {frame.stamp_ns}: {exc}")
+        try:
+            det = self._detect(frame)
+        except ProtocolError as exc:
+            return self._reject(item, exc.code, str(exc))
+        t2 = time.perf_counter()
+        st.stage("detect", t2 - t1)
+        K = self.hello.intrinsics
+        with self.map.lock:
+            try:
+                result = map_frame(self.map.registrar, det, frame.depth_m, K, T, frame.stamp_ns)
+            except SemmapError as exc:
+                return self._reject(item, "bad_frame", str(exc))
+            t3 = time.perf_counter()
+            st.stage("register", t3 - t2)
+            with self.service.sessions.begin() as db:
+                events = self.map.commit_events(db, result.events, self.session_id)
+                st.processed += 1
+                st.detections += len(det)
+                st.observations += len(result.observations)
+                st.landmark_events += len(events)
+                self._update_session(
+                    db, item.seq, detections=len(det), created=sum(e["kind"] == "created" for e in events)
+                )
+            t4 = time.perf_counter()
+            st.stage("database", t4 - t3)
+        st.processed_at.append(time.monotonic())
+        st.last_frame_at = time.time()
+        st.last_pose = [float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 2], T[0, 2]))]
+        m = self.service.metrics
+        m.frames.labels(self.robot_id, "processed").inc()
+        m.detections.inc(len(det))
+        for name, dt in (("decode", t1 - t0), ("detect", t2 - t1), ("register", t3 - t2), ("database", t4 - t3)):
+            m.stage.labels(name).observe(dt)
+        for e in events:
+            self.service.bus.publish({"type": "landmark", **e})
+        self.service.bus.publish(
+            {"type": "robot", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose, **st.summary()}
+            if st.processed % 10 == 1
+            else {"type": "pose", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose}
+        )
+        rej: dict[str, int] = {}
+        for r in result.rejections:
+            rej[r.reason] = rej.get(r.reason, 0) + 1
+        return {
+            "type": "ack",
+            "v": 1,
+            "seq": item.seq,
+            "status": "accepted",
+            "reason": "",
+            "detections": [
+                {"class": det.class_names[i], "score": round(float(det.scores[i]), 4), "box": det.xyxy[i].tolist()}
+                for i in range(len(det))
+            ],
+            "observations": len(result.observations),
+            "rejections": rej,
+            "events": [{"kind": e["kind"], "id": e["id"], "class": e["class"], "reason": e["reason"]} for e in events],
+        }
+
+    def _detect(self, frame: Frame) -> Detections:
+        if frame.detections is not None:
+            return frame.detections
+        detector = self.service.detector
+        if detector is None:
+            raise ProtocolError(
+                "no_detections",
+                "this server runs no detector (SEMMAP_DETECTOR=edge): send detections with each frame, "
+                "or start the server with SEMMAP_DETECTOR=path/to/model.onnx",
+                frame.seq,
+            )
+        if frame.color is None:
+            raise ProtocolError("no_color", "the server's detector needs frame.color (JPEG or PNG)", frame.seq)
+        dets: Detections = detector(frame.color)
+        return dets
+
+    def _update_session(
+        self, db: Session, seq: int, detections: int = 0, created: int = 0, rejected: bool = False
+    ) -> None:
+        st = self.stats
+        db.execute(
+            update(SessionRow)
+            .where(SessionRow.id == self.session_id)
+            .values(
+                last_seq=seq,
+                frames_received=st.received,
+                frames_processed=st.processed,
+                frames_dropped=st.dropped,
+                frames_rejected=st.rejected,
+                detections=SessionRow.detections + detections,
+                landmarks_created=SessionRow.landmarks_created + created,
+            )
+        )
+
+
+class Service:
+    """Everything the app's lifespan owns."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.engine = make_engine(settings.database_url)
+        self.schema = prepare(self.engine, upgrade=True)
+        self.sessions: sessionmaker[Session] = session_factory(self.engine)
+        self.metrics = Metrics()
+        self.bus = EventBus()
+        self.detector = load_detector(settings)
+        self.detector_name = "edge" if self.detector is None else settings.detector
+        self._maps: dict[int, MapWorker] = {}
+        self._maps_lock = threading.Lock()
+        self.streams: dict[str, RobotStream] = {}
+        self.last_stats: dict[str, dict[str, Any]] = {}
+        self.started_at = time.time()
+        self.keys = Keys(self.sessions, settings.host)
+        self.viewer: Any = None
+
+    def map_worker(self, map_id: int) -> MapWorker:
+        with self._maps_lock:
+            worker = self._maps.get(map_id)
+            if worker is None:
+                worker = self._maps[map_id] = MapWorker(self, map_id)
+            return worker
+
+    def forget_map(self, map_id: int) -> None:
+        with self._maps_lock:
+            self._maps.pop(map_id, None)
+
+    def open_session(self, robot_id: str, map_id: int, hello: Hello) -> tuple[SessionRow, bool]:
+        """The robot's open session on this map (resumed), or a new one."""
+        with self.sessions.begin() as db:
+            robot = db.get(RobotRow, robot_id)
+            if robot is None:
+                robot = RobotRow(id=robot_id, name=robot_id)
+                db.add(robot)
+            robot.last_seen_at = utcnow()
+            row = db.scalars(
+                select(SessionRow)
+                .where(SessionRow.robot_id == robot_id, SessionRow.map_id == map_id, SessionRow.ended_at.is_(None))
+                .order_by(SessionRow.id.desc())
+            ).first()
+            resumed = row is not None
+            if row is None:
+                db.flush()
+                row = SessionRow(robot_id=robot_id, map_id=map_id, hello=hello.raw, last_seq=-1)
+                db.add(row)
+                db.flush()
+            else:
+                row.hello = hello.raw
+            return row, resumed
+
+    def end_session(self, session_id: int) -> None:
+        with self.sessions.begin() as db:
+            db.execute(update(SessionRow).where(SessionRow.id == session_id).values(ended_at=utcnow()))
+
+    def map_by_name(self, name: str) -> MapRow | None:
+        with self.sessions() as db:
+            return db.scalars(select(MapRow).where(MapRow.name == name)).first()
+
+    def robot_stats(self, robot_id: str) -> dict[str, Any] | None:
+        stream = self.streams.get(robot_id)
+        if stream is not None:
+            return {
+                "connected": True,
+                "map_id": stream.map_id,
+                "session_id": stream.session_id,
+                "queued": stream.queued,
+                **stream.stats.summary(),
+            }
+        last = self.last_stats.get(robot_id)
+        return {**last, "connected": False} if last else None
+
+    def close(self) -> None:
+        for stream in list(self.streams.values()):
+            stream.close(drain=False, timeout=5.0)
+        with self._maps_lock:
+            workers = list(self._maps.values())
+        for w in workers:
+            try:
+                w.flush_all()
+            except Exception:
+                log.exception("map %d: could not save landmarks at shutdown", w.map_id)
+        self.engine.dispose()
+
+
+def load_detector(settings: Settings) -> Callable[[Any], Detections] | None:
+    """None for edge inference; otherwise the ONNX detector the settings name."""
+    if settings.detector in ("", "edge"):
+        return None
+    from app.detector import load
+
+    return load(settings.detector, settings.detector_threads)

@@ -1,0 +1,37 @@
+"""Service settings: environment variables with the ``SEMMAP_`` prefix (or a ``.env`` file)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SEMMAP_", env_file=".env", extra="ignore")
+
+    database_url: str = Field(
+        default="sqlite:///data/semmap.db",
+        description="SQLAlchemy URL; sqlite:///PATH (WAL mode) or postgresql+psycopg://USER@HOST/DB",
+    )
+    host: str = "127.0.0.1"
+    port: int = 8000
+    detector: str = Field(
+        default="edge",
+        description="'edge': robots send their own detections (the simulator's oracle does); or the path "
+        "of an MS-YOLO ONNX model run by the server",
+    )
+    detector_threads: int = 1
+    queue_frames: int = Field(default=8, ge=1, le=1024, description="unprocessed frames kept per robot")
+    max_message_mb: float = Field(default=32.0, gt=0, description="websocket messages larger than this are refused")
+    landmark_flush_s: float = Field(default=2.0, ge=0, description="how often a landmark's fused points are saved")
+    viewer: bool = Field(default=False, description="start the viser 3D view")
+    viewer_port: int = 8081
+    log_level: str = "info"
+
+    def sqlite_path(self) -> Path | None:
+        prefix = "sqlite:///"
+        if self.database_url.startswith(prefix) and self.database_url != "sqlite:///:memory:":
+            return Path(self.database_url[len(prefix) :])
+        return None

@@ -1,0 +1,46 @@
+"""Shared by the service tests: the offline reference and a small synchronous streaming helper."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from app.client import ClientStats, RobotClient, stream_frames
+from app.protocol import decode_frame, parse_hello, parse_tf_edges, unpack, pack
+from app.simrobot import SimSource, ensure_map, frame_messages, recorded_source
+from engine.pipeline import map_frame
+from engine.registration import Registrar
+from engine.tf import TransformBuffer
+
+
+def messages(sequence: Path, max_frames: int | None = None) -> tuple[SimSource, dict[str, Any], list[dict[str, Any]]]:
+    src = recorded_source(sequence, max_frames)
+    return src, src.hello(), list(frame_messages(src))
+
+
+def offline_landmarks(hello_msg: dict[str, Any], frames: list[dict[str, Any]]) -> list[Any]:
+    """The engine's result for the same messages, mapped in-process through the same decode path."""
+    hello = parse_hello(unpack(pack(hello_msg)))
+    tf = TransformBuffer(cache_ns=30_000_000_000)
+    tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
+    reg = Registrar()
+    for raw in frames:
+        msg = unpack(pack(raw))
+        for e in parse_tf_edges(msg.get("tf")):
+            tf.add(e.parent, e.child, e.stamp_ns, e.T)
+        f = decode_frame(msg, hello)
+        assert f.detections is not None
+        T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
+        map_frame(reg, f.detections, f.depth_m, hello.intrinsics, T, f.stamp_ns)
+    return reg.landmarks()
+
+
+def stream(url: str, src: SimSource, hello: dict[str, Any], frames: list[dict[str, Any]], robot: str = "r1",
+           window: int | None = 4, api_key: str | None = None) -> ClientStats:
+    async def go() -> ClientStats:
+        async with RobotClient(url, robot, hello, api_key) as client:
+            return await stream_frames(client, frames, window=window)
+
+    ensure_map(url, src, api_key)
+    return asyncio.run(go())
