@@ -1,13 +1,206 @@
-"""``semmap model ...``: the detector's architecture, training, export, evaluation and benchmark."""
+"""``semmap model ...``: the detector's architecture, training, export, evaluation and benchmark.
+
+``info``, ``train``, ``export`` and ``eval`` need torch and ultralytics (AGPL-3.0, the ``train`` extra), which
+live in a separate environment (``.venv-train``: ultralytics needs opencv-python, which clashes with the
+runtime's opencv-python-headless). These commands re-run themselves there as ``python -m models.<x>``
+with the repository on ``PYTHONPATH``; ``SEMMAP_TRAIN_PYTHON`` names another interpreter. ``bench`` and
+``dataset`` run here, on onnxruntime and numpy only.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+WEIGHTS = REPO / "models" / "weights"
+TRAIN_VENV_PYTHON = REPO / ".venv-train" / "bin" / "python"
+TRAIN_SETUP = (
+    "python3.11 -m venv .venv-train && .venv-train/bin/pip install torch==2.14.1 torchvision==0.29.1 && "
+    ".venv-train/bin/pip install ultralytics==8.4.190 onnx onnxruntime scipy matplotlib"
+)
+TORCH_COMMANDS = {"info": "info", "train": "train", "export": "export", "eval": "evaluate"}
+
+
+def _models_module(name: str) -> Any:
+    """``models.<name>`` from the repository checkout (its argument definitions import no torch)."""
+    if not (REPO / "models" / f"{name}.py").is_file():
+        raise SystemExit(f"semmap: error: models/{name}.py not found beside the app ({REPO}); run from a checkout")
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    import importlib
+
+    return importlib.import_module(f"models.{name}")
+
+
+def train_python() -> Path | None:
+    """The training environment's interpreter, if there is one."""
+    env = os.environ.get("SEMMAP_TRAIN_PYTHON")
+    p = Path(env) if env else TRAIN_VENV_PYTHON
+    return p if p.is_file() else None
+
+
+def _run_in_train_env(module: str, argv: list[str]) -> int:
+    py = train_python()
+    if py is None:
+        print(
+            f"semmap: error: `semmap model {module}` needs torch + ultralytics in the training "
+            f"environment, expected {TRAIN_VENV_PYTHON} (or SEMMAP_TRAIN_PYTHON). "
+            f"Create it from the repository root: {TRAIN_SETUP}",
+            file=sys.stderr,
+        )
+        return 2
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+    return subprocess.call([str(py), "-m", f"models.{module}", *argv], env=env)
+
+
+def argv_from_namespace(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
+    """The command line that gives ``parser`` these ``args`` back (to re-run it in another interpreter)."""
+    out: list[str] = []
+    for act in parser._actions:
+        if isinstance(act, argparse._HelpAction) or act.dest in ("func", "cmd_parser"):
+            continue
+        value = getattr(args, act.dest, None)
+        if not act.option_strings:
+            out.extend(map(str, value if isinstance(value, list) else [value]))
+            continue
+        flag = act.option_strings[0]
+        if isinstance(act, argparse.BooleanOptionalAction):
+            out.append(flag if value else f"--no-{flag[2:]}")
+        elif isinstance(act, argparse._StoreTrueAction):
+            if value:
+                out.append(flag)
+        elif value is not None:
+            out.append(flag)
+            out.extend(map(str, value if isinstance(value, list) else [value]))
+    return out
+
+
+def _torch_command(args: argparse.Namespace) -> int:
+    argv = argv_from_namespace(args.cmd_parser, args)
+    return _run_in_train_env(TORCH_COMMANDS[args.model_command], argv)
+
+
+def default_bench_cases() -> list[tuple[str, Path]]:
+    """The shipped ONNX files: MS-YOLO and YOLOv8n-seg, FP32 and INT8, at 320 and 640."""
+    cases = []
+    for size in (320, 640):
+        for arch in ("msyolo", "yolov8n-seg"):
+            for suffix in ("", "-int8"):
+                p = WEIGHTS / f"{arch}-{size}{suffix}.onnx"
+                if p.is_file():
+                    cases.append((f"{arch}-{size}-{'int8' if suffix else 'fp32'}", p))
+    return cases
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from engine.detect.bench import BenchCase, bench_models
+    from engine.errors import InputError
+
+    if args.models:
+        pairs = []
+        for spec in args.models:
+            name, sep, path = spec.partition("=")
+            pairs.append((name, Path(path)) if sep else (Path(spec).stem, Path(spec)))
+    else:
+        pairs = default_bench_cases()
+    if not pairs:
+        raise InputError(f"no ONNX models to time: none shipped in {WEIGHTS} and none given with --models")
+    frame_path = Path(args.frame) if args.frame else WEIGHTS / "sample-val.jpg"
+    bgr = cv2.imread(str(frame_path))
+    if bgr is None:
+        raise InputError(f"--frame: expected a readable image, got {str(frame_path)!r}")
+    frame = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    cases = [BenchCase(n, p) for n, p in pairs]
+    baselines = {}
+    for n, _ in pairs:
+        if n.startswith("yolov8n-seg-") and n.endswith("-fp32"):
+            baselines[int(n.split("-")[2])] = n
+    res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds, baselines=baselines)
+    res["frame"] = {"path": str(frame_path), "width": frame.shape[1], "height": frame.shape[0]}
+    if args.json_path == "-":
+        print(json.dumps(res, indent=2))
+        return 0
+    print(f"onnxruntime {args.threads} thread(s), {args.rounds} rounds interleaved, frame {frame.shape[1]}x"
+          f"{frame.shape[0]}; network median / p95, whole detector median, ratio to YOLOv8n-seg FP32 same size")
+    print(f"{'model':<24} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
+    for n, r in res["models"].items():
+        ratio = f"{r['ratio_to_baseline']:.2f}" if "ratio_to_baseline" in r else "-"
+        print(f"{n:<24} {r['imgsz']:>4} {r['median_ms']:10.2f} {r['p95_ms']:8.2f} {r['e2e_median_ms']:8.2f} "
+              f"{ratio:>6} {r['detections_on_frame']:>5}")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+def cmd_dataset_validate(args: argparse.Namespace) -> int:
+    from engine.detect import validate_dataset
+
+    r = validate_dataset(args.dir)
+    print(f"{r.root}: images {r.images}, instances {r.instances}")
+    for e in r.errors[: args.max_errors]:
+        print(f"  {e}")
+    if len(r.errors) > args.max_errors:
+        print(f"  ... and {len(r.errors) - args.max_errors} more")
+    if args.json_path:
+        Path(args.json_path).write_text(json.dumps(r.as_dict(), indent=2) + "\n")
+    if r.ok:
+        print("ok")
+        return 0
+    print(f"semmap: error: {len(r.errors)} problem(s) in the dataset", file=sys.stderr)
+    return 2
+
+
+def cmd_dataset_labelme(args: argparse.Namespace) -> int:
+    from engine.detect import convert_labelme_folder
+
+    counts = convert_labelme_folder(args.src, args.out)
+    print(f"converted {counts['files']} Labelme files ({counts['instances']} polygons) to {args.out}")
+    return 0
 
 
 def add_model_commands(sub: Any) -> None:
     """Register ``semmap model`` on the top-level subparsers."""
-    model = sub.add_parser("model", help="the MS-YOLO detector: info, train, export, eval, bench")
-    model.add_subparsers(dest="model_command", required=True, metavar="ACTION")
-    _ = argparse
+    model = sub.add_parser("model", help="the MS-YOLO detector: info, train, export, eval, bench, dataset")
+    actions = model.add_subparsers(dest="model_command", required=True, metavar="ACTION")
+    helps = {
+        "info": "parameters and GFLOPs (640/320) of MS-YOLO and YOLOv8n-seg next to the paper's [training env]",
+        "train": "train MS-YOLO or YOLOv8n-seg on a YOLO-seg dataset [training env]",
+        "export": "ONNX FP32 + INT8 QDQ with metadata [training env]",
+        "eval": "P, R, mAP50, mAP50-95 for boxes and masks per class on the validation split [training env]",
+    }
+    for action, module in TORCH_COMMANDS.items():
+        p = actions.add_parser(action, help=helps[action], description=helps[action])
+        _models_module(module).add_arguments(p)
+        p.set_defaults(func=_torch_command, cmd_parser=p)
+
+    b = actions.add_parser("bench", help="onnxruntime latency medians of the shipped models, with ratios")
+    b.add_argument("--models", nargs="*", default=None, metavar="NAME=PATH",
+                   help="ONNX files to time (default: every msyolo/yolov8n-seg file in models/weights)")
+    b.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
+    b.add_argument("--rounds", type=int, default=50)
+    b.add_argument("--frame", default=None, help="RGB image to run the detector on (default: a shipped val frame)")
+    b.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
+                   help="JSON: printed instead of the table, or written to PATH")
+    b.set_defaults(func=cmd_bench)
+
+    d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations")
+    dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    v = dsub.add_parser("validate", help="bad polygons, class ids out of range, labels without images, class names")
+    v.add_argument("dir", help="dataset folder holding data.yaml")
+    v.add_argument("--json", dest="json_path", default=None)
+    v.add_argument("--max-errors", type=int, default=50)
+    v.set_defaults(func=cmd_dataset_validate)
+    lm = dsub.add_parser("from-labelme", help="Labelme JSON polygons -> YOLO-seg label files")
+    lm.add_argument("src", help="folder of Labelme .json files")
+    lm.add_argument("--out", required=True, help="labels folder to write (one .txt per image)")
+    lm.set_defaults(func=cmd_dataset_labelme)

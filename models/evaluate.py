@@ -53,13 +53,18 @@ def _table(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="semmap model eval", description=__doc__.split("\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", nargs="+", required=True, help="one or more .pt or .onnx files")
     p.add_argument("--data", required=True, help="dataset folder holding data.yaml")
     p.add_argument("--imgsz", type=int, default=320)
     p.add_argument("--split", default="val")
-    p.add_argument("--json", dest="json_path", default=None)
+    p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
+                   help="JSON: printed after the table, or written to PATH")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="semmap model eval", description=__doc__.split("\n")[0])
+    add_arguments(p)
     a = p.parse_args(argv)
     data = Path(a.data)
     data_yaml = data / "data.yaml" if data.is_dir() else data
@@ -72,8 +77,11 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"semmap: error: weights {w!r} do not exist")
         results.append(evaluate(wp, data_yaml, a.imgsz, a.split))
     print(_table(results))
-    if a.json_path:
-        Path(a.json_path).write_text(json.dumps(results if len(results) > 1 else results[0], indent=2) + "\n")
+    payload = json.dumps(results if len(results) > 1 else results[0], indent=2) + "\n"
+    if a.json_path == "-":
+        print(payload, end="")
+    elif a.json_path:
+        Path(a.json_path).write_text(payload)
     return 0
 
 

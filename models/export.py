@@ -120,8 +120,7 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="semmap model export", description=__doc__.split("\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", required=True, help="ultralytics checkpoint (best.pt)")
     p.add_argument("--data", required=True, help="dataset folder (its training images calibrate INT8)")
     p.add_argument("--imgsz", type=int, default=320)
@@ -130,6 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-int8", action="store_true")
     p.add_argument("--quantize-attention", action="store_true",
                    help="also quantise the attention MatMuls (default: left in float)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="semmap model export", description=__doc__.split("\n")[0])
+    add_arguments(p)
     a = p.parse_args(argv)
     out = Path(a.out)
     fp32 = export_fp32(Path(a.weights), a.imgsz, out.with_name(out.name + ".onnx"))

@@ -86,14 +86,18 @@ def unused_trunk_head() -> dict[str, float]:
     return {"params": params, "gflops_640": round(gflops_640, 3)}
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
+                   help="JSON: printed instead of the table, or written to PATH")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="semmap model info", description=__doc__.split("\n")[0])
-    p.add_argument("--json", dest="json_path", default=None, help="also write the numbers to this JSON file")
-    p.add_argument("--print-json", action="store_true", help="print JSON instead of the table")
+    add_arguments(p)
     a = p.parse_args(argv)
     result = {arch: count(arch) for arch in ("msyolo", "yolov8n-seg")}
     result["notes"] = {"unused_mobilenetv4_layers": unused_trunk_head()}
-    if a.print_json:
+    if a.json_path == "-":
         print(json.dumps(result, indent=2))
     else:
         print(f"{'model':<12} {'params':>8} {'fused':>8} {'paper':>7}   GFLOPs@640 conv / +matmul / thop  paper"
@@ -113,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{u['params'] / 1e6:.3f} M parameters, {u['gflops_640']:.2f} GFLOPs at 640; with them MS-YOLO would "
               f"be {with_params:.3f} M (fused) and {with_gflops:.2f} conv GFLOPs "
               f"(paper: {m['paper']['params_m']} M / {m['paper']['gflops_640']} G)")
-    if a.json_path:
+    if a.json_path and a.json_path != "-":
         Path(a.json_path).write_text(json.dumps(result, indent=2) + "\n")
     return 0
 

@@ -21,7 +21,7 @@ import torch
 import yaml
 from torch import nn
 from ultralytics.nn import tasks
-from ultralytics.nn.modules import C2f, Concat, Conv, Segment, SPPF
+from ultralytics.nn.modules import SPPF, C2f, Concat, Conv, Segment
 from ultralytics.utils.ops import make_divisible
 
 MODELS_DIR = Path(__file__).resolve().parent
@@ -178,7 +178,8 @@ class SHViTBlock(nn.Module):
         pdim = min(pdim, dim)
         self.conv = Residual(Conv2dBN(dim, dim, 3, groups=dim, bn_weight_init=0.0))
         self.mixer = Residual(SHSA(dim, qk_dim, pdim))
-        self.ffn = Residual(nn.Sequential(Conv2dBN(dim, 2 * dim), nn.ReLU(), Conv2dBN(2 * dim, dim, bn_weight_init=0.0)))
+        ffn = nn.Sequential(Conv2dBN(dim, 2 * dim), nn.ReLU(), Conv2dBN(2 * dim, dim, bn_weight_init=0.0))
+        self.ffn = Residual(ffn)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.ffn(self.mixer(self.conv(x)))
@@ -219,11 +220,8 @@ def parse_msyolo(d: dict[str, Any], ch: int, verbose: bool = True) -> tuple[nn.S
             m: nn.Module = TRUNK[name](chs[f], c2)
         elif name in WIDTH_SCALED:
             c2 = make_divisible(args[0] * width, 8)
-            rest = args[1:]
-            if name in REPEATED:
-                m = WIDTH_SCALED[name](chs[f], c2, n, *rest)
-            else:
-                m = WIDTH_SCALED[name](chs[f], c2, *rest)
+            extra = [n, *args[1:]] if name in REPEATED else args[1:]
+            m = WIDTH_SCALED[name](chs[f], c2, *extra)
             if name == "SPPF":  # YOLOv8's SPPF activates cv1 (ultralytics' legacy-yaml rule)
                 m.cv1.act = Conv.default_act
         elif name == "nn.Upsample":
@@ -232,8 +230,10 @@ def parse_msyolo(d: dict[str, Any], ch: int, verbose: bool = True) -> tuple[nn.S
             c2, m = sum(chs[x] for x in f), Concat(*args)
         elif name == "Segment":
             nm, npr = int(args[1]), make_divisible(args[2] * width, 8)
-            m = Segment(nc, nm, npr, int(d.get("reg_max", 16)), False, [chs[x] for x in f])
+            # YOLOv8's head (plain 3x3 convs in the class branch), as ultralytics' parser sets for v8 yamls;
+            # it must be set before construction: Detect.legacy is a class attribute read in __init__.
             Segment.legacy = True
+            m = Segment(nc, nm, npr, int(d.get("reg_max", 16)), False, [chs[x] for x in f])
             c2 = 0
         else:
             raise ValueError(f"msyolo.yaml layer {i}: unknown module {name!r}")

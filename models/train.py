@@ -79,8 +79,7 @@ def plot_curves(results_csv: Path, out_png: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="semmap model train", description=__doc__.split("\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arch", choices=["msyolo", "yolov8n-seg"], default="msyolo")
     p.add_argument("--data", required=True, help="dataset folder holding data.yaml (semmap sim dataset)")
     p.add_argument("--imgsz", type=int, default=320)
@@ -95,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fraction", type=float, default=1.0, help="share of the training images to use (smoke runs)")
     p.add_argument("--val", action=argparse.BooleanOptionalAction, default=True,
                    help="validate every epoch (--no-val: only after the last)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="semmap model train", description=__doc__.split("\n")[0])
+    add_arguments(p)
     a = p.parse_args(argv)
     data_yaml = Path(a.data) / "data.yaml" if Path(a.data).is_dir() else Path(a.data)
     if not data_yaml.exists():

@@ -1,0 +1,58 @@
+"""`semmap model ...` in the runtime environment: dataset commands, the hand-over to the training env."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from app.cli_model import argv_from_namespace
+from engine.classes import CLASSES
+
+
+def test_arguments_are_handed_to_the_training_env_as_typed() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--arch", default="msyolo")
+    p.add_argument("--weights", nargs="+")
+    p.add_argument("--val", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--no-int8", action="store_true")
+    p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None)
+    argv = ["--arch", "yolov8n-seg", "--weights", "a.onnx", "b.pt", "--no-val", "--no-int8", "--json"]
+    assert p.parse_args(argv_from_namespace(p, p.parse_args(argv))) == p.parse_args(argv)
+
+
+def test_torch_commands_without_a_training_env_say_how_to_make_one(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    monkeypatch.setenv("SEMMAP_TRAIN_PYTHON", str(tmp_path / "no-python"))
+    monkeypatch.setattr("app.cli_model.TRAIN_VENV_PYTHON", tmp_path / "none")
+    assert main(["model", "info"]) == 2
+    err = capsys.readouterr().err
+    assert "semmap: error:" in err and "torch==2.14.1" in err
+
+
+def test_dataset_validate_exit_code_follows_the_problems_found(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    names = "\n".join(f"  {i}: {c}" for i, c in enumerate(CLASSES))
+    (tmp_path / "data.yaml").write_text(f"path: {tmp_path}\ntrain: images/train\nval: images/val\nnames:\n{names}\n")
+    for split in ("train", "val"):
+        (tmp_path / "images" / split).mkdir(parents=True)
+        (tmp_path / "labels" / split).mkdir(parents=True)
+        (tmp_path / "images" / split / "x.jpg").write_bytes(b"\xff\xd8")
+        (tmp_path / "labels" / split / "x.txt").write_text("1 0.1 0.1 0.4 0.1 0.4 0.6\n")
+    assert main(["model", "dataset", "validate", str(tmp_path)]) == 0
+    (tmp_path / "labels" / "val" / "x.txt").write_text("9 0.1 0.1 0.4 0.1 0.4 0.6\n")
+    assert main(["model", "dataset", "validate", str(tmp_path)]) == 2
+    assert "class id 9 out of range" in capsys.readouterr().out
+
+
+def test_labelme_folder_converts_through_the_cli(tmp_path: Path) -> None:
+    (tmp_path / "a.json").write_text(
+        '{"imagePath": "a.png", "imageWidth": 10, "imageHeight": 10, '
+        '"shapes": [{"label": "bench", "points": [[0, 0], [5, 0], [5, 5]]}]}'
+    )
+    assert main(["model", "dataset", "from-labelme", str(tmp_path), "--out", str(tmp_path / "labels")]) == 0
+    assert (tmp_path / "labels" / "a.txt").read_text().startswith("2 0.000000 0.000000 0.500000")
