@@ -128,5 +128,5 @@ def ensure_map(url: str, src: SimSource, api_key: str | None = None, name: str |
     try:
         created: dict[str, Any] = rest(url, "POST", "/api/v1/maps/import", api_key, files=files, fields=fields)
     except ClientError as exc:
-        raise ClientError(f"map {name!r} is not on the server and could not be created (needs an admin key): {exc}") from exc
+        raise ClientError(f"map {name!r} is not on the server and could not be created (admin key?): {exc}") from exc
     return created

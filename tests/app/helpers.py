@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from app.client import ClientStats, RobotClient, stream_frames
-from app.protocol import decode_frame, parse_hello, parse_tf_edges, unpack, pack
+from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
 from app.simrobot import SimSource, ensure_map, frame_messages, recorded_source
 from engine.pipeline import map_frame
 from engine.registration import Registrar
@@ -36,8 +36,15 @@ def offline_landmarks(hello_msg: dict[str, Any], frames: list[dict[str, Any]]) -
     return reg.landmarks()
 
 
-def stream(url: str, src: SimSource, hello: dict[str, Any], frames: list[dict[str, Any]], robot: str = "r1",
-           window: int | None = 4, api_key: str | None = None) -> ClientStats:
+def stream(
+    url: str,
+    src: SimSource,
+    hello: dict[str, Any],
+    frames: list[dict[str, Any]],
+    robot: str = "r1",
+    window: int | None = 4,
+    api_key: str | None = None,
+) -> ClientStats:
     async def go() -> ClientStats:
         async with RobotClient(url, robot, hello, api_key) as client:
             return await stream_frames(client, frames, window=window)

@@ -95,9 +95,14 @@ def test_sigkill_mid_stream_loses_no_confirmed_landmark(db_url: str, server_fact
         assert ids_after.count(lm["engine_id"]) == 1, f"landmark {lm['engine_id']} lost or doubled"
     # Nothing registered twice: at most one landmark per ground-truth object class-wise near each expected one.
     for a in after:
-        twins = [b for b in after if b is not a and b["class_name"] == a["class_name"]
-                 and abs(b["footprint"]["cx"] - a["footprint"]["cx"]) < 0.3
-                 and abs(b["footprint"]["cy"] - a["footprint"]["cy"]) < 0.3]
+        twins = [
+            b
+            for b in after
+            if b is not a
+            and b["class_name"] == a["class_name"]
+            and abs(b["footprint"]["cx"] - a["footprint"]["cx"]) < 0.3
+            and abs(b["footprint"]["cy"] - a["footprint"]["cy"]) < 0.3
+        ]
         assert not twins, f"landmark {a['engine_id']} registered twice: {twins}"
     # Mapping continued after the restart: the patrol's later landmarks are there too.
     assert len(after) >= len(expected) - 1
@@ -108,7 +113,10 @@ def test_sigkill_mid_stream_loses_no_confirmed_landmark(db_url: str, server_fact
 def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Path, sequence_dir: Path) -> None:
     server = server_factory(f"sqlite:///{tmp_path / 'x.db'}").start()
     paper = fixtures / "paper-map1"
-    files = {"yaml": ("map.yaml", (paper / "map.yaml").read_bytes()), "image": ("map.pgm", (paper / "map.pgm").read_bytes())}
+    files = {
+        "yaml": ("map.yaml", (paper / "map.yaml").read_bytes()),
+        "image": ("map.pgm", (paper / "map.pgm").read_bytes()),
+    }
     m = rest(server.http, "POST", "/api/v1/maps/import", files=files, fields={"name": "paper-floor"})
     assert m["has_grid"] and m["width"] > 0 and m["resolution"] == pytest.approx(0.05)
     assert [x["name"] for x in rest(server.http, "GET", "/api/v1/maps")] == ["paper-floor"]
@@ -117,11 +125,14 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     yml = urllib.request.urlopen(f"{server.http}/api/v1/maps/{m['id']}/export/map.yaml").read().decode()
     assert "resolution: 0.05" in yml and "image: map.pgm" in yml
     # Round trip: the exported files load as the original does.
-    from engine.occupancy.mapio import OccupancyMap
     import numpy as np
 
+    from engine.occupancy.mapio import OccupancyMap
+
     (tmp_path / "map.yaml").write_text(yml)
-    (tmp_path / "map.pgm").write_bytes(urllib.request.urlopen(f"{server.http}/api/v1/maps/paper-floor/export/map.pgm").read())
+    (tmp_path / "map.pgm").write_bytes(
+        urllib.request.urlopen(f"{server.http}/api/v1/maps/paper-floor/export/map.pgm").read()
+    )
     assert np.array_equal(OccupancyMap.load(tmp_path / "map.yaml").data, OccupancyMap.load(paper / "map.yaml").data)
 
     # Errors: one shape, 4xx, a message a person can act on.
@@ -130,7 +141,13 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     with pytest.raises(Exception, match="HTTP 404 not_found: no map 'nope'; maps: paper-floor"):
         rest(server.http, "GET", "/api/v1/maps/nope")
     with pytest.raises(Exception, match="HTTP 400 invalid_map"):
-        rest(server.http, "POST", "/api/v1/maps/import", files={"yaml": ("m.yaml", b"image: x.pgm\nresolution: 0.05\n"), "image": ("x.pgm", b"P5 junk")}, fields={"name": "bad"})
+        rest(
+            server.http,
+            "POST",
+            "/api/v1/maps/import",
+            files={"yaml": ("m.yaml", b"image: x.pgm\nresolution: 0.05\n"), "image": ("x.pgm", b"P5 junk")},
+            fields={"name": "bad"},
+        )
     with pytest.raises(Exception, match="HTTP 422 invalid_input"):
         rest(server.http, "POST", "/api/v1/maps", body={"name": ""})
 
@@ -147,7 +164,9 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     assert only and all(x["class_name"] == cls for x in only)
     fp = lms[0]["footprint"]
     box = f"{fp['cx'] - 0.01},{fp['cy'] - 0.01},{fp['cx'] + 0.01},{fp['cy'] + 0.01}"
-    assert [x["id"] for x in rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks?bbox={box}")] == [lms[0]["id"]]
+    assert [x["id"] for x in rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks?bbox={box}")] == [
+        lms[0]["id"]
+    ]
     with pytest.raises(Exception, match="HTTP 400 invalid_input: unknown class"):
         rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks?class=sofa")
     with pytest.raises(Exception, match="HTTP 400 invalid_input: bbox"):

@@ -1,0 +1,81 @@
+"""Operator corrections over REST persist, show in the history, and the registrar respects them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.client import ClientError, rest
+from tests.app.helpers import messages, stream
+
+pytestmark = pytest.mark.slow
+
+
+def _near(a: dict[str, Any], b: dict[str, Any], tol: float = 0.5) -> bool:
+    return (
+        abs(a["footprint"]["cx"] - b["footprint"]["cx"]) < tol
+        and abs(a["footprint"]["cy"] - b["footprint"]["cy"]) < tol
+    )
+
+
+def test_corrections_persist_and_hold(db_url: str, server_factory: Any, sequence_dir: Path) -> None:
+    server = server_factory(db_url).start()
+    src, hello, frames = messages(sequence_dir)
+    first, rest_frames = frames[:100], frames[100:]
+    stream(server.ws, src, hello, first)
+    name = src.map_name
+    lms = rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")
+    assert len(lms) >= 3, lms
+    gone, renamed, pinned = lms[0], lms[1], lms[2]
+    new_class = "evacuation_box" if renamed["class_name"] != "evacuation_box" else "bench"
+
+    rest(server.http, "DELETE", f"/api/v1/landmarks/{gone['id']}")
+    out = rest(
+        server.http, "PATCH", f"/api/v1/landmarks/{renamed['id']}", body={"class_name": new_class, "notes": "checked"}
+    )
+    assert (
+        out["class_name"] == new_class and out["detected_class"] == renamed["class_name"] and out["notes"] == "checked"
+    )
+    assert [h["kind"] for h in out["history"]][-2:] == ["relabelled", "notes"]
+    assert out["history"][-2]["actor"] == "operator:local-development"
+    out = rest(server.http, "PATCH", f"/api/v1/landmarks/{pinned['id']}", body={"verified": True})
+    assert out["verified"] is True
+    with pytest.raises(ClientError, match="HTTP 400 invalid_input: unknown class 'sofa'"):
+        rest(server.http, "PATCH", f"/api/v1/landmarks/{pinned['id']}", body={"class_name": "sofa"})
+    with pytest.raises(ClientError, match="HTTP 404"):
+        rest(server.http, "DELETE", "/api/v1/landmarks/99999")
+
+    # The robot goes on (its session resumes after frame 99), the server restarts in between.
+    server.stop()
+    server.start()
+    stream(server.ws, src, hello, rest_frames)
+    after = rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")
+    ids = {lm["id"] for lm in after}
+    assert gone["id"] not in ids
+    assert not [lm for lm in after if lm["class_name"] == gone["class_name"] and _near(lm, gone)], (
+        "a deleted landmark was registered again"
+    )
+    again = {lm["id"]: lm for lm in after}
+    assert again[renamed["id"]]["class_name"] == new_class, "the relabel did not survive new observations"
+    assert not [
+        lm
+        for lm in after
+        if lm["id"] != renamed["id"] and lm["class_name"] == renamed["class_name"] and _near(lm, renamed, 0.2)
+    ]
+    assert again[pinned["id"]]["verified"] is True
+    deleted = rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks?state=deleted")
+    assert [d["id"] for d in deleted] == [gone["id"]]
+
+    # Merge two, then split the result.
+    a, b = after[0], after[1]
+    merged = rest(server.http, "POST", f"/api/v1/landmarks/{a['id']}/merge", body={"other": b["id"]})
+    assert merged["n_observations"] == a["n_observations"] + b["n_observations"]
+    assert merged["history"][-1]["kind"] == "merged"
+    live = {lm["id"] for lm in rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")}
+    assert b["id"] not in live and a["id"] in live
+    parts = rest(server.http, "POST", f"/api/v1/landmarks/{a['id']}/split")
+    assert len(parts) == 2 and all(p["class_name"] == merged["class_name"] for p in parts)
+    live = {lm["id"] for lm in rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")}
+    assert a["id"] not in live and {p["id"] for p in parts} <= live

@@ -1,0 +1,144 @@
+"""The wire format, without a server: round trips and the errors bad messages get."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from app.protocol import (
+    ProtocolError,
+    decode_frame,
+    detections_fields,
+    encode_color_blob,
+    encode_depth_blob,
+    frame_message,
+    hello_message,
+    pack,
+    parse_hello,
+    tf_fields,
+    unpack,
+)
+from engine.camera import CameraIntrinsics
+from engine.detections import Detections
+from engine.masks import polygon_mask, rle_decode, rle_encode
+from engine.transforms import transform_from_xyz_rpy
+
+K = CameraIntrinsics.from_fov(64, 48, math.radians(60))
+T_BC = transform_from_xyz_rpy(0.05, 0, 1.1, 0, 0.15, 0)
+
+
+def _hello(**kw: object) -> object:
+    return parse_hello(unpack(pack({**hello_message("floor", K, T_BC), **kw})))
+
+
+def _depth_mm() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    return rng.integers(300, 6000, size=(48, 64)).astype(np.uint16)
+
+
+@given(arrays(np.bool_, st.tuples(st.integers(1, 20), st.integers(1, 20))))
+@settings(max_examples=200, deadline=None)
+def test_rle_round_trip(mask: np.ndarray) -> None:
+    counts = rle_encode(mask)
+    assert sum(counts) == mask.size
+    assert np.array_equal(rle_decode(counts, *mask.shape), mask)
+
+
+def test_rle_rejects_runs_that_do_not_cover_the_image() -> None:
+    with pytest.raises(Exception, match="runs cover 5 pixels, the image has 2x3=6"):
+        rle_decode([2, 3], 2, 3)
+
+
+def test_polygon_mask_fills_inside() -> None:
+    m = polygon_mask([[[2, 2], [8, 2], [8, 6], [2, 6]]], 10, 12)
+    assert m[4, 5] and not m[0, 0] and m.sum() == 7 * 5
+
+
+@pytest.mark.parametrize("fmt", ["png16", "raw", "raw+zstd", "raw+lz4"])
+def test_depth_formats_round_trip_exactly(fmt: str) -> None:
+    mm = _depth_mm()
+    msg = frame_message(3, 10, encode_depth_blob(mm, fmt))
+    f = decode_frame(unpack(pack(msg)), _hello())
+    assert np.array_equal(np.round(f.depth_m * 1000).astype(np.uint16), mm)
+
+
+def test_float_depth_raw() -> None:
+    m = (_depth_mm() / 1000).astype(np.float32)
+    f = decode_frame(
+        unpack(pack(frame_message(0, 1, encode_depth_blob(m, "raw+zstd")))), _hello(depth_encoding="32FC1")
+    )
+    assert np.array_equal(f.depth_m, m)
+
+
+def test_frame_carries_detections_tf_and_colour() -> None:
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 5:30] = True
+    det = Detections.from_masks(["bench"], [0.9], mask[None])
+    color = np.full((48, 64, 3), 120, np.uint8)
+    msg = frame_message(
+        1, 5, encode_depth_blob(_depth_mm()), encode_color_blob(color, "png"),
+        [tf_fields("map", "odom", 4, np.eye(4))], None, detections_fields(det),
+    )  # fmt: skip
+    f = decode_frame(unpack(pack(msg)), _hello())
+    assert f.detections is not None and f.detections.class_names == ("bench",)
+    assert np.array_equal(f.detections.masks[0], mask)
+    assert f.color is not None and np.array_equal(f.color, color)
+    assert f.tf[0].parent == "map" and np.allclose(f.tf[0].T, np.eye(4))
+
+
+@pytest.mark.parametrize(
+    ("mutate", "code", "text"),
+    [
+        (lambda m: m.update(v=2), "unsupported_version", "protocol version 2 is not supported"),
+        (lambda m: m["depth"].update(data=b"\x00" * 10), "bad_depth", "raw depth has 10 bytes; 64x48 16UC1 needs 6144"),
+        (lambda m: m.update(color={"format": "jpeg", "data": b"\xff\xd8garbage"}), "bad_color", "is corrupt"),
+        (lambda m: m.update(T_map_camera=[math.nan] * 16), "bad_pose", "NaN or Inf"),
+        (
+            lambda m: m.update(tf=[{**tf_fields("map", "odom", 1, np.eye(4)), "translation": [0, math.nan, 0]}]),
+            "bad_transform",
+            "NaN or Inf",
+        ),
+        (
+            lambda m: m.update(detections=[{"class": "sofa", "score": 0.5, "rle": [3072]}]),
+            "bad_detections",
+            "'sofa' unknown",
+        ),
+        (lambda m: m.update(seq=-1), "bad_frame", "seq must be a non-negative integer"),
+        (lambda m: m.update(depth={"format": "tiff", "data": b""}), "bad_depth", "format 'tiff' unknown"),
+    ],
+)
+def test_bad_frames_get_clear_errors(mutate: object, code: str, text: str) -> None:
+    msg = frame_message(7, 9, encode_depth_blob(_depth_mm(), "raw"))
+    mutate(msg)  # type: ignore[operator]
+    with pytest.raises(ProtocolError, match=text) as info:
+        decode_frame(unpack(pack(msg)), _hello())
+    assert info.value.code == code
+
+
+def test_wrong_size_png_depth() -> None:
+    _ok, buf = cv2.imencode(".png", np.zeros((10, 10), np.uint16))
+    msg = frame_message(0, 0, {"format": "png16", "data": buf.tobytes()})
+    with pytest.raises(ProtocolError, match="depth is 10x10, camera_info says 64x48"):
+        decode_frame(unpack(pack(msg)), _hello())
+
+
+def test_truncated_msgpack() -> None:
+    data = pack(frame_message(0, 0, encode_depth_blob(_depth_mm(), "raw")))
+    with pytest.raises(ProtocolError, match="not valid msgpack") as info:
+        unpack(data[: len(data) // 2])
+    assert info.value.code == "bad_msgpack"
+
+
+def test_bad_hellos() -> None:
+    with pytest.raises(ProtocolError, match="depth_encoding must be"):
+        _hello(depth_encoding="rgb8")
+    with pytest.raises(ProtocolError, match="camera_info"):
+        _hello(camera_info={"width": 64, "height": 48, "k": [0] * 9})
+    with pytest.raises(ProtocolError, match="quaternion has norm"):
+        _hello(T_base_camera={"translation": [0, 0, 0], "rotation": [0, 0, 0, 3]})

@@ -1,0 +1,226 @@
+"""Bad input over a live connection: each message gets its error and the stream goes on."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import websockets
+
+from app.client import ClientError, RobotClient, rest, stream_frames
+from app.protocol import encode_depth_blob, pack, unpack
+from app.simrobot import ensure_map
+from tests.app.helpers import messages
+
+pytestmark = pytest.mark.slow
+
+
+async def _recv_until(ws: Any, kind: str, seq: int | None = None, timeout: float = 30) -> dict[str, Any]:
+    while True:
+        msg = unpack(await asyncio.wait_for(ws.recv(), timeout))
+        if msg["type"] == kind and (seq is None or msg.get("seq") == seq):
+            return msg
+
+
+def test_bad_messages_get_errors_and_the_stream_goes_on(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path
+) -> None:
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+    src, hello, frames = messages(sequence_dir, 12)
+    ensure_map(server.ws, src)
+    url = f"{server.ws}/api/v1/robots/r1/stream"
+
+    async def go() -> None:
+        async with websockets.connect(url, max_size=None, compression=None) as ws:
+            await ws.send(pack(frames[0]))  # before hello
+            err = await _recv_until(ws, "error")
+            assert err["code"] == "hello_required"
+            await ws.send(pack({**hello, "v": 99}))
+            err = await _recv_until(ws, "error")
+            assert err["code"] == "unsupported_version" and "speaks version 1" in err["message"]
+            await ws.send(pack({**hello, "map": "no-such-floor"}))
+            err = await _recv_until(ws, "error")
+            assert err["code"] == "unknown_map"
+            await ws.send(pack(hello))
+            welcome = await _recv_until(ws, "welcome")
+            assert welcome["last_seq"] == -1
+
+            good = iter(frames)
+
+            async def send_good() -> None:
+                f = next(good)
+                await ws.send(pack(f))
+                ack = await _recv_until(ws, "ack", f["seq"])
+                assert ack["status"] == "accepted", ack
+
+            await send_good()
+            data = pack(frames[1])
+            await ws.send(data[: len(data) // 2])  # truncated msgpack
+            assert (await _recv_until(ws, "error"))["code"] == "bad_msgpack"
+            next(good)
+            await send_good()  # frames[2]
+            bad = dict(frames[3])
+            bad["depth"] = encode_depth_blob(np.zeros((10, 10), np.uint16), "png16")
+            await ws.send(pack(bad))
+            err = await _recv_until(ws, "error", 3)
+            assert err["code"] == "bad_depth" and "camera_info says 320x240" in err["message"]
+            assert (await _recv_until(ws, "ack", 3))["status"] == "rejected"
+            next(good)
+            await send_good()  # frames[4]
+            bad = dict(frames[5])
+            bad["color"] = {"format": "jpeg", "data": b"\xff\xd8\xff\xe0 not a jpeg"}
+            await ws.send(pack(bad))
+            assert (await _recv_until(ws, "error", 5))["code"] == "bad_color"
+            next(good)
+            bad = dict(frames[6])
+            bad.pop("tf", None)
+            bad["T_map_camera"] = [math.nan] * 16
+            await ws.send(pack(bad))
+            assert (await _recv_until(ws, "error", 6))["code"] == "bad_pose"
+            next(good)
+            await send_good()  # frames[7]
+            await ws.send(pack(frames[7]))  # a duplicate
+            assert (await _recv_until(ws, "ack", 7))["status"] == "duplicate"
+            await send_good()  # frames[8]
+
+    asyncio.run(go())
+    robot = rest(server.http, "GET", "/api/v1/robots/r1")
+    assert robot["frames_processed"] == 5 and robot["frames_rejected"] == 3 and robot["frames_duplicate"] == 1
+
+
+def test_oversized_message_is_refused_before_it_is_read(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path
+) -> None:
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}", SEMMAP_MAX_MESSAGE_MB="8").start()
+    src, hello, frames = messages(sequence_dir, 10)
+    ensure_map(server.ws, src)
+
+    async def go() -> tuple[int | None, Any]:
+        client = RobotClient(server.ws, "r1", hello)
+        await client.connect()
+        await stream_frames(client, frames[:4])
+        huge = pack({**frames[4], "seq": 4, "junk": b"\x00" * (200 * 1024 * 1024)})
+        try:
+            await client.send(huge, 4)
+            await asyncio.wait_for(client._receiver, 30)  # type: ignore[arg-type]
+        except Exception:
+            pass
+        code = client.closed_code
+        # The robot reconnects and its session goes on where it was.
+        stats = await stream_frames(client, frames[4:], window=4)
+        await client.close()
+        return code, stats
+
+    code, stats = asyncio.run(go())
+    assert code == 1009
+    assert stats.reconnects == 1
+    sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
+    assert len(sessions) == 1 and sessions[0]["last_seq"] == 9 and sessions[0]["frames_processed"] == 10
+
+
+def test_full_queue_drops_oldest_and_counts(server_factory: Any, tmp_path: Path, sequence_dir: Path) -> None:
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}", SEMMAP_QUEUE_FRAMES="2").start()
+    src, hello, frames = messages(sequence_dir, 60)
+    ensure_map(server.ws, src)
+    packed = [(f["seq"], pack(f)) for f in frames]
+    acks: list[dict[str, Any]] = []
+
+    async def go() -> Any:
+        async with RobotClient(server.ws, "r1", hello, on_ack=acks.append) as client:
+            return await stream_frames(client, packed, window=None)  # a camera: never waits
+
+    stats = asyncio.run(go())
+    assert stats.dropped > 0, "the burst never filled the queue"
+    assert sorted(a["seq"] for a in acks) == list(range(60)), "every frame gets exactly one ack"
+    dropped = {a["seq"] for a in acks if a["status"] == "dropped"}
+    assert frames[-1]["seq"] not in dropped, "latest wins: the newest frame is processed"
+    robot = rest(server.http, "GET", "/api/v1/robots/r1")
+    assert robot["frames_dropped"] == len(dropped) == stats.dropped
+    assert robot["frames_processed"] == 60 - len(dropped)
+
+
+def test_text_message_closes_with_1003(server_factory: Any, tmp_path: Path) -> None:
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+
+    async def go() -> int | None:
+        async with websockets.connect(f"{server.ws}/api/v1/robots/r1/stream") as ws:
+            await ws.send("hello as text")
+            with pytest.raises(websockets.ConnectionClosed) as info:
+                await asyncio.wait_for(ws.recv(), 10)
+            return info.value.rcvd.code if info.value.rcvd else None
+
+    assert asyncio.run(go()) == 1003
+
+
+def test_keys_and_roles(server_factory: Any, tmp_path: Path, sequence_dir: Path) -> None:
+    import subprocess
+    import sys
+
+    db = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    env = {"SEMMAP_DATABASE_URL": db}
+    import os
+
+    def key(*args: str) -> str:
+        out = subprocess.run(
+            [sys.executable, "-m", "app.cli", "keys", "create", *args],
+            env={**os.environ, **env},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        return out.strip().splitlines()[-1]
+
+    admin = key("--name", "ops", "--role", "admin")
+    server = server_factory(db).start()
+    with pytest.raises(ClientError, match="HTTP 401 unauthorized"):
+        rest(server.http, "GET", "/api/v1/maps")
+    with pytest.raises(ClientError, match="HTTP 401 unauthorized: this API key is unknown"):
+        rest(server.http, "GET", "/api/v1/maps", "smk_wrong")
+    src, hello, frames = messages(sequence_dir, 8)
+    m = ensure_map(server.ws, src, admin)
+    op = rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "alice", "role": "operator"})["key"]
+    robot = rest(
+        server.http,
+        "POST",
+        "/api/v1/keys",
+        admin,
+        body={"name": "r1", "role": "robot", "robot_id": "r1", "map_id": m["id"]},
+    )["key"]
+    assert rest(server.http, "GET", "/api/v1/maps", op)[0]["name"] == src.map_name
+    with pytest.raises(ClientError, match="HTTP 403 forbidden"):
+        rest(server.http, "POST", "/api/v1/maps", op, body={"name": "x"})
+    with pytest.raises(ClientError, match="HTTP 403 forbidden"):
+        rest(server.http, "GET", "/api/v1/maps", robot)
+
+    async def connect(robot_id: str, k: str | None) -> Any:
+        c = RobotClient(server.ws, robot_id, hello, k)
+        await c.connect()
+        stats = await stream_frames(c, frames)
+        await c.close()
+        return stats
+
+    assert asyncio.run(connect("r1", robot)).accepted == 8
+    with pytest.raises(ClientError):
+        asyncio.run(connect("r2", robot))  # a robot key streams only as its own robot
+    with pytest.raises(ClientError):
+        asyncio.run(connect("r1", None))
+    ready = rest(server.http, "GET", "/api/v1/ready", op)
+    assert ready["dev_mode"] is False
+
+
+def test_refuses_to_serve_beyond_loopback_without_keys(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "app.cli", "serve", "--host", "0.0.0.0", "--port", "1", "--database-url",
+         f"sqlite:///{tmp_path / 'db.sqlite'}"],
+        capture_output=True, text=True, timeout=60, env=dict(os.environ),
+    )  # fmt: skip
+    assert r.returncode != 0
+    assert "refusing to serve on 0.0.0.0 without API keys" in r.stderr + r.stdout
