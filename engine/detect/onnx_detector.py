@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ast
 import json
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -325,6 +326,27 @@ class OnnxDetector:
         )
 
 
+# The shipped model, relative to a source checkout (``models/weights/``); SEMMAP_DETECTOR_MODEL overrides it.
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "weights" / "msyolo-320-int8.onnx"
+
+
+def resolve_model_path(spec: str) -> Path:
+    """``"model"`` -> the shipped MS-YOLO INT8 (or ``$SEMMAP_DETECTOR_MODEL``); otherwise ``spec`` as a path.
+
+    Raises :class:`engine.errors.InputError` for a spec that names no .onnx file and
+    :class:`engine.errors.ModelError` when the file is not there.
+    """
+    if spec == "model":
+        p = Path(os.environ.get("SEMMAP_DETECTOR_MODEL") or DEFAULT_MODEL)
+    else:
+        p = Path(spec)
+        if p.suffix != ".onnx":
+            raise InputError(f"detector: expected 'oracle', 'model' or a path to an .onnx file, got {spec!r}")
+    if not p.is_file():
+        raise ModelError(f"detector model {str(p)!r} does not exist (expected an .onnx file from semmap model export)")
+    return p
+
+
 def load_detector(path: str | Path, threads: int = 1, conf: float = 0.25) -> OnnxDetector:
-    """The detector the service and ``semmap eval --detector PATH.onnx`` run."""
-    return OnnxDetector(path, threads=threads, conf=conf)
+    """The detector the service and ``semmap eval --detector model|PATH.onnx`` run."""
+    return OnnxDetector(resolve_model_path(str(path)), threads=threads, conf=conf)

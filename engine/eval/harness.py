@@ -22,6 +22,7 @@ import numpy as np
 
 from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
+from engine.detect.onnx_detector import load_detector, resolve_model_path
 from engine.errors import InputError
 from engine.eval.methods import METHODS, make_method
 from engine.eval.metrics import pool, public, score, score_by_class
@@ -54,7 +55,7 @@ class EvalConfig:
             raise InputError(f"unknown methods {bad}; expected some of: {', '.join(METHODS)}")
         noise_preset(self.noise)
         if self.detector != "oracle":
-            raise InputError(f"detector {self.detector!r} is not available yet; expected: oracle")
+            resolve_model_path(self.detector)  # "model" or PATH.onnx; ModelError when it is not there
         if not self.seeds or any(s < 0 for s in self.seeds):
             raise InputError(f"seeds must be non-negative integers, got {list(self.seeds)}")
 
@@ -65,7 +66,7 @@ def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
     noise = noise_preset(cfg.noise)
     robot = RobotConfig(width=cfg.width, height=cfg.height)
     run = make_run(world, robot, noise, seed)
-    frames = run.frames(shade=False, max_frames=cfg.max_frames)
+    frames = run.frames(shade=cfg.detector != "oracle", max_frames=cfg.max_frames)  # a model needs shaded colour
     return map_and_score(world, frames, run.intrinsics, run.T_base_camera, cfg, seed)
 
 
@@ -88,6 +89,7 @@ def map_and_score(
     classes = {o.id: o.kind for o in world.objects if o.detectable}
     distractors = {o.id for o in world.objects if not o.detectable}
     det_rng = np.random.default_rng([seed, 2])
+    model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1)
     methods = [make_method(m) for m in cfg.methods]
     buf = TransformBuffer(cache_ns=30_000_000_000)
     buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
@@ -105,7 +107,10 @@ def map_and_score(
         for i, n in zip(ids.tolist(), counts.tolist(), strict=True):
             if i in classes and n >= min_px:
                 seen_frames[i] = seen_frames.get(i, 0) + 1
-        det = oracle_detect(frame.instance_ids, classes, noise.detector, det_rng, distractors)
+        if model is None:
+            det = oracle_detect(frame.instance_ids, classes, noise.detector, det_rng, distractors)
+        else:
+            det = model(frame.color)
         t_map = time.perf_counter()
         T = buf.lookup("map", "camera_optical", frame.stamp_ns)
         obs, _rej = extract_observations(det, frame.depth_m, K, T, frame.stamp_ns)

@@ -15,7 +15,7 @@ from engine.detect.onnx_detector import (
     masks_from_prototypes,
     nms_class_aware,
 )
-from engine.errors import ModelError
+from engine.errors import InputError, ModelError
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
@@ -155,3 +155,27 @@ def test_wrong_model_shape_or_metadata_is_a_model_error(tmp_path: Path) -> None:
         OnnxDetector(_model(tmp_path / "none.onnx", {}))
     with pytest.raises(ModelError, match="do not fit 3 classes"):
         OnnxDetector(_model(tmp_path / "n3.onnx", {"names": "['door', 'bench', 'door_1']"}))
+
+
+def test_model_spec_resolves_to_a_file_or_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from engine.detect.onnx_detector import resolve_model_path
+
+    m = _model(tmp_path / "tiny.onnx")
+    assert resolve_model_path(str(m)) == m
+    monkeypatch.setenv("SEMMAP_DETECTOR_MODEL", str(m))
+    assert resolve_model_path("model") == m
+    with pytest.raises(InputError, match="expected 'oracle', 'model' or a path"):
+        resolve_model_path("yolo")
+    with pytest.raises(ModelError, match="does not exist"):
+        resolve_model_path(str(tmp_path / "gone.onnx"))
+
+
+def test_eval_harness_runs_an_onnx_detector_on_rendered_colour(tmp_path: Path) -> None:
+    from engine.eval.harness import EvalConfig, run_building
+
+    cfg = EvalConfig(seeds=(1,), methods=("naive",), detector=str(_model(tmp_path / "tiny.onnx")), max_frames=4,
+                     workers=1)
+    out = run_building(1, cfg)
+    assert out["frames"] == 4
+    # the tiny model reports the same three instances in every frame
+    assert out["methods"]["naive"]["overall"]["raw_detections"] == 4 * 3
