@@ -1,9 +1,197 @@
-"""``semmap bench ingest``: the whole service path for one robot, measured."""
+"""``semmap bench ingest``: the whole service path for one robot at 640x480, measured.
+
+websocket -> msgpack -> decode (PNG-16 depth, JPEG colour, RLE masks) -> detect -> register ->
+database -> ack. The server is ``semmap serve`` in its own process on loopback with a fresh SQLite
+database; the robot side streams pre-encoded frames (so the client's encoding is not measured) with
+a window of unacknowledged frames, i.e. as fast as the server sustains. The baseline, measured in the
+same run on the same frames, is the engine alone in this process (decode + map_frame, no network,
+no database): the ratio is what the service costs on top of the engine.
+"""
 
 from __future__ import annotations
 
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
 from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _frames(n: int, seed: int, with_detections: bool) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
+    from app.simrobot import frame_messages, live_source
+
+    src = live_source(seed, "default", (640, 480), n)
+    return src, src.hello(), list(frame_messages(src, color=True, detections=with_detections))
+
+
+def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detector: Any) -> dict[str, Any]:
+    from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
+    from engine.pipeline import map_frame
+    from engine.registration import Registrar
+    from engine.tf import TransformBuffer
+
+    hello = parse_hello(unpack(pack(hello_msg)))
+    tf = TransformBuffer(cache_ns=30_000_000_000)
+    tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
+    reg = Registrar()
+    packed = [pack(f) for f in frames]
+    times = []
+    for raw in packed:
+        t0 = time.perf_counter()
+        msg = unpack(raw)
+        for e in parse_tf_edges(msg.get("tf")):
+            tf.add(e.parent, e.child, e.stamp_ns, e.T)
+        f = decode_frame(msg, hello)
+        det = f.detections if f.detections is not None else detector(f.color)
+        T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
+        map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns)
+        times.append(time.perf_counter() - t0)
+    ms = np.asarray(times) * 1000
+    return {
+        "fps": len(times) / float(ms.sum() / 1000),
+        "median_ms": float(np.median(ms)),
+        "landmarks": len(reg.landmarks()),
+    }
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _service(
+    src: Any, hello: dict[str, Any], frames: list[dict[str, Any]], env: dict[str, str], window: int
+) -> dict[str, Any]:
+    from app.client import RobotClient, rest, stream_frames
+    from app.protocol import pack
+    from app.simrobot import ensure_map
+
+    port = _free_port()
+    with tempfile.TemporaryDirectory() as tmp:
+        full_env = {**os.environ, "SEMMAP_DATABASE_URL": f"sqlite:///{tmp}/bench.db", **env}
+        log = open(Path(tmp) / "server.log", "wb")  # noqa: SIM115
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
+            cwd=ROOT, env=full_env, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        base = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    urllib.request.urlopen(base + "/api/v1/health", timeout=1).read()
+                    break
+                except OSError:
+                    if proc.poll() is not None or time.monotonic() > deadline:
+                        raise RuntimeError(
+                            "bench server did not start:\n" + (Path(tmp) / "server.log").read_text()[-3000:]
+                        ) from None
+                    time.sleep(0.1)
+            ensure_map(base, src)
+            packed = [(f["seq"], pack(f)) for f in frames]
+            warm = min(10, len(packed) // 5)
+
+            async def go() -> tuple[Any, float]:
+                async with RobotClient(f"ws://127.0.0.1:{port}", "bench", hello) as client:
+                    await stream_frames(client, packed[:warm], window=window)
+                    t0 = time.perf_counter()
+                    stats = await stream_frames(client, packed[warm:], window=window)
+                    return stats, time.perf_counter() - t0
+
+            stats, wall = asyncio.run(go())
+            robot = rest(base, "GET", "/api/v1/robots/bench")
+        finally:
+            proc.terminate()
+            proc.wait(20)
+    n = len(frames) - warm
+    lat = stats.latency_ms[warm:] or stats.latency_ms
+    rtt = stats.rtt_ms[warm:] or stats.rtt_ms
+    return {
+        "frames": n,
+        "fps": n / wall,
+        "accepted": stats.accepted,
+        "dropped": stats.dropped,
+        "rejected": stats.rejected,
+        "server_latency_ms": {"p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95))},
+        "round_trip_ms": {"p50": float(np.percentile(rtt, 50)), "p95": float(np.percentile(rtt, 95))},
+        "stage_ms_p50": robot.get("stage_ms_p50", {}),
+        "landmarks": robot.get("landmark_events"),
+    }
+
+
+def cmd_bench_ingest(args: argparse.Namespace) -> int:
+    report: dict[str, Any] = {"frames": args.frames, "resolution": "640x480", "window": args.window, "paths": {}}
+    paths = ["oracle", "model"] if args.detector == "both" else [args.detector]
+    for path in paths:
+        env: dict[str, str] = {}
+        detector = None
+        if path == "model":
+            model = Path(args.model)
+            if not model.is_file():
+                print(f"model path: skipped, no model at {model} (train and export one: semmap model --help)")
+                report["paths"]["model"] = {"skipped": f"no model at {model}"}
+                continue
+            from app.detector import load
+
+            detector = load(model, args.threads)
+            env = {"SEMMAP_DETECTOR": str(model.resolve()), "SEMMAP_DETECTOR_THREADS": str(args.threads)}
+        print(f"[{path}] rendering {args.frames} frames of building {args.seed} ...", flush=True)
+        src, hello, frames = _frames(args.frames, args.seed, with_detections=(path == "oracle"))
+        base = _engine_only(hello, frames, detector)
+        runs = [_service(src, hello, frames, env, args.window) for _ in range(args.repeat)]
+        fps = statistics.median(r["fps"] for r in runs)
+        out = {
+            "engine_only": base,
+            "service_runs": runs,
+            "service_fps_median": fps,
+            "ratio_service_to_engine": fps / base["fps"],
+        }
+        report["paths"][path] = out
+        best = runs[len(runs) // 2]
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in best["stage_ms_p50"].items())
+        print(
+            f"[{path}] service {fps:.1f} frames/s (median of {len(runs)}), server latency p50 "
+            f"{best['server_latency_ms']['p50']:.1f} ms p95 {best['server_latency_ms']['p95']:.1f} ms, "
+            f"round trip p50 {best['round_trip_ms']['p50']:.1f} ms; dropped {best['dropped']}\n"
+            f"[{path}] per stage (ms, p50): {stages}\n"
+            f"[{path}] baseline engine-only {base['fps']:.1f} frames/s (median {base['median_ms']:.1f} ms); "
+            f"ratio service/engine {fps / base['fps']:.2f}"
+        )
+    if args.json:
+        p = Path(args.json)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {p}")
+    return 0
 
 
 def add_bench_ingest(bench_sub: Any) -> None:
-    _ = bench_sub
+    bi = bench_sub.add_parser(
+        "ingest",
+        help="the whole service path for one robot at 640x480: frames/s, latency, time per stage",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    bi.add_argument("--frames", type=int, default=150, help="frames streamed per run (default 150)")
+    bi.add_argument("--repeat", type=int, default=3, help="service runs (median reported; default 3)")
+    bi.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
+    bi.add_argument("--detector", choices=["oracle", "model", "both"], default="both")
+    bi.add_argument("--model", default=str(ROOT / "models" / "weights" / "msyolo-int8.onnx"), help="ONNX model")
+    bi.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the model (default 1)")
+    bi.add_argument("--window", type=int, default=4, help="unacknowledged frames allowed (default 4)")
+    bi.add_argument("--json", metavar="PATH", help="write the report as JSON here")
+    bi.set_defaults(func=cmd_bench_ingest)

@@ -44,10 +44,11 @@ def build_server(settings: Any) -> Any:
     from app.db.core import DatabaseError
     from app.main import create_app
     from app.service import Service
+    from engine.errors import SemmapError
 
     try:
         service = Service(settings)
-    except DatabaseError as exc:
+    except (DatabaseError, SemmapError) as exc:
         raise SystemExit(f"semmap: error: {exc}") from exc
     if service.keys.count() == 0 and not is_loopback(settings.host):
         service.close()

@@ -1,0 +1,23 @@
+"""The server-side detector: the MS-YOLO ONNX model on onnxruntime (engine.detect), fed BGR frames."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from engine.detections import Detections
+
+
+def load(path: str | Path, threads: int = 1) -> Callable[[NDArray[np.uint8]], Detections]:
+    """A callable BGR image -> Detections (frames are decoded by OpenCV, the model wants RGB)."""
+    from engine.detect.onnx_detector import OnnxDetector
+
+    model = OnnxDetector(path, threads=threads)
+
+    def detect(bgr: NDArray[np.uint8]) -> Detections:
+        return model(np.ascontiguousarray(bgr[..., ::-1]))
+
+    return detect
