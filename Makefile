@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 FIXTURES ?= ../shared/fixtures
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup demo offline test lint bench clean
 
 $(BIN)/semmap: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -14,8 +14,13 @@ $(BIN)/semmap: pyproject.toml
 
 setup: $(BIN)/semmap
 
+# The service with a simulated robot patrolling building 1 (oracle detections); Ctrl-C stops it.
 demo: setup
 	$(BIN)/semmap import paper $(FIXTURES)/paper-map1 --out out/paper-map1
+	$(BIN)/semmap demo
+
+# The offline jobs: real-data checks and a one-building evaluation.
+offline: setup
 	$(BIN)/semmap rgbd $(FIXTURES)/redwood-rgbd --out out/redwood-map
 	$(BIN)/semmap eval --seeds 1 --workers 1 --json out/eval-seed1.json
 
@@ -26,6 +31,7 @@ test: setup
 
 bench: setup
 	$(BIN)/semmap bench engine --json out/bench-engine.json
+	$(BIN)/semmap bench ingest --json out/bench-ingest.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache

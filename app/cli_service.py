@@ -173,6 +173,7 @@ def cmd_robot_sim(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------ demo
 def cmd_demo(args: argparse.Namespace) -> int:
     settings = _settings(args)
+    settings.log_level = "warning"
     _logging("warning")
     server = build_server(settings)
     thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
@@ -184,7 +185,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         time.sleep(0.05)
     base = f"http://{settings.host}:{settings.port}"
     print(f"semmap demo: service on {base} (database {settings.database_url})")
-    print(f"  dashboard:   {base}/")
+    from app.main import FRONTEND
+
+    if (FRONTEND / "index.html").exists():
+        print(f"  dashboard:   {base}/")
     print(f"  API docs:    {base}/docs")
     print(f"  landmarks:   {base}/api/v1/maps/sim-building-{args.seed}/landmarks")
     cmd = [
