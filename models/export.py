@@ -5,7 +5,12 @@
 
 writes ``<out>.onnx`` (FP32, opset 17, static 1x3xSxS) and ``<out>-int8.onnx``: static QDQ quantisation with
 unsigned 8-bit activations and per-channel signed 8-bit weights, calibrated (min-max) on letterboxed
-training images. Both carry ultralytics' metadata (``names``, ``imgsz``, ``stride``, ``task``) plus
+training images. Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread,
+same run) QDQ on every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around
+SiLU, Add, Concat cost what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
+(an untrained checkpoint, training running beside it: ratios only).
+
+Both carry ultralytics' metadata (``names``, ``imgsz``, ``stride``, ``task``) plus
 ``semmap_classes`` / ``semmap_imgsz`` / ``semmap_precision`` that :class:`engine.detect.OnnxDetector` reads.
 """
 
@@ -85,15 +90,8 @@ class _Reader:
         self._it = self._gen()
 
 
-def attention_matmuls(path: Path) -> list[str]:
-    """Names of the MatMul nodes (the SHViT attention products) in an exported graph."""
-    import onnx
-
-    return [n.name for n in onnx.load(str(path)).graph.node if n.op_type == "MatMul"]
-
-
 def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int = 200,
-                quantize_attention: bool = False) -> Path:
+                op_types: tuple[str, ...] = ("Conv",)) -> Path:
     """Static QDQ INT8 (uint8 activations, per-channel int8 weights), min-max calibrated on training images."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -104,7 +102,6 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
         quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
         input_name = ort.InferenceSession(str(pre), providers=["CPUExecutionProvider"]).get_inputs()[0].name
         reader = _Reader(calibration_images(data_dir, n_calib), imgsz, input_name)
-        exclude = [] if quantize_attention else attention_matmuls(pre)
         quantize_static(
             str(pre), str(out), reader,
             quant_format=QuantFormat.QDQ,
@@ -112,11 +109,11 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
             weight_type=QuantType.QInt8,
             per_channel=True,
             calibrate_method=CalibrationMethod.MinMax,
-            nodes_to_exclude=exclude,
+            op_types_to_quantize=list(op_types),
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
     _set_metadata(out, {"semmap_precision": "int8-qdq", "semmap_calibration_images": str(n_calib),
-                        "semmap_float_nodes": json.dumps(exclude)})
+                        "semmap_quantized_ops": json.dumps(list(op_types))})
     return out
 
 
@@ -127,8 +124,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output path without suffix: writes OUT.onnx and OUT-int8.onnx")
     p.add_argument("--calib-images", type=int, default=200)
     p.add_argument("--no-int8", action="store_true")
-    p.add_argument("--quantize-attention", action="store_true",
-                   help="also quantise the attention MatMuls (default: left in float)")
+    p.add_argument("--int8-ops", nargs="+", default=["Conv"], metavar="OP",
+                   help="ONNX op types to quantise (default: Conv; e.g. Conv MatMul)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"FP32: {fp32} ({fp32.stat().st_size / 1e6:.1f} MB)")
     if not a.no_int8:
         q = export_int8(fp32, Path(a.data), a.imgsz, out.with_name(out.name + "-int8.onnx"), a.calib_images,
-                        a.quantize_attention)
+                        tuple(a.int8_ops))
         print(f"INT8 QDQ: {q} ({q.stat().st_size / 1e6:.1f} MB)")
     return 0
 
