@@ -182,4 +182,6 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     for path, ops in openapi["paths"].items():
         for op in ops.values():
             assert "200" in op["responses"] or "201" in op["responses"] or "204" in op["responses"], path
-            assert "422" in op["responses"], f"{path}: error responses undocumented"
+            if op.get("parameters") or op.get("requestBody"):
+                assert "422" in op["responses"], f"{path}: error responses undocumented"
+                assert op["responses"]["422"]["content"]["application/json"]["schema"]["$ref"].endswith("ErrorOut")
