@@ -54,6 +54,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
                 settings.host,
             )
         svc.bus.bind(asyncio.get_running_loop())
+        await asyncio.to_thread(svc.start_viewer)
         app.state.service = svc
         log.info(
             "semmap %s: database %s (schema %s), detector %s",
@@ -108,4 +109,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     def metrics(request: Request) -> Response:
         return Response(request.app.state.service.metrics.render(), media_type="text/plain; version=0.0.4")
 
+    if (FRONTEND / "index.html").exists():
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="dashboard")
     return app

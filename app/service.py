@@ -246,6 +246,8 @@ class RobotStream:
         self.tf = TransformBuffer(cache_ns=30_000_000_000)
         self.tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
         self.tf_lock = threading.Lock()
+        self.last_view: tuple[np.ndarray, np.ndarray | None] | None = None
+        """(T_map_camera, small RGB image) of the last mapped frame, for the 3D view."""
         self._queue: deque[_Queued] = deque()
         self._cond = threading.Condition()
         self._stop = False
@@ -365,6 +367,13 @@ class RobotStream:
                 )
             t4 = time.perf_counter()
             st.stage("database", t4 - t3)
+        viewer = self.service.viewer
+        if viewer is not None:
+            from app.viewer import thumbnail
+
+            self.last_view = (T, thumbnail(frame.color))
+            if result.observations:
+                viewer.add_points(self.map_id, np.concatenate([o.points_map[::4] for o in result.observations]))
         st.processed_at.append(time.monotonic())
         st.last_frame_at = time.time()
         st.last_pose = [float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 2], T[0, 2]))]
@@ -508,7 +517,16 @@ class Service:
         last = self.last_stats.get(robot_id)
         return {**last, "connected": False} if last else None
 
+    def start_viewer(self) -> None:
+        if self.settings.viewer and self.viewer is None:
+            from app.viewer import Viewer
+
+            self.viewer = Viewer(self, self.settings.host, self.settings.viewer_port)
+
     def close(self) -> None:
+        if self.viewer is not None:
+            self.viewer.close()
+            self.viewer = None
         for stream in list(self.streams.values()):
             stream.close(drain=False, timeout=5.0)
         with self._maps_lock:

@@ -26,7 +26,7 @@ class Settings(BaseSettings):
     queue_frames: int = Field(default=8, ge=1, le=1024, description="unprocessed frames kept per robot")
     max_message_mb: float = Field(default=32.0, gt=0, description="websocket messages larger than this are refused")
     landmark_flush_s: float = Field(default=2.0, ge=0, description="how often a landmark's fused points are saved")
-    viewer: bool = Field(default=False, description="start the viser 3D view")
+    viewer: bool = Field(default=True, description="start the viser 3D view (its own port, see viewer_port)")
     viewer_port: int = 8081
     log_level: str = "info"
 

@@ -140,6 +140,13 @@ def viewer(svc: Service = Depends(get_service), _p: Principal = READ) -> ViewerO
     return ViewerOut(enabled=True, url=v.url, port=v.port)
 
 
+@router.get("/classes", tags=["health"], summary="The landmark classes and their display colours")
+def classes() -> list[dict[str, Any]]:
+    from app.viewer import CLASS_COLORS
+
+    return [{"name": c, "color": "#{:02x}{:02x}{:02x}".format(*CLASS_COLORS[c])} for c in CLASSES]
+
+
 # ------------------------------------------------------------------ maps
 @router.get("/maps", response_model=list[MapOut], tags=["maps"], responses=error_responses())
 def list_maps(db: Session = Depends(_db), _p: Principal = READ) -> list[MapOut]:

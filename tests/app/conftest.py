@@ -77,7 +77,7 @@ class Server:
         self.db_url = db_url
         self.port = free_port()
         self.log_path = log_path
-        self.env = {**os.environ, "SEMMAP_DATABASE_URL": db_url, **env}
+        self.env = {**os.environ, "SEMMAP_DATABASE_URL": db_url, "SEMMAP_VIEWER": "0", **env}
         self.proc: subprocess.Popen[bytes] | None = None
 
     @property

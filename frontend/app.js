@@ -1,0 +1,414 @@
+// semmap dashboard: plain ES module, no build step, no CDN. Talks to /api/v1 and /api/v1/events.
+
+const $ = (sel) => document.querySelector(sel);
+const state = {
+  key: localStorage.getItem("semmap.key") || "",
+  maps: [], map: null, grid: null, landmarks: [], classes: [], colors: {},
+  hidden: new Set(), search: "", selected: null,
+  robots: [], trails: {}, goal: null, path: null,
+  view: { scale: 40, tx: 40, ty: 400, fitted: false },
+  series: [], hover: null,
+};
+
+// ------------------------------------------------------------------ API
+async function api(path, opts = {}) {
+  const headers = { ...(opts.headers || {}) };
+  if (state.key) headers["Authorization"] = `Bearer ${state.key}`;
+  if (opts.json !== undefined) { headers["Content-Type"] = "application/json"; opts.body = JSON.stringify(opts.json); }
+  const resp = await fetch(path, { ...opts, headers });
+  if (resp.status === 401) { askKey(); throw new Error("an API key is needed"); }
+  if (!resp.ok) {
+    let msg = `${resp.status}`;
+    try { const e = await resp.json(); msg = e.error ? `${e.error.code}: ${e.error.message}` : msg; } catch (_) { /* not JSON */ }
+    throw new Error(msg);
+  }
+  if (resp.status === 204) return null;
+  const type = resp.headers.get("content-type") || "";
+  return type.includes("json") ? resp.json() : resp.blob();
+}
+
+function askKey() {
+  const input = $("#api-key");
+  input.hidden = false;
+  input.onchange = () => { state.key = input.value.trim(); localStorage.setItem("semmap.key", state.key); location.reload(); };
+}
+
+function notify(err) { console.warn("semmap:", err.message || err); }
+
+// ------------------------------------------------------------------ maps
+async function loadMaps() {
+  state.maps = await api("/api/v1/maps");
+  const sel = $("#map-select");
+  sel.innerHTML = "";
+  for (const m of state.maps) {
+    const o = document.createElement("option");
+    o.value = m.id; o.textContent = m.name;
+    sel.appendChild(o);
+  }
+  const wanted = Number(new URLSearchParams(location.search).get("map")) || (state.map && state.map.id);
+  const pick = state.maps.find((m) => m.id === wanted) || state.maps[state.maps.length - 1];
+  if (pick && (!state.map || state.map.id !== pick.id)) await selectMap(pick.id);
+  if (pick) sel.value = String(pick.id);
+}
+
+async function selectMap(id) {
+  state.map = state.maps.find((m) => m.id === Number(id)) || null;
+  state.grid = null; state.selected = null; state.trails = {}; state.view.fitted = false;
+  $("#details").hidden = true;
+  if (!state.map) return;
+  if (state.map.has_grid) {
+    const blob = await api(`/api/v1/maps/${state.map.id}/occupancy.png`);
+    const img = new Image();
+    img.src = URL.createObjectURL(blob);
+    await img.decode();
+    state.grid = { img, res: state.map.resolution, ox: state.map.origin[0], oy: state.map.origin[1], w: state.map.width, h: state.map.height };
+  }
+  await refreshLandmarks();
+  fit();
+}
+
+// ------------------------------------------------------------------ landmarks
+async function refreshLandmarks() {
+  if (!state.map) return;
+  state.landmarks = await api(`/api/v1/maps/${state.map.id}/landmarks`);
+  renderFilters();
+  renderTable();
+  draw();
+  if (state.selected && !state.landmarks.find((l) => l.id === state.selected)) { state.selected = null; $("#details").hidden = true; }
+}
+
+let refreshTimer = null;
+function scheduleRefresh() {
+  if (refreshTimer) return;
+  refreshTimer = setTimeout(() => { refreshTimer = null; refreshLandmarks().catch(notify); }, 400);
+}
+
+function visible() {
+  const q = state.search.toLowerCase();
+  return state.landmarks.filter((l) => !state.hidden.has(l.class_name) &&
+    (!q || String(l.id) === q || l.class_name.includes(q) || (l.notes || "").toLowerCase().includes(q)));
+}
+
+function renderFilters() {
+  const box = $("#class-filters");
+  const counts = {};
+  for (const l of state.landmarks) counts[l.class_name] = (counts[l.class_name] || 0) + 1;
+  box.innerHTML = "";
+  for (const c of state.classes) {
+    const label = document.createElement("label");
+    const cb = document.createElement("input");
+    cb.type = "checkbox"; cb.checked = !state.hidden.has(c.name); cb.dataset.class = c.name;
+    cb.onchange = () => { cb.checked ? state.hidden.delete(c.name) : state.hidden.add(c.name); renderTable(); draw(); };
+    label.append(cb, Object.assign(document.createElement("i"), { style: `background:${c.color}` }), `${c.name} `,
+      Object.assign(document.createElement("b"), { textContent: counts[c.name] || 0, className: "count" }));
+    box.appendChild(label);
+  }
+  $("#legend").innerHTML = state.classes.map((c) => `<span><i style="background:${c.color}"></i>${c.name}</span>`).join("");
+}
+
+function ago(ns) {
+  if (!ns) return "–";
+  const s = Date.now() / 1000 - ns / 1e9;
+  if (s < 0 || s > 1e8) return new Date(ns / 1e6).toISOString().slice(11, 19);
+  return s < 60 ? `${s.toFixed(0)} s ago` : s < 3600 ? `${(s / 60).toFixed(0)} min ago` : `${(s / 3600).toFixed(1)} h ago`;
+}
+
+function renderTable() {
+  const body = $("#landmarks tbody");
+  body.innerHTML = "";
+  for (const l of visible()) {
+    const tr = document.createElement("tr");
+    tr.dataset.id = l.id;
+    if (l.id === state.selected) tr.classList.add("selected");
+    if (l.verified) tr.classList.add("verified");
+    const f = l.footprint;
+    tr.innerHTML = `<td>${l.id}</td><td><i style="display:inline-block;width:9px;height:9px;background:${state.colors[l.class_name]}"></i> ${l.class_name}</td>` +
+      `<td>${f.cx.toFixed(2)}, ${f.cy.toFixed(2)}</td><td>${f.length.toFixed(2)} × ${f.width.toFixed(2)} × ${l.height.toFixed(2)}</td>` +
+      `<td>${l.confidence.toFixed(2)}</td><td>${ago(l.last_seen_ns)}</td>`;
+    tr.onclick = () => select(l.id);
+    body.appendChild(tr);
+  }
+  $("#status [data-k=landmarks] b").textContent = state.landmarks.length;
+}
+
+async function select(id) {
+  state.selected = id;
+  renderTable(); draw();
+  const l = await api(`/api/v1/landmarks/${id}`);
+  $("#details").hidden = false;
+  $("#details-title").textContent = `${l.class_name} #${l.id}${l.verified ? " (verified)" : ""}`;
+  const f = l.footprint;
+  const fields = {
+    "detected as": l.detected_class, state: l.state, centre: `${f.cx.toFixed(3)}, ${f.cy.toFixed(3)} m`,
+    footprint: `${f.length.toFixed(2)} × ${f.width.toFixed(2)} m, yaw ${(f.yaw * 180 / Math.PI).toFixed(0)}°`,
+    height: `${l.z_min.toFixed(2)} – ${l.z_max.toFixed(2)} m`, confidence: l.confidence.toFixed(3),
+    observations: l.n_observations, "mean score": l.mean_score.toFixed(2), notes: l.notes || "–",
+  };
+  $("#details-fields").innerHTML = Object.entries(fields).map(([k, v]) => `<dt>${k}</dt><dd data-field="${k}">${v}</dd>`).join("");
+  $("#history").innerHTML = l.history.map((h) => `<li>${h.at.slice(0, 19).replace("T", " ")} · ${h.kind} · ${h.actor}${h.detail && h.detail.reason ? " · " + h.detail.reason : ""}</li>`).join("");
+  const sel = $("#relabel");
+  sel.innerHTML = state.classes.map((c) => `<option ${c.name === l.class_name ? "selected" : ""}>${c.name}</option>`).join("");
+}
+
+async function correct(kind) {
+  const id = state.selected;
+  if (!id) return;
+  try {
+    if (kind === "relabel") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { class_name: $("#relabel").value } });
+    if (kind === "verify") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { verified: true } });
+    if (kind === "delete") { await api(`/api/v1/landmarks/${id}`, { method: "DELETE" }); state.selected = null; $("#details").hidden = true; }
+    await refreshLandmarks();
+    if (state.selected) await select(state.selected);
+  } catch (e) { notify(e); alert(`correction failed: ${e.message}`); }
+}
+
+// ------------------------------------------------------------------ 2D map
+const canvas = $("#map");
+const ctx = canvas.getContext("2d");
+const toScreen = (x, y) => [state.view.tx + x * state.view.scale, state.view.ty - y * state.view.scale];
+window.semmapView = { toScreen: (x, y) => toScreen(x, y) };  // for tests and the console
+const toWorld = (sx, sy) => [(sx - state.view.tx) / state.view.scale, (state.view.ty - sy) / state.view.scale];
+
+function fit() {
+  const r = canvas.getBoundingClientRect();
+  let x0, y0, x1, y1;
+  if (state.grid) {
+    const g = state.grid;
+    [x0, y0, x1, y1] = [g.ox, g.oy, g.ox + g.w * g.res, g.oy + g.h * g.res];
+  } else if (state.landmarks.length) {
+    const xs = state.landmarks.map((l) => l.footprint.cx), ys = state.landmarks.map((l) => l.footprint.cy);
+    [x0, y0, x1, y1] = [Math.min(...xs) - 2, Math.min(...ys) - 2, Math.max(...xs) + 2, Math.max(...ys) + 2];
+  } else return;
+  const s = Math.min(r.width / (x1 - x0 || 1), r.height / (y1 - y0 || 1)) * 0.95;
+  state.view.scale = s;
+  state.view.tx = (r.width - (x1 - x0) * s) / 2 - x0 * s;
+  state.view.ty = r.height - (r.height - (y1 - y0) * s) / 2 + y0 * s;
+  state.view.fitted = true;
+  draw();
+}
+
+function corners(f) {
+  const c = Math.cos(f.yaw), s = Math.sin(f.yaw), hl = Math.max(f.length, 0.05) / 2, hw = Math.max(f.width, 0.05) / 2;
+  return [[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw]].map(([a, b]) => [f.cx + c * a - s * b, f.cy + s * a + c * b]);
+}
+
+function inside(l, x, y) {
+  const f = l.footprint, c = Math.cos(f.yaw), s = Math.sin(f.yaw);
+  const dx = x - f.cx, dy = y - f.cy;
+  const pad = 0.08;
+  return Math.abs(dx * c + dy * s) <= Math.max(f.length, 0.05) / 2 + pad && Math.abs(-dx * s + dy * c) <= Math.max(f.width, 0.05) / 2 + pad;
+}
+
+function draw() {
+  const dpr = window.devicePixelRatio || 1;
+  const r = canvas.getBoundingClientRect();
+  if (canvas.width !== Math.round(r.width * dpr) || canvas.height !== Math.round(r.height * dpr)) {
+    canvas.width = Math.round(r.width * dpr); canvas.height = Math.round(r.height * dpr);
+  }
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  ctx.fillStyle = "#cfd4da"; ctx.fillRect(0, 0, r.width, r.height);
+  if (state.grid) {
+    const g = state.grid;
+    const [sx, sy] = toScreen(g.ox, g.oy + g.h * g.res);
+    ctx.imageSmoothingEnabled = false;
+    ctx.drawImage(g.img, sx, sy, g.w * g.res * state.view.scale, g.h * g.res * state.view.scale);
+  }
+  let drawn = 0;
+  for (const l of visible()) {
+    const pts = corners(l.footprint).map(([x, y]) => toScreen(x, y));
+    ctx.beginPath();
+    pts.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+    ctx.closePath();
+    const color = state.colors[l.class_name] || "#000";
+    ctx.fillStyle = color + (l.id === state.selected ? "dd" : "88");
+    ctx.fill();
+    ctx.lineWidth = l.id === state.selected ? 3 : 1.5;
+    ctx.strokeStyle = l.id === state.selected ? "#000" : color;
+    ctx.stroke();
+    // A marker keeps small objects visible when zoomed out.
+    const [mx, my] = toScreen(l.footprint.cx, l.footprint.cy);
+    ctx.beginPath(); ctx.arc(mx, my, 4, 0, 2 * Math.PI);
+    ctx.fillStyle = color; ctx.fill(); ctx.lineWidth = 1; ctx.strokeStyle = "#fff"; ctx.stroke();
+    drawn += 1;
+  }
+  canvas.dataset.footprints = String(drawn);
+  if (state.path && state.path.length > 1) {
+    ctx.beginPath();
+    state.path.forEach(([x, y], i) => { const [sx, sy] = toScreen(x, y); i ? ctx.lineTo(sx, sy) : ctx.moveTo(sx, sy); });
+    ctx.strokeStyle = "#00c853"; ctx.lineWidth = 3; ctx.stroke();
+  }
+  if (state.goal) {
+    const p = state.goal.pose.position, q = state.goal.pose.orientation;
+    const yaw = 2 * Math.atan2(q.z, q.w);
+    drawArrow(p.x, p.y, yaw, "#00c853");
+  }
+  for (const [rid, trail] of Object.entries(state.trails)) {
+    if (trail.length > 1) {
+      ctx.beginPath();
+      trail.forEach(([x, y], i) => { const [sx, sy] = toScreen(x, y); i ? ctx.lineTo(sx, sy) : ctx.moveTo(sx, sy); });
+      ctx.strokeStyle = "rgba(255,160,0,.8)"; ctx.lineWidth = 2; ctx.stroke();
+    }
+    const last = trail[trail.length - 1];
+    if (last) { drawArrow(last[0], last[1], last[2], "#ff8f00"); labelAt(last[0], last[1], rid); }
+  }
+}
+
+function drawArrow(x, y, yaw, color) {
+  const [sx, sy] = toScreen(x, y);
+  const s = 12;
+  ctx.save(); ctx.translate(sx, sy); ctx.rotate(-yaw);
+  ctx.beginPath(); ctx.moveTo(s, 0); ctx.lineTo(-s * 0.6, s * 0.6); ctx.lineTo(-s * 0.6, -s * 0.6); ctx.closePath();
+  ctx.fillStyle = color; ctx.fill(); ctx.strokeStyle = "#000"; ctx.lineWidth = 1; ctx.stroke();
+  ctx.restore();
+}
+
+function labelAt(x, y, text) {
+  const [sx, sy] = toScreen(x, y);
+  ctx.fillStyle = "#000"; ctx.font = "12px system-ui"; ctx.fillText(text, sx + 10, sy - 10);
+}
+
+function hit(ev) {
+  const r = canvas.getBoundingClientRect();
+  const [x, y] = toWorld(ev.clientX - r.left, ev.clientY - r.top);
+  return visible().find((l) => inside(l, x, y)) || null;
+}
+
+let drag = null;
+canvas.addEventListener("mousedown", (ev) => { drag = { x: ev.clientX, y: ev.clientY, moved: false }; canvas.classList.add("dragging"); });
+window.addEventListener("mouseup", () => { canvas.classList.remove("dragging"); setTimeout(() => { drag = null; }, 0); });
+canvas.addEventListener("mousemove", (ev) => {
+  if (drag && (ev.buttons & 1)) {
+    const dx = ev.clientX - drag.x, dy = ev.clientY - drag.y;
+    if (Math.abs(dx) + Math.abs(dy) > 2) drag.moved = true;
+    state.view.tx += dx; state.view.ty += dy; drag.x = ev.clientX; drag.y = ev.clientY;
+    draw();
+    return;
+  }
+  const l = hit(ev);
+  const tip = $("#tooltip");
+  if (!l) { tip.hidden = true; return; }
+  const r = canvas.getBoundingClientRect();
+  tip.hidden = false;
+  tip.style.left = `${ev.clientX - r.left + 14}px`; tip.style.top = `${ev.clientY - r.top + 10}px`;
+  tip.textContent = `#${l.id} ${l.class_name} · ${l.footprint.length.toFixed(2)}×${l.footprint.width.toFixed(2)} m · conf ${l.confidence.toFixed(2)}`;
+});
+canvas.addEventListener("mouseleave", () => { $("#tooltip").hidden = true; });
+canvas.addEventListener("click", (ev) => {
+  if (drag && drag.moved) return;
+  const l = hit(ev);
+  if (l) select(l.id).catch(notify);
+});
+canvas.addEventListener("wheel", (ev) => {
+  ev.preventDefault();
+  const r = canvas.getBoundingClientRect();
+  const mx = ev.clientX - r.left, my = ev.clientY - r.top;
+  const [wx, wy] = toWorld(mx, my);
+  const k = Math.exp(-ev.deltaY * 0.0015);
+  state.view.scale = Math.min(Math.max(state.view.scale * k, 2), 800);
+  state.view.tx = mx - wx * state.view.scale; state.view.ty = my + wy * state.view.scale;
+  draw();
+}, { passive: false });
+window.addEventListener("resize", () => (state.view.fitted ? fit() : draw()));
+
+// ------------------------------------------------------------------ live status
+async function refreshRobots() {
+  state.robots = await api("/api/v1/robots");
+  const mine = state.robots.filter((r) => r.connected && (!state.map || r.map_id === state.map.id));
+  const sum = (k) => mine.reduce((a, r) => a + (r[k] || 0), 0);
+  const set = (k, v) => { $(`#status [data-k=${k}] b`).textContent = v; };
+  set("robots", mine.length);
+  set("fps", mine.length ? sum("fps").toFixed(1) : "–");
+  set("dropped", sum("frames_dropped"));
+  let detections = 0;
+  if (state.map) {
+    const sessions = await api(`/api/v1/sessions?map_id=${state.map.id}`);
+    detections = sessions.reduce((a, s) => a + s.detections, 0);
+  }
+  set("detections", detections);
+  set("rer", detections ? (1 - state.landmarks.length / detections).toFixed(3) : "–");
+  const lat = mine.find((r) => r.latency_ms && r.latency_ms.p50 !== null);
+  set("latency", lat ? `${lat.latency_ms.p50.toFixed(0)} / ${lat.latency_ms.p95.toFixed(0)} ms` : "–");
+  for (const r of mine) if (r.pose) addPose(r.id, r.pose);
+  state.series.push({ t: Date.now(), landmarks: state.landmarks.length, detections });
+  if (state.series.length > 180) state.series.shift();
+  drawChart();
+}
+
+function addPose(rid, pose) {
+  const trail = (state.trails[rid] = state.trails[rid] || []);
+  const last = trail[trail.length - 1];
+  if (!last || Math.hypot(last[0] - pose[0], last[1] - pose[1]) > 0.05 || Math.abs(last[2] - pose[2]) > 0.1) {
+    trail.push(pose);
+    if (trail.length > 800) trail.shift();
+  }
+}
+
+function drawChart() {
+  const c = $("#chart"), g = c.getContext("2d");
+  const w = (c.width = c.clientWidth), h = c.height;
+  g.clearRect(0, 0, w, h);
+  const s = state.series;
+  if (s.length < 2) return;
+  const lines = [["landmarks", "#1565c0"], ["detections", "#ef6c00"]];
+  lines.forEach(([k, color], i) => {
+    const max = Math.max(1, ...s.map((p) => p[k]));
+    g.beginPath();
+    s.forEach((p, j) => { const x = (j / (s.length - 1)) * (w - 4) + 2, y = h - 14 - (p[k] / max) * (h - 22); j ? g.lineTo(x, y) : g.moveTo(x, y); });
+    g.strokeStyle = color; g.lineWidth = 1.5; g.stroke();
+    g.fillStyle = color; g.font = "11px system-ui"; g.fillText(`${k} ${s[s.length - 1][k]}`, 4 + i * 120, h - 2);
+  });
+}
+
+// ------------------------------------------------------------------ events websocket
+let backoff = 500;
+function connectEvents() {
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  const q = state.key ? `?api_key=${encodeURIComponent(state.key)}` : "";
+  const ws = new WebSocket(`${proto}://${location.host}/api/v1/events${q}`);
+  const conn = $("#conn");
+  ws.onopen = () => { backoff = 500; conn.textContent = "live"; conn.className = "conn on"; };
+  ws.onmessage = (ev) => {
+    const msg = JSON.parse(ev.data);
+    if (msg.type === "landmark" && state.map && msg.map_id === state.map.id) scheduleRefresh();
+    if (msg.type === "landmark" && state.map && msg.map_id !== state.map.id) loadMaps().catch(notify);
+    if ((msg.type === "pose" || msg.type === "robot") && msg.pose && state.map && msg.map_id === state.map.id) {
+      addPose(msg.robot_id, msg.pose);
+      draw();
+    }
+  };
+  ws.onclose = () => {
+    conn.textContent = "reconnecting"; conn.className = "conn off";
+    setTimeout(connectEvents, backoff);
+    backoff = Math.min(backoff * 2, 5000);
+  };
+  ws.onerror = () => ws.close();
+}
+
+// ------------------------------------------------------------------ 3D view
+async function setupViewer() {
+  const v = await api("/api/v1/viewer");
+  if (!v.enabled) { $("#viewer").hidden = true; $("#viewer-off").hidden = false; return; }
+  const url = `${location.protocol}//${location.hostname}:${v.port}/`;
+  $("#viewer").src = url;
+  $("#viewer-link").href = url;
+}
+
+// ------------------------------------------------------------------ start
+async function main() {
+  state.classes = await api("/api/v1/classes");
+  for (const c of state.classes) state.colors[c.name] = c.color;
+  $("#search").oninput = (ev) => { state.search = ev.target.value.trim(); renderTable(); draw(); };
+  $("#map-select").onchange = (ev) => { selectMap(ev.target.value).catch(notify); };
+  $("#btn-relabel").onclick = () => correct("relabel");
+  $("#btn-verify").onclick = () => correct("verify");
+  $("#btn-delete").onclick = () => correct("delete");
+  await loadMaps();
+  await setupViewer();
+  connectEvents();
+  await refreshRobots();
+  setInterval(() => refreshRobots().catch(notify), 2000);
+  setInterval(() => { if (!state.map) loadMaps().catch(notify); }, 3000);
+  document.body.dataset.ready = "1";
+}
+
+main().catch((e) => { notify(e); document.body.dataset.ready = "error"; });

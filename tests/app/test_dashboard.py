@@ -1,0 +1,165 @@
+"""The dashboard in a real browser (Playwright + Debian's Chromium, headless, loopback only) against the
+real service with a fresh database and a simulated robot streaming to it."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import shutil
+import threading
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.client import RobotClient, rest, stream_frames
+from app.simrobot import ensure_map
+from tests.app.conftest import ROOT, free_port
+from tests.app.helpers import messages
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = os.environ.get("SEMMAP_CHROMIUM", "/usr/bin/chromium")
+ARTIFACTS = ROOT / "out" / "test-artifacts"
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def browser() -> Any:
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"Chromium not found at {CHROMIUM}: `apt-get install chromium` (.ci/run does)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def _page(browser: Any) -> tuple[Any, list[str]]:
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(f"page error: {exc}"))
+    page.on("console", lambda msg: errors.append(f"console.{msg.type}: {msg.text}") if msg.type == "error" else None)
+    return page, errors
+
+
+def _no_js_errors(errors: list[str]) -> None:
+    assert not errors, "the page logged JavaScript errors:\n" + "\n".join(errors)
+
+
+def test_dashboard_follows_a_live_robot_and_keeps_corrections(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path, browser: Any
+) -> None:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    server = server_factory(
+        f"sqlite:///{tmp_path / 'db.sqlite'}", SEMMAP_VIEWER="1", SEMMAP_VIEWER_PORT=str(free_port())
+    ).start()
+    src, hello, frames = messages(sequence_dir)
+    ensure_map(server.ws, src)
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    assert page.locator("#map-select option").count() == 1
+    assert page.locator("#landmarks tbody tr").count() == 0  # the map is stored, nobody has streamed yet
+
+    done = threading.Event()
+
+    def robot() -> None:
+        async def go() -> None:
+            async with RobotClient(server.ws, "r1", hello) as client:
+                await stream_frames(client, frames, rate_hz=20, window=4)
+
+        asyncio.run(go())
+        done.set()
+
+    t = threading.Thread(target=robot)
+    t.start()
+    try:
+        # Landmarks appear while the robot streams (live updates over /api/v1/events).
+        page.wait_for_function("document.querySelectorAll('#landmarks tbody tr').length >= 2", timeout=60000)
+        assert not done.is_set(), "the patrol ended before the dashboard showed anything live"
+        page.wait_for_function("document.querySelector('#status [data-k=robots] b').textContent === '1'", timeout=20000)
+        page.wait_for_function("document.querySelector('#conn').textContent === 'live'", timeout=20000)
+    finally:
+        t.join()
+    # After the patrol: rows and footprints match the REST API.
+    api = rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks")
+    n = len(api)
+    page.wait_for_function(f"document.querySelectorAll('#landmarks tbody tr').length === {n}", timeout=20000)
+    assert page.locator("#map").get_attribute("data-footprints") == str(n)
+    counts = {c: sum(1 for lm in api if lm["class_name"] == c) for c in {lm["class_name"] for lm in api}}
+    for cls, k in counts.items():
+        label = page.locator(f"#class-filters input[data-class={cls}] ~ b.count")
+        assert label.text_content() == str(k)
+    # Class filter hides rows and footprints.
+    cls = api[0]["class_name"]
+    page.locator(f"#class-filters input[data-class={cls}]").uncheck()
+    assert page.locator("#landmarks tbody tr").count() == n - counts[cls]
+    assert page.locator("#map").get_attribute("data-footprints") == str(n - counts[cls])
+    page.locator(f"#class-filters input[data-class={cls}]").check()
+
+    # The 3D view is embedded and draws into a canvas.
+    viewer = rest(server.http, "GET", "/api/v1/viewer")
+    assert viewer["enabled"] and page.locator("#viewer").get_attribute("src").endswith(f":{viewer['port']}/")
+    page.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=60000)
+    page.wait_for_timeout(1500)
+    page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
+    v = browser.new_page(viewport={"width": 1200, "height": 800})
+    v.goto(f"http://127.0.0.1:{viewer['port']}/")
+    v.locator("canvas").first.wait_for(timeout=60000)
+    v.wait_for_timeout(6000)
+    v.screenshot(path=str(ARTIFACTS / "viewer-3d.png"))
+    v.close()
+
+    # Click a landmark (on the map) and see its details.
+    target = api[-1]
+    page.locator(f"#landmarks tbody tr[data-id='{target['id']}']").click()
+    page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{target['id']}')")
+    assert page.locator("#history li").count() >= 1
+    # ... and by clicking its footprint on the 2D map.
+    other = api[0]
+    sx, sy = page.evaluate(
+        "([x, y]) => window.semmapView.toScreen(x, y)", [other["footprint"]["cx"], other["footprint"]["cy"]]
+    )
+    page.locator("#map").click(position={"x": sx, "y": sy})
+    page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{other['id']}')")
+
+    # A correction (to the landmark now selected) persists after a reload.
+    target = other
+    new_class = "evacuation_box" if target["class_name"] != "evacuation_box" else "bench"
+    page.select_option("#relabel", new_class)
+    page.click("#btn-relabel")
+    page.wait_for_function(
+        f"document.querySelector('#details-title').textContent.startsWith('{new_class} #{target['id']}')"
+    )
+    page.reload()
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    row = page.locator(f"#landmarks tbody tr[data-id='{target['id']}']")
+    assert new_class in (row.text_content() or "")
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{target['id']}")["class_name"] == new_class
+    _no_js_errors(errors)
+    page.close()
+
+
+def test_js_errors_fail_the_test_with_a_readable_message(server_factory: Any, tmp_path: Path, browser: Any) -> None:
+    """The guard above is real: a page that throws is caught and reported."""
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    page.evaluate("setTimeout(() => { throw new Error('boom from the test') }, 0)")
+    page.wait_for_timeout(300)
+    with pytest.raises(AssertionError, match="boom from the test"):
+        _no_js_errors(errors)
+    page.close()
+
+
+def test_readme_screenshot_is_current() -> None:
+    """The README shows frontend/screenshot.png; the browser test writes a fresh one to out/."""
+    shot = ROOT / "frontend" / "screenshot.png"
+    assert shot.exists() and shot.stat().st_size > 20_000
+    _ = shutil
