@@ -403,10 +403,12 @@ def build_parser() -> argparse.ArgumentParser:
     mi.set_defaults(func=cmd_map_info)
 
     from app.cli_model import add_model_commands
+    from app.cli_ros import add_ros_commands
     from app.cli_service import add_service_commands
 
     add_model_commands(sub)
     add_service_commands(sub)
+    add_ros_commands(sub)
     return parser
 
 

@@ -158,6 +158,8 @@ class MapWorker:
                 out = self.commit_events(db, events, None, actor)
         for e in out:
             self.service.bus.publish({"type": "landmark", **e})
+        if self.service.viewer is not None:
+            self.service.viewer.notify()
         return out
 
 
@@ -374,6 +376,7 @@ class RobotStream:
             self.last_view = (T, thumbnail(frame.color))
             if result.observations:
                 viewer.add_points(self.map_id, np.concatenate([o.points_map[::4] for o in result.observations]))
+            viewer.notify()
         st.processed_at.append(time.monotonic())
         st.last_frame_at = time.time()
         st.last_pose = [float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 2], T[0, 2]))]

@@ -72,6 +72,8 @@ class Viewer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._grid_key: Any = None
+        self._dirty = threading.Event()
+        self._dirty.set()
         self._build_gui()
         self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
         self._thread.start()
@@ -97,6 +99,7 @@ class Viewer:
         @self.gui_map.on_update
         def _(_: Any) -> None:
             self._clear_scene()
+            self._dirty.set()
 
         for cb in (*self.gui_classes.values(), self.gui_tracks, self.gui_points):
 
@@ -104,6 +107,7 @@ class Viewer:
             def _(_: Any) -> None:
                 self._shown.clear()
                 self._clear_landmarks()
+                self._dirty.set()
 
     def _map_names(self) -> list[str]:
         from sqlalchemy import select
@@ -135,30 +139,41 @@ class Viewer:
                 log.debug("could not remove %s", key)
 
     # ------------------------------------------------------------ inputs
+    def notify(self) -> None:
+        """The engine changed something (a frame was mapped, an operator corrected): refresh soon."""
+        self._dirty.set()
     def set_goal(self, map_id: int, goal: dict[str, Any] | None, path: list[list[float]] | None) -> None:
         with self._lock:
             self._goal = {"map_id": map_id, "goal": goal, "path": path} if goal else None
+        self._dirty.set()
 
     def add_points(self, map_id: int, points: np.ndarray) -> None:
         if self.map_id == map_id and len(points):
             with self._lock:
                 self._points.append(points.astype(np.float32, copy=False))
+        self._dirty.set()
 
     # ------------------------------------------------------------ loop
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         last_names: list[str] = []
+        checked = 0.0
         while not self._stop.wait(period):
             try:
-                names = self._map_names()
+                names = last_names
+                if time.monotonic() - checked > 2.0:
+                    names, checked = self._map_names(), time.monotonic()
                 if names != last_names:
                     if names:
                         self.gui_map.options = tuple(names)
                         if self.gui_map.value not in names:
                             # Follow the map a robot streams to, else the first one.
                             self.gui_map.value = self._active_map_name(names) or names[0]
+                    self._dirty.set()
                     last_names = names
-                self._refresh()
+                if self._dirty.is_set():
+                    self._dirty.clear()
+                    self._refresh()
             except Exception:
                 log.exception("viewer refresh failed")
 
@@ -207,11 +222,11 @@ class Viewer:
         # Look at the floor from above and to the south, the whole map in view.
         cx, cy, span = ox + w / 2, oy + h / 2, max(w, h)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
-        self.server.initial_camera.position = (cx, cy - 0.55 * span, 0.6 * span)
+        self.server.initial_camera.position = (cx, cy - 0.4 * span, 0.45 * span)
         self.server.initial_camera.look_at = (cx, cy, 0.0)
         for client in self.server.get_clients().values():
             client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = (cx, cy - 0.55 * span, 0.6 * span)
+            client.camera.position = (cx, cy - 0.4 * span, 0.45 * span)
             client.camera.look_at = (cx, cy, 0.0)
 
     def _draw_landmarks(self, lms: list[Any], tentative: list[Any], db_ids: dict[int, int]) -> None:
@@ -335,5 +350,3 @@ def thumbnail(bgr: np.ndarray | None, width: int = 160) -> np.ndarray | None:
     small = cv2.resize(bgr, (width, h), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(small[:, :, ::-1])
 
-
-_ = time
