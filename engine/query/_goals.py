@@ -6,8 +6,9 @@ of the rectangle a robot may stand at. ``faces`` (doors, benches): in front of e
 free space (the side whose strip outside the rectangle has the most free cells, long sides
 preferred); ``any`` (bins): any side. Per allowed side, the candidate is the traversable cell nearest
 to the point ``standoff_m`` straight out from the middle of that side, within ``[min_m, max_m]`` of
-the footprint and not beyond its ends. When no side has one, any traversable cell within
-``fallback_max_m`` is taken. A candidate always faces the footprint's centre.
+the footprint, not beyond its ends, and with a clear line of sight to the footprint (free cells only:
+never through a wall or another object). When no side has one, any such cell within ``fallback_max_m``
+is taken. A candidate always faces the footprint's centre.
 """
 
 from __future__ import annotations
@@ -111,8 +112,10 @@ def goal_candidates(footprint: Footprint, standoff: Standoff, planner: GridPlann
             continue
         ideal = (fp.cx + n[0] * (half + standoff.standoff_m), fp.cy + n[1] * (half + standoff.standoff_m))
         k_zone = np.flatnonzero(zone)
-        k = int(k_zone[np.argmin(np.hypot(xy[k_zone, 0] - ideal[0], xy[k_zone, 1] - ideal[1]))])
-        scored.append((score + (0.15 if long_side else 0.0), long_side, name, k))
+        order = k_zone[np.argsort(np.hypot(xy[k_zone, 0] - ideal[0], xy[k_zone, 1] - ideal[1]), kind="stable")]
+        k = next((int(k) for k in order[:_MAX_TRIES] if _sees(planner, fp, xy[k, 0], xy[k, 1])), -1)
+        if k >= 0:
+            scored.append((score + (0.15 if long_side else 0.0), long_side, name, k))
     scored.sort(key=lambda t: -t[0])
     if standoff.sides is SideRule.FRONT:
         chosen = scored[:1]
@@ -123,9 +126,11 @@ def goal_candidates(footprint: Footprint, standoff: Standoff, planner: GridPlann
     picks = [(name, k) for _, _, name, k in chosen]
     if not picks:
         ring = np.flatnonzero(trav & (edge <= standoff.fallback_max_m) & (edge > 0))
-        if len(ring) == 0:
+        ring = ring[np.argsort(np.abs(edge[ring] - standoff.standoff_m), kind="stable")]
+        k = next((int(k) for k in ring[:_MAX_TRIES] if _sees(planner, fp, xy[k, 0], xy[k, 1])), -1)
+        if k < 0:
             return []
-        picks = [("any", int(ring[np.argmin(np.abs(edge[ring] - standoff.standoff_m))]))]
+        picks = [("any", k)]
     out_list = []
     for name, k in picks:
         x, y = float(xy[k, 0]), float(xy[k, 1])
@@ -140,6 +145,31 @@ def goal_candidates(footprint: Footprint, standoff: Standoff, planner: GridPlann
             )
         )
     return out_list
+
+
+def _sees(planner: GridPlanner, fp: Footprint, x: float, y: float) -> bool:
+    """Whether the straight line from ``(x, y)`` to the footprint's nearest point crosses only free cells.
+
+    Cells within one cell of the footprint are exempt (the object itself is usually drawn occupied), so a
+    goal behind a wall, or behind another object, is refused: the robot must face the landmark, not a wall.
+    """
+    g = planner.grid
+    c, s = math.cos(fp.yaw), math.sin(fp.yaw)
+    a, b = (x - fp.cx) * c + (y - fp.cy) * s, -(x - fp.cx) * s + (y - fp.cy) * c
+    a = min(max(a, -fp.length / 2), fp.length / 2)
+    b = min(max(b, -fp.width / 2), fp.width / 2)
+    px, py = fp.cx + a * c - b * s, fp.cy + a * s + b * c
+    length = math.hypot(px - x, py - y)
+    keep = length - 1.5 * g.resolution
+    if keep <= 0:
+        return True
+    t = np.linspace(0.0, keep / length, max(2, math.ceil(keep / (0.5 * g.resolution)) + 1))
+    cols, rows = g.world_to_cell(np.stack([x + t * (px - x), y + t * (py - y)], axis=1))
+    inside = (cols >= 0) & (cols < g.width) & (rows >= 0) & (rows < g.height)
+    return bool(inside.all() and planner.free[rows, cols].all())
+
+
+_MAX_TRIES = 24  # zone cells tried per side, nearest to the ideal point first, until one sees the landmark
 
 
 def standoff_for(class_name: str, standoffs: Mapping[str, Standoff]) -> Standoff:
