@@ -55,6 +55,10 @@ class _MapState:
     planner: GridPlanner
     landmark_sets: OrderedDict[str, _LandmarkSet] = field(default_factory=OrderedDict)
     start_fields: OrderedDict[int, DistanceField] = field(default_factory=OrderedDict)
+    goals: dict[tuple[str, float, float, float, float, float], list[GoalCandidate]] = field(default_factory=dict)
+    """Goal candidates by (class, footprint): a changed landmark set recomputes only what changed."""
+    class_fields: OrderedDict[bytes, DistanceField] = field(default_factory=OrderedDict)
+    """Multi-source fields by their source nodes: only classes whose goals changed are regrown."""
 
 
 def landmarks_key(landmarks: Sequence[LandmarkLike]) -> str:
@@ -158,12 +162,18 @@ class QueryEngine:
             by_class: dict[str, list[int]] = {}
             by_id: dict[int, int] = {}
             candidates = []
+            if len(state.goals) > 50_000:
+                state.goals.clear()
             for i, lm in enumerate(kept):
                 by_class.setdefault(lm.class_name, []).append(i)
                 by_id[int(lm.id)] = i
-                candidates.append(
-                    goal_candidates(lm.footprint, standoff_for(lm.class_name, self.standoffs), state.planner)
-                )
+                fp = lm.footprint
+                gkey = (lm.class_name, fp.cx, fp.cy, fp.length, fp.width, fp.yaw)
+                cands = state.goals.get(gkey)
+                if cands is None:
+                    cands = goal_candidates(fp, standoff_for(lm.class_name, self.standoffs), state.planner)
+                    state.goals[gkey] = cands
+                candidates.append(cands)
             lset = _LandmarkSet(kept, candidates, by_class, by_id)
             state.landmark_sets[key] = lset
             while len(state.landmark_sets) > self._max[1]:
@@ -182,7 +192,16 @@ class QueryEngine:
             for i in members:
                 for j, cand in enumerate(lset.candidates[i]):
                     owner.setdefault(cand.node, (i, j))
-            hit = (state.planner.field(np.fromiter(owner, dtype=np.int64, count=len(owner))), owner)
+            sources = np.unique(np.fromiter(owner, dtype=np.int64, count=len(owner)))
+            fkey = sources.tobytes()
+            f = state.class_fields.get(fkey)
+            if f is None:
+                f = state.planner.field(sources)
+                state.class_fields[fkey] = f
+                while len(state.class_fields) > 4 * (len(self.parser.vocabulary.classes) + 1):
+                    state.class_fields.popitem(last=False)
+            state.class_fields.move_to_end(fkey)
+            hit = (f, owner)
             lset.fields[class_name] = hit
         return hit
 
