@@ -227,7 +227,12 @@ class QueryEngine:
         rid = parsed.robot_id or robot_id
         if rid is not None:
             poses = robots or {}
-            pose = poses.get(rid, poses.get(f"robot{rid}", poses.get(f"r{rid}")))
+            folded = {str(k).lower(): v for k, v in poses.items()}
+            pose = poses.get(rid)
+            if pose is None:
+                pose = next(
+                    (folded[k] for k in (rid.lower(), f"robot{rid}".lower(), f"r{rid}".lower()) if k in folded), None
+                )
             if pose is None:
                 known = ", ".join(sorted(map(str, poses))) or "none"
                 raise UnknownRobotError(f"robot {rid!r} has no known pose; robots with a pose: {known}")

@@ -88,8 +88,8 @@ def goal_candidates(footprint: Footprint, standoff: Standoff, planner: GridPlann
     dx, dy = xy[:, 0] - fp.cx, xy[:, 1] - fp.cy
     along, across = dx * c + dy * s, -dx * s + dy * c
     edge = np.hypot(np.maximum(np.abs(along) - hl, 0.0), np.maximum(np.abs(across) - hw, 0.0))
-    trav = planner.traversable[rr, cc]
     free = planner.free[rr, cc]
+    trav = planner.traversable[rr, cc] & free  # a goal is in known free space even where unknown may be crossed
     # (name, outward coordinate, lateral coordinate, half depth, half lateral extent, outward unit normal, long side)
     sides = [
         ("+width", across, along, hw, hl, (-s, c), True),

@@ -204,3 +204,25 @@ def test_a_start_next_to_a_wall_is_moved_to_the_nearest_traversable_cell() -> No
     engine = QueryEngine(PlannerConfig(robot_radius_m=0.2))
     ans = engine.answer("nearest bin", [_bin(2, 1.0, 3.0)], grid, start_xy=(2.85, 1.0))  # 0.15 m from the wall
     assert ans["reachable"] is True and 0.0 < ans["start"]["snapped_m"] <= 0.35
+
+
+def test_goals_stay_in_known_free_space_even_when_unknown_may_be_crossed() -> None:
+    grid = _walled_room()
+    grid.data[1:-1, 45:-1] = -1  # everything east of x = 4.5 m unknown: bin 1's east side too
+    engine = QueryEngine(PlannerConfig(robot_radius_m=0.2, unknown_traversable=True))
+    planner = engine.planner(grid)
+    for cand in goal_candidates(Footprint(4.0, 1.0, 0.4, 0.4, 0.0), DEFAULT_STANDOFFS["rubbish_bin"], planner):
+        assert grid.data[cand.node // grid.width, cand.node % grid.width] == 0
+    ans = engine.answer("nearest bin", [_bin(1, 4.0, 1.0)], grid, start_xy=(5.0, 3.5))  # a start in unknown space
+    assert ans["reachable"] is True
+    g = ans["goal"]["pose"]["position"]
+    col, row = _cell(grid, g["x"], g["y"])
+    assert grid.data[row, col] == 0 and g["x"] < 4.5
+
+
+def test_robot_ids_match_whatever_their_case() -> None:
+    grid = _walled_room()
+    ans = QueryEngine().answer(
+        "nearest bin from robot R1", [_bin(2, 1.0, 3.0)], grid, robots={"R1": {"x": 2.0, "y": 1.0}}
+    )
+    assert ans["start"]["x"] == 2.0 and ans["landmark"]["id"] == 2
