@@ -6,9 +6,9 @@ of the rectangle a robot may stand at. ``faces`` (doors, benches): in front of e
 free space (the side whose strip outside the rectangle has the most free cells, long sides
 preferred); ``any`` (bins): any side. Per allowed side, the candidate is the traversable cell nearest
 to the point ``standoff_m`` straight out from the middle of that side, within ``[min_m, max_m]`` of
-the footprint, not beyond its ends, and with a clear line of sight to the footprint (free cells only:
-never through a wall or another object). When no side has one, any such cell within ``fallback_max_m``
-is taken. A candidate always faces the footprint's centre.
+the footprint, not beyond its ends, and with a clear line of sight along its heading to the footprint
+(free cells only: never through a wall or past another object). When no side has one, any such cell
+within ``fallback_max_m`` is taken. A candidate always faces the footprint's centre.
 """
 
 from __future__ import annotations
@@ -148,23 +148,22 @@ def goal_candidates(footprint: Footprint, standoff: Standoff, planner: GridPlann
 
 
 def _sees(planner: GridPlanner, fp: Footprint, x: float, y: float) -> bool:
-    """Whether the straight line from ``(x, y)`` to the footprint's nearest point crosses only free cells.
+    """Whether the line of sight from ``(x, y)`` towards the footprint's centre (the goal's heading) crosses
+    only free cells until it reaches the footprint.
 
-    Cells within one cell of the footprint are exempt (the object itself is usually drawn occupied), so a
-    goal behind a wall, or behind another object, is refused: the robot must face the landmark, not a wall.
+    Cells within 1.5 cells of the footprint are exempt (the object itself is usually drawn occupied), so a
+    goal behind a wall, or looking at the landmark past another object, is refused.
     """
     g = planner.grid
+    length = math.hypot(fp.cx - x, fp.cy - y)
+    t = np.linspace(0.0, 1.0, max(2, math.ceil(length / (0.5 * g.resolution)) + 1))
+    px, py = x + t * (fp.cx - x), y + t * (fp.cy - y)
     c, s = math.cos(fp.yaw), math.sin(fp.yaw)
-    a, b = (x - fp.cx) * c + (y - fp.cy) * s, -(x - fp.cx) * s + (y - fp.cy) * c
-    a = min(max(a, -fp.length / 2), fp.length / 2)
-    b = min(max(b, -fp.width / 2), fp.width / 2)
-    px, py = fp.cx + a * c - b * s, fp.cy + a * s + b * c
-    length = math.hypot(px - x, py - y)
-    keep = length - 1.5 * g.resolution
-    if keep <= 0:
-        return True
-    t = np.linspace(0.0, keep / length, max(2, math.ceil(keep / (0.5 * g.resolution)) + 1))
-    cols, rows = g.world_to_cell(np.stack([x + t * (px - x), y + t * (py - y)], axis=1))
+    a, b = (px - fp.cx) * c + (py - fp.cy) * s, -(px - fp.cx) * s + (py - fp.cy) * c
+    edge = np.hypot(np.maximum(np.abs(a) - fp.length / 2, 0.0), np.maximum(np.abs(b) - fp.width / 2, 0.0))
+    before = np.flatnonzero(edge <= 1.5 * g.resolution)
+    n = int(before[0]) if len(before) else len(t)
+    cols, rows = g.world_to_cell(np.stack([px[:n], py[:n]], axis=1))
     inside = (cols >= 0) & (cols < g.width) & (rows >= 0) & (rows < g.height)
     return bool(inside.all() and planner.free[rows, cols].all())
 

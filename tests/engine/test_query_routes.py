@@ -226,3 +226,34 @@ def test_robot_ids_match_whatever_their_case() -> None:
         "nearest bin from robot R1", [_bin(2, 1.0, 3.0)], grid, robots={"R1": {"x": 2.0, "y": 1.0}}
     )
     assert ans["start"]["x"] == 2.0 and ans["landmark"]["id"] == 2
+
+
+def _edge_distance(x: float, y: float, fp: Footprint) -> float:
+    c, s = math.cos(fp.yaw), math.sin(fp.yaw)
+    a, b = (x - fp.cx) * c + (y - fp.cy) * s, -(x - fp.cx) * s + (y - fp.cy) * c
+    return math.hypot(max(abs(a) - fp.length / 2, 0.0), max(abs(b) - fp.width / 2, 0.0))
+
+
+def test_every_goal_on_generated_buildings_is_free_near_facing_and_in_sight_of_its_landmark() -> None:
+    checked = 0
+    for seed in (1, 2, 3):
+        world = generate_world(seed)
+        grid = world.occupancy(resolution=0.05)
+        planner = QueryEngine(PlannerConfig(robot_radius_m=RADIUS_M)).planner(grid)
+        trav = reference_traversable(grid, RADIUS_M)
+        for o in world.ground_truth():
+            fp = o.footprint
+            for c in goal_candidates(fp, DEFAULT_STANDOFFS[o.class_name], planner):
+                col, row = c.node % grid.width, c.node // grid.width
+                assert trav[row, col] and (c.x, c.y) == pytest.approx(_centre(grid, col, row))
+                assert 0.25 <= _edge_distance(c.x, c.y, fp) <= 1.5
+                assert abs(math.remainder(c.yaw - math.atan2(fp.cy - c.y, fp.cx - c.x), math.tau)) < 1e-9
+                # in sight: the straight line to the footprint crosses free cells until it reaches it
+                for t in np.linspace(0.0, 1.0, 80):
+                    x, y = c.x + t * (fp.cx - c.x), c.y + t * (fp.cy - c.y)
+                    if _edge_distance(x, y, fp) <= 0.1:
+                        break
+                    cc, rr = _cell(grid, x, y)
+                    assert grid.data[rr, cc] == 0, (seed, o.id, o.class_name, c)
+                checked += 1
+    assert checked > 100
