@@ -313,8 +313,18 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--quiet", action="store_true", help="no progress bar")
     be.set_defaults(func=cmd_bench_engine)
     from app.bench_ingest import add_bench_ingest
+    from app.cli_service import cmd_bench_query
 
     add_bench_ingest(bench_sub)
+    bq = bench_sub.add_parser(
+        "query", help="nearest-landmark queries on a 500x500 grid with 1,000 landmarks: p50/p95, baseline, ratio"
+    )
+    bq.add_argument("--size", type=int, default=500, help="grid cells per side (default 500)")
+    bq.add_argument("--landmarks", type=int, default=1000, help="landmarks (default 1000)")
+    bq.add_argument("--queries", type=int, default=200, help="timed queries (default 200)")
+    bq.add_argument("--seed", type=int, default=0)
+    bq.add_argument("--json", metavar="PATH", help="write the result as JSON here")
+    bq.set_defaults(func=cmd_bench_query)
 
     imp = sub.add_parser("import", help="import landmarks and maps from other systems")
     imp_sub = imp.add_subparsers(dest="source", required=True, metavar="SOURCE")
@@ -401,6 +411,21 @@ def build_parser() -> argparse.ArgumentParser:
     mi.add_argument("yaml")
     mi.add_argument("--json", action="store_true")
     mi.set_defaults(func=cmd_map_info)
+    from app.cli_service import cmd_map_import
+
+    mim = mp_sub.add_parser(
+        "import",
+        help="put a map_server map (and optionally another system's landmarks) into the database",
+        description="Store MAP.yaml's occupancy grid as map NAME in the database named by SEMMAP_DATABASE_URL (a "
+        "re-import replaces the grid); --landmarks adds the landmarks of a semantic_rectangles.yaml (the source "
+        "paper's layout) to a map that has none.",
+    )
+    mim.add_argument("yaml", help="map_server YAML")
+    mim.add_argument("--name", required=True, help="map name")
+    mim.add_argument("--landmarks", default=None, metavar="RECTANGLES.yaml", help="semantic_rectangles.yaml")
+    mim.add_argument("--description", default="")
+    mim.add_argument("--database-url", default=None)
+    mim.set_defaults(func=cmd_map_import)
 
     from app.cli_model import add_model_commands
     from app.cli_ros import add_ros_commands

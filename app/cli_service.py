@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -216,6 +217,90 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ map import and queries
+def _db(args: argparse.Namespace) -> Any:
+    from app.db.core import make_engine, prepare, session_factory
+
+    engine = make_engine(_settings(args).database_url)
+    prepare(engine)
+    return session_factory(engine)
+
+
+def cmd_map_import(args: argparse.Namespace) -> int:
+    from app.query import import_map_files
+
+    sessions = _db(args)
+    with sessions.begin() as db:
+        row, added = import_map_files(db, args.yaml, args.name, args.landmarks, args.description)
+        print(
+            f"map {row.name!r} (id {row.id}): {row.width}x{row.height} cells @ {row.resolution} m"
+            + (f", {added} landmarks imported from {args.landmarks}" if args.landmarks else "")
+        )
+    return 0
+
+
+def _xy(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected X,Y in map metres, got {text!r}") from exc
+    return x, y
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    import json
+
+    from sqlalchemy import select
+
+    from app.db.models import MapRow
+    from app.query import MapQueries
+
+    sessions = _db(args)
+    with sessions() as db:
+        row = db.scalars(select(MapRow).where(MapRow.name == args.map)).first()
+        if row is None:
+            names = list(db.scalars(select(MapRow.name).order_by(MapRow.name)))
+            print(f"semmap: error: no map {args.map!r}; maps: {', '.join(names) or '(none)'}", file=sys.stderr)
+            return 2
+        out = MapQueries().answer(db, row, args.text, args.at, None, None, args.count)
+    if args.json:
+        print(json.dumps(out, indent=2, default=str))
+        return 0
+    parse = out["parse"]
+    print(f"understood: {json.dumps(parse)}")
+    print(out.get("message", ""))
+    for r in out.get("results", [])[: args.count or 5]:
+        lm = r["landmark"]
+        fp = lm["footprint"]
+        line = f"  #{lm['id']} {lm['class']} at ({fp['cx']:.2f}, {fp['cy']:.2f})"
+        if r.get("travel_m") is not None:
+            line += f": {r['travel_m']:.2f} m by route ({r['straight_line_m']:.2f} m straight)"
+        elif r.get("reachable") is False:
+            line += f": unreachable ({r.get('reason', '')})"
+        if r.get("goal"):
+            p, q = r["goal"]["pose"]["position"], r["goal"]["pose"]["orientation"]
+            line += f"; goal ({p['x']:.2f}, {p['y']:.2f}) yaw {math.degrees(2 * math.atan2(q['z'], q['w'])):.0f} deg"
+        print(line)
+    for u in out.get("unreachable", []):
+        print(f"  #{u['id']} {u['class']}: unreachable ({u.get('reason', '')})")
+    return 0
+
+
+def cmd_bench_query(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from engine.query.bench import bench_query
+
+    result = bench_query(size=args.size, n_landmarks=args.landmarks, queries=args.queries, seed=args.seed)
+    if args.json:
+        p = Path(args.json)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {p}")
+    return 0
+
+
 def _resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -290,6 +375,21 @@ def add_service_commands(sub: Any) -> None:
     rs.add_argument("--api-key", default=None, help="API key (default: SEMMAP_API_KEY)")
     rs.add_argument("--quiet", action="store_true", help="no progress bar")
     rs.set_defaults(func=cmd_robot_sim)
+
+    qy = sub.add_parser(
+        "query",
+        help='plain-words query on a stored map: "nearest fire extinguisher" -> landmark, route, Nav2 goal',
+        description="Answer a question about a map in the database named by SEMMAP_DATABASE_URL (the service's): "
+        "the structured parse, the landmark(s), travel distance on the occupancy grid and straight-line distance, "
+        "and a goal pose (PoseStamped-shaped in --json).",
+    )
+    qy.add_argument("text", help='e.g. "nearest fire extinguisher", "how many doors", "where is the evacuation box"')
+    qy.add_argument("--map", required=True, help="map name")
+    qy.add_argument("--at", type=_xy, default=None, metavar="X,Y", help="start, map metres")
+    qy.add_argument("--count", type=int, default=None, help="how many results")
+    qy.add_argument("--json", action="store_true", help="print the whole answer as JSON")
+    qy.add_argument("--database-url", default=None)
+    qy.set_defaults(func=cmd_query)
 
     ks = sub.add_parser("keys", help="API keys (written straight to the database named by SEMMAP_DATABASE_URL)")
     ks_sub = ks.add_subparsers(dest="keys_command", required=True, metavar="ACTION")

@@ -464,6 +464,9 @@ class Service:
         self.started_at = time.time()
         self.keys = Keys(self.sessions, settings.host)
         self.viewer: Any = None
+        from app.query import MapQueries
+
+        self.queries = MapQueries()
 
     def map_worker(self, map_id: int) -> MapWorker:
         with self._maps_lock:

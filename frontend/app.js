@@ -7,7 +7,7 @@ const state = {
   hidden: new Set(), search: "", selected: null,
   robots: [], trails: {}, goal: null, path: null,
   view: { scale: 40, tx: 40, ty: 400, fitted: false },
-  series: [], hover: null,
+  series: [], hover: null, start: null,
 };
 
 // ------------------------------------------------------------------ API
@@ -232,6 +232,7 @@ function draw() {
     drawn += 1;
   }
   canvas.dataset.footprints = String(drawn);
+  canvas.dataset.goal = state.goal ? "1" : "0";
   if (state.path && state.path.length > 1) {
     ctx.beginPath();
     state.path.forEach(([x, y], i) => { const [sx, sy] = toScreen(x, y); i ? ctx.lineTo(sx, sy) : ctx.moveTo(sx, sy); });
@@ -241,6 +242,11 @@ function draw() {
     const p = state.goal.pose.position, q = state.goal.pose.orientation;
     const yaw = 2 * Math.atan2(q.z, q.w);
     drawArrow(p.x, p.y, yaw, "#00c853");
+  }
+  if (state.start) {
+    const [sx, sy] = toScreen(state.start[0], state.start[1]);
+    ctx.beginPath(); ctx.arc(sx, sy, 6, 0, 2 * Math.PI);
+    ctx.fillStyle = "#7b1fa2"; ctx.fill(); ctx.strokeStyle = "#fff"; ctx.lineWidth = 2; ctx.stroke();
   }
   for (const [rid, trail] of Object.entries(state.trails)) {
     if (trail.length > 1) {
@@ -296,7 +302,10 @@ canvas.addEventListener("mouseleave", () => { $("#tooltip").hidden = true; });
 canvas.addEventListener("click", (ev) => {
   if (drag && drag.moved) return;
   const l = hit(ev);
-  if (l) select(l.id).catch(notify);
+  if (l) { select(l.id).catch(notify); return; }
+  const r = canvas.getBoundingClientRect();
+  state.start = toWorld(ev.clientX - r.left, ev.clientY - r.top);
+  draw();
 });
 canvas.addEventListener("wheel", (ev) => {
   ev.preventDefault();
@@ -309,6 +318,40 @@ canvas.addEventListener("wheel", (ev) => {
   draw();
 }, { passive: false });
 window.addEventListener("resize", () => (state.view.fitted ? fit() : draw()));
+
+// ------------------------------------------------------------------ queries
+async function ask(text) {
+  const box = $("#answer");
+  if (!state.map || !text) return;
+  const params = new URLSearchParams({ q: text });
+  const robot = state.robots.find((r) => r.connected && r.map_id === state.map.id && r.pose);
+  if (state.start) { params.set("x", state.start[0].toFixed(3)); params.set("y", state.start[1].toFixed(3)); }
+  else if (robot) params.set("robot", robot.id);
+  box.hidden = false; box.className = ""; box.textContent = "…";
+  try {
+    const out = await api(`/api/v1/maps/${state.map.id}/query?${params}`);
+    showAnswer(out);
+  } catch (e) {
+    box.className = "error"; box.textContent = e.message;
+    state.goal = null; state.path = null; draw();
+  }
+}
+
+function showAnswer(out) {
+  const box = $("#answer");
+  const p = out.parse || {};
+  box.innerHTML = "";
+  const msg = document.createElement("div");
+  msg.textContent = out.message || "";
+  const parsed = document.createElement("code");
+  parsed.textContent = `intent ${p.intent} · class ${p.class || "–"} · count ${p.count ?? "–"}` +
+    (p.reference ? ` · reference ${JSON.stringify(p.reference)}` : "") + (p.corrections && p.corrections.length ? ` · read ${p.corrections.join(", ")}` : "");
+  box.append(msg, parsed);
+  state.goal = out.goal || null;
+  state.path = out.path ? out.path.points : null;
+  if (out.landmark) { state.selected = out.landmark.id; renderTable(); }
+  draw();
+}
 
 // ------------------------------------------------------------------ live status
 async function refreshRobots() {
@@ -371,6 +414,9 @@ function connectEvents() {
     const msg = JSON.parse(ev.data);
     if (msg.type === "landmark" && state.map && msg.map_id === state.map.id) scheduleRefresh();
     if (msg.type === "landmark" && state.map && msg.map_id !== state.map.id) loadMaps().catch(notify);
+    if (msg.type === "query" && state.map && msg.map_id === state.map.id) {
+      state.goal = msg.goal; state.path = msg.path; draw();
+    }
     if ((msg.type === "pose" || msg.type === "robot") && msg.pose && state.map && msg.map_id === state.map.id) {
       addPose(msg.robot_id, msg.pose);
       draw();
@@ -402,6 +448,7 @@ async function main() {
   $("#btn-relabel").onclick = () => correct("relabel");
   $("#btn-verify").onclick = () => correct("verify");
   $("#btn-delete").onclick = () => correct("delete");
+  $("#query-form").onsubmit = (ev) => { ev.preventDefault(); ask($("#query").value.trim()); };
   await loadMaps();
   await setupViewer();
   connectEvents();

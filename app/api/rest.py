@@ -554,6 +554,49 @@ async def split_landmark(
     return await run_in_threadpool(work)
 
 
+# ------------------------------------------------------------------ queries
+@router.get(
+    "/maps/{map_ref}/query",
+    tags=["query"],
+    responses=error_responses(400, 404),
+    summary="Plain-words query: which landmark, how far by route, and a Nav2 goal pose",
+    description='`q` in plain words ("nearest fire extinguisher", "where is the evacuation box", "how many '
+    'doors", "the bin next to the bench", "go to landmark 42"). The start is `robot` (a connected '
+    "robot's live pose, or one named in the words) or `x`,`y` in map metres. The answer echoes the parse, "
+    "ranks by travel distance on the occupancy grid and gives `goal` as a PoseStamped-shaped object.",
+)
+def query(
+    map_ref: str,
+    q: str = Query(..., min_length=1, max_length=300, description="the question, in plain words"),
+    robot: str | None = Query(None, description="start at this robot's live pose"),
+    x: float | None = Query(None, description="start x, map metres"),
+    y: float | None = Query(None, description="start y, map metres"),
+    count: int | None = Query(None, ge=1, le=100),
+    db: Session = Depends(_db),
+    svc: Service = Depends(get_service),
+    p: Principal = READ,
+) -> dict[str, Any]:
+    m = find_map(db, map_ref)
+    _check_map_access(p, m.id)
+    if (x is None) != (y is None):
+        raise ApiError(400, "invalid_input", "give both x and y (map metres), or neither")
+    robots: dict[str, Any] = {}
+    for rid in {*svc.streams, *svc.last_stats}:
+        stats = svc.robot_stats(rid) or {}
+        if stats.get("pose") and stats.get("map_id") == m.id:
+            robots[rid] = tuple(stats["pose"])
+    try:
+        out = svc.queries.answer(db, m, q, (x, y) if x is not None and y is not None else None, robot, robots, count)
+    except SemmapError as exc:
+        raise ApiError(400, "invalid_query", str(exc)) from exc
+    if out.get("goal"):
+        path = (out.get("path") or {}).get("points")
+        if svc.viewer is not None:
+            svc.viewer.set_goal(m.id, out["goal"], path)
+        svc.bus.publish({"type": "query", "map_id": m.id, "query": q, "goal": out["goal"], "path": path})
+    return out
+
+
 # ------------------------------------------------------------------ robots and sessions
 def _robot_out(svc: Service, row: RobotRow) -> RobotOut:
     stats = svc.robot_stats(row.id) or {"connected": False}

@@ -43,7 +43,13 @@ def _page(browser: Any) -> tuple[Any, list[str]]:
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
     errors: list[str] = []
     page.on("pageerror", lambda exc: errors.append(f"page error: {exc}"))
-    page.on("console", lambda msg: errors.append(f"console.{msg.type}: {msg.text}") if msg.type == "error" else None)
+
+    def on_console(msg: Any) -> None:
+        # A 4xx the page expects (a query for an unknown class) is shown to the user, not a bug; 5xx is.
+        if msg.type == "error" and "responded with a status of 4" not in msg.text:
+            errors.append(f"console.{msg.type}: {msg.text}")
+
+    page.on("console", on_console)
     return page, errors
 
 
@@ -141,6 +147,37 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     row = page.locator(f"#landmarks tbody tr[data-id='{target['id']}']")
     assert new_class in (row.text_content() or "")
     assert rest(server.http, "GET", f"/api/v1/landmarks/{target['id']}")["class_name"] == new_class
+    _no_js_errors(errors)
+    page.close()
+
+
+def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixtures: Path, browser: Any) -> None:
+    from tests.app.test_query_api import _cli
+
+    db = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    paper = fixtures / "paper-map1"
+    r = _cli(db, "map", "import", str(paper / "map.yaml"), "--landmarks", str(paper / "semantic_rectangles.yaml"),
+             "--name", "paper")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    server = server_factory(db).start()
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    page.wait_for_function("document.querySelectorAll('#landmarks tbody tr').length === 6")
+    sx, sy = page.evaluate("([x, y]) => window.semmapView.toScreen(x, y)", [0.0, 0.0])
+    page.locator("#map").click(position={"x": sx, "y": sy})  # free space: the query's start
+    page.fill("#query", "nearest extinguisher")
+    page.press("#query", "Enter")
+    page.wait_for_function("document.querySelector('#map').dataset.goal === '1'", timeout=20000)
+    text = page.locator("#answer").text_content() or ""
+    assert "intent nearest" in text and "class fire_extinguisher" in text
+    want = rest(server.http, "GET", "/api/v1/maps/paper/query?q=nearest%20extinguisher&x=0&y=0")["landmark"]["id"]
+    assert page.locator("#landmarks tbody tr.selected").get_attribute("data-id") == str(want)
+    page.fill("#query", "nearest sofa")
+    page.press("#query", "Enter")
+    page.wait_for_function("document.querySelector('#answer').classList.contains('error')")
+    assert "known classes" in (page.locator("#answer").text_content() or "")
+    page.screenshot(path=str(ARTIFACTS / "dashboard-query.png"))
     _no_js_errors(errors)
     page.close()
 
