@@ -13,12 +13,14 @@ on the travel distance (``agree``).
 
 from __future__ import annotations
 
+import json
 import math
 import platform
 import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -145,8 +147,13 @@ def bench_query(
     robot_radius_m: float = 0.25,
     resolution: float = 0.1,
     printer: Callable[[str], None] | None = print,
+    json_path: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Time cached nearest queries against an uncached Dijkstra per query; returns (and prints) the JSON."""
+    """Time cached nearest queries against an uncached Dijkstra per query; returns (and prints) the JSON.
+
+    ``json_path``: also write the result there (keys ``p50_ms``, ``p95_ms``, ``baseline_p50_ms``,
+    ``baseline_p95_ms``, ``ratio_p50``, ``ratio_p95``, ``meets_target``, ...).
+    """
     t0 = time.perf_counter()
     grid, landmarks = bench_world(size, n_landmarks, resolution, seed)
     t_world = time.perf_counter() - t0
@@ -223,6 +230,9 @@ def bench_query(
         "meets_target": p95 <= TARGET_P95_MS,
         "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
     }
+    if json_path is not None:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(result, indent=2) + "\n")
     if printer is not None:
         printer(
             f"nearest query, {grid.width}x{grid.height} grid, {len(landmarks)} landmarks, {queries} queries: "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from engine.query.bench import bench_query, bench_world
 
@@ -13,10 +14,11 @@ def test_the_bench_world_has_the_asked_landmarks_on_a_grid_of_the_asked_size() -
     assert len({lm.id for lm in landmarks}) == 80
 
 
-def test_cached_nearest_answers_equal_the_uncached_baseline() -> None:
+def test_cached_nearest_answers_equal_the_uncached_baseline(tmp_path: Path) -> None:
     lines: list[str] = []
-    result = bench_query(size=150, n_landmarks=80, queries=24, baseline_queries=12, printer=lines.append)
-    json.dumps(result, allow_nan=False)
+    out = tmp_path / "bench" / "query.json"
+    result = bench_query(size=150, n_landmarks=80, queries=24, baseline_queries=12, printer=lines.append, json_path=out)
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result, allow_nan=False))
     assert result["agree"] == "12/12"
     assert result["grid"] == [150, 150] and result["landmarks"] == 80 and result["queries"] == 24
     for key in ("p50_ms", "p95_ms", "baseline_p50_ms", "baseline_p95_ms", "ratio_p50", "ratio_p95"):

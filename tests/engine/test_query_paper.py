@@ -16,8 +16,9 @@ from engine.errors import InputError
 from engine.footprint import Footprint
 from engine.io import load_paper_rectangles
 from engine.occupancy.mapio import OccupancyMap
-from engine.query import PlannerConfig, QueryEngine, StartError
+from engine.query import DEFAULT_STANDOFFS, PlannerConfig, QueryEngine, StartError, goal_candidates
 from engine.registration import Landmark
+from tests.engine.test_query_routes import reference_distances, reference_traversable
 
 RADIUS_M = 0.25
 
@@ -163,3 +164,21 @@ def test_a_robot_named_in_the_words_is_the_start(paper: tuple[OccupancyMap, list
     assert by_robot["travel_m"] == pytest.approx(by_xy["travel_m"])
     with pytest.raises(InputError, match="robot '7' has no known pose; robots with a pose: 2"):
         engine.answer("closest door to robot 7", landmarks, grid, robots={"2": start})
+
+
+def test_nearest_door_on_the_real_map_is_the_route_nearest_of_an_independent_search(
+    paper: tuple[OccupancyMap, list[Landmark]],
+) -> None:
+    grid, landmarks = paper
+    engine = QueryEngine(PlannerConfig(robot_radius_m=RADIUS_M))
+    planner = engine.planner(grid)
+    trav = reference_traversable(grid, RADIUS_M)
+    assert np.array_equal(trav, planner.traversable)
+    doors = [lm for lm in landmarks if lm.class_name == "door"]
+    goals = {d.id: goal_candidates(d.footprint, DEFAULT_STANDOFFS["door"], planner) for d in doors}
+    for start in _free_starts(grid, 2, seed=11):
+        ref = reference_distances(trav, _cell(grid, *start), grid.resolution)
+        route = {i: min(ref[c.node // grid.width, c.node % grid.width] for c in cands) for i, cands in goals.items()}
+        ans = engine.answer("nearest door", landmarks, grid, start_xy=start)
+        assert route[ans["landmark"]["id"]] == pytest.approx(min(route.values()), abs=1e-9)
+        assert ans["travel_m"] == pytest.approx(min(route.values()), abs=1e-6)  # starts are cell centres
