@@ -1,0 +1,275 @@
+"""Replay a bag: offline through :func:`engine.pipeline.map_frame`, or online into a semmap server.
+
+Both read the same :class:`~app.ros._bag.RosBag` frames (depth at its stamp, pose from TF at that
+stamp). Offline, detections come from the bag's edge-detections topic or a local ONNX detector;
+online, the robot's edge detections are forwarded, or the colour image for the server's detector.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.protocol import encode_color_blob, encode_depth_blob, frame_message, hello_message, tf_fields
+from app.ros._bag import BagError, BagFrame, RosBag
+from app.ros._export import landmark_record
+from engine.depth import encode_depth
+from engine.detections import Detections
+from engine.occupancy import GridConfig, LogOddsGrid, OccupancyMap
+from engine.pipeline import map_frame
+from engine.registration import Landmark, Registrar
+from engine.transforms import F64
+
+Detector = Callable[[NDArray[np.uint8]], Detections]
+
+
+@dataclass
+class ReplaySummary:
+    """What a replay did: frames mapped and why others were not, landmarks, time."""
+
+    depth_images: int
+    frames_used: int
+    dropped: dict[str, int]
+    color_without_depth: int
+    landmarks: int
+    seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "depth_images": self.depth_images,
+            "frames_used": self.frames_used,
+            "dropped": dict(self.dropped),
+            "color_without_depth": self.color_without_depth,
+            "landmarks": self.landmarks,
+            "seconds": round(self.seconds, 3),
+            **self.extra,
+        }
+
+    def lines(self) -> list[str]:
+        names = {
+            "no_tf_at_stamp": "no TF at the image stamp",
+            "tf_not_connected": "TF not connected",
+            "no_detections": "no edge detections within the slop",
+            "no_color": "no colour for the detector",
+        }
+        out = [f"frames used: {self.frames_used} of {self.depth_images} depth images"]
+        for reason, n in sorted(self.dropped.items()):
+            out.append(f"dropped ({names.get(reason, reason)}): {n}")
+        if self.color_without_depth:
+            out.append(f"colour images without depth within the slop: {self.color_without_depth}")
+        for k, v in self.extra.items():
+            out.append(f"{k.replace('_', ' ')}: {v}")
+        out.append(f"landmarks: {self.landmarks}")
+        return out
+
+
+@dataclass
+class OfflineResult:
+    summary: ReplaySummary
+    landmarks: list[Landmark]
+    poses: list[tuple[int, F64]]
+    grid: OccupancyMap | None
+    registrar: Registrar
+
+
+def _no_detections(bag: RosBag) -> BagError:
+    return BagError(
+        f"no detections to map: the bag has no edge-detections topic (/semmap/detections, std_msgs/String) "
+        f"and no --detector was given; pass --detector MODEL.onnx, or replay online into a server that runs "
+        f"one. Topics used: {bag.plan.describe()}"
+    )
+
+
+def replay_offline(
+    bag: RosBag,
+    detector: Detector | None = None,
+    progress: Callable[[int], None] | None = None,
+    occupancy: bool = True,
+) -> OfflineResult:
+    """Map every posed frame of ``bag`` in-process; ``occupancy`` also builds a log-odds grid."""
+    if bag.plan.detections is None and detector is None:
+        raise _no_detections(bag)
+    if detector is not None and bag.plan.detections is None and bag.plan.color is None:
+        raise BagError(f"--detector needs colour images and the bag has none; topics used: {bag.plan.describe()}")
+    t0 = time.perf_counter()
+    reg = Registrar()
+    grid = LogOddsGrid(GridConfig()) if occupancy else None
+    poses: list[tuple[int, F64]] = []
+    extra_drops: dict[str, int] = {}
+    for k, f in enumerate(bag.frames()):
+        if progress is not None:
+            progress(k + 1)
+        if f.T_map_camera is None:
+            continue
+        det = f.detections
+        if det is None:
+            assert detector is not None
+            if f.color is None:
+                extra_drops["no_color"] = extra_drops.get("no_color", 0) + 1
+                continue
+            det = detector(f.color)
+        map_frame(reg, det, f.depth_m, bag.intrinsics, f.T_map_camera, f.stamp_ns)
+        poses.append((f.stamp_ns, f.T_map_camera))
+        if grid is not None:
+            grid.integrate(f.depth_m, bag.intrinsics, f.T_map_camera)
+    _check_any_posed(bag)
+    dropped = {**bag.stats.dropped, **extra_drops}
+    used = bag.stats.frames - sum(extra_drops.values())
+    lms = reg.landmarks()
+    summary = ReplaySummary(
+        bag.stats.depth_images, used, dropped, bag.stats.color_without_depth, len(lms), time.perf_counter() - t0
+    )
+    occ = grid.to_occupancy_map() if grid is not None and grid.frames else None
+    return OfflineResult(summary, lms, poses, occ, reg)
+
+
+def _check_any_posed(bag: RosBag) -> None:
+    st = bag.stats
+    if st.depth_images and st.frames == 0 and (st.dropped.get("no_tf_at_stamp") or st.dropped.get("tf_not_connected")):
+        raise BagError(
+            f"none of the {st.depth_images} depth images got a pose: TF from {bag.fixed_frame!r} to "
+            f"{bag.camera_frame!r} never covers their stamps (dropped: {st.dropped}); "
+            f"frames found: {bag.frames_found()}"
+        )
+
+
+def write_offline(result: OfflineResult, out_dir: str | Path, map_name: str, bag: RosBag) -> list[Path]:
+    """``landmarks.json`` (summary + REST-shaped landmark records), ``map.yaml``/``map.pgm`` (the
+    occupancy grid from the replayed depth, when there is one) and ``registrar_state.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "format": "semmap-landmarks",
+        "version": 1,
+        "map": map_name,
+        "frame_id": bag.fixed_frame,
+        "bag": str(bag.path),
+        "topics": vars(bag.plan),
+        "summary": result.summary.as_dict(),
+        "landmarks": [landmark_record(lm) for lm in result.landmarks],
+    }
+    paths = [out / "landmarks.json"]
+    paths[0].write_text(json.dumps(doc, indent=1) + "\n")
+    (out / "registrar_state.json").write_text(json.dumps(result.registrar.export_state()) + "\n")
+    paths.append(out / "registrar_state.json")
+    if result.grid is not None:
+        paths.append(result.grid.save(out / "map"))
+    return paths
+
+
+# --------------------------------------------------------------------------- online
+def frame_messages(bag: RosBag) -> Iterator[dict[str, Any]]:
+    """The bag's posed frames as protocol ``frame`` messages (TF edges since the previous one sent;
+    edge detections when the bag has them, else the colour for the server's detector)."""
+    carry: list[dict[str, Any]] = []
+    depth_fmt = "png16" if bag.depth_encoding == "16UC1" else "raw+zstd"
+    for f in bag.frames():
+        carry += [tf_fields(s.parent, s.child, s.stamp_ns, s.T) for s in f.tf]
+        if f.T_map_camera is None:
+            continue
+        yield frame_message(
+            f.index,
+            f.stamp_ns,
+            encode_depth_blob(encode_depth(f.depth_m, bag.depth_encoding), depth_fmt),
+            _color_blob(f) if f.detection_items is None else None,
+            carry,
+            None,
+            f.detection_items,
+        )
+        carry = []
+
+
+def _color_blob(f: BagFrame) -> dict[str, Any] | None:
+    if f.color_blob is not None:
+        return {"format": f.color_blob[0], "data": f.color_blob[1]}
+    return encode_color_blob(f.color) if f.color is not None else None
+
+
+def bag_hello(bag: RosBag, map_name: str) -> dict[str, Any]:
+    cam = bag.static_camera()
+    return hello_message(
+        map_name,
+        bag.intrinsics,
+        cam.T_base_camera,
+        camera_frame=cam.camera,
+        base_frame=cam.base,
+        fixed_frame=bag.fixed_frame,
+        depth_encoding=bag.depth_encoding,
+        client=f"semmap replay ({bag.path.name})",
+    )
+
+
+def ensure_server_map(url: str, name: str, api_key: str | None = None) -> dict[str, Any]:
+    """The map on the server, created empty (no grid) when it is not there."""
+    from app.client import ClientError, rest
+
+    try:
+        found: dict[str, Any] = rest(url, "GET", f"/api/v1/maps/{name}", api_key)
+        return found
+    except ClientError as exc:
+        if "HTTP 404" not in str(exc):
+            raise
+    created: dict[str, Any] = rest(
+        url, "POST", "/api/v1/maps", api_key, body={"name": name, "description": "created by semmap replay"}
+    )
+    return created
+
+
+def replay_online(
+    bag: RosBag,
+    url: str,
+    map_name: str,
+    robot_id: str = "bag-replay",
+    api_key: str | None = None,
+    rate: float | None = 1.0,
+    window: int = 8,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[ReplaySummary, list[dict[str, Any]]]:
+    """Stream the bag to the service at ``rate`` x its recorded frame rate (None: as fast as a window
+    of ``window`` unacknowledged frames allows); returns the summary and the server's landmarks."""
+    from app.client import RobotClient, rest, stream_frames
+
+    if bag.plan.detections is None and bag.plan.color is None:
+        raise BagError(
+            "the bag has neither edge detections nor colour images: the server has nothing to detect on; "
+            f"topics used: {bag.plan.describe()}"
+        )
+    hello = bag_hello(bag, map_name)
+    ensure_server_map(url, map_name, api_key)
+    rate_hz = None
+    if rate is not None and bag.duration_s > 0:
+        rate_hz = max(bag.n_depth - 1, 1) / bag.duration_s * rate
+    t0 = time.perf_counter()
+
+    async def go() -> Any:
+        async with RobotClient(url, robot_id, hello, api_key) as client:
+            return await stream_frames(client, frame_messages(bag), rate_hz=rate_hz, window=window, progress=progress)
+
+    stats = asyncio.run(go())
+    _check_any_posed(bag)
+    landmarks: list[dict[str, Any]] = rest(url, "GET", f"/api/v1/maps/{map_name}/landmarks", api_key)
+    extra = {
+        "sent": stats.sent,
+        "accepted": stats.accepted,
+        "dropped_by_server": stats.dropped,
+        "rejected_by_server": stats.rejected,
+    }
+    summary = ReplaySummary(
+        bag.stats.depth_images,
+        bag.stats.frames,
+        dict(bag.stats.dropped),
+        bag.stats.color_without_depth,
+        len(landmarks),
+        time.perf_counter() - t0,
+        extra,
+    )
+    return summary, landmarks
