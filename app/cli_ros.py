@@ -1,10 +1,274 @@
-"""``semmap replay BAG`` and ``semmap ros2 ...``: ROS 2 bags, the live bridge, ROS-native exports."""
+"""``semmap replay BAG``, ``semmap ros2 bridge`` and ``semmap export ros``: ROS 2 bags, the live bridge,
+ROS-native exports. Bags are read with rosbags (the ``ros`` extra); only the bridge needs ROS 2 itself."""
 
 from __future__ import annotations
 
+import argparse
+import json
+import sys
+from pathlib import Path
 from typing import Any
 
+from app.progress import Progress
+from engine.errors import InputError
 
+_EPILOG_TOPICS = (
+    "Topics are found from the message types and camera naming (/camera/color/image_raw, "
+    "/camera/aligned_depth_to_color/image_raw, .../compressed, .../compressedDepth, */camera_info, /tf, "
+    "/tf_static); the --*-topic options override that. Edge detections (what a robot running the detector "
+    "itself publishes) are read from a std_msgs/String topic, default /semmap/detections, holding JSON "
+    '{"stamp_ns": image stamp, "detections": [...]} with each detection as in a protocol frame '
+    "(class, score, box, rle or polygons)."
+)
+
+
+def _rate(text: str) -> float | None:
+    if text == "max":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rate must be a positive number or 'max', got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"--rate must be positive, got {value}")
+    return value
+
+
+def _topic_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("topics and frames")
+    g.add_argument("--depth-topic", default=None, help="sensor_msgs/Image (16UC1, 32FC1) or .../compressedDepth")
+    g.add_argument("--color-topic", default=None, help="sensor_msgs/Image (rgb8, bgr8, mono8) or CompressedImage")
+    g.add_argument("--camera-info-topic", default=None, help="sensor_msgs/CameraInfo of the depth images' geometry")
+    g.add_argument("--detections-topic", default=None, help="edge detections (std_msgs/String JSON)")
+    g.add_argument("--no-color", action="store_true", help="ignore colour images")
+    g.add_argument("--fixed-frame", default="map", help="the map frame TF must connect to the camera (default map)")
+    g.add_argument("--camera-frame", default=None, help="the depth images' optical frame (default: CameraInfo's)")
+    g.add_argument("--slop", type=float, default=0.02, metavar="S", help="colour/depth/detections pairing, seconds")
+
+
+def _open_bag(args: argparse.Namespace) -> Any:
+    from app.ros import RosBag
+
+    return RosBag(
+        args.bag,
+        depth_topic=args.depth_topic,
+        color_topic=args.color_topic,
+        camera_info_topic=args.camera_info_topic,
+        detections_topic=args.detections_topic,
+        no_color=args.no_color,
+        fixed_frame=args.fixed_frame,
+        camera_frame=args.camera_frame,
+        slop_s=args.slop,
+    )
+
+
+def _require_rosbags() -> None:
+    try:
+        import rosbags  # noqa: F401
+    except ImportError:
+        raise InputError("reading ROS 2 bags needs the rosbags package: pip install 'semmap[ros]'") from None
+
+
+# --------------------------------------------------------------------------- replay
+def cmd_replay(args: argparse.Namespace) -> int:
+    _require_rosbags()
+    from app.ros import replay_offline, replay_online, write_offline
+
+    if args.offline == bool(args.url):
+        raise InputError("replay needs exactly one of --url ws://HOST:PORT (online) or --offline --out DIR")
+    if args.offline and not args.out:
+        raise InputError("--offline needs --out DIR for landmarks.json and the map files")
+    bag = _open_bag(args)
+    with bag:
+        map_name = args.map or Path(args.bag).stem
+        print(
+            f"{bag.path}: {bag.n_depth} depth images over {bag.duration_s:.1f} s, camera {bag.camera_frame!r} "
+            f"{bag.intrinsics.width}x{bag.intrinsics.height}, fixed frame {bag.fixed_frame!r}\n  {bag.plan.describe()}"
+        )
+        progress = Progress("replay", bag.n_depth, enabled=not args.quiet)
+        if args.offline:
+            detector = None
+            if args.detector:
+                from app.detector import load
+
+                detector = load(args.detector)
+            result = replay_offline(bag, detector, progress, occupancy=not args.no_occupancy)
+            summary = result.summary
+            paths = write_offline(result, args.out, map_name, bag)
+        else:
+            from app.client import ClientError
+
+            try:
+                summary, _ = replay_online(
+                    bag, args.url, map_name, args.robot_id, args.api_key, args.rate, args.window, progress
+                )
+            except ClientError as exc:
+                raise InputError(f"service at {args.url}: {exc}") from exc
+            paths = []
+        progress(bag.n_depth)
+    for line in summary.lines():
+        print(line)
+    for p in paths:
+        print(f"wrote {p}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"map": map_name, **summary.as_dict()}, indent=1) + "\n")
+    return 0
+
+
+# --------------------------------------------------------------------------- export
+def cmd_export_ros(args: argparse.Namespace) -> int:
+    _require_rosbags()
+    from app.ros import load_records, write_exports
+
+    if bool(args.landmarks) == bool(args.url):
+        raise InputError("export ros needs exactly one of --landmarks landmarks.json or --url URL --map NAME")
+    out = Path(args.out)
+    map_files: list[tuple[str, bytes]] = []
+    if args.landmarks:
+        records = load_records(args.landmarks)
+        beside = Path(args.landmarks).with_name("map.yaml")
+        if beside.exists():
+            map_files = _map_files(beside)
+    else:
+        if not args.map:
+            raise InputError("--url needs --map NAME")
+        from app.client import ClientError, rest
+
+        try:
+            records = rest(args.url, "GET", f"/api/v1/maps/{args.map}/landmarks", args.api_key)
+            info = rest(args.url, "GET", f"/api/v1/maps/{args.map}", args.api_key)
+            if info.get("has_grid"):
+                y = rest(args.url, "GET", f"/api/v1/maps/{args.map}/export/map.yaml", args.api_key)
+                pgm = rest(args.url, "GET", f"/api/v1/maps/{args.map}/export/map.pgm", args.api_key)
+                map_files = [("map.yaml", _retarget(y)), ("map.pgm", pgm)]
+        except ClientError as exc:
+            raise InputError(f"service at {args.url}: {exc}") from exc
+    paths = write_exports(records, out, args.frame_id, 0, args.storage)
+    for name, data in map_files:
+        (out / name).write_bytes(data)
+        paths.append(out / name)
+    print(f"{len(records)} landmarks exported")
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+def _retarget(y: Any) -> bytes:
+    """The service's map.yaml with its image pointing at the map.pgm written beside it."""
+    import yaml
+
+    doc = yaml.safe_load(y if isinstance(y, bytes | str) else json.dumps(y))
+    doc["image"] = "map.pgm"
+    return yaml.safe_dump(doc, sort_keys=False).encode()
+
+
+def _map_files(yaml_path: Path) -> list[tuple[str, bytes]]:
+    from engine.occupancy import OccupancyMap
+
+    grid = OccupancyMap.load(yaml_path)  # read as Nav2 reads it: a broken map fails here, not in Nav2
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        y = grid.save(Path(tmp) / "map")
+        return [("map.yaml", y.read_bytes()), ("map.pgm", (Path(tmp) / "map.pgm").read_bytes())]
+
+
+# --------------------------------------------------------------------------- bridge
+def cmd_bridge(args: argparse.Namespace) -> int:
+    try:
+        import rclpy  # noqa: F401
+    except ImportError:
+        print(
+            "semmap: error: the ROS 2 bridge needs rclpy, which comes with a ROS 2 installation (Humble or "
+            "later), not from PyPI: source /opt/ros/<distro>/setup.bash in this shell, then install semmap "
+            "into that Python (pip install 'semmap[ros]'). Bags replay without ROS: semmap replay BAG.",
+            file=sys.stderr,
+        )
+        return 2
+    from app.ros.bridge import run_bridge
+
+    return run_bridge(args)
+
+
+# --------------------------------------------------------------------------- parsers
 def add_ros_commands(sub: Any) -> None:
     """Register the ROS 2 commands on the top-level subparsers."""
-    _ = sub
+    rp = sub.add_parser(
+        "replay",
+        help="replay a ROS 2 bag (.db3 or MCAP) into a server or offline",
+        description="Replay a ROS 2 bag (a rosbag2 directory, a .db3 or an .mcap file; read with rosbags, no ROS "
+        "installation needed). Each depth image is a frame; colour and edge detections are paired to it by stamp "
+        "within --slop; its pose is the TF chain from --fixed-frame to the camera's optical frame interpolated at "
+        "the image stamp. --url streams the frames to a semmap service (the map is created when missing); "
+        "--offline maps them in-process and writes landmarks.json (REST-shaped records and the summary), "
+        "registrar_state.json and map.yaml/map.pgm (a log-odds grid from the depth) to --out. Offline detections "
+        "come from the bag's edge-detections topic or --detector MODEL.onnx. " + _EPILOG_TOPICS,
+    )
+    rp.add_argument("bag", help="rosbag2 directory, .db3 or .mcap")
+    mode = rp.add_argument_group("mode")
+    mode.add_argument("--url", default=None, help="stream to this service (ws://HOST:PORT)")
+    mode.add_argument("--offline", action="store_true", help="map in-process instead")
+    mode.add_argument("--out", default=None, metavar="DIR", help="offline: where to write the results")
+    rp.add_argument("--map", default=None, metavar="NAME", help="map name (default: the bag's name)")
+    rp.add_argument("--rate", type=_rate, default=1.0, help="online: times the recorded frame rate, or 'max'")
+    rp.add_argument("--window", type=int, default=8, help="online: unacknowledged frames in flight")
+    rp.add_argument("--robot-id", default="bag-replay", help="online: the robot id to stream as")
+    rp.add_argument("--api-key", default=None, help="online: a robot or admin key")
+    rp.add_argument("--detector", default=None, metavar="MODEL.onnx", help="offline: detect on the colour images")
+    rp.add_argument("--no-occupancy", action="store_true", help="offline: skip the occupancy grid")
+    rp.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON")
+    rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _topic_args(rp)
+    rp.set_defaults(func=cmd_replay)
+
+    ros2 = sub.add_parser("ros2", help="run on a ROS 2 robot: the live bridge")
+    ros2_sub = ros2.add_subparsers(dest="ros2_command", required=True, metavar="ACTION")
+    br = ros2_sub.add_parser(
+        "bridge",
+        help="subscribe to the camera and TF, stream to the service, republish landmarks",
+        description="A ROS 2 node (needs rclpy from a ROS 2 installation): subscribes to the depth, colour, "
+        "camera_info, /tf, /tf_static and edge-detections topics with sensor-data QoS, streams frames to the "
+        "service with the client library, republishes the map's landmarks as visualization_msgs/MarkerArray "
+        "(/semmap/landmarks/markers) and vision_msgs/Detection3DArray (/semmap/landmarks/detections) every "
+        "--publish-period seconds, and with --goal-query sends the answer's goal to Nav2's NavigateToPose. "
+        "Topics default to /camera/aligned_depth_to_color/image_raw, /camera/color/image_raw, "
+        "/camera/color/camera_info.",
+    )
+    br.add_argument("--url", required=True, help="the service (ws://HOST:PORT)")
+    br.add_argument("--map", required=True, metavar="NAME", help="map name (created when missing)")
+    br.add_argument("--robot-id", default="ros2-bridge")
+    br.add_argument("--api-key", default=None)
+    br.add_argument("--depth-topic", default="/camera/aligned_depth_to_color/image_raw")
+    br.add_argument("--depth-compressed", action="store_true", help="the depth topic is a compressedDepth transport")
+    br.add_argument("--color-topic", default="/camera/color/image_raw")
+    br.add_argument("--color-compressed", action="store_true", help="the colour topic is a CompressedImage")
+    br.add_argument("--no-color", action="store_true")
+    br.add_argument("--camera-info-topic", default="/camera/color/camera_info")
+    br.add_argument("--detections-topic", default=None, help="edge detections (std_msgs/String JSON)")
+    br.add_argument("--fixed-frame", default="map")
+    br.add_argument("--slop", type=float, default=0.02, metavar="S")
+    br.add_argument("--publish-period", type=float, default=2.0, metavar="S")
+    br.add_argument("--goal-query", default=None, help='e.g. "nearest fire extinguisher": send its goal to Nav2')
+    br.add_argument("--nav2-action", default="navigate_to_pose")
+    br.set_defaults(func=cmd_bridge)
+
+    ex = sub.add_parser("export", help="export landmarks in other systems' formats")
+    ex_sub = ex.add_subparsers(dest="export_command", required=True, metavar="FORMAT")
+    er = ex_sub.add_parser(
+        "ros",
+        help="landmarks as ROS 2 messages (JSON/YAML dumps and a bag), the paper's YAML, map_server files",
+        description="Write to --out: detections3d.json/.yaml (vision_msgs/Detection3DArray), markers.json/.yaml "
+        "(visualization_msgs/MarkerArray: a CUBE and a TEXT per landmark), semantic_rectangles.yaml (the source "
+        "paper's layout, readable by `semmap map import --landmarks`), landmarks_bag/ (a rosbag2 with the two "
+        "arrays on /semmap/landmarks/markers and /semmap/landmarks/detections) and map.yaml/map.pgm when a map "
+        "exists. From an offline replay (--landmarks DIR/landmarks.json; its map.yaml beside it) or a running "
+        "service (--url URL --map NAME).",
+    )
+    er.add_argument("--landmarks", default=None, metavar="landmarks.json", help="an offline replay's landmarks")
+    er.add_argument("--url", default=None, help="the service (http:// or ws://HOST:PORT)")
+    er.add_argument("--map", default=None, metavar="NAME")
+    er.add_argument("--api-key", default=None)
+    er.add_argument("--out", required=True, metavar="DIR")
+    er.add_argument("--frame-id", default="map")
+    er.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="the bag's storage format")
+    er.set_defaults(func=cmd_export_ros)
