@@ -276,7 +276,10 @@ def generate_world(seed: int) -> World:
                 cur = s
                 for k, m in group:
                     L = _local_length(m)
-                    placer.on_wall(k, m, cur + L / 2, wall, k in fam.FAMILIES)
+                    # A row that runs past the corridor's end loses its last pieces (they would stand
+                    # outside the building); the random stream is the same either way.
+                    if cur + L < width - 0.3:
+                        placer.on_wall(k, m, cur + L / 2, wall, k in fam.FAMILIES)
                     cur += L + float(rng.uniform(0.08, 0.35))
                 s = cur
             s += float(rng.uniform(2.5, 6.0))

@@ -152,3 +152,15 @@ def test_unknown_preset_is_refused() -> None:
     with pytest.raises(InputError, match="none, default, harsh"):
         noise_preset("loud")
     assert isinstance(noise_preset("harsh"), NoiseConfig)
+
+
+def test_every_object_stands_inside_its_building() -> None:
+    from engine.sim.world import generate_world
+
+    for seed in range(1, 9):
+        w = generate_world(seed)
+        for o in w.objects:
+            v = o.mesh.vertices
+            # Lift doors sit in the west wall (x = 0 +- wall thickness); nothing may stand beyond a wall.
+            assert v[:, 0].min() > -0.2 and v[:, 0].max() < w.width + 0.2, (seed, o.id, o.kind)
+            assert v[:, 1].min() > -0.2 and v[:, 1].max() < w.height + 0.2, (seed, o.id, o.kind)
