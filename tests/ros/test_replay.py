@@ -17,18 +17,20 @@ from engine.tf import TransformBuffer
 from tests.ros.bags import BagSpec, sequence_messages, write_sequence_bag
 
 
-def engine_direct(sequence: Path) -> Registrar:
+def engine_direct(sequence: Path, first: int = 0) -> Registrar:
     """The sequence mapped in-process from its protocol messages (the service's decode path, TF
-    looked up at each image stamp): the reference every replay must reproduce."""
+    looked up at each image stamp) from frame ``first`` on: the reference every replay must reproduce."""
     _, hello_msg, frames = sequence_messages(sequence)
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
     reg = Registrar()
-    for raw in frames:
+    for k, raw in enumerate(frames):
         msg = unpack(pack(raw))
         for e in parse_tf_edges(msg.get("tf")):
             tf.add(e.parent, e.child, e.stamp_ns, e.T)
+        if k < first:
+            continue
         f = decode_frame(msg, hello)
         assert f.detections is not None
         T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
