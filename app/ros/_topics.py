@@ -81,11 +81,8 @@ def _namespace(topic: str) -> str:
 def _pick_camera_info(infos: list[str], depth: str, color: str | None) -> str | None:
     if not infos:
         return None
-    # aligned depth is in the colour camera's geometry; otherwise the depth camera's own info
-    wanted = [_namespace(color)] if color and "aligned" in depth.lower() else []
-    wanted += [_namespace(depth)]
-    if color:
-        wanted.append(_namespace(color))
+    # the depth topic's own info first; aligned depth is in the colour camera's geometry, so the colour's next
+    wanted = [_namespace(depth)] + ([_namespace(color)] if color else [])
     for ns in wanted:
         for info in infos:
             if _namespace(info) == ns:
