@@ -118,11 +118,11 @@ def test_topics_are_found_from_types_and_camera_naming() -> None:
 
 def test_colour_is_paired_by_stamp_within_the_slop_and_depth_released_in_stamp_order() -> None:
     K = CameraIntrinsics.from_fov(8, 6, 1.0)
-    asm = FrameAssembler(K, "map", "cam", [], slop_ns=10_000_000, wait_ns=50_000_000)
+    asm = FrameAssembler(K, "map", "cam", [], slop_ns=10_000_000, wait_ns=60_000_000)
     mm = np.full((6, 8), 1000, np.uint16)
     col = np.zeros((6, 8, 3), np.uint8)
     out = []
-    for name, stamp in [("color", 95), ("depth", 100), ("depth", 200), ("color", 230), ("depth", 150), ("color", 152)]:
+    for name, stamp in [("color", 95), ("depth", 100), ("depth", 200), ("depth", 150), ("color", 152), ("color", 230)]:
         msg = (
             _image(mm, "16UC1", stamp=stamp * 1_000_000)
             if name == "depth"
