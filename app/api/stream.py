@@ -197,12 +197,24 @@ async def events(ws: WebSocket) -> None:
         return
     await ws.accept()
     q = svc.bus.subscribe()
-    try:
+
+    async def forward() -> None:
         await ws.send_json({"type": "hello", "robots": list(svc.streams)})
         while True:
-            msg = await q.get()
-            await ws.send_json(msg)
-    except (WebSocketDisconnect, RuntimeError):
-        pass
+            await ws.send_json(await q.get())
+
+    async def until_closed() -> None:
+        # Reading is what notices a closed browser tab or a server shutting down.
+        while (await ws.receive())["type"] != "websocket.disconnect":
+            pass
+
+    tasks = [asyncio.create_task(forward()), asyncio.create_task(until_closed())]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
     finally:
+        for t in tasks:
+            t.cancel()
+        for t in tasks:
+            with contextlib.suppress(BaseException):
+                await t
         svc.bus.unsubscribe(q)
