@@ -171,21 +171,27 @@ def frame_messages(bag: RosBag) -> Iterator[dict[str, Any]]:
     """The bag's posed frames as protocol ``frame`` messages (TF edges since the previous one sent;
     edge detections when the bag has them, else the colour for the server's detector)."""
     carry: list[dict[str, Any]] = []
-    depth_fmt = "png16" if bag.depth_encoding == "16UC1" else "raw+zstd"
     for f in bag.frames():
         carry += [tf_fields(s.parent, s.child, s.stamp_ns, s.T) for s in f.tf]
         if f.T_map_camera is None:
             continue
-        yield frame_message(
-            f.index,
-            f.stamp_ns,
-            encode_depth_blob(encode_depth(f.depth_m, bag.depth_encoding), depth_fmt),
-            _color_blob(f) if f.detection_items is None else None,
-            carry,
-            None,
-            f.detection_items,
-        )
+        yield protocol_frame(f, bag.depth_encoding, carry)
         carry = []
+
+
+def protocol_frame(f: BagFrame, depth_encoding: str, tf: list[dict[str, Any]]) -> dict[str, Any]:
+    """One posed frame as a ``frame`` message: depth as PNG-16 (16UC1) or raw+zstd (32FC1), the
+    original JPEG/PNG bytes of a compressed colour image (else JPEG), ``tf`` edges as given."""
+    depth_fmt = "png16" if depth_encoding == "16UC1" else "raw+zstd"
+    return frame_message(
+        f.index,
+        f.stamp_ns,
+        encode_depth_blob(encode_depth(f.depth_m, depth_encoding), depth_fmt),
+        _color_blob(f) if f.detection_items is None else None,
+        tf,
+        None,
+        f.detection_items,
+    )
 
 
 def _color_blob(f: BagFrame) -> dict[str, Any] | None:

@@ -21,6 +21,11 @@ def engine_direct(sequence: Path, first: int = 0) -> Registrar:
     """The sequence mapped in-process from its protocol messages (the service's decode path, TF
     looked up at each image stamp) from frame ``first`` on: the reference every replay must reproduce."""
     _, hello_msg, frames = sequence_messages(sequence)
+    return map_messages(hello_msg, frames, first)
+
+
+def map_messages(hello_msg: dict[str, Any], frames: list[dict[str, Any]], first: int = 0) -> Registrar:
+    """``hello`` + ``frame`` messages through the service's decode path into a fresh registrar."""
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
