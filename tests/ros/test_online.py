@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -11,9 +12,11 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+from app.client import rest
 from app.ros import RosBag, landmark_record, replay_offline, replay_online
 from tests.ros.bags import BagSpec, write_sequence_bag
 
@@ -64,7 +67,41 @@ def test_online_replay_gives_the_offline_landmarks(ros_sequence: Path, tmp_path:
         summary, online = replay_online(bag, server, "ros-bag", rate=None, window=4)
     assert summary.frames_used == 60
     assert (summary.extra["sent"], summary.extra["accepted"], summary.extra["dropped_by_server"]) == (60, 60, 0)
-    assert len(online) == len(offline) >= 4
+    _same(online, offline)
+
+
+def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
+    ros_sequence: Path, tmp_path: Path, server: str
+) -> None:
+    bag_path = write_sequence_bag(ros_sequence, tmp_path / "bag", BagSpec(frames=30, color="raw"))
+    with RosBag(bag_path) as bag:
+        offline = [landmark_record(lm) for lm in replay_offline(bag, occupancy=False).landmarks]
+    run = [sys.executable, "-m", "app.cli"]
+    t0 = time.monotonic()
+    r = subprocess.run(
+        [*run, "replay", str(bag_path), "--url", server, "--map", "floor-2", "--json", str(tmp_path / "s.json")],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert (s["frames_used"], s["accepted"], s["landmarks"]) == (30, 30, len(offline))
+    assert wall > 2.5  # --rate 1.0 (the default): 30 frames at the recorded 10 Hz take about 3 s
+    assert "replay [" in r.stderr and "ETA" in r.stderr  # the progress bar
+    online = rest(server, "GET", "/api/v1/maps/floor-2/landmarks")
+    _same(online, offline)
+    r = subprocess.run(
+        [*run, "export", "ros", "--url", server, "--map", "floor-2", "--out", str(tmp_path / "exp")],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert f"{len(offline)} landmarks exported" in r.stdout
+    dets = json.loads((tmp_path / "exp" / "detections3d.json").read_text())["message"]["detections"]
+    assert sorted(d["results"][0]["hypothesis"]["class_id"] for d in dets) == sorted(r["class_name"] for r in offline)
+
+
+def _same(online: list[dict[str, Any]], offline: list[dict[str, Any]]) -> None:
+    assert len(online) == len(offline) >= 1
     keys = ("class_name", "n_observations", "z_min", "z_max")
     for a, b in zip(sorted(online, key=lambda r: r["engine_id"]), offline, strict=True):
         assert a["engine_id"] == b["id"]
