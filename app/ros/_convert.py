@@ -97,7 +97,7 @@ def color_from_compressed(msg: Any) -> NDArray[np.uint8]:
     img = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise RosConversionError(f"CompressedImage (format {msg.format!r}, {len(msg.data)} bytes) is not a JPEG/PNG")
-    return img
+    return np.asarray(img, dtype=np.uint8)
 
 
 # --------------------------------------------------------------------------- depth

@@ -6,8 +6,6 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rosbags")
-
 
 def _record(out: Path, noise: str, frames: int) -> Path:
     from engine.sim.noise import noise_preset
