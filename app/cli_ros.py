@@ -44,6 +44,9 @@ def _topic_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--fixed-frame", default="map", help="the map frame TF must connect to the camera (default map)")
     g.add_argument("--camera-frame", default=None, help="the depth images' optical frame (default: CameraInfo's)")
     g.add_argument("--slop", type=float, default=0.02, metavar="S", help="colour/depth/detections pairing, seconds")
+    g.add_argument(
+        "--tf-wait", type=float, default=0.5, metavar="S", help="how far TF must run past an image before it is posed"
+    )
 
 
 def _open_bag(args: argparse.Namespace) -> Any:
@@ -59,6 +62,7 @@ def _open_bag(args: argparse.Namespace) -> Any:
         fixed_frame=args.fixed_frame,
         camera_frame=args.camera_frame,
         slop_s=args.slop,
+        wait_s=args.tf_wait,
     )
 
 

@@ -18,6 +18,8 @@ import pytest
 
 from app.client import rest
 from app.ros import RosBag, landmark_record, replay_offline, replay_online
+from app.simrobot import ensure_map, recorded_source
+from engine.occupancy import OccupancyMap
 from tests.ros.bags import BagSpec, write_sequence_bag
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -76,6 +78,8 @@ def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
     bag_path = write_sequence_bag(ros_sequence, tmp_path / "bag", BagSpec(frames=30, color="raw"))
     with RosBag(bag_path) as bag:
         offline = [landmark_record(lm) for lm in replay_offline(bag, occupancy=False).landmarks]
+    src = recorded_source(ros_sequence)
+    ensure_map(server, src, name="floor-2")  # a map with the building's occupancy grid, for the export
     run = [sys.executable, "-m", "app.cli"]
     t0 = time.monotonic()
     r = subprocess.run(
@@ -96,6 +100,8 @@ def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert f"{len(offline)} landmarks exported" in r.stdout
+    grid = OccupancyMap.load(tmp_path / "exp" / "map.yaml")
+    assert grid.counts() == src.world.occupancy().counts()
     dets = json.loads((tmp_path / "exp" / "detections3d.json").read_text())["message"]["detections"]
     assert sorted(d["results"][0]["hypothesis"]["class_id"] for d in dets) == sorted(r["class_name"] for r in offline)
 
