@@ -132,9 +132,9 @@ class RosBag:
         self.intrinsics, info_frame = self._camera_info()
         self.static: list[TFSample] = []
         self.dynamic_edges: dict[str, str] = {}
-        self._read_tf_tree()
         depth_frame, self.depth_encoding = self._first_depth()
         self.camera_frame = (camera_frame or info_frame or depth_frame).lstrip("/")
+        self._read_tf_tree()
         self._check_tf()
 
     # ------------------------------------------------------------------ first pass
@@ -157,6 +157,8 @@ class RosBag:
 
     def _messages(self, *names: str) -> Iterator[tuple[str, int, Any]]:
         conns = [c for n in names for c in self._conns.get(n, [])]
+        if not conns:
+            return  # (rosbags reads every topic for an empty list)
         by_id = {c.id: n for n in names for c in self._conns.get(n, [])}
         for conn, t, raw in self._reader.messages(connections=conns):
             try:
@@ -181,12 +183,19 @@ class RosBag:
         raise BagError(f"{self.plan.depth} has no messages: the bag has no depth images to replay")
 
     def _read_tf_tree(self) -> None:
-        for name, _, msg in self._messages("tf_static", "tf"):
-            for s in tf_samples(msg, static=name == "tf_static"):
-                if s.static:
-                    self.static.append(s)
-                else:
-                    self.dynamic_edges[s.child] = s.parent
+        """All of /tf_static, then /tf until the camera connects to the fixed frame (all of it if never)."""
+        for _, _, msg in self._messages("tf_static"):
+            self.static += tf_samples(msg, static=True)
+        for _, _, msg in self._messages("tf"):
+            new = False
+            for s in tf_samples(msg, static=False):
+                new = new or s.child not in self.dynamic_edges
+                self.dynamic_edges[s.child] = s.parent
+            if new and self._connected():
+                return
+
+    def _connected(self) -> bool:
+        return bool(set(self._chain(self.camera_frame)) & set(self._chain(self.fixed_frame)))
 
     def _parents(self) -> dict[str, str]:
         parents = {s.child: s.parent for s in self.static}
@@ -205,7 +214,7 @@ class RosBag:
 
     def _check_tf(self) -> None:
         up_cam, up_fixed = self._chain(self.camera_frame), self._chain(self.fixed_frame)
-        if not set(up_cam) & set(up_fixed):
+        if not self._connected():
             tf_topics = [t for t in (self.plan.tf, self.plan.tf_static) if t] or ["no /tf or /tf_static topic"]
             raise BagError(
                 f"TF never connects {self.fixed_frame!r} to the camera frame {self.camera_frame!r} "
