@@ -69,6 +69,8 @@ class ReplaySummary:
         for k, v in self.extra.items():
             out.append(f"{k.replace('_', ' ')}: {v}")
         out.append(f"landmarks: {self.landmarks}")
+        rate = self.depth_images / self.seconds if self.seconds > 0 else 0.0
+        out.append(f"time: {self.seconds:.1f} s ({rate:.1f} depth images/s)")
         return out
 
 
