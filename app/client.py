@@ -253,7 +253,7 @@ async def stream_frames(
                         del unacked[k]
         except (ConnectionError, ConnectionClosed, ClientError, OSError) as exc:
             lost = {k: v for k, v in unacked.items() if k in client.in_flight}
-            await _reconnect(client, reconnect_s, exc)
+            await reconnect(client, reconnect_s, exc)
             if resend:
                 # Frames the server had not handled when the connection went (this one included).
                 lost[seq] = item
@@ -268,7 +268,8 @@ async def stream_frames(
     return client.stats
 
 
-async def _reconnect(client: RobotClient, within_s: float, cause: BaseException) -> None:
+async def reconnect(client: RobotClient, within_s: float, cause: BaseException) -> None:
+    """Reconnect (with backoff) for up to ``within_s``; raises ClientError when that fails."""
     deadline = time.monotonic() + within_s
     delay = 0.2
     log.warning("connection lost (%s); reconnecting", cause)

@@ -318,7 +318,8 @@ def decode_depth_blob(fmt: str, data: bytes, hello: Hello, seq: int) -> NDArray[
     return decode_depth(arr, hello.depth_encoding)
 
 
-def _detections(items: Any, hello: Hello, seq: int) -> Detections:
+def parse_detections(items: Any, hello: Hello, seq: int) -> Detections:
+    """Edge detections (the ``frame.detections`` list) as engine Detections at the camera's size."""
     K = hello.intrinsics
     if not isinstance(items, list):
         raise ProtocolError("bad_detections", "frame.detections must be a list", seq)
@@ -389,7 +390,7 @@ def decode_frame(msg: Mapping[str, Any], hello: Hello) -> Frame:
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or not np.allclose(T[3], [0, 0, 0, 1]):
             raise ProtocolError("bad_pose", "frame.T_map_camera is not a rigid transform", seq)
     tf = parse_tf_edges(msg.get("tf"), seq)
-    dets = _detections(msg["detections"], hello, seq) if msg.get("detections") is not None else None
+    dets = parse_detections(msg["detections"], hello, seq) if msg.get("detections") is not None else None
     return Frame(seq, stamp, depth, color, tf, T, dets)
 
 

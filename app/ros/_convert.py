@@ -228,7 +228,7 @@ def detections_from_json(text: str, intrinsics: CameraIntrinsics) -> tuple[int, 
     """``(stamp_ns, Detections)`` of an edge-detections ``std_msgs/String``: JSON ``{"stamp_ns": int,
     "detections": [...]}`` with each detection as in the protocol's ``frame.detections`` (class,
     score, box, rle or polygons)."""
-    from app.protocol import Hello, _detections  # the protocol's own parser: one definition of the format
+    from app.protocol import Hello, parse_detections  # the protocol's own parser: one definition of the format
 
     try:
         doc = json.loads(text)
@@ -238,7 +238,7 @@ def detections_from_json(text: str, intrinsics: CameraIntrinsics) -> tuple[int, 
         raise RosConversionError(f"edge detections must be JSON {{stamp_ns, detections}}: {exc}") from exc
     hello = Hello("", intrinsics, "", "", "", np.eye(4), "16UC1")
     try:
-        return stamp, _detections(items, hello, 0)
+        return stamp, parse_detections(items, hello, 0)
     except ProtocolError as exc:
         raise RosConversionError(f"edge detections at {stamp}: {exc}") from exc
 

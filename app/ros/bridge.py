@@ -192,14 +192,14 @@ class _Sender:
                     self.dropped += 1
 
     async def _run(self) -> None:
-        from app.client import ClientError, RobotClient, _reconnect
+        from app.client import ClientError, RobotClient, reconnect
 
         while self.hello is None and not self.stop.is_set():
             await asyncio.sleep(0.1)
         if self.hello is None:
             return
         client = RobotClient(self.url, self.robot_id, self.hello, self.api_key)
-        await _reconnect(client, 3600.0, RuntimeError("starting"))
+        await reconnect(client, 3600.0, RuntimeError("starting"))
         loop = asyncio.get_running_loop()
         while not self.stop.is_set():
             try:
@@ -212,7 +212,7 @@ class _Sender:
                     raise ConnectionError("connection lost")
                 await client.send(frame)
             except (ConnectionError, ClientError, OSError) as exc:
-                await _reconnect(client, 3600.0, exc)
+                await reconnect(client, 3600.0, exc)
         await client.close()
 
 
