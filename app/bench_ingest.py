@@ -28,11 +28,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _frames(n: int, seed: int, with_detections: bool) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
+def _frames(
+    n: int, seed: int, with_detections: bool, depth_format: str
+) -> tuple[Any, dict[str, Any], list[dict[str, Any]]]:
     from app.simrobot import frame_messages, live_source
 
     src = live_source(seed, "default", (640, 480), n)
-    return src, src.hello(), list(frame_messages(src, color=True, detections=with_detections))
+    msgs = frame_messages(src, color=True, depth_format=depth_format, detections=with_detections)
+    return src, src.hello(), list(msgs)
 
 
 def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detector: Any) -> dict[str, Any]:
@@ -134,7 +137,13 @@ def _service(
 
 
 def cmd_bench_ingest(args: argparse.Namespace) -> int:
-    report: dict[str, Any] = {"frames": args.frames, "resolution": "640x480", "window": args.window, "paths": {}}
+    report: dict[str, Any] = {
+        "frames": args.frames,
+        "resolution": "640x480",
+        "window": args.window,
+        "depth_format": args.depth_format,
+        "paths": {},
+    }
     paths = ["oracle", "model"] if args.detector == "both" else [args.detector]
     for path in paths:
         env: dict[str, str] = {}
@@ -150,7 +159,7 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
             detector = load(model, args.threads)
             env = {"SEMMAP_DETECTOR": str(model.resolve()), "SEMMAP_DETECTOR_THREADS": str(args.threads)}
         print(f"[{path}] rendering {args.frames} frames of building {args.seed} ...", flush=True)
-        src, hello, frames = _frames(args.frames, args.seed, with_detections=(path == "oracle"))
+        src, hello, frames = _frames(args.frames, args.seed, path == "oracle", args.depth_format)
         base = _engine_only(hello, frames, detector)
         runs = [_service(src, hello, frames, env, args.window) for _ in range(args.repeat)]
         fps = statistics.median(r["fps"] for r in runs)
@@ -193,5 +202,6 @@ def add_bench_ingest(bench_sub: Any) -> None:
     bi.add_argument("--model", default=str(ROOT / "models" / "weights" / "msyolo-int8.onnx"), help="ONNX model")
     bi.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the model (default 1)")
     bi.add_argument("--window", type=int, default=4, help="unacknowledged frames allowed (default 4)")
+    bi.add_argument("--depth-format", default="raw+zstd", choices=["raw+zstd", "raw+lz4", "raw", "png16"])
     bi.add_argument("--json", metavar="PATH", help="write the report as JSON here")
     bi.set_defaults(func=cmd_bench_ingest)

@@ -128,7 +128,7 @@ async def _drive(args: argparse.Namespace, src: Any, quiet: bool) -> dict[str, A
             print(f"resuming session {client.welcome['session_id']} after frame {client.last_seq}")
         stats = await stream_frames(
             client,
-            frame_messages(src),
+            frame_messages(src, depth_format=args.depth_format),
             rate_hz=rate,
             window=args.window if args.window > 0 else None,
             resend=True,
@@ -372,6 +372,10 @@ def add_service_commands(sub: Any) -> None:
     rs.add_argument("--frames", type=int, default=None, help="at most this many frames")
     rs.add_argument("--noise", default="default", help="none, default or harsh")
     rs.add_argument("--resolution", type=_resolution, default=(640, 480), help="image size (default 640x480)")
+    rs.add_argument(
+        "--depth-format", default="raw+zstd", choices=["raw+zstd", "raw+lz4", "raw", "png16"],
+        help="depth encoding on the wire (default raw+zstd: 5x cheaper to decode than png16, 20%% larger)",
+    )  # fmt: skip
     rs.add_argument("--api-key", default=None, help="API key (default: SEMMAP_API_KEY)")
     rs.add_argument("--quiet", action="store_true", help="no progress bar")
     rs.set_defaults(func=cmd_robot_sim)

@@ -89,10 +89,13 @@ def recorded_source(path: str | Path, max_frames: int | None = None) -> SimSourc
 
 
 def frame_messages(
-    src: SimSource, color: bool = True, depth_format: str = "png16", detections: bool = True
+    src: SimSource, color: bool = True, depth_format: str = "raw+zstd", detections: bool = True
 ) -> Iterator[dict[str, Any]]:
     """The patrol as ``frame`` messages: depth (16UC1), JPEG colour, TF since the last frame, and the
-    oracle's detections (same random stream as ``semmap eval``, so results are comparable)."""
+    oracle's detections (same random stream as ``semmap eval``, so results are comparable).
+
+    Depth defaults to raw+zstd (level 1): measured on 640x480 patrol frames, 411 KiB a frame against
+    PNG-16's 340 KiB, but 1.6 ms to encode against 15 ms and 0.9 ms to decode against 4.9 ms."""
     world = src.world
     noise = noise_preset(src.noise)
     classes = {o.id: o.kind for o in world.objects if o.detectable}
