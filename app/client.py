@@ -37,7 +37,12 @@ log = logging.getLogger("semmap.client")
 
 
 class ClientError(RuntimeError):
-    """The server refused us (bad key, bad hello) or cannot be reached."""
+    """The server refused us (bad key, bad hello) or cannot be reached. ``status``: the HTTP status of a
+    refused REST call (None otherwise)."""
+
+    def __init__(self, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 @dataclass
@@ -336,9 +341,9 @@ def rest(
         text = exc.read().decode(errors="replace")
         try:
             err = json.loads(text)["error"]
-            raise ClientError(f"{method} {path}: HTTP {exc.code} {err['code']}: {err['message']}") from exc
+            raise ClientError(f"{method} {path}: HTTP {exc.code} {err['code']}: {err['message']}", exc.code) from exc
         except (ValueError, KeyError, TypeError):
-            raise ClientError(f"{method} {path}: HTTP {exc.code}: {text[:300]}") from exc
+            raise ClientError(f"{method} {path}: HTTP {exc.code}: {text[:300]}", exc.code) from exc
     except urllib.error.URLError as exc:
         raise ClientError(f"{method} {path}: cannot reach {_http_base(url)}: {exc.reason}") from exc
     if not payload:
@@ -347,3 +352,14 @@ def rest(
         return json.loads(payload)
     except ValueError:
         return payload
+
+
+def get_map(url: str, name: str, api_key: str | None = None) -> dict[str, Any] | None:
+    """The server's map of that name (or id), or None when it has none."""
+    try:
+        found: dict[str, Any] = rest(url, "GET", f"/api/v1/maps/{name}", api_key)
+    except ClientError as exc:
+        if exc.status == 404:
+            return None
+        raise
+    return found

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from app.client import ClientError, rest
+from app.client import ClientError, get_map, rest
 from app.protocol import (
     detections_fields,
     encode_color_blob,
@@ -117,12 +117,9 @@ def frame_messages(
 def ensure_map(url: str, src: SimSource, api_key: str | None = None, name: str | None = None) -> dict[str, Any]:
     """The building's map on the server, imported (its exact occupancy grid) if it is not there yet."""
     name = name or src.map_name
-    try:
-        found: dict[str, Any] = rest(url, "GET", f"/api/v1/maps/{name}", api_key)
+    found = get_map(url, name, api_key)
+    if found is not None:
         return found
-    except ClientError as exc:
-        if "HTTP 404" not in str(exc):
-            raise
     grid = src.world.occupancy()
     with tempfile.TemporaryDirectory() as tmp:
         y = grid.save(Path(tmp) / "map")

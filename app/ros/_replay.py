@@ -218,14 +218,11 @@ def bag_hello(bag: RosBag, map_name: str) -> dict[str, Any]:
 
 def ensure_server_map(url: str, name: str, api_key: str | None = None) -> dict[str, Any]:
     """The map on the server, created empty (no grid) when it is not there."""
-    from app.client import ClientError, rest
+    from app.client import get_map, rest
 
-    try:
-        found: dict[str, Any] = rest(url, "GET", f"/api/v1/maps/{name}", api_key)
+    found = get_map(url, name, api_key)
+    if found is not None:
         return found
-    except ClientError as exc:
-        if "HTTP 404" not in str(exc):
-            raise
     created: dict[str, Any] = rest(
         url, "POST", "/api/v1/maps", api_key, body={"name": name, "description": "created by semmap replay"}
     )
