@@ -359,7 +359,7 @@ def add_service_commands(sub: Any) -> None:
         "sim",
         help="stream one simulated patrol to a server, then exit",
         description="Render a generated building's patrol (or read a recorded one) and stream it to a semmap server "
-        "with the client library: depth PNG-16, JPEG colour, TF, and the simulator's oracle detections. The map is "
+        "with the client library: depth (raw+zstd), JPEG colour, TF, and the simulator's oracle detections. The map is "
         "imported first if the server does not have it (needs an admin key, or local development mode).",
     )
     rs.add_argument("--url", required=True, help="server, e.g. ws://127.0.0.1:8000")
