@@ -75,6 +75,7 @@ from engine.masks import polygon_mask, rle_decode, rle_encode
 from engine.transforms import pq_from_transform, transform_from_pq
 
 PROTOCOL_VERSION = 1
+MAX_INT64 = 2**63
 DEPTH_FORMATS = ("png16", "raw", "raw+zstd", "raw+lz4")
 COLOR_FORMATS = ("jpeg", "png")
 
@@ -257,8 +258,8 @@ def parse_tf_edges(items: Any, seq: int | None = None) -> list[TFEdgeMsg]:
         if not isinstance(e, Mapping) or not isinstance(e.get("parent"), str) or not isinstance(e.get("child"), str):
             raise ProtocolError("bad_tf", f"tf[{i}] needs parent and child frame names", seq)
         stamp = e.get("stamp_ns")
-        if not isinstance(stamp, int) or isinstance(stamp, bool):
-            raise ProtocolError("bad_tf", f"tf[{i}].stamp_ns must be an integer (nanoseconds)", seq)
+        if not isinstance(stamp, int) or isinstance(stamp, bool) or not 0 <= stamp < MAX_INT64:
+            raise ProtocolError("bad_tf", f"tf[{i}].stamp_ns must be an integer in [0, 2^63) (nanoseconds)", seq)
         try:
             T = _transform(e, f"tf[{i}] {e['parent']}<-{e['child']}")
         except ProtocolError as exc:
@@ -279,6 +280,37 @@ def _blob(msg: Mapping[str, Any], key: str, formats: Sequence[str], seq: int) ->
     return str(fmt), bytes(item["data"])
 
 
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's or JPEG's header, without decoding it; None if not found."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24 and data[12:16] == b"IHDR":
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if data[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 < len(data):
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            length = int.from_bytes(data[i + 2 : i + 4], "big")
+            if marker in (0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF):
+                return int.from_bytes(data[i + 7 : i + 9], "big"), int.from_bytes(data[i + 5 : i + 7], "big")
+            i += 2 + length
+    return None
+
+
+def _check_image_size(data: bytes, width: int, height: int, what: str, seq: int) -> None:
+    """Refuse an image whose header declares another size before decoding it (no pixel bombs)."""
+    size = image_size(data)
+    if size is not None and size != (width, height):
+        raise ProtocolError(
+            f"bad_{'color' if what == 'colour' else what}",
+            f"{what} image is {size[0]}x{size[1]}, camera_info says {width}x{height}",
+            seq,
+        )
+
+
 def decode_depth_blob(fmt: str, data: bytes, hello: Hello, seq: int) -> NDArray[np.float32]:
     K = hello.intrinsics
     dtype = np.dtype("<u2") if hello.depth_encoding == "16UC1" else np.dtype("<f4")
@@ -287,19 +319,23 @@ def decode_depth_blob(fmt: str, data: bytes, hello: Hello, seq: int) -> NDArray[
         if fmt == "png16":
             if hello.depth_encoding != "16UC1":
                 raise ProtocolError("bad_depth", "png16 depth needs depth_encoding 16UC1", seq)
+            _check_image_size(data, K.width, K.height, "depth", seq)
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
             if img is None or img.dtype != np.uint16 or img.ndim != 2:
                 raise ProtocolError("bad_depth", "depth is not a decodable single-channel 16-bit PNG", seq)
             arr = img
         else:
+            # Decompress at most one byte more than the image needs: a small message must not be able
+            # to expand into gigabytes (a decompression bomb).
             if fmt == "raw+zstd":
                 import zstandard
 
-                data = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected + 1)
+                reader = zstandard.ZstdDecompressor().stream_reader(data)
+                data = reader.read(expected + 1)
             elif fmt == "raw+lz4":
                 import lz4.frame
 
-                data = lz4.frame.decompress(data)
+                data = lz4.frame.LZ4FrameDecompressor().decompress(data, max_length=expected + 1)
             if len(data) != expected:
                 raise ProtocolError(
                     "bad_depth",
@@ -356,10 +392,10 @@ def parse_detections(items: Any, hello: Hello, seq: int) -> Detections:
 def decode_frame(msg: Mapping[str, Any], hello: Hello) -> Frame:
     """Validate and decode a ``frame`` message (CPU work: call it off the event loop)."""
     seq = _seq_of(msg)
-    if seq is None or seq < 0:
-        raise ProtocolError("bad_frame", f"frame.seq must be a non-negative integer, got {msg.get('seq')!r}")
+    if seq is None or not 0 <= seq < MAX_INT64:
+        raise ProtocolError("bad_frame", f"frame.seq must be an integer in [0, 2^63), got {msg.get('seq')!r}")
     stamp = msg.get("stamp_ns")
-    if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0:
+    if not isinstance(stamp, int) or isinstance(stamp, bool) or not 0 <= stamp < MAX_INT64:
         raise ProtocolError("bad_frame", f"frame.stamp_ns must be a non-negative integer, got {stamp!r}", seq)
     depth_blob = _blob(msg, "depth", DEPTH_FORMATS, seq)
     if depth_blob is None:
@@ -368,6 +404,7 @@ def decode_frame(msg: Mapping[str, Any], hello: Hello) -> Frame:
     color = None
     color_blob = _blob(msg, "color", COLOR_FORMATS, seq)
     if color_blob is not None:
+        _check_image_size(color_blob[1], depth.shape[1], depth.shape[0], "colour", seq)
         img = cv2.imdecode(np.frombuffer(color_blob[1], np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise ProtocolError(

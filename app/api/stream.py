@@ -19,6 +19,7 @@ from app.protocol import (
     CLOSE_FORBIDDEN,
     CLOSE_UNAUTHORIZED,
     CLOSE_UNSUPPORTED,
+    MAX_INT64,
     PROTOCOL_VERSION,
     ProtocolError,
     error_message,
@@ -97,8 +98,8 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
                     raise ProtocolError("hello_required", f"send 'hello' before {kind!r}", msg.get("seq"))
                 elif kind == "frame":
                     seq = msg.get("seq")
-                    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-                        raise ProtocolError("bad_frame", f"frame.seq must be a non-negative integer, got {seq!r}")
+                    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < MAX_INT64:
+                        raise ProtocolError("bad_frame", f"frame.seq must be an integer in [0, 2^63), got {seq!r}")
                     if seq <= stream.last_seq:
                         stream.stats.duplicates += 1
                         send(

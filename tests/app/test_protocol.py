@@ -109,7 +109,7 @@ def test_frame_carries_detections_tf_and_colour() -> None:
             "bad_detections",
             "'sofa' unknown",
         ),
-        (lambda m: m.update(seq=-1), "bad_frame", "seq must be a non-negative integer"),
+        (lambda m: m.update(seq=-1), "bad_frame", r"seq must be an integer in \[0, 2\^63\)"),
         (lambda m: m.update(depth={"format": "tiff", "data": b""}), "bad_depth", "format 'tiff' unknown"),
     ],
 )
@@ -124,7 +124,7 @@ def test_bad_frames_get_clear_errors(mutate: object, code: str, text: str) -> No
 def test_wrong_size_png_depth() -> None:
     _ok, buf = cv2.imencode(".png", np.zeros((10, 10), np.uint16))
     msg = frame_message(0, 0, {"format": "png16", "data": buf.tobytes()})
-    with pytest.raises(ProtocolError, match="depth is 10x10, camera_info says 64x48"):
+    with pytest.raises(ProtocolError, match="depth image is 10x10, camera_info says 64x48"):
         decode_frame(unpack(pack(msg)), _hello())
 
 
@@ -142,3 +142,37 @@ def test_bad_hellos() -> None:
         _hello(camera_info={"width": 64, "height": 48, "k": [0] * 9})
     with pytest.raises(ProtocolError, match="quaternion has norm"):
         _hello(T_base_camera={"translation": [0, 0, 0], "rotation": [0, 0, 0, 3]})
+
+
+@pytest.mark.parametrize("fmt", ["raw+zstd", "raw+lz4"])
+def test_decompression_bomb_is_refused_without_expanding(fmt: str) -> None:
+    import tracemalloc
+
+    big = np.zeros(64 * 1024 * 1024, np.uint8)  # 64 MiB of zeros compresses to a few kB
+    blob = encode_depth_blob(big, fmt)
+    assert len(blob["data"]) < 2 * 1024 * 1024
+    tracemalloc.start()
+    with pytest.raises(ProtocolError, match="needs 6144"):
+        decode_frame(unpack(pack(frame_message(0, 0, blob))), _hello())
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 8 * 1024 * 1024, f"decoding expanded {peak / 2**20:.0f} MiB"
+
+
+def test_images_declaring_another_size_are_refused_before_decoding() -> None:
+    ok, png = cv2.imencode(".png", np.zeros((480, 640), np.uint16))
+    msg = frame_message(0, 0, {"format": "png16", "data": png.tobytes()})
+    with pytest.raises(ProtocolError, match="depth image is 640x480, camera_info says 64x48"):
+        decode_frame(unpack(pack(msg)), _hello())
+    _ok, jpg = cv2.imencode(".jpg", np.zeros((100, 200, 3), np.uint8))
+    msg = frame_message(0, 0, encode_depth_blob(_depth_mm()), {"format": "jpeg", "data": jpg.tobytes()})
+    with pytest.raises(ProtocolError, match="colour image is 200x100") as info:
+        decode_frame(unpack(pack(msg)), _hello())
+    assert info.value.code == "bad_color"
+
+
+def test_sequence_numbers_beyond_64_bits_are_refused() -> None:
+    msg = frame_message(0, 0, encode_depth_blob(_depth_mm()))
+    msg["seq"] = 2**63
+    with pytest.raises(ProtocolError, match=r"\[0, 2\^63\)"):
+        decode_frame(unpack(pack(msg)), _hello())
