@@ -107,7 +107,10 @@ class RobotClient:
             raise ClientError(f"{self.url}: server answered HTTP {exc.response.status_code}") from exc
         except OSError as exc:
             raise ClientError(f"{self.url}: cannot connect: {exc}") from exc
-        await self.ws.send(pack(self.hello))
+        hello = dict(self.hello)
+        if self.welcome.get("session_id"):
+            hello["session_id"] = self.welcome["session_id"]  # a reconnect continues its session
+        await self.ws.send(pack(hello))
         while True:
             try:
                 raw = await asyncio.wait_for(self.ws.recv(), 30)

@@ -17,6 +17,10 @@ Robot -> server
     ``T_base_camera`` transform, the static TF base_frame <- camera_frame
     ``depth_encoding`` "16UC1" (uint16 millimetres) or "32FC1" (float32 metres)
     ``client``        str, optional, free text (name and version of the client)
+    ``session_id``    int, optional: continue this session (the ``session_id`` of an earlier
+                      ``welcome``; a reconnecting client sends it). Without it the robot's open session
+                      on this map is ended and a new one starts, so a restarted robot that numbers its
+                      frames from 0 again is mapped, not ignored as duplicates.
 
 ``frame``
     ``seq``           int >= 0, strictly increasing over a robot's session (reconnects included)
@@ -41,7 +45,8 @@ Robot -> server
 Server -> robot
 ---------------
 ``welcome`` ``session_id``, ``map_id``, ``last_seq`` (the highest sequence number already handled
-            in this session, -1 for a new one: continue after it), ``resumed`` (bool), ``queue_frames``,
+            in this session, -1 for a new one: continue after it), ``resumed`` (bool: the hello's
+            ``session_id`` was open and is continued), ``queue_frames``,
             ``detector`` ("edge" or the model's name)
 ``ack``     ``seq``, ``status`` ("accepted", "dropped" (the queue was full: a newer frame replaced it),
             "rejected" (bad frame; ``reason``), "duplicate" (seq already handled)), ``reason``,
@@ -164,6 +169,7 @@ class Hello:
     depth_encoding: str
     client: str = ""
     raw: dict[str, Any] = field(default_factory=dict)
+    session_id: int | None = None
 
 
 def parse_hello(msg: Mapping[str, Any]) -> Hello:
@@ -189,6 +195,9 @@ def parse_hello(msg: Mapping[str, Any]) -> Hello:
             raise ProtocolError("bad_hello", f"hello.{key} must be a frame name, got {value!r}")
         frames[key] = value
     T = _transform(msg.get("T_base_camera"), "hello.T_base_camera")
+    session_id = msg.get("session_id")
+    if session_id is not None and (not isinstance(session_id, int) or isinstance(session_id, bool) or session_id < 1):
+        raise ProtocolError("bad_hello", f"hello.session_id must be a positive integer, got {session_id!r}")
     raw = {k: v for k, v in msg.items() if isinstance(v, str | int | float | list | dict) and k != "camera_info"}
     raw["camera_info"] = K.to_camera_info()
     return Hello(
@@ -201,6 +210,7 @@ def parse_hello(msg: Mapping[str, Any]) -> Hello:
         str(enc),
         str(msg.get("client", "")),
         raw,
+        session_id,
     )
 
 

@@ -480,27 +480,37 @@ class Service:
             self._maps.pop(map_id, None)
 
     def open_session(self, robot_id: str, map_id: int, hello: Hello) -> tuple[SessionRow, bool]:
-        """The robot's open session on this map (resumed), or a new one."""
+        """Continue the session the hello names (if it is this robot's, on this map, and open), else end
+        the robot's open sessions on this map and start a new one. Returns (session, resumed)."""
         with self.sessions.begin() as db:
             robot = db.get(RobotRow, robot_id)
             if robot is None:
                 robot = RobotRow(id=robot_id, name=robot_id)
                 db.add(robot)
             robot.last_seen_at = utcnow()
-            row = db.scalars(
-                select(SessionRow)
-                .where(SessionRow.robot_id == robot_id, SessionRow.map_id == map_id, SessionRow.ended_at.is_(None))
-                .order_by(SessionRow.id.desc())
-            ).first()
-            resumed = row is not None
-            if row is None:
-                db.flush()
-                row = SessionRow(robot_id=robot_id, map_id=map_id, hello=hello.raw, last_seq=-1)
-                db.add(row)
-                db.flush()
-            else:
+            row = None
+            if hello.session_id is not None:
+                row = db.scalars(
+                    select(SessionRow).where(
+                        SessionRow.id == hello.session_id,
+                        SessionRow.robot_id == robot_id,
+                        SessionRow.map_id == map_id,
+                        SessionRow.ended_at.is_(None),
+                    )
+                ).first()
+            if row is not None:
                 row.hello = hello.raw
-            return row, resumed
+                return row, True
+            db.execute(
+                update(SessionRow)
+                .where(SessionRow.robot_id == robot_id, SessionRow.map_id == map_id, SessionRow.ended_at.is_(None))
+                .values(ended_at=utcnow())
+            )
+            db.flush()
+            row = SessionRow(robot_id=robot_id, map_id=map_id, hello=hello.raw, last_seq=-1)
+            db.add(row)
+            db.flush()
+            return row, False
 
     def end_session(self, session_id: int) -> None:
         with self.sessions.begin() as db:

@@ -224,3 +224,38 @@ def test_refuses_to_serve_beyond_loopback_without_keys(tmp_path: Path) -> None:
     )  # fmt: skip
     assert r.returncode != 0
     assert "refusing to serve on 0.0.0.0 without API keys" in r.stderr + r.stdout
+
+
+def test_a_restarted_robot_starts_a_new_session_a_reconnect_continues(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path
+) -> None:
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+    src, hello, frames = messages(sequence_dir, 12)
+    ensure_map(server.ws, src)
+
+    async def go() -> tuple[Any, Any, Any]:
+        first = RobotClient(server.ws, "r1", hello)
+        await first.connect()
+        await stream_frames(first, frames[:6])
+        await first.close(bye=False)  # the robot process dies: no bye
+        # The same client object reconnecting (it knows its session) continues after frame 5.
+        await first.connect()
+        resumed = dict(first.welcome)
+        dup = await stream_frames(first, frames[:8])
+        await first.close(bye=False)
+        # A restarted robot process numbers its frames from 0 again: a new session, all mapped.
+        fresh = RobotClient(server.ws, "r1", hello)
+        await fresh.connect()
+        new = dict(fresh.welcome)
+        stats = await stream_frames(fresh, frames)
+        await fresh.close()
+        return resumed, (dup, new), stats
+
+    resumed, (dup, new), stats = asyncio.run(go())
+    assert resumed["resumed"] is True and resumed["last_seq"] == 5
+    assert dup.accepted == 6 + 2  # frames 6 and 7 were new; 0-5 were skipped by the client
+    assert new["resumed"] is False and new["last_seq"] == -1 and new["session_id"] != resumed["session_id"]
+    assert stats.accepted == 12 and stats is not dup
+    sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
+    assert [s["last_seq"] for s in sessions] == [7, 11]
+    assert sessions[0]["ended_at"] is not None and sessions[1]["ended_at"] is not None
