@@ -96,12 +96,22 @@ class MapWorker:
         self.service = service
         self.map_id = map_id
         self.lock = threading.RLock()
-        with service.sessions() as db:
-            rows = load_map_landmarks(db, map_id)
-            self.registrar = Registrar.from_state(registrar_state(rows)) if rows else Registrar()
-            self.db_ids = {r.engine_id: r.id for r in rows}
-        self._flushed: dict[int, float] = {}
+        self._load()
         log.info("map %d: engine loaded %d stored landmarks", map_id, len(self.db_ids))
+
+    def _load(self) -> None:
+        with self.service.sessions() as db:
+            rows = load_map_landmarks(db, self.map_id)
+            self.registrar = Registrar.from_state(registrar_state(rows)) if rows else Registrar()
+            self.db_ids: dict[int, int] = {r.engine_id: r.id for r in rows}
+            self._engine_ids = {v: k for k, v in self.db_ids.items()}
+        self._flushed: dict[int, float] = {}
+
+    def reload(self) -> None:
+        """Back to what the database holds (after a failed commit, so the two never disagree)."""
+        with self.lock:
+            log.warning("map %d: reloading the engine from the database after a failed write", self.map_id)
+            self._load()
 
     def _writes(self, events: list[LandmarkEvent]) -> list[EventWrite]:
         now = time.monotonic()
@@ -115,10 +125,10 @@ class MapWorker:
                 or lid not in self.db_ids
                 or now - self._flushed.get(lid, 0.0) >= every
             )
-            record = self.registrar.landmark_record(lid) if due else None
             if due:
                 self._flushed[lid] = now
-            writes.append(EventWrite(e.kind.value, e.landmark, e.reason, e.stamp_ns, record))
+            record = self.registrar.landmark_record(lid)
+            writes.append(EventWrite(e.kind.value, e.landmark, e.reason, e.stamp_ns, record, points=due))
         return writes
 
     def commit_events(
@@ -128,11 +138,13 @@ class MapWorker:
         session_id: int | None,
         actor: str = "engine",
     ) -> list[dict[str, Any]]:
-        """Persist events (caller holds the lock and commits); returns them as JSON with database ids."""
+        """Persist events (caller holds the lock and commits; on a failed commit it calls :meth:`reload`);
+        returns them as JSON with database ids."""
         rows = persist_events(db, self.map_id, session_id, self._writes(events), actor)
         db.flush()
         for engine_id, row in rows.items():
             self.db_ids[engine_id] = row.id
+            self._engine_ids[row.id] = engine_id
         return [event_json(e, self.db_ids.get(e.landmark.id), self.map_id) for e in events]
 
     def flush_all(self) -> None:
@@ -145,17 +157,19 @@ class MapWorker:
             persist_events(db, self.map_id, None, writes)
 
     def engine_id(self, db_id: int) -> int:
-        for eid, did in self.db_ids.items():
-            if did == db_id:
-                return eid
-        raise KeyError(db_id)
+        with self.lock:
+            return self._engine_ids[db_id]
 
     def correct(self, action: Callable[[Registrar], list[LandmarkEvent]], actor: str) -> list[dict[str, Any]]:
         """Apply an operator correction to the registrar and the database, atomically for both views."""
         with self.lock:
             events = action(self.registrar)
-            with self.service.sessions.begin() as db:
-                out = self.commit_events(db, events, None, actor)
+            try:
+                with self.service.sessions.begin() as db:
+                    out = self.commit_events(db, events, None, actor)
+            except Exception:
+                self.reload()
+                raise
         for e in out:
             self.service.bus.publish({"type": "landmark", **e})
         if self.service.viewer is not None:
@@ -210,6 +224,10 @@ class StreamStats:
             "last_frame_at": self.last_frame_at,
             "pose": self.last_pose,
         }
+
+
+class _Abandoned(Exception):
+    """A queued frame given up at disconnect, neither mapped nor rejected."""
 
 
 @dataclass
@@ -301,6 +319,8 @@ class RobotStream:
                 item = self._queue.popleft()
             try:
                 ack = self._process(item)
+            except _Abandoned:
+                continue  # left unhandled: the robot resends it after reconnecting
             except Exception as exc:  # never let one frame kill the robot's worker
                 log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
                 ack = self._reject(item, "internal_error", f"the server failed on this frame: {exc!r}")
@@ -327,7 +347,11 @@ class RobotStream:
                 with self.tf_lock:
                     return self.tf.lookup(h.fixed_frame, h.camera_frame, frame.stamp_ns)
             except ExtrapolationError:
-                if time.monotonic() >= deadline or self._stop:
+                if self._stop:
+                    # The connection is gone while this frame waits for TF: do not record it as
+                    # handled (that would make its resend a "duplicate").
+                    raise _Abandoned() from None
+                if time.monotonic() >= deadline:
                     raise
                 time.sleep(0.01)
 
@@ -358,15 +382,24 @@ class RobotStream:
                 return self._reject(item, "bad_frame", str(exc))
             t3 = time.perf_counter()
             st.stage("register", t3 - t2)
-            with self.service.sessions.begin() as db:
-                events = self.map.commit_events(db, result.events, self.session_id)
-                st.processed += 1
-                st.detections += len(det)
-                st.observations += len(result.observations)
-                st.landmark_events += len(events)
-                self._update_session(
-                    db, item.seq, detections=len(det), created=sum(e["kind"] == "created" for e in events)
-                )
+            try:
+                with self.service.sessions.begin() as db:
+                    events = self.map.commit_events(db, result.events, self.session_id)
+                    self._update_session(
+                        db,
+                        item.seq,
+                        processed=1,
+                        detections=len(det),
+                        created=sum(e["kind"] == "created" for e in events),
+                    )
+            except Exception as exc:
+                log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
+                self.map.reload()
+                return self._reject(item, "database_error", f"the frame could not be stored: {exc.__class__.__name__}")
+            st.processed += 1
+            st.detections += len(det)
+            st.observations += len(result.observations)
+            st.landmark_events += len(events)
             t4 = time.perf_counter()
             st.stage("database", t4 - t3)
         viewer = self.service.viewer
@@ -427,7 +460,7 @@ class RobotStream:
         return dets
 
     def _update_session(
-        self, db: Session, seq: int, detections: int = 0, created: int = 0, rejected: bool = False
+        self, db: Session, seq: int, processed: int = 0, detections: int = 0, created: int = 0, rejected: bool = False
     ) -> None:
         st = self.stats
         db.execute(
@@ -436,7 +469,7 @@ class RobotStream:
             .values(
                 last_seq=seq,
                 frames_received=st.received,
-                frames_processed=st.processed,
+                frames_processed=st.processed + processed,
                 frames_dropped=st.dropped,
                 frames_rejected=st.rejected,
                 detections=SessionRow.detections + detections,

@@ -466,7 +466,7 @@ async def patch_landmark(
             with svc.sessions.begin() as db:
                 row = _landmark(db, landmark_id)
                 row.history.append(
-                    HistoryRow(kind="notes", actor=actor, detail={"before": row.notes, "after": body.notes})
+                    HistoryRow(kind="notes", actor=actor[:120], detail={"before": row.notes, "after": body.notes})
                 )
                 row.notes = body.notes
         with svc.sessions() as db:

@@ -69,10 +69,11 @@ def apply_snapshot(row: LandmarkRow, lm: Landmark) -> None:
     row.first_seen_ns, row.last_seen_ns = int(lm.first_seen_ns), int(lm.last_seen_ns)
 
 
-def apply_record(row: LandmarkRow, rec: dict[str, Any]) -> None:
-    """Copy the registrar's state (fused points, weights, log-odds) onto the row."""
-    row.points = _blob(rec["points"])
-    row.weights = _blob(rec["weights"])
+def apply_record(row: LandmarkRow, rec: dict[str, Any], points: bool = True) -> None:
+    """Copy the registrar's state (log-odds, sums; with ``points`` the fused points too) onto the row."""
+    if points or row.points is None:
+        row.points = _blob(rec["points"])
+        row.weights = _blob(rec["weights"])
     row.logodds = float(rec["logodds"])
     row.score_sum = float(rec["score_sum"])
     row.view_x, row.view_y = (float(v) for v in rec["view_sum"])
@@ -111,13 +112,16 @@ def load_map_landmarks(db: Session, map_id: int) -> list[LandmarkRow]:
 
 @dataclass
 class EventWrite:
-    """One registrar event to persist: ``record`` is set when the fused points are due to be saved."""
+    """One registrar event to persist with the landmark's registrar state (``record``). The scalar state
+    (log-odds, score and view sums) is written every time, consistent with the counts and footprint;
+    the fused points (``points``) only when due: they are the bulk of the bytes."""
 
     kind: str
     landmark: Landmark
     reason: str
     stamp_ns: int
     record: dict[str, Any] | None
+    points: bool = True
 
 
 def persist_events(
@@ -153,7 +157,7 @@ def persist_events(
             before = {**_row_fp(row), "class": row.class_name, "state": row.state}
         apply_snapshot(row, lm)
         if w.record is not None:
-            apply_record(row, w.record)
+            apply_record(row, w.record, w.points)
         row.updated_at = utcnow()
         after = {**_footprint_fields(lm), "class": lm.class_name, "state": lm.state.value}
         kind = _history_kind(w.kind, w.reason)
@@ -163,7 +167,7 @@ def persist_events(
         if before is not None:
             detail["before"] = _rounded(before)
         row.history.append(
-            HistoryRow(session_id=session_id, stamp_ns=int(w.stamp_ns), kind=kind, actor=actor, detail=detail)
+            HistoryRow(session_id=session_id, stamp_ns=int(w.stamp_ns), kind=kind, actor=actor[:120], detail=detail)
         )
     return rows
 
