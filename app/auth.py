@@ -100,16 +100,21 @@ class Keys:
             return DEV
         if not key:
             return None
+        if len(key) > 200:
+            return None
         now = time.monotonic()
-        hit = self._cache.get(key)
+        digest = hash_key(key)
+        hit = self._cache.get(digest)
         if hit is not None and now - hit[0] < 5.0:
             return hit[1]
         with self.sessions() as db:
-            row = db.scalars(select(ApiKeyRow).where(ApiKeyRow.key_hash == hash_key(key))).first()
-        p = None
-        if row is not None and row.revoked_at is None:
-            p = Principal(row.role, row.name, row.robot_id, row.map_id)
-        self._cache[key] = (now, p)
+            row = db.scalars(select(ApiKeyRow).where(ApiKeyRow.key_hash == digest)).first()
+        if row is None or row.revoked_at is not None:
+            return None  # misses are not cached: junk keys must not grow memory
+        p = Principal(row.role, row.name, row.robot_id, row.map_id)
+        if len(self._cache) >= 1024:
+            self._cache.clear()
+        self._cache[digest] = (now, p)
         return p
 
 

@@ -110,19 +110,21 @@ class RobotClient:
         hello = dict(self.hello)
         if self.welcome.get("session_id"):
             hello["session_id"] = self.welcome["session_id"]  # a reconnect continues its session
-        await self.ws.send(pack(hello))
-        while True:
-            try:
+        try:
+            await self.ws.send(pack(hello))
+            while True:
                 raw = await asyncio.wait_for(self.ws.recv(), 30)
-            except ConnectionClosed as exc:
-                why = f"{exc.rcvd.code} {exc.rcvd.reason}" if exc.rcvd else "no close frame"
-                raise ClientError(f"server closed the connection: {why}") from exc
-            msg = unpack(raw if isinstance(raw, bytes) else raw.encode())
-            if msg["type"] == "welcome":
-                self.welcome = msg
-                break
-            if msg["type"] == "error":
-                raise ClientError(f"server refused hello: {msg.get('code')}: {msg.get('message')}")
+                msg = unpack(raw if isinstance(raw, bytes) else raw.encode())
+                if msg["type"] == "welcome":
+                    self.welcome = msg
+                    break
+                if msg["type"] == "error":
+                    raise ClientError(f"server refused hello: {msg.get('code')}: {msg.get('message')}")
+        except ConnectionClosed as exc:
+            why = f"{exc.rcvd.code} {exc.rcvd.reason}" if exc.rcvd else "no close frame"
+            raise ClientError(f"server closed the connection: {why}") from exc
+        except TimeoutError as exc:
+            raise ClientError("no welcome from the server within 30 s") from exc
         self.in_flight.clear()
         self._receiver = asyncio.create_task(self._receive())
         return self.welcome

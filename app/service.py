@@ -568,9 +568,19 @@ class Service:
 
     def start_viewer(self) -> None:
         if self.settings.viewer and self.viewer is None:
+            from app.auth import is_loopback
             from app.viewer import Viewer
 
-            self.viewer = Viewer(self, self.settings.host, self.settings.viewer_port)
+            host = self.settings.viewer_host
+            if host is None:
+                host = self.settings.host if is_loopback(self.settings.host) else "127.0.0.1"
+                if host != self.settings.host:
+                    log.warning(
+                        "the 3D view has no authentication: bound to 127.0.0.1, not %s (set SEMMAP_VIEWER_HOST "
+                        "to expose it anyway)",
+                        self.settings.host,
+                    )
+            self.viewer = Viewer(self, host, self.settings.viewer_port)
 
     def close(self) -> None:
         if self.viewer is not None:

@@ -28,6 +28,11 @@ class Settings(BaseSettings):
     landmark_flush_s: float = Field(default=2.0, ge=0, description="how often a landmark's fused points are saved")
     viewer: bool = Field(default=True, description="start the viser 3D view (its own port, see viewer_port)")
     viewer_port: int = 8081
+    viewer_host: str | None = Field(
+        default=None,
+        description="where the 3D view listens (default: the service's host if that is loopback, else 127.0.0.1, "
+        "since viser has no authentication)",
+    )
     log_level: str = "info"
 
     def sqlite_path(self) -> Path | None:

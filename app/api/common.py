@@ -121,7 +121,7 @@ class LandmarkPatch(BaseModel):
 
 
 class MergeIn(BaseModel):
-    other: int = Field(description="id of the landmark to merge into this one (it leaves the map)")
+    other: int = Field(ge=1, le=2**63 - 1, description="id of the landmark to merge into this one (it leaves the map)")
 
 
 class EventOut(BaseModel):
@@ -185,10 +185,10 @@ class SessionOut(BaseModel):
 
 
 class KeyCreate(BaseModel):
-    name: str = Field(min_length=1, max_length=120)
+    name: str = Field(min_length=1, max_length=100)
     role: str = Field(pattern="^(robot|operator|admin)$")
-    robot_id: str | None = None
-    map_id: int | None = None
+    robot_id: str | None = Field(default=None, max_length=64)
+    map_id: int | None = Field(default=None, ge=1, le=2**31 - 1)
 
 
 class KeyOut(BaseModel):

@@ -7,11 +7,12 @@ import math
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
+from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session
@@ -48,6 +49,8 @@ from engine.occupancy.mapio import OccupancyMap, cells_to_image
 from engine.registration import Registrar
 
 router = APIRouter(prefix="/api/v1")
+MAX_ID = 2**63 - 1
+Id = Annotated[int, PathParam(ge=1, le=MAX_ID)]
 MAX_UPLOAD = 64 * 1024 * 1024
 VERSION = "0.1.0"
 
@@ -59,7 +62,7 @@ def _db(svc: Service = Depends(get_service)) -> Any:
 
 
 def find_map(db: Session, ref: str) -> MapRow:
-    row = db.get(MapRow, int(ref)) if ref.isdigit() else None
+    row = db.get(MapRow, int(ref)) if ref.isdigit() and len(ref) < 19 else None
     if row is None:
         row = db.scalars(select(MapRow).where(MapRow.name == ref)).first()
     if row is None:
@@ -149,8 +152,11 @@ def classes() -> list[dict[str, Any]]:
 
 # ------------------------------------------------------------------ maps
 @router.get("/maps", response_model=list[MapOut], tags=["maps"], responses=error_responses())
-def list_maps(db: Session = Depends(_db), _p: Principal = READ) -> list[MapOut]:
-    return [map_out(db, r) for r in db.scalars(select(MapRow).order_by(MapRow.id))]
+def list_maps(db: Session = Depends(_db), p: Principal = READ) -> list[MapOut]:
+    q = select(MapRow).order_by(MapRow.id)
+    if p.map_id is not None and p.role != "admin":
+        q = q.where(MapRow.id == p.map_id)
+    return [map_out(db, r) for r in db.scalars(q)]
 
 
 @router.post("/maps", response_model=MapOut, status_code=201, tags=["maps"], responses=error_responses(409))
@@ -224,8 +230,10 @@ def import_map(
 
 
 @router.get("/maps/{map_ref}", response_model=MapOut, tags=["maps"], responses=error_responses(404))
-def get_map(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> MapOut:
-    return map_out(db, find_map(db, map_ref))
+def get_map(map_ref: str, db: Session = Depends(_db), p: Principal = READ) -> MapOut:
+    row = find_map(db, map_ref)
+    _check_map_access(p, row.id)
+    return map_out(db, row)
 
 
 @router.delete("/maps/{map_ref}", status_code=204, tags=["maps"], responses=error_responses(404, 409))
@@ -233,12 +241,13 @@ def delete_map(
     map_ref: str, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
 ) -> Response:
     row = find_map(db, map_ref)
-    busy = [s.robot_id for s in svc.streams.values() if s.map_id == row.id]
+    busy = [s.robot_id for s in list(svc.streams.values()) if s.map_id == row.id]
     if busy:
         raise ApiError(409, "conflict", f"robots {busy} are streaming to map {row.name!r}; stop them first")
     db.delete(row)
     db.commit()
     svc.forget_map(row.id)
+    svc.keys.invalidate()  # its map-scoped keys went with it
     return Response(status_code=204)
 
 
@@ -258,8 +267,10 @@ def _grid(row: MapRow) -> OccupancyMap:
     response_class=Response,
     summary="The occupancy grid as a PNG (north up: row 0 of the image is the top of the map)",
 )
-def occupancy_png(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> Response:
-    grid = _grid(find_map(db, map_ref))
+def occupancy_png(map_ref: str, db: Session = Depends(_db), p: Principal = READ) -> Response:
+    row = find_map(db, map_ref)
+    _check_map_access(p, row.id)
+    grid = _grid(row)
     img = cells_to_image(grid.data, _trinary(), grid.occupied_thresh, grid.free_thresh)
     _ok, buf = cv2.imencode(".png", img)
     return Response(buf.tobytes(), media_type="image/png")
@@ -278,8 +289,10 @@ def _trinary() -> Any:
     responses={200: {"content": {"text/yaml": {}}}, **error_responses(404)},
     summary="map_server YAML (its image: export/map.pgm)",
 )
-def export_yaml(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> Response:
-    grid = _grid(find_map(db, map_ref))
+def export_yaml(map_ref: str, db: Session = Depends(_db), p: Principal = READ) -> Response:
+    row = find_map(db, map_ref)
+    _check_map_access(p, row.id)
+    grid = _grid(row)
     with tempfile.TemporaryDirectory() as tmp:
         y = grid.save(Path(tmp) / "map")
         return Response(y.read_text(), media_type="text/yaml")
@@ -291,8 +304,10 @@ def export_yaml(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) 
     response_class=Response,
     responses={200: {"content": {"image/x-portable-graymap": {}}}, **error_responses(404)},
 )
-def export_pgm(map_ref: str, db: Session = Depends(_db), _p: Principal = READ) -> Response:
-    grid = _grid(find_map(db, map_ref))
+def export_pgm(map_ref: str, db: Session = Depends(_db), p: Principal = READ) -> Response:
+    row = find_map(db, map_ref)
+    _check_map_access(p, row.id)
+    grid = _grid(row)
     with tempfile.TemporaryDirectory() as tmp:
         grid.save(Path(tmp) / "map")
         return Response((Path(tmp) / "map.pgm").read_bytes(), media_type="image/x-portable-graymap")
@@ -355,7 +370,7 @@ def list_landmarks(
     state: str | None = Query(None, description="confirmed (default), retired, deleted or all"),
     bbox: str | None = Query(None, description="xmin,ymin,xmax,ymax in metres (footprint centre inside)"),
     min_confidence: float | None = Query(None, ge=0, le=1),
-    since_ns: int | None = Query(None, description="last seen at or after this stamp (ns)"),
+    since_ns: int | None = Query(None, ge=0, le=MAX_ID, description="last seen at or after this stamp (ns)"),
     db: Session = Depends(_db),
     p: Principal = READ,
 ) -> list[dict[str, Any]]:
@@ -405,7 +420,7 @@ def landmarks_geojson(
 @router.get(
     "/landmarks/{landmark_id}", response_model=LandmarkDetail, tags=["landmarks"], responses=error_responses(404)
 )
-def get_landmark(landmark_id: int, db: Session = Depends(_db), p: Principal = READ) -> dict[str, Any]:
+def get_landmark(landmark_id: Id, db: Session = Depends(_db), p: Principal = READ) -> dict[str, Any]:
     row = _landmark(db, landmark_id)
     _check_map_access(p, row.map_id)
     out = landmark_json(row)
@@ -444,7 +459,7 @@ def _correct(svc: Service, map_id: int, landmark_id: int, actor: str, fn: Any) -
     summary="Operator corrections: relabel, pin as verified, notes",
 )
 async def patch_landmark(
-    landmark_id: int, body: LandmarkPatch, svc: Service = Depends(get_service), p: Principal = OPERATOR
+    landmark_id: Id, body: LandmarkPatch, svc: Service = Depends(get_service), p: Principal = OPERATOR
 ) -> dict[str, Any]:
     def work() -> dict[str, Any]:
         with svc.sessions() as db:
@@ -482,7 +497,7 @@ async def patch_landmark(
     responses=error_responses(404),
     summary="Delete a false positive (the same object is not registered again)",
 )
-async def delete_landmark(landmark_id: int, svc: Service = Depends(get_service), p: Principal = OPERATOR) -> Response:
+async def delete_landmark(landmark_id: Id, svc: Service = Depends(get_service), p: Principal = OPERATOR) -> Response:
     def work() -> None:
         with svc.sessions() as db:
             row = _landmark(db, landmark_id)
@@ -503,7 +518,7 @@ async def delete_landmark(landmark_id: int, svc: Service = Depends(get_service),
     summary="Merge another landmark into this one (two registrations of one object)",
 )
 async def merge_landmarks(
-    landmark_id: int, body: MergeIn, svc: Service = Depends(get_service), p: Principal = OPERATOR
+    landmark_id: Id, body: MergeIn, svc: Service = Depends(get_service), p: Principal = OPERATOR
 ) -> dict[str, Any]:
     def work() -> dict[str, Any]:
         with svc.sessions() as db:
@@ -532,7 +547,7 @@ async def merge_landmarks(
     summary="Split a landmark that is two objects side by side (along its long side); returns the two new ones",
 )
 async def split_landmark(
-    landmark_id: int, svc: Service = Depends(get_service), p: Principal = OPERATOR
+    landmark_id: Id, svc: Service = Depends(get_service), p: Principal = OPERATOR
 ) -> list[dict[str, Any]]:
     def work() -> list[dict[str, Any]]:
         with svc.sessions() as db:
@@ -604,10 +619,11 @@ def _robot_out(svc: Service, row: RobotRow) -> RobotOut:
 
 
 @router.get("/robots", response_model=list[RobotOut], tags=["robots"], responses=error_responses())
-def list_robots(
-    db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = READ
-) -> list[RobotOut]:
-    return [_robot_out(svc, r) for r in db.scalars(select(RobotRow).order_by(RobotRow.id))]
+def list_robots(db: Session = Depends(_db), svc: Service = Depends(get_service), p: Principal = READ) -> list[RobotOut]:
+    out = [_robot_out(svc, r) for r in db.scalars(select(RobotRow).order_by(RobotRow.id))]
+    if p.map_id is not None and p.role != "admin":
+        out = [r for r in out if r.map_id == p.map_id]
+    return out
 
 
 @router.get("/robots/{robot_id}", response_model=RobotOut, tags=["robots"], responses=error_responses(404))
@@ -640,9 +656,14 @@ def _session_out(s: SessionRow) -> SessionOut:
 
 @router.get("/sessions", response_model=list[SessionOut], tags=["robots"], responses=error_responses())
 def list_sessions(
-    robot: str | None = None, map_id: int | None = None, db: Session = Depends(_db), _p: Principal = READ
+    robot: str | None = None,
+    map_id: int | None = Query(None, ge=1, le=MAX_ID),
+    db: Session = Depends(_db),
+    _p: Principal = READ,
 ) -> list[SessionOut]:
     q = select(SessionRow).order_by(SessionRow.id)
+    if _p.map_id is not None and _p.role != "admin":
+        q = q.where(SessionRow.map_id == _p.map_id)
     if robot:
         q = q.where(SessionRow.robot_id == robot)
     if map_id is not None:
@@ -651,10 +672,11 @@ def list_sessions(
 
 
 @router.get("/sessions/{session_id}", response_model=SessionOut, tags=["robots"], responses=error_responses(404))
-def get_session(session_id: int, db: Session = Depends(_db), _p: Principal = READ) -> SessionOut:
+def get_session(session_id: Id, db: Session = Depends(_db), _p: Principal = READ) -> SessionOut:
     s = db.get(SessionRow, session_id)
     if s is None:
         raise ApiError(404, "not_found", f"no session {session_id}")
+    _check_map_access(_p, s.map_id)
     return _session_out(s)
 
 
@@ -680,6 +702,8 @@ def list_keys(db: Session = Depends(_db), _p: Principal = ADMIN) -> list[dict[st
 def add_key(
     body: KeyCreate, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
 ) -> dict[str, Any]:
+    if body.map_id is not None and db.get(MapRow, body.map_id) is None:
+        raise ApiError(400, "invalid_input", f"map_id {body.map_id}: no such map")
     try:
         row, key = create_key(db, body.name, body.role, body.robot_id, body.map_id)
     except ValueError as exc:
@@ -691,7 +715,7 @@ def add_key(
 
 @router.delete("/keys/{key_id}", status_code=204, tags=["keys"], responses=error_responses(404))
 def delete_key(
-    key_id: int, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
+    key_id: Id, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
 ) -> Response:
     if not revoke(db, key_id):
         raise ApiError(404, "not_found", f"no key {key_id}")

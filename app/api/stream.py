@@ -45,16 +45,18 @@ def _auth(ws: WebSocket) -> Principal | None:
 async def robot_stream(ws: WebSocket, robot_id: str) -> None:
     svc: Service = ws.app.state.service
     p = _auth(ws)
+    refusal = None
     if p is None:
-        await ws.close(CLOSE_UNAUTHORIZED, "missing, unknown or revoked API key")
+        refusal = (CLOSE_UNAUTHORIZED, "missing, unknown or revoked API key")
+    elif not ROBOT_ID.match(robot_id):
+        refusal = (CLOSE_FORBIDDEN, "robot id must be 1-64 letters, digits, '_', '-', '.'")
+    elif not (p.role == "admin" or (p.role == "robot" and p.robot_id == robot_id)):
+        refusal = (CLOSE_FORBIDDEN, f"this key may not stream as robot {robot_id!r}")
+    await ws.accept()  # accepted first, so the robot gets the close code and reason, not a bare HTTP 403
+    if refusal is not None:
+        await ws.close(*refusal)
         return
-    if not ROBOT_ID.match(robot_id):
-        await ws.close(CLOSE_FORBIDDEN, "robot id must be 1-64 letters, digits, '_', '-', '.'")
-        return
-    if not (p.role == "admin" or (p.role == "robot" and p.robot_id == robot_id)):
-        await ws.close(CLOSE_FORBIDDEN, f"this key may not stream as robot {robot_id!r}")
-        return
-    await ws.accept()
+    assert p is not None
     loop = asyncio.get_running_loop()
     outbox: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
 
@@ -193,16 +195,23 @@ async def events(ws: WebSocket) -> None:
     """Live map events for dashboards (JSON text): landmark changes and robot status."""
     svc: Service = ws.app.state.service
     p = _auth(ws)
-    if p is None or not p.can("read"):
+    await ws.accept()
+    if p is None:
         await ws.close(CLOSE_UNAUTHORIZED, "this stream needs an operator or admin key (?api_key=...)")
         return
-    await ws.accept()
+    if not p.can("read"):
+        await ws.close(CLOSE_FORBIDDEN, f"a {p.role!r} key may not read events (needs operator or admin)")
+        return
     q = svc.bus.subscribe()
+    scope = p.map_id if p.role != "admin" else None
 
     async def forward() -> None:
         await ws.send_json({"type": "hello", "robots": list(svc.streams)})
         while True:
-            await ws.send_json(await q.get())
+            msg = await q.get()
+            if scope is not None and msg.get("map_id") not in (None, scope):
+                continue  # a key limited to one map sees that map's events only
+            await ws.send_json(msg)
 
     async def until_closed() -> None:
         # Reading is what notices a closed browser tab or a server shutting down.

@@ -47,6 +47,7 @@ class MapRow(Base):
     """One floor of a building: its occupancy grid as map_server files (YAML fields + image)."""
 
     __tablename__ = "maps"
+    __table_args__ = ({"sqlite_autoincrement": True},)  # ids are never reused (keys and clients use them)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(120), unique=True)
     description: Mapped[str] = mapped_column(Text, default="")
@@ -91,7 +92,7 @@ class SessionRow(Base):
     frames_rejected: Mapped[int] = mapped_column(BigInteger, default=0)
     detections: Mapped[int] = mapped_column(BigInteger, default=0)
     landmarks_created: Mapped[int] = mapped_column(Integer, default=0)
-    __table_args__ = (Index(None, "robot_id", "map_id", "ended_at"),)
+    __table_args__ = (Index(None, "robot_id", "map_id", "ended_at"), {"sqlite_autoincrement": True})
 
 
 class LandmarkRow(Base):
@@ -141,6 +142,7 @@ class LandmarkRow(Base):
         Index(None, "map_id", "class_name", "state"),
         Index(None, "map_id", "state", "cx", "cy"),
         Index(None, "map_id", "last_seen_ns"),
+        {"sqlite_autoincrement": True},
     )
 
 
@@ -167,6 +169,7 @@ class ApiKeyRow(Base):
     """An API key (only its SHA-256 is stored). ``robot`` keys are bound to a robot id and a map."""
 
     __tablename__ = "api_keys"
+    __table_args__ = ({"sqlite_autoincrement": True},)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     name: Mapped[str] = mapped_column(String(120))
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)

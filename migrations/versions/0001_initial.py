@@ -37,6 +37,7 @@ def upgrade() -> None:
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_maps")),
         sa.UniqueConstraint("name", name=op.f("uq_maps_name")),
+        sqlite_autoincrement=True,
     )
     op.create_table(
         "robots",
@@ -59,6 +60,7 @@ def upgrade() -> None:
         sa.ForeignKeyConstraint(["map_id"], ["maps.id"], name=op.f("fk_api_keys_map_id_maps"), ondelete="CASCADE"),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_api_keys")),
         sa.UniqueConstraint("key_hash", name=op.f("uq_api_keys_key_hash")),
+        sqlite_autoincrement=True,
     )
     op.create_table(
         "mapping_sessions",
@@ -83,6 +85,7 @@ def upgrade() -> None:
             ["robot_id"], ["robots.id"], name=op.f("fk_mapping_sessions_robot_id_robots"), ondelete="CASCADE"
         ),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_mapping_sessions")),
+        sqlite_autoincrement=True,
     )
     with op.batch_alter_table("mapping_sessions", schema=None) as batch_op:
         batch_op.create_index(
@@ -130,6 +133,7 @@ def upgrade() -> None:
         ),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_landmarks")),
         sa.UniqueConstraint("map_id", "engine_id", name=op.f("uq_landmarks_map_id_engine_id")),
+        sqlite_autoincrement=True,
     )
     with op.batch_alter_table("landmarks", schema=None) as batch_op:
         batch_op.create_index(

@@ -74,3 +74,17 @@ def test_landmarks_round_trip_through_the_database(db_url: str) -> None:
     drive(restored, world, arc(8), start_ns=10**9)
     assert [lm.id for lm in restored.landmarks()] == [1, 2]
     engine.dispose()
+
+
+def test_the_migration_matches_the_models(db_url: str) -> None:
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    from app.db.models import Base
+
+    engine = make_engine(db_url)
+    prepare(engine)
+    with engine.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+    assert diff == [], f"models and migrations disagree: {diff}"
+    engine.dispose()

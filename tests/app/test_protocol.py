@@ -160,7 +160,7 @@ def test_decompression_bomb_is_refused_without_expanding(fmt: str) -> None:
 
 
 def test_images_declaring_another_size_are_refused_before_decoding() -> None:
-    ok, png = cv2.imencode(".png", np.zeros((480, 640), np.uint16))
+    _ok, png = cv2.imencode(".png", np.zeros((480, 640), np.uint16))
     msg = frame_message(0, 0, {"format": "png16", "data": png.tobytes()})
     with pytest.raises(ProtocolError, match="depth image is 640x480, camera_info says 64x48"):
         decode_frame(unpack(pack(msg)), _hello())

@@ -211,6 +211,28 @@ def test_keys_and_roles(server_factory: Any, tmp_path: Path, sequence_dir: Path)
     ready = rest(server.http, "GET", "/api/v1/ready", op)
     assert ready["dev_mode"] is False
 
+    # A key limited to one map sees that map only.
+    other = rest(server.http, "POST", "/api/v1/maps", admin, body={"name": "other-floor"})
+    scoped = rest(
+        server.http, "POST", "/api/v1/keys", admin, body={"name": "bob", "role": "operator", "map_id": m["id"]}
+    )
+    assert [x["name"] for x in rest(server.http, "GET", "/api/v1/maps", scoped["key"])] == [src.map_name]
+    with pytest.raises(ClientError, match="HTTP 403 forbidden"):
+        rest(server.http, "GET", f"/api/v1/maps/{other['id']}", scoped["key"])
+    with pytest.raises(ClientError, match="HTTP 400 invalid_input: map_id 999: no such map"):
+        rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "x", "role": "operator", "map_id": 999})
+    with pytest.raises(ClientError, match="HTTP 422"):
+        rest(server.http, "GET", "/api/v1/landmarks/99999999999999999999", admin)
+
+    # A refused robot gets the close code and reason, not a bare HTTP 403.
+    async def refused() -> tuple[int | None, str]:
+        c = RobotClient(server.ws, "r2", hello, robot)
+        with pytest.raises(ClientError, match="4403"):
+            await c.connect()
+        return 4403, ""
+
+    asyncio.run(refused())
+
 
 def test_refuses_to_serve_beyond_loopback_without_keys(tmp_path: Path) -> None:
     import os
