@@ -130,13 +130,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.json_path == "-":
         print(json.dumps(res, indent=2))
         return 0
-    print(f"onnxruntime {args.threads} thread(s), {args.rounds} rounds interleaved, frame {frame.shape[1]}x"
-          f"{frame.shape[0]}; network median / p95, whole detector median, ratio to YOLOv8n-seg FP32 same size")
+    print(
+        f"onnxruntime {args.threads} thread(s), {args.rounds} rounds interleaved, frame {frame.shape[1]}x"
+        f"{frame.shape[0]}; network median / p95, whole detector median, ratio to YOLOv8n-seg FP32 same size"
+    )
     print(f"{'model':<24} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
     for n, r in res["models"].items():
         ratio = f"{r['ratio_to_baseline']:.2f}" if "ratio_to_baseline" in r else "-"
-        print(f"{n:<24} {r['imgsz']:>4} {r['median_ms']:10.2f} {r['p95_ms']:8.2f} {r['e2e_median_ms']:8.2f} "
-              f"{ratio:>6} {r['detections_on_frame']:>5}")
+        print(
+            f"{n:<24} {r['imgsz']:>4} {r['median_ms']:10.2f} {r['p95_ms']:8.2f} {r['e2e_median_ms']:8.2f} "
+            f"{ratio:>6} {r['detections_on_frame']:>5}"
+        )
     if args.json_path:
         Path(args.json_path).write_text(json.dumps(res, indent=2) + "\n")
     return 0
@@ -184,13 +188,25 @@ def add_model_commands(sub: Any) -> None:
         p.set_defaults(func=_torch_command, cmd_parser=p)
 
     b = actions.add_parser("bench", help="onnxruntime latency medians of the shipped models, with ratios")
-    b.add_argument("--models", nargs="*", default=None, metavar="NAME=PATH",
-                   help="ONNX files to time (default: every msyolo/yolov8n-seg file in models/weights)")
+    b.add_argument(
+        "--models",
+        nargs="*",
+        default=None,
+        metavar="NAME=PATH",
+        help="ONNX files to time (default: every msyolo/yolov8n-seg file in models/weights)",
+    )
     b.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     b.add_argument("--rounds", type=int, default=50)
     b.add_argument("--frame", default=None, help="RGB image to run the detector on (default: a shipped val frame)")
-    b.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
-                   help="JSON: printed instead of the table, or written to PATH")
+    b.add_argument(
+        "--json",
+        dest="json_path",
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="PATH",
+        help="JSON: printed instead of the table, or written to PATH",
+    )
     b.set_defaults(func=cmd_bench)
 
     d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations")
