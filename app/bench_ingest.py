@@ -199,7 +199,9 @@ def add_bench_ingest(bench_sub: Any) -> None:
     bi.add_argument("--repeat", type=int, default=3, help="service runs (median reported; default 3)")
     bi.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
     bi.add_argument("--detector", choices=["oracle", "model", "both"], default="both")
-    bi.add_argument("--model", default=str(ROOT / "models" / "weights" / "msyolo-int8.onnx"), help="ONNX model")
+    bi.add_argument(
+        "--model", default=str(ROOT / "models" / "weights" / "msyolo-320-int8.onnx"), help="ONNX model (shipped INT8)"
+    )
     bi.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the model (default 1)")
     bi.add_argument("--window", type=int, default=4, help="unacknowledged frames allowed (default 4)")
     bi.add_argument("--depth-format", default="raw+zstd", choices=["raw+zstd", "raw+lz4", "raw", "png16"])

@@ -13,9 +13,9 @@ from engine.detections import Detections
 
 def load(path: str | Path, threads: int = 1) -> Callable[[NDArray[np.uint8]], Detections]:
     """A callable BGR image -> Detections (frames are decoded by OpenCV, the model wants RGB)."""
-    from engine.detect.onnx_detector import OnnxDetector
+    from engine.detect.onnx_detector import load_detector
 
-    model = OnnxDetector(path, threads=threads)
+    model = load_detector(path, threads=threads)  # "model" = the shipped MS-YOLO INT8
 
     def detect(bgr: NDArray[np.uint8]) -> Detections:
         return model(np.ascontiguousarray(bgr[..., ::-1]))

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from app.client import ClientError, get_map, rest
@@ -107,7 +108,10 @@ def frame_messages(
             f.index,
             f.stamp_ns,
             encode_depth_blob(encode_depth(f.depth_m, "16UC1"), depth_format),
-            encode_color_blob(f.color) if color and f.color is not None and f.color.size else None,
+            # The renderer's colour is RGB; OpenCV (and the protocol's JPEG) carry BGR.
+            encode_color_blob(cv2.cvtColor(f.color, cv2.COLOR_RGB2BGR))
+            if color and f.color is not None and f.color.size
+            else None,
             [tf_fields(e.parent, e.child, e.stamp_ns, e.T) for e in f.tf],
             None,
             detections_fields(det) if det is not None else None,

@@ -176,3 +176,19 @@ def test_sequence_numbers_beyond_64_bits_are_refused() -> None:
     msg["seq"] = 2**63
     with pytest.raises(ProtocolError, match=r"\[0, 2\^63\)"):
         decode_frame(unpack(pack(msg)), _hello())
+
+
+def test_simulated_robot_sends_colour_in_opencv_order() -> None:
+    """The renderer makes RGB; the wire (OpenCV JPEG) carries BGR, and the server's detector flips it back."""
+    from app.simrobot import frame_messages, live_source
+
+    src = live_source(1, "none", (160, 120), 1)
+    frames = list(src.frames)
+    src.frames = frames
+    msg = next(frame_messages(src))
+    f = decode_frame(unpack(pack(msg)), parse_hello(unpack(pack(src.hello()))))
+    assert f.color is not None
+    rgb = frames[0].color.astype(int)
+    assert np.abs(f.color[..., ::-1].astype(int) - rgb).mean() < 6
+    if np.abs(rgb[..., 0] - rgb[..., 2]).mean() > 5:  # the check can only fail on a colourful image
+        assert np.abs(f.color.astype(int) - rgb).mean() > np.abs(f.color[..., ::-1].astype(int) - rgb).mean()
