@@ -337,7 +337,9 @@ def add_service_commands(sub: Any) -> None:
         "the flags override them. On 127.0.0.1 with no API keys it runs in local development mode.",
     )
     _server_args(sv)
-    sv.add_argument("--detector", default=None, help="'edge' (robots send detections) or an ONNX model path")
+    sv.add_argument(
+        "--detector", default=None, help="'edge' (robots send detections), 'model' (shipped MS-YOLO) or an .onnx"
+    )
     sv.set_defaults(func=cmd_serve)
 
     dm = sub.add_parser(

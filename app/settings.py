@@ -19,7 +19,8 @@ class Settings(BaseSettings):
     port: int = 8000
     detector: str = Field(
         default="edge",
-        description="'edge': robots send their own detections (the simulator's oracle does); or the path "
+        description="'edge': robots send their own detections (the simulator's oracle does); 'model': the shipped "
+        "MS-YOLO INT8 (models/weights/); or the path "
         "of an MS-YOLO ONNX model run by the server",
     )
     detector_threads: int = 1
