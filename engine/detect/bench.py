@@ -2,7 +2,8 @@
 
 Each model is timed on the same letterboxed input (``session.run`` only: the network) and, end to end, on
 a real frame (letterbox + network + decode + NMS + masks at frame size). Models are interleaved round by
-round so that a noisy neighbour slows all of them alike; medians and p95 are reported, never means.
+round so that a noisy neighbour slows all of them alike (each round starts with one untimed run of the
+model, as in a stream); medians and p95 are reported, never means. Sessions do not spin between runs.
 """
 
 from __future__ import annotations
@@ -53,6 +54,9 @@ def bench_models(
     e2e: dict[str, list[float]] = {n: [] for n in dets}
     for _ in range(rounds):
         for n, d in dets.items():
+            # one untimed run first: a detector in a stream runs back to back with warm caches and arena; the
+            # first run after another model's (cold, 100s of MB of activations at 640) measured up to 1.6x slower
+            d.run(inputs[n])
             t0 = time.perf_counter()
             d.run(inputs[n])
             t1 = time.perf_counter()
