@@ -82,6 +82,12 @@ def argv_from_namespace(parser: argparse.ArgumentParser, args: argparse.Namespac
     return out
 
 
+def _no_models_folder(args: argparse.Namespace) -> int:
+    print(f"semmap: error: `semmap model {args.model_command}` needs the repository's models/ folder beside app/ "
+          f"(looked in {REPO / 'models'}); run it from a source checkout", file=sys.stderr)
+    return 2
+
+
 def _torch_command(args: argparse.Namespace) -> int:
     argv = argv_from_namespace(args.cmd_parser, args)
     return _run_in_train_env(TORCH_COMMANDS[args.model_command], argv)
@@ -184,8 +190,11 @@ def add_model_commands(sub: Any) -> None:
     }
     for action, module in TORCH_COMMANDS.items():
         p = actions.add_parser(action, help=helps[action], description=helps[action])
-        _models_module(module).add_arguments(p)
-        p.set_defaults(func=_torch_command, cmd_parser=p)
+        if (REPO / "models" / f"{module}.py").is_file():
+            _models_module(module).add_arguments(p)
+            p.set_defaults(func=_torch_command, cmd_parser=p)
+        else:  # an installed package without the checkout's models/: the rest of the CLI must still work
+            p.set_defaults(func=_no_models_folder)
 
     b = actions.add_parser("bench", help="onnxruntime latency medians of the shipped models, with ratios")
     b.add_argument(
