@@ -371,7 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
         "method, and score against ground truth (one-to-one matching, same class, centroid within 0.5 m).",
     )
     ev.add_argument("--seeds", type=_int_list, default=(1, 2, 3, 4, 5), help="building seeds (default 1,2,3,4,5)")
-    ev.add_argument("--detector", default="oracle", help="oracle (ground-truth masks + detector noise)")
+    ev.add_argument(
+        "--detector",
+        default="oracle",
+        help="oracle (ground-truth masks + detector noise), model (the shipped MS-YOLO INT8) or PATH.onnx",
+    )
     ev.add_argument("--method", default="semmap,paper,naive,distance", help="comma list of semmap,paper,naive,distance")
     ev.add_argument("--noise", default="default", help="preset(s): none, default, harsh (comma list = sweep)")
     ev.add_argument("--resolution", type=_resolution, default=(320, 240), help="render size (default 320x240)")
