@@ -54,8 +54,11 @@ def _views_with_objects(world: Any, poses: NDArray[np.float64], n: int, rng: np.
         scores.append(int(np.count_nonzero((dist < 6.0) & (dist > 0.5) & (bearing < np.radians(30)))) + rng.random())
     order = [int(cand[i]) for i in np.argsort(scores)[::-1]]
     n_random = n // 10
-    chosen = order[: n - n_random] + [int(k) for k in rng.choice(len(poses), size=n_random, replace=False)]
-    return sorted(chosen)
+    best = order[: n - n_random]
+    # The random tenth is drawn from the views not already chosen, so no image name repeats.
+    rest = np.setdiff1d(np.arange(len(poses)), best)
+    extra: list[int] = [int(k) for k in rng.choice(rest, size=min(n_random, len(rest)), replace=False)]
+    return sorted(best + extra)
 
 
 def export_yolo_seg(
