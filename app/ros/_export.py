@@ -26,7 +26,8 @@ DETECTIONS3D_TOPIC = "/semmap/landmarks/detections"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 DETECTION3D_ARRAY = "vision_msgs/msg/Detection3DArray"
 
-# RGBA per class (the dashboard's hues); unknown classes are grey.
+# RGB per class for RViz markers (door magenta as in the paper's semantic_rectangles.yaml; the dashboard has its own
+# palette, app.viewer.CLASS_COLORS); unknown classes are grey.
 CLASS_COLORS: dict[str, tuple[float, float, float]] = {
     "door": (1.0, 0.0, 1.0),
     "rubbish_bin": (1.0, 1.0, 0.0),
