@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import cv2
-import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
@@ -45,8 +44,7 @@ from app.db.store import landmark_json, map_from_row, set_map_grid
 from app.service import Service
 from engine.classes import CLASSES
 from engine.errors import MapFormatError, SemmapError
-from engine.occupancy.mapio import OccupancyMap, cells_to_image
-from engine.registration import Registrar
+from engine.occupancy.mapio import MapMode, OccupancyMap, cells_to_image
 
 router = APIRouter(prefix="/api/v1")
 MAX_ID = 2**63 - 1
@@ -271,15 +269,9 @@ def occupancy_png(map_ref: str, db: Session = Depends(_db), p: Principal = READ)
     row = find_map(db, map_ref)
     _check_map_access(p, row.id)
     grid = _grid(row)
-    img = cells_to_image(grid.data, _trinary(), grid.occupied_thresh, grid.free_thresh)
+    img = cells_to_image(grid.data, MapMode.TRINARY, grid.occupied_thresh, grid.free_thresh)
     _ok, buf = cv2.imencode(".png", img)
     return Response(buf.tobytes(), media_type="image/png")
-
-
-def _trinary() -> Any:
-    from engine.occupancy.mapio import MapMode
-
-    return MapMode.TRINARY
 
 
 @router.get(
@@ -439,16 +431,21 @@ def get_landmark(landmark_id: Id, db: Session = Depends(_db), p: Principal = REA
     return out
 
 
-def _correct(svc: Service, map_id: int, landmark_id: int, actor: str, fn: Any) -> None:
-    worker = svc.map_worker(map_id)
+def _engine_id(svc: Service, map_id: int, landmark_id: int) -> int:
     try:
-        eid = worker.engine_id(landmark_id)
+        return svc.map_worker(map_id).engine_id(landmark_id)
     except KeyError as exc:
         raise ApiError(404, "not_found", f"landmark {landmark_id} is not in map {map_id}'s engine") from exc
+
+
+def _correct(svc: Service, map_id: int, landmark_id: int, actor: str, fn: Any) -> list[dict[str, Any]]:
+    """Apply ``fn(registrar, engine_id)`` as an operator correction; returns the events as JSON."""
+    eid = _engine_id(svc, map_id, landmark_id)
     try:
-        worker.correct(lambda reg: fn(reg, eid), actor)
+        events: list[dict[str, Any]] = svc.map_worker(map_id).correct(lambda reg: fn(reg, eid), actor)
     except SemmapError as exc:
         raise ApiError(400, "invalid_input", str(exc)) from exc
+    return events
 
 
 @router.patch(
@@ -527,11 +524,7 @@ async def merge_landmarks(
                 raise ApiError(400, "invalid_input", f"landmarks {a.id} and {b.id} are on different maps")
             map_id = a.map_id
         _check_map_access(p, map_id)
-        worker = svc.map_worker(map_id)
-        try:
-            other = worker.engine_id(body.other)
-        except KeyError as exc:
-            raise ApiError(404, "not_found", f"landmark {body.other} is not in the engine") from exc
+        other = _engine_id(svc, map_id, body.other)
         _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other))
         with svc.sessions() as db:
             return get_landmark(landmark_id, db, p)
@@ -553,15 +546,7 @@ async def split_landmark(
         with svc.sessions() as db:
             map_id = _landmark(db, landmark_id).map_id
         _check_map_access(p, map_id)
-        worker = svc.map_worker(map_id)
-        try:
-            eid = worker.engine_id(landmark_id)
-        except KeyError as exc:
-            raise ApiError(404, "not_found", f"landmark {landmark_id} is not in the engine") from exc
-        try:
-            events = worker.correct(lambda reg: reg.split(eid), f"operator:{p.name}")
-        except SemmapError as exc:
-            raise ApiError(400, "invalid_input", str(exc)) from exc
+        events = _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.split(eid))
         ids = [e["id"] for e in events if e["kind"] == "created"]
         with svc.sessions() as db:
             return [landmark_json(_landmark(db, i)) for i in ids]
@@ -722,6 +707,3 @@ def delete_key(
     db.commit()
     svc.keys.invalidate()
     return Response(status_code=204)
-
-
-_ = (np, Registrar)
