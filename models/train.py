@@ -94,6 +94,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fraction", type=float, default=1.0, help="share of the training images to use (smoke runs)")
     p.add_argument("--val", action=argparse.BooleanOptionalAction, default=True,
                    help="validate every epoch (--no-val: only after the last)")
+    p.add_argument("--time", type=float, default=None,
+                   help="train for this many hours instead of --epochs (the schedule and close-mosaic fit the budget)")
+    p.add_argument("--cache", choices=["none", "ram", "disk"], default="ram",
+                   help="cache decoded images (ram: fastest on a small CPU machine)")
+    p.add_argument("--init", default=None,
+                   help="start from these weights (.pt checkpoint, or a semmap .onnx via models.recover) instead of scratch")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,10 +132,27 @@ def main(argv: list[str] | None = None) -> int:
         "close_mosaic": a.close_mosaic,
         "patience": a.patience,
         "fraction": a.fraction,
+        "cache": False if a.cache == "none" else a.cache,
         "seed": 0,
         "deterministic": False,
         **PAPER_AUGMENT,
     }
+    if a.time is not None:
+        if a.time <= 0:
+            raise SystemExit("semmap: error: --time must be positive (hours)")
+        overrides["time"] = a.time
+    if a.init is not None:
+        init = Path(a.init)
+        if not init.exists():
+            raise SystemExit(f"semmap: error: --init {init} does not exist")
+        if init.suffix == ".onnx":
+            from models.recover import checkpoint_from_onnx
+
+            init = checkpoint_from_onnx(a.arch, init, data_yaml, Path(a.project) / f"{name}-init.pt")
+        overrides["pretrained"] = str(init.resolve())
+        # Short warm-up from zero for every group: ultralytics' bias warm-up (lr 0.1) is for random weights.
+        overrides["warmup_epochs"] = 1.0
+        overrides["warmup_bias_lr"] = 0.0
     trainer = make_trainer(a.arch, overrides)
     trainer.train()
     save_dir = Path(trainer.save_dir)

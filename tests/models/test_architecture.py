@@ -66,3 +66,74 @@ def test_shvit_block_starts_as_identity_and_attends_to_the_first_pdim_channels()
     x = torch.randn(2, 96, 7, 9)
     with torch.no_grad():
         assert torch.allclose(block(x), x)  # every residual branch ends in a zero-initialised BN
+
+
+def _tiny_dataset(root: object, n: int = 6) -> object:
+    """data.yaml + a few noise images: enough for recover's BN statistics."""
+    import cv2
+    import numpy as np
+
+    from engine.classes import CLASSES
+
+    d = root / "ds"  # type: ignore[operator]
+    (d / "images" / "train").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        cv2.imwrite(str(d / "images" / "train" / f"{i}.jpg"), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    names = "\n".join(f"  {i}: {c}" for i, c in enumerate(CLASSES))
+    (d / "data.yaml").write_text(f"path: {d}\ntrain: images/train\nval: images/train\nnames:\n{names}\n")
+    return d
+
+
+def test_recover_rebuilds_a_trainable_checkpoint_that_reproduces_the_onnx_export(tmp_path: object) -> None:
+    import numpy as np
+    import onnxruntime as ort
+
+    from models.export import export_fp32
+    from models.recover import _first, _save, checkpoint_from_onnx
+
+    data = _tiny_dataset(tmp_path)
+    torch.manual_seed(1)
+    src = build("msyolo", nc=6)
+    src.names = {i: f"c{i}" for i in range(6)}
+    with torch.no_grad():  # like trained weights: no two tensors equal (the exporter merges equal constants)
+        for name, p in src.named_parameters():
+            if ".dfl." not in name:
+                p.normal_(0, 0.1)
+        for m in src.modules():  # non-trivial BatchNorms, so the exporter's folding matters
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.normal_(0, 0.1)
+                m.running_mean.normal_(0, 0.1)
+                m.running_var.uniform_(0.5, 2.0)
+    _save(src.eval(), tmp_path / "src.pt")  # type: ignore[operator]
+    onnx_path = export_fp32(tmp_path / "src.pt", 320, tmp_path / "src.onnx")  # type: ignore[operator]
+
+    out = checkpoint_from_onnx("msyolo", onnx_path, data / "data.yaml", tmp_path / "rec.pt")  # type: ignore[operator]
+    rec = torch.load(out, weights_only=False)["model"].eval()
+    x = torch.rand(1, 3, 320, 320)
+    with torch.no_grad():
+        want = _first(src(x)).numpy()
+        got = _first(rec(x)).numpy()
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    onnx_out = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+    scale = np.abs(want).max()
+    assert np.abs(got - want).max() < 1e-3 * scale
+    assert np.abs(got - onnx_out).max() < 1e-3 * scale
+    # Trainable again: BatchNorm layers are back, with statistics near their inputs'.
+    bns = [m for m in rec.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert len(bns) == sum(isinstance(m, torch.nn.BatchNorm2d) for m in src.modules())
+    assert max(float((m.running_var - 1).abs().max()) for m in bns) > 0.1  # re-estimated, not left at identity
+
+
+def test_recover_refuses_an_export_of_another_architecture(tmp_path: object) -> None:
+    from models.export import export_fp32
+    from models.recover import _save, checkpoint_from_onnx
+
+    data = _tiny_dataset(tmp_path)
+    other = build("yolov8n-seg", nc=6)
+    other.names = {i: f"c{i}" for i in range(6)}
+    _save(other.eval(), tmp_path / "v8.pt")  # type: ignore[operator]
+    onnx_path = export_fp32(tmp_path / "v8.pt", 320, tmp_path / "v8.onnx")  # type: ignore[operator]
+    with pytest.raises(SystemExit, match="not a msyolo export"):
+        checkpoint_from_onnx("msyolo", onnx_path, data / "data.yaml", tmp_path / "rec.pt")  # type: ignore[operator]
