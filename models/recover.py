@@ -92,7 +92,7 @@ def checkpoint_from_onnx(arch: str, onnx_path: Path, data_yaml: Path, out: Path,
 
     candidates: dict[int, list[tuple[str, torch.Tensor]]] = {}
     for name, p in model.named_parameters():
-        if not name.endswith(".bn.weight") and not (name.split(".")[-1] == "weight" and p.ndim == 1 and _is_bn(model, name)):
+        if not (name.endswith(".weight") and _is_bn(model, name)):  # BN scales are all 1 here: not matchable
             candidates.setdefault(p.numel(), []).append((name, p.detach().flatten().clone()))
 
     with tempfile.TemporaryDirectory() as tmp:

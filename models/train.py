@@ -99,7 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", choices=["none", "ram", "disk"], default="ram",
                    help="cache decoded images (ram: fastest on a small CPU machine)")
     p.add_argument("--init", default=None,
-                   help="start from these weights (.pt checkpoint, or a semmap .onnx via models.recover) instead of scratch")
+                   help="start from these weights: a .pt checkpoint, or a semmap .onnx (via models.recover)")
 
 
 def main(argv: list[str] | None = None) -> int:
