@@ -148,6 +148,31 @@ def cmd_rgbd(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------- eval
+def _confirm(text: str) -> tuple[int, int]:
+    n, sep, m = text.partition("/")
+    try:
+        nm = (int(n), int(m))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N/M (matched in N of the last M frames), got {text!r}") from None
+    if not sep or not 1 <= nm[0] <= nm[1]:
+        raise argparse.ArgumentTypeError(f"expected N/M with 1 <= N <= M, got {text!r}")
+    return nm
+
+
+def _confirm_list(text: str) -> tuple[tuple[int, int], ...]:
+    return tuple(_confirm(v.strip()) for v in text.split(",") if v.strip())
+
+
+def _conf_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated scores in [0, 1], got {text!r}") from None
+    if not values or any(not 0.0 <= v <= 1.0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated scores in [0, 1], got {text!r}")
+    return values
+
+
 def _int_list(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(",") if v.strip())
@@ -169,7 +194,7 @@ def _resolution(text: str) -> tuple[int, int]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from engine.eval import EvalConfig, evaluate, format_table
+    from engine.eval import EvalConfig, Variant, evaluate, format_table
     from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
 
     methods = tuple(m.strip() for m in args.method.split(",") if m.strip())
@@ -177,10 +202,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     w, h = args.resolution
     full: dict[str, Any] = {}
     sweep = []
+    variants = tuple(
+        Variant(conf=c, confirm=nm)
+        for c in (args.sweep_conf or (None,))
+        for nm in (args.sweep_confirm or (None,))
+        if args.sweep_conf or args.sweep_confirm
+    )
     for noise in noises:
         cfg = EvalConfig(
             seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
-            max_frames=args.frames, workers=args.workers,
+            max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
@@ -193,7 +224,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"({run['frames'] / max(run['render_and_detect_s'], 1e-9):.0f} frames/s rendered); "
             f"peak RSS {run['peak_rss_mb']:.0f} MB"
         )
-        print(format_table(report, methods))
+        print(format_table(report, cfg.method_names()))
+        if variants:
+            print("sweep (semmap, all classes), best F1 first:")
+            print(f"{'variant':<22}{'P':>7}{'R':>7}{'F1':>7}{'lm':>5}{'gt':>5}")
+            for name in sorted((v.name for v in variants), key=lambda n: -report[n]["overall"]["f1"]):
+                o = report[name]["overall"]
+                print(f"{name:<22}{o['precision']:>7.3f}{o['recall']:>7.3f}{o['f1']:>7.3f}"
+                      f"{o['landmarks']:>5}{o['gt_objects']:>5}")
         full[noise] = report
         sweep.append((noise, {m: report[m]["overall"]["f1"] for m in methods}))
     if len(sweep) > 1:
@@ -381,6 +419,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--resolution", type=_resolution, default=(320, 240), help="render size (default 320x240)")
     ev.add_argument("--frames", type=int, default=None, help="at most this many frames per building")
     ev.add_argument("--workers", type=int, default=2, help="buildings mapped in parallel (default 2)")
+    ev.add_argument("--conf", type=float, default=None,
+                    help="detector confidence threshold (default: 0.25 for a model, all oracle detections)")
+    ev.add_argument("--confirm", type=_confirm, default=None, metavar="N/M",
+                    help="semmap's confirmation rule for every class: matched in N of the last M frames "
+                         "(default: the per-class defaults, 3/5)")
+    ev.add_argument("--sweep-conf", type=_conf_list, default=None, metavar="C1,C2,...",
+                    help="also run semmap at each of these thresholds on the same frames (a tuning sweep)")
+    ev.add_argument("--sweep-confirm", type=_confirm_list, default=None, metavar="N/M,...",
+                    help="also run semmap with each of these confirmation rules (crossed with --sweep-conf)")
     ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)

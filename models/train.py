@@ -153,6 +153,10 @@ def main(argv: list[str] | None = None) -> int:
         # Short warm-up from zero for every group: ultralytics' bias warm-up (lr 0.1) is for random weights.
         overrides["warmup_epochs"] = 1.0
         overrides["warmup_bias_lr"] = 0.0
+    # ultralytics resets torch to NUM_THREADS = cpu_count - 1 when it selects the CPU (1 thread on 2 cores).
+    import ultralytics.utils.torch_utils as torch_utils
+
+    torch_utils.NUM_THREADS = a.threads
     trainer = make_trainer(a.arch, overrides)
     trainer.train()
     save_dir = Path(trainer.save_dir)

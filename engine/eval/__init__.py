@@ -1,6 +1,6 @@
 """Evaluation: score mapping methods against the simulator's ground truth (``semmap eval``)."""
 
-from engine.eval.harness import EvalConfig, evaluate, format_table, run_building
+from engine.eval.harness import EvalConfig, Variant, evaluate, format_table, run_building
 from engine.eval.methods import METHODS, DistanceMethod, MappedObject, NaiveMethod, PaperMethod, SemmapMethod
 from engine.eval.metrics import match, score
 
@@ -12,6 +12,7 @@ __all__ = [
     "NaiveMethod",
     "PaperMethod",
     "SemmapMethod",
+    "Variant",
     "evaluate",
     "format_table",
     "match",

@@ -24,10 +24,10 @@ from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
 from engine.detect.onnx_detector import load_detector, resolve_model_path
 from engine.errors import InputError
-from engine.eval.methods import METHODS, make_method
+from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import pool, public, score, score_by_class
-from engine.observation import extract_observations
-from engine.registration import View
+from engine.observation import Observation, extract_observations
+from engine.registration import RegistrarConfig, View
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
 from engine.sim.run import SimFrame, make_run
@@ -35,6 +35,29 @@ from engine.sim.sequence import load_meta, replay
 from engine.sim.world import World, generate_world
 from engine.tf import TransformBuffer
 from engine.transforms import F64
+
+
+@dataclass(frozen=True)
+class Variant:
+    """semmap with another detector confidence threshold and/or confirmation rule (``--sweep-*``)."""
+
+    conf: float | None = None
+    """Detections below this score are dropped before mapping (None: the run's ``conf``)."""
+    confirm: tuple[int, int] | None = None
+    """(N, M) for every class: confirmed once matched in N of the last M frames (None: the defaults)."""
+
+    @property
+    def name(self) -> str:
+        parts = ([f"c{self.conf:.2f}"] if self.conf is not None else []) + (
+            [f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else []
+        )
+        return "semmap@" + ("/".join(parts) or "default")
+
+    def registrar_config(self) -> RegistrarConfig | None:
+        if self.confirm is None:
+            return None
+        n, m = self.confirm
+        return RegistrarConfig().with_all_policies(confirm_hits=n, confirm_window=m)
 
 
 @dataclass(frozen=True)
@@ -48,8 +71,20 @@ class EvalConfig:
     max_frames: int | None = None
     min_gt_frames: int = 3
     workers: int = 2
+    conf: float | None = None
+    """Detector confidence threshold for every method (None: 0.25 for a model, everything for the oracle)."""
+    confirm: tuple[int, int] | None = None
+    """semmap's (N, M) confirmation rule for every class (None: the per-class defaults)."""
+    variants: tuple[Variant, ...] = ()
+    """Extra semmap runs on the same frames and detections, scored like methods (a parameter sweep)."""
 
     def __post_init__(self) -> None:
+        for c in [self.conf, *(v.conf for v in self.variants)]:
+            if c is not None and not 0.0 <= c <= 1.0:
+                raise InputError(f"confidence thresholds must be in [0, 1], got {c}")
+        for nm in [self.confirm, *(v.confirm for v in self.variants)]:
+            if nm is not None:
+                RegistrarConfig().with_all_policies(confirm_hits=nm[0], confirm_window=nm[1])  # validates N, M
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise InputError(f"unknown methods {bad}; expected some of: {', '.join(METHODS)}")
@@ -58,6 +93,15 @@ class EvalConfig:
             resolve_model_path(self.detector)  # "model" or PATH.onnx; ModelError when it is not there
         if not self.seeds or any(s < 0 for s in self.seeds):
             raise InputError(f"seeds must be non-negative integers, got {list(self.seeds)}")
+
+    @property
+    def base_conf(self) -> float:
+        if self.conf is not None:
+            return self.conf
+        return 0.0 if self.detector == "oracle" else 0.25
+
+    def method_names(self) -> list[str]:
+        return [*self.methods, *(v.name for v in self.variants)]
 
 
 def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
@@ -89,14 +133,23 @@ def map_and_score(
     classes = {o.id: o.kind for o in world.objects if o.detectable}
     distractors = {o.id for o in world.objects if not o.detectable}
     det_rng = np.random.default_rng([seed, 2])
-    model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1)
-    methods = [make_method(m) for m in cfg.methods]
+    # Every method sees detections at or above its own threshold; the detector runs at the lowest one.
+    confs = [cfg.base_conf] * len(cfg.methods) + [
+        v.conf if v.conf is not None else cfg.base_conf for v in cfg.variants
+    ]
+    model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1, conf=min(confs))
+    base_registrar = None
+    if cfg.confirm is not None:
+        base_registrar = RegistrarConfig().with_all_policies(confirm_hits=cfg.confirm[0], confirm_window=cfg.confirm[1])
+    methods: list[Method] = [
+        SemmapMethod(base_registrar) if m == "semmap" else make_method(m) for m in cfg.methods
+    ] + [SemmapMethod(v.registrar_config()) for v in cfg.variants]
+    names = cfg.method_names()
     buf = TransformBuffer(cache_ns=30_000_000_000)
     buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
     seen_frames: dict[int, int] = {}
     min_px = max(int(noise.detector.min_pixels * (K.width * K.height) / (640 * 480)), 20)
-    raw = 0
-    raw_by_class: dict[str, int] = {}
+    raw_by_class: dict[float, dict[str, int]] = {c: {} for c in confs}  # detections kept, per threshold
     render_s = map_s = 0.0
     n_frames = 0
     t_render = time.perf_counter()  # time spent inside the frame source (rendering, or reading)
@@ -113,13 +166,16 @@ def map_and_score(
             det = model(frame.color)
         t_map = time.perf_counter()
         T = buf.lookup("map", "camera_optical", frame.stamp_ns)
-        obs, _rej = extract_observations(det, frame.depth_m, K, T, frame.stamp_ns)
-        raw += len(det)
-        for name in det.class_names:
-            raw_by_class[name] = raw_by_class.get(name, 0) + 1
+        by_conf: dict[float, list[Observation]] = {}
+        for c in sorted(set(confs)):
+            kept = det[np.flatnonzero(det.scores >= c)] if c > 0 else det
+            by_conf[c], _rej = extract_observations(kept, frame.depth_m, K, T, frame.stamp_ns)
+            tally = raw_by_class[c]
+            for name in kept.class_names:
+                tally[name] = tally.get(name, 0) + 1
         view = View(K, T, frame.depth_m)
-        for m in methods:
-            m.step(frame.stamp_ns, obs, view)
+        for m, c in zip(methods, confs, strict=True):
+            m.step(frame.stamp_ns, by_conf[c], view)
         t_end = time.perf_counter()
         render_s += t_map - t_render
         map_s += t_end - t_map
@@ -136,11 +192,11 @@ def map_and_score(
         "map_s": map_s,
         "methods": {},
     }
-    for m in methods:
+    for name, m, c in zip(names, methods, confs, strict=True):
         lms = m.landmarks()
-        out["methods"][m.name] = {
-            "overall": score(lms, gt, raw),
-            "per_class": score_by_class(lms, gt, raw_by_class),
+        out["methods"][name] = {
+            "overall": score(lms, gt, sum(raw_by_class[c].values())),
+            "per_class": score_by_class(lms, gt, raw_by_class[c]),
         }
     return out
 
@@ -163,7 +219,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
                 if progress:
                     progress(k + 1, len(cfg.seeds))
     report: dict[str, Any] = {}
-    for name in cfg.methods:
+    for name in cfg.method_names():
         overall = pool([r["methods"][name]["overall"] for r in results])
         per_class = {}
         for c in CLASSES:
@@ -181,6 +237,8 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "seeds": list(cfg.seeds),
         "noise": cfg.noise,
         "detector": cfg.detector,
+        "conf": cfg.base_conf,
+        "confirm": list(cfg.confirm) if cfg.confirm else None,
         "resolution": [cfg.width, cfg.height],
         "frames": sum(r["frames"] for r in results),
         "wall_s": time.perf_counter() - t0,
@@ -193,8 +251,9 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
 
 
 def format_table(report: dict[str, Any], methods: Sequence[str]) -> str:
+    w = max(9, *(len(m) for m in methods))
     head = (
-        f"{'method':<9} {'class':<18} {'raw':>6} {'lm':>4} {'gt':>4} {'RER':>6} {'P':>6} {'R':>6} {'F1':>6} "
+        f"{'method':<{w}} {'class':<18} {'raw':>6} {'lm':>4} {'gt':>4} {'RER':>6} {'P':>6} {'R':>6} {'F1':>6} "
         f"{'over':>4} {'err50':>6} {'err95':>6} {'IoU50':>6}"
     )
     lines = [head, "-" * len(head)]
@@ -206,7 +265,7 @@ def format_table(report: dict[str, Any], methods: Sequence[str]) -> str:
         rows = [("all", report[name]["overall"]), *list(report[name]["per_class"].items())]
         for cls, r in rows:
             lines.append(
-                f"{name:<9} {cls:<18} {r['raw_detections']:>6} {r['landmarks']:>4} {r['gt_objects']:>4} "
+                f"{name:<{w}} {cls:<18} {r['raw_detections']:>6} {r['landmarks']:>4} {r['gt_objects']:>4} "
                 f"{r['rer']:6.3f} {r['precision']:6.3f} {r['recall']:6.3f} {r['f1']:6.3f} {r['oversegmented']:>4} "
                 f"{fmt(r['position_error_median_m'])} {fmt(r['position_error_p95_m'])} {fmt(r['footprint_iou_median'])}"
             )

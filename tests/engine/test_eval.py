@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 from engine import Footprint, InputError, observation_from_points
-from engine.eval import DistanceMethod, EvalConfig, MappedObject, NaiveMethod, PaperMethod, run_building, score
+from engine.eval import (
+    DistanceMethod,
+    EvalConfig,
+    MappedObject,
+    NaiveMethod,
+    PaperMethod,
+    Variant,
+    run_building,
+    score,
+)
 from engine.eval.metrics import oversegmented
 from engine.sim.world import GroundTruthObject
 
@@ -66,6 +75,22 @@ def test_eval_config_refuses_unknown_names() -> None:
         EvalConfig(noise="loud")
     with pytest.raises(InputError, match="oracle"):
         EvalConfig(detector="yolo")
+    with pytest.raises(InputError, match="confirm_hits <= confirm_window"):
+        EvalConfig(variants=(Variant(confirm=(6, 5)),))
+    with pytest.raises(InputError, match=r"in \[0, 1\]"):
+        EvalConfig(conf=1.5)
+
+
+def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> None:
+    variants = (Variant(), Variant(conf=0.9), Variant(confirm=(1, 1)), Variant(confirm=(5, 5)))
+    r = run_building(1, EvalConfig(seeds=(1,), methods=("semmap",), max_frames=250, workers=1, variants=variants))
+    m = {k: v["overall"] for k, v in r["methods"].items()}
+    assert set(m) == {"semmap", "semmap@default", "semmap@c0.90", "semmap@1of1", "semmap@5of5"}
+    assert m["semmap@default"] == m["semmap"]  # same frames, same detections, same registrar: same map
+    assert m["semmap"]["landmarks"] >= 3
+    # A higher threshold keeps fewer detections; a looser rule confirms more tracks than a stricter one.
+    assert m["semmap@c0.90"]["raw_detections"] < m["semmap"]["raw_detections"]
+    assert m["semmap@1of1"]["landmarks"] > m["semmap@5of5"]["landmarks"]
 
 
 @pytest.mark.slow
