@@ -218,7 +218,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         report = evaluate(cfg, progress)
         run = report["_run"]
         print(
-            f"\nnoise {noise!r}, detector {cfg.detector}, seeds {list(cfg.seeds)}, {w}x{h}: {run['frames']} frames, "
+            f"\nnoise {noise!r}, detector {cfg.detector} (conf {run['conf']:.2f}), seeds {list(cfg.seeds)}, {w}x{h}: "
+            f"{run['frames']} frames, "
             f"wall {run['wall_s']:.0f} s on {cfg.workers} worker(s); render+detect {run['render_and_detect_s']:.0f} s, "
             f"mapping (all methods) {run['map_s']:.0f} s "
             f"({run['frames'] / max(run['render_and_detect_s'], 1e-9):.0f} frames/s rendered); "

@@ -152,6 +152,34 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_set_conf(args: argparse.Namespace) -> int:
+    """Write the tuned score threshold into the model's metadata (``semmap_conf``), in place."""
+    from engine.detect.onnx_detector import OnnxDetector
+    from engine.errors import InputError
+
+    try:
+        import onnx
+    except ImportError:
+        raise InputError("semmap model set-conf needs the onnx package (pip install -e '.[dev]')") from None
+    if not 0.0 <= args.conf <= 1.0:
+        raise InputError(f"conf must be a score in [0, 1], got {args.conf}")
+    path = Path(args.model)
+    before = OnnxDetector(path).conf  # a ModelError for a file that is not a semmap detector
+    model = onnx.load(str(path))
+    props = {p.key: p.value for p in model.metadata_props}
+    props["semmap_conf"] = f"{args.conf:g}"
+    if args.note:
+        props["semmap_conf_note"] = args.note
+    del model.metadata_props[:]
+    for k, v in props.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    tmp = path.with_name(path.name + ".tmp")
+    onnx.save(model, str(tmp))
+    tmp.replace(path)  # never a half-written model file
+    print(f"{path}: semmap_conf {before:g} -> {OnnxDetector(path).conf:g}")
+    return 0
+
+
 def cmd_dataset_validate(args: argparse.Namespace) -> int:
     from engine.detect import validate_dataset
 
@@ -217,6 +245,18 @@ def add_model_commands(sub: Any) -> None:
         help="JSON: printed instead of the table, or written to PATH",
     )
     b.set_defaults(func=cmd_bench)
+
+    sc = actions.add_parser(
+        "set-conf",
+        help="store a tuned score threshold in an ONNX model's metadata (the detector's default from then on)",
+        description="Store a score threshold (chosen with `semmap eval --sweep-conf` on buildings you do not "
+        "report on) as the model's semmap_conf metadata; the service and semmap eval use it unless "
+        "SEMMAP_DETECTOR_CONF / --conf override it.",
+    )
+    sc.add_argument("model", help="ONNX model file (rewritten in place)")
+    sc.add_argument("conf", type=float, help="score threshold in [0, 1]")
+    sc.add_argument("--note", default=None, help="how it was chosen (kept in the metadata as semmap_conf_note)")
+    sc.set_defaults(func=cmd_set_conf)
 
     d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations")
     dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")

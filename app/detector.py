@@ -11,11 +11,11 @@ from numpy.typing import NDArray
 from engine.detections import Detections
 
 
-def load(path: str | Path, threads: int = 1) -> Callable[[NDArray[np.uint8]], Detections]:
+def load(path: str | Path, threads: int = 1, conf: float | None = None) -> Callable[[NDArray[np.uint8]], Detections]:
     """A callable BGR image -> Detections (frames are decoded by OpenCV, the model wants RGB)."""
     from engine.detect.onnx_detector import load_detector
 
-    model = load_detector(path, threads=threads)  # "model" = the shipped MS-YOLO INT8
+    model = load_detector(path, threads=threads, conf=conf)  # "model" = the shipped MS-YOLO INT8
 
     def detect(bgr: NDArray[np.uint8]) -> Detections:
         return model(np.ascontiguousarray(bgr[..., ::-1]))

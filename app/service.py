@@ -604,4 +604,4 @@ def load_detector(settings: Settings) -> Callable[[Any], Detections] | None:
         return None
     from app.detector import load
 
-    return load(settings.detector, settings.detector_threads)
+    return load(settings.detector, settings.detector_threads, settings.detector_conf)

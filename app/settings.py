@@ -24,6 +24,10 @@ class Settings(BaseSettings):
         "of an MS-YOLO ONNX model run by the server",
     )
     detector_threads: int = 1
+    detector_conf: float | None = Field(
+        default=None, ge=0, le=1,
+        description="score threshold of the server's detector (default: the model's tuned semmap_conf, else 0.25)",
+    )
     queue_frames: int = Field(default=8, ge=1, le=1024, description="unprocessed frames kept per robot")
     max_message_mb: float = Field(default=32.0, gt=0, description="websocket messages larger than this are refused")
     landmark_flush_s: float = Field(default=2.0, ge=0, description="how often a landmark's fused points are saved")

@@ -233,22 +233,27 @@ def _metadata_imgsz(meta: Mapping[str, str], input_shape: Sequence[Any]) -> int:
     return sizes[0]
 
 
+DEFAULT_CONF = 0.25
+"""Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
+
+
 class OnnxDetector:
     """YOLOv8-seg ONNX model on onnxruntime. Call it with an RGB uint8 image (H, W, 3).
 
     ``threads`` is onnxruntime's intra-op thread count (1 keeps one core free for mapping); ``conf`` is
-    the minimum class score, ``iou`` the same-class NMS overlap, ``max_det`` the most instances kept.
+    the minimum class score (None: the model's tuned ``semmap_conf`` metadata, else 0.25), ``iou`` the
+    same-class NMS overlap, ``max_det`` the most instances kept.
     Raises :class:`engine.errors.ModelError` for a missing, corrupt or wrongly shaped model.
     """
 
     def __init__(
-        self, path: str | Path, threads: int = 1, conf: float = 0.25, iou: float = 0.7, max_det: int = 100
+        self, path: str | Path, threads: int = 1, conf: float | None = None, iou: float = 0.7, max_det: int = 100
     ) -> None:
         if threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
-        if not 0.0 <= conf <= 1.0 or not 0.0 <= iou <= 1.0:
+        if (conf is not None and not 0.0 <= conf <= 1.0) or not 0.0 <= iou <= 1.0:
             raise InputError(f"conf and iou must be in [0, 1], got conf={conf}, iou={iou}")
-        self.conf, self.iou, self.max_det = conf, iou, max_det
+        self.iou, self.max_det = iou, max_det
         p = Path(path)
         if not p.is_file():
             raise ModelError(f"detector model: expected an .onnx file, {str(p)!r} does not exist")
@@ -269,6 +274,16 @@ class OnnxDetector:
             raise ModelError(f"detector model {str(p)!r} is not a loadable ONNX model: {e}") from e
         self.info = self._read_info(p)
         self.input_name = self.session.get_inputs()[0].name
+        self.conf: float = DEFAULT_CONF if conf is None else conf
+        if conf is None and "semmap_conf" in self.info.metadata:
+            try:
+                tuned = float(self.info.metadata["semmap_conf"])
+            except ValueError:
+                tuned = -1.0
+            if not 0.0 <= tuned <= 1.0:
+                raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_conf "
+                                 f"{self.info.metadata['semmap_conf']!r} is not a score in [0, 1]")
+            self.conf = tuned
 
     def _read_info(self, p: Path) -> ModelInfo:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
@@ -350,6 +365,6 @@ def resolve_model_path(spec: str) -> Path:
     return p
 
 
-def load_detector(path: str | Path, threads: int = 1, conf: float = 0.25) -> OnnxDetector:
+def load_detector(path: str | Path, threads: int = 1, conf: float | None = None) -> OnnxDetector:
     """The detector the service and ``semmap eval --detector model|PATH.onnx`` run."""
     return OnnxDetector(resolve_model_path(str(path)), threads=threads, conf=conf)

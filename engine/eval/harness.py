@@ -72,7 +72,8 @@ class EvalConfig:
     min_gt_frames: int = 3
     workers: int = 2
     conf: float | None = None
-    """Detector confidence threshold for every method (None: 0.25 for a model, everything for the oracle)."""
+    """Detector confidence threshold for every method (None: the model's own, see OnnxDetector; the oracle's
+    detections are all kept)."""
     confirm: tuple[int, int] | None = None
     """semmap's (N, M) confirmation rule for every class (None: the per-class defaults)."""
     variants: tuple[Variant, ...] = ()
@@ -93,12 +94,6 @@ class EvalConfig:
             resolve_model_path(self.detector)  # "model" or PATH.onnx; ModelError when it is not there
         if not self.seeds or any(s < 0 for s in self.seeds):
             raise InputError(f"seeds must be non-negative integers, got {list(self.seeds)}")
-
-    @property
-    def base_conf(self) -> float:
-        if self.conf is not None:
-            return self.conf
-        return 0.0 if self.detector == "oracle" else 0.25
 
     def method_names(self) -> list[str]:
         return [*self.methods, *(v.name for v in self.variants)]
@@ -134,10 +129,11 @@ def map_and_score(
     distractors = {o.id for o in world.objects if not o.detectable}
     det_rng = np.random.default_rng([seed, 2])
     # Every method sees detections at or above its own threshold; the detector runs at the lowest one.
-    confs = [cfg.base_conf] * len(cfg.methods) + [
-        v.conf if v.conf is not None else cfg.base_conf for v in cfg.variants
-    ]
-    model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1, conf=min(confs))
+    model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1)
+    base_conf = cfg.conf if cfg.conf is not None else (model.conf if model is not None else 0.0)
+    confs = [base_conf] * len(cfg.methods) + [v.conf if v.conf is not None else base_conf for v in cfg.variants]
+    if model is not None:
+        model.conf = min(confs)
     base_registrar = None
     if cfg.confirm is not None:
         base_registrar = RegistrarConfig().with_all_policies(confirm_hits=cfg.confirm[0], confirm_window=cfg.confirm[1])
@@ -184,6 +180,7 @@ def map_and_score(
     gt = [g for g in world.ground_truth() if seen_frames.get(g.id, 0) >= cfg.min_gt_frames]
     out: dict[str, Any] = {
         "seed": seed,
+        "conf": base_conf,
         "frames": n_frames,
         "gt_total": len(world.ground_truth()),
         "gt_observable": len(gt),
@@ -237,7 +234,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "seeds": list(cfg.seeds),
         "noise": cfg.noise,
         "detector": cfg.detector,
-        "conf": cfg.base_conf,
+        "conf": results[0]["conf"],
         "confirm": list(cfg.confirm) if cfg.confirm else None,
         "resolution": [cfg.width, cfg.height],
         "frames": sum(r["frames"] for r in results),

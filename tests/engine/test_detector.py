@@ -179,3 +179,16 @@ def test_eval_harness_runs_an_onnx_detector_on_rendered_colour(tmp_path: Path) -
     assert out["frames"] == 4
     # the tiny model reports the same three instances in every frame
     assert out["methods"]["naive"]["overall"]["raw_detections"] == 4 * 3
+
+
+def test_score_threshold_comes_from_the_argument_then_the_tuned_metadata_then_the_default(tmp_path: Path) -> None:
+    base = {"names": "{0: 'door', 1: 'bench'}", "imgsz": f"[{S}, {S}]"}
+    plain = _model(tmp_path / "plain.onnx")
+    tuned = _model(tmp_path / "tuned.onnx", {**base, "semmap_conf": "0.65"})
+    assert OnnxDetector(plain).conf == 0.25
+    assert OnnxDetector(tuned).conf == 0.65
+    assert OnnxDetector(tuned, conf=0.05).conf == 0.05
+    # The tuned threshold drops the 0.6 door the default keeps.
+    assert OnnxDetector(tuned)(np.zeros((32, 64, 3), np.uint8)).class_names == ("door", "bench")
+    with pytest.raises(ModelError, match="semmap_conf"):
+        OnnxDetector(_model(tmp_path / "bad.onnx", {**base, "semmap_conf": "high"}))

@@ -56,3 +56,22 @@ def test_labelme_folder_converts_through_the_cli(tmp_path: Path) -> None:
     )
     assert main(["model", "dataset", "from-labelme", str(tmp_path), "--out", str(tmp_path / "labels")]) == 0
     assert (tmp_path / "labels" / "a.txt").read_text().startswith("2 0.000000 0.000000 0.500000")
+
+
+def test_set_conf_stores_the_threshold_the_detector_then_uses(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from engine.detect.onnx_detector import OnnxDetector
+
+    model = tmp_path / "m.onnx"
+    shutil.copy(Path(__file__).parents[2] / "models" / "weights" / "msyolo-320-int8.onnx", model)
+    before = OnnxDetector(model)
+    assert main(["model", "set-conf", str(model), "0.45", "--note", "sweep on seeds 6,7"]) == 0
+    after = OnnxDetector(model)
+    assert after.conf == 0.45 and after.info.metadata["semmap_conf_note"] == "sweep on seeds 6,7"
+    assert after.class_names == before.class_names and after.input_size == before.input_size
+    assert "-> 0.45" in capsys.readouterr().out
+    assert main(["model", "set-conf", str(model), "1.5"]) == 2
+    assert "in [0, 1]" in capsys.readouterr().err
+    assert OnnxDetector(model).conf == 0.45  # a refused call leaves the file as it was
+    assert main(["model", "set-conf", str(tmp_path / "missing.onnx"), "0.3"]) == 2
