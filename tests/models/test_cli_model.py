@@ -58,7 +58,9 @@ def test_labelme_folder_converts_through_the_cli(tmp_path: Path) -> None:
     assert (tmp_path / "labels" / "a.txt").read_text().startswith("2 0.000000 0.000000 0.500000")
 
 
-def test_set_conf_stores_the_threshold_the_detector_then_uses(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_set_conf_stores_the_threshold_the_detector_then_uses(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     import shutil
 
     from engine.detect.onnx_detector import OnnxDetector
