@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from app.progress import Progress
+from engine.classes import CLASSES
 
 _ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_FIXTURES = _ROOT.parent / "shared" / "fixtures"
@@ -193,6 +194,23 @@ def _resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _conf_text(run: dict[str, Any]) -> str:
+    per = run.get("class_conf") or {}
+    return f"{run['conf']:.2f}" + ("".join(f", {c} {v:.2f}" for c, v in per.items()))
+
+
+def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str, float]]:
+    """For each class, the sweep variant with the highest F1 (ties: higher precision, then the earlier one)."""
+    out: dict[str, tuple[str, float]] = {}
+    for cls in CLASSES:
+        rows = [(v.name, report[v.name]["per_class"].get(cls)) for v in variants]
+        scored = [(n, r) for n, r in rows if r and r["gt_objects"]]
+        if scored:
+            n, r = max(scored, key=lambda nr: (nr[1]["f1"], nr[1]["precision"]))
+            out[cls] = (n, r["f1"])
+    return out
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from engine.eval import EvalConfig, Variant, evaluate, format_table
     from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
@@ -218,7 +236,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         report = evaluate(cfg, progress)
         run = report["_run"]
         print(
-            f"\nnoise {noise!r}, detector {cfg.detector} (conf {run['conf']:.2f}), seeds {list(cfg.seeds)}, {w}x{h}: "
+            f"\nnoise {noise!r}, detector {cfg.detector} (conf {_conf_text(run)}), seeds {list(cfg.seeds)}, {w}x{h}: "
             f"{run['frames']} frames, "
             f"wall {run['wall_s']:.0f} s on {cfg.workers} worker(s); render+detect {run['render_and_detect_s']:.0f} s, "
             f"mapping (all methods) {run['map_s']:.0f} s "
@@ -233,6 +251,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 o = report[name]["overall"]
                 print(f"{name:<22}{o['precision']:>7.3f}{o['recall']:>7.3f}{o['f1']:>7.3f}"
                       f"{o['landmarks']:>5}{o['gt_objects']:>5}")
+            best = best_per_class(report, variants)
+            if best:
+                print("best variant per class (F1, then precision; the registrar maps each class on its own):")
+                for cls, (name, f1) in best.items():
+                    print(f"  {cls:<18} {name:<22} F1 {f1:.3f}")
+                report["_sweep_best_per_class"] = {c: n for c, (n, _f) in best.items()}
         full[noise] = report
         sweep.append((noise, {m: report[m]["overall"]["f1"] for m in methods}))
     if len(sweep) > 1:

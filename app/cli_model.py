@@ -161,13 +161,12 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
         import onnx
     except ImportError:
         raise InputError("semmap model set-conf needs the onnx package (pip install -e '.[dev]')") from None
-    if not 0.0 <= args.conf <= 1.0:
-        raise InputError(f"conf must be a score in [0, 1], got {args.conf}")
+    text = parse_conf_spec(args.conf)
     path = Path(args.model)
     before = OnnxDetector(path).conf  # a ModelError for a file that is not a semmap detector
     model = onnx.load(str(path))
     props = {p.key: p.value for p in model.metadata_props}
-    props["semmap_conf"] = f"{args.conf:g}"
+    props["semmap_conf"] = text
     if args.note:
         props["semmap_conf_note"] = args.note
     del model.metadata_props[:]
@@ -176,8 +175,38 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
     tmp = path.with_name(path.name + ".tmp")
     onnx.save(model, str(tmp))
     tmp.replace(path)  # never a half-written model file
-    print(f"{path}: semmap_conf {before:g} -> {OnnxDetector(path).conf:g}")
+    after = OnnxDetector(path)
+    per = "".join(f", {c} {v:g}" for c, v in after.class_conf.items())
+    print(f"{path}: threshold {before:g} -> {after.conf:g}{per}")
     return 0
+
+
+def parse_conf_spec(spec: str) -> str:
+    """``0.4`` or ``door=0.4,bench=0.3[,default=0.25]`` -> the ``semmap_conf`` metadata text."""
+    from engine.classes import CLASSES
+    from engine.errors import InputError
+
+    def score(v: str) -> float:
+        try:
+            x = float(v)
+        except ValueError:
+            x = -1.0
+        if not 0.0 <= x <= 1.0:
+            raise InputError(f"conf must be a score in [0, 1], got {v!r}")
+        return x
+
+    if "=" not in spec:
+        return f"{score(spec):g}"
+    out: dict[str, float] = {}
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        k, sep, v = part.partition("=")
+        k = k.strip()
+        if not sep or (k != "default" and k not in CLASSES):
+            raise InputError(
+                f"conf: expected CLASS=SCORE with a class of {', '.join(CLASSES)} or default, got {part!r}"
+            )
+        out[k] = score(v.strip())
+    return json.dumps(out)
 
 
 def cmd_dataset_validate(args: argparse.Namespace) -> int:
@@ -254,7 +283,7 @@ def add_model_commands(sub: Any) -> None:
         "SEMMAP_DETECTOR_CONF / --conf override it.",
     )
     sc.add_argument("model", help="ONNX model file (rewritten in place)")
-    sc.add_argument("conf", type=float, help="score threshold in [0, 1]")
+    sc.add_argument("conf", help="a score in [0, 1] for every class, or CLASS=SCORE,...[,default=SCORE]")
     sc.add_argument("--note", default=None, help="how it was chosen (kept in the metadata as semmap_conf_note)")
     sc.set_defaults(func=cmd_set_conf)
 

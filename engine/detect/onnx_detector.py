@@ -237,6 +237,27 @@ DEFAULT_CONF = 0.25
 """Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
 
 
+def _tuned_thresholds(text: str, class_names: Sequence[str], p: Path) -> tuple[float, dict[str, float]]:
+    """``semmap_conf`` metadata: a score for every class, or a JSON object ``{"class": score, ...}``
+    (classes it leaves out keep ``default``, itself optional)."""
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    items: dict[str, object] = value if isinstance(value, dict) else {"default": value}
+    out: dict[str, float] = {}
+    for k, v in items.items():
+        if k != "default" and k not in class_names:
+            raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_conf names {k!r}, not one of the "
+                             f"model's classes {list(class_names)}")
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+            raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_conf {text!r} is not a score in "
+                             "[0, 1] or an object of class scores")
+        out[k] = float(v)
+    default = out.pop("default", DEFAULT_CONF)
+    return default, out
+
+
 class OnnxDetector:
     """YOLOv8-seg ONNX model on onnxruntime. Call it with an RGB uint8 image (H, W, 3).
 
@@ -275,15 +296,20 @@ class OnnxDetector:
         self.info = self._read_info(p)
         self.input_name = self.session.get_inputs()[0].name
         self.conf: float = DEFAULT_CONF if conf is None else conf
+        """Score threshold of classes without their own in ``class_conf``."""
+        self.class_conf: dict[str, float] = {}
+        """Per-class thresholds (from the model's tuned metadata), which override ``conf``."""
         if conf is None and "semmap_conf" in self.info.metadata:
-            try:
-                tuned = float(self.info.metadata["semmap_conf"])
-            except ValueError:
-                tuned = -1.0
-            if not 0.0 <= tuned <= 1.0:
-                raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_conf "
-                                 f"{self.info.metadata['semmap_conf']!r} is not a score in [0, 1]")
-            self.conf = tuned
+            self.conf, self.class_conf = _tuned_thresholds(self.info.metadata["semmap_conf"], self.class_names, p)
+
+    def threshold(self, class_name: str) -> float:
+        return self.class_conf.get(class_name, self.conf)
+
+    def keep(self, det: Detections) -> Detections:
+        """The detections that pass their class's threshold (the detector's own filter, for cached output)."""
+        scores = det.scores.tolist()
+        ok = [i for i, c in enumerate(det.class_names) if scores[i] >= self.threshold(c)]
+        return det if len(ok) == len(det) else det[np.asarray(ok, dtype=np.intp)]
 
     def _read_info(self, p: Path) -> ModelInfo:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
@@ -332,7 +358,12 @@ class OnnxDetector:
     def __call__(self, image: NDArray[np.uint8]) -> Detections:
         x, lb = self.preprocess(image)
         out0, protos = self.run(x)
-        raw = decode(out0, len(self.class_names), self.conf, self.iou, self.max_det)
+        lowest = min([self.conf, *self.class_conf.values()])
+        raw = decode(out0, len(self.class_names), lowest, self.iou, self.max_det)
+        if self.class_conf and len(raw.scores):
+            need = np.asarray([self.threshold(c) for c in self.class_names], np.float32)[raw.class_ids]
+            ok = raw.scores >= need
+            raw = RawDetections(raw.xyxy[ok], raw.scores[ok], raw.class_ids[ok], raw.coefficients[ok])
         if len(raw.scores) == 0:
             return Detections.empty(lb.height, lb.width)
         masks = masks_from_prototypes(raw.coefficients, protos[0], raw.xyxy, lb, self.input_size)

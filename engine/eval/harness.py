@@ -10,6 +10,7 @@ detected in at least ``min_gt_frames`` frames: an object the patrol never sees c
 
 from __future__ import annotations
 
+import copy
 import os
 import resource
 import time
@@ -129,11 +130,14 @@ def map_and_score(
     distractors = {o.id for o in world.objects if not o.detectable}
     det_rng = np.random.default_rng([seed, 2])
     # Every method sees detections at or above its own threshold; the detector runs at the lowest one.
+    # The base methods keep the model's own (possibly per-class) thresholds unless --conf replaces them.
     model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1)
+    own = copy.copy(model) if model is not None and cfg.conf is None else None  # the model's thresholds
     base_conf = cfg.conf if cfg.conf is not None else (model.conf if model is not None else 0.0)
     confs = [base_conf] * len(cfg.methods) + [v.conf if v.conf is not None else base_conf for v in cfg.variants]
     if model is not None:
-        model.conf = min(confs)
+        model.conf = min([*confs, *model.class_conf.values()])
+        model.class_conf = {}
     base_registrar = None
     if cfg.confirm is not None:
         base_registrar = RegistrarConfig().with_all_policies(confirm_hits=cfg.confirm[0], confirm_window=cfg.confirm[1])
@@ -145,7 +149,11 @@ def map_and_score(
     buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
     seen_frames: dict[int, int] = {}
     min_px = max(int(noise.detector.min_pixels * (K.width * K.height) / (640 * 480)), 20)
-    raw_by_class: dict[float, dict[str, int]] = {c: {} for c in confs}  # detections kept, per threshold
+    # What each method is fed: "own" = the model's thresholds, a number = every class at that score.
+    keys: list[Any] = [("own" if own is not None else c) for c in confs[: len(cfg.methods)]] + [
+        (v.conf if v.conf is not None else ("own" if own is not None else base_conf)) for v in cfg.variants
+    ]
+    raw_by_class: dict[Any, dict[str, int]] = {k: {} for k in keys}  # detections kept, per threshold
     render_s = map_s = 0.0
     n_frames = 0
     t_render = time.perf_counter()  # time spent inside the frame source (rendering, or reading)
@@ -162,16 +170,19 @@ def map_and_score(
             det = model(frame.color)
         t_map = time.perf_counter()
         T = buf.lookup("map", "camera_optical", frame.stamp_ns)
-        by_conf: dict[float, list[Observation]] = {}
-        for c in sorted(set(confs)):
-            kept = det[np.flatnonzero(det.scores >= c)] if c > 0 else det
-            by_conf[c], _rej = extract_observations(kept, frame.depth_m, K, T, frame.stamp_ns)
-            tally = raw_by_class[c]
+        by_key: dict[Any, list[Observation]] = {}
+        for key in dict.fromkeys(keys):
+            if key == "own":
+                kept = own.keep(det) if own is not None else det
+            else:
+                kept = det[np.flatnonzero(det.scores >= key)] if key > 0 else det
+            by_key[key], _rej = extract_observations(kept, frame.depth_m, K, T, frame.stamp_ns)
+            tally = raw_by_class[key]
             for name in kept.class_names:
                 tally[name] = tally.get(name, 0) + 1
         view = View(K, T, frame.depth_m)
-        for m, c in zip(methods, confs, strict=True):
-            m.step(frame.stamp_ns, by_conf[c], view)
+        for m, key in zip(methods, keys, strict=True):
+            m.step(frame.stamp_ns, by_key[key], view)
         t_end = time.perf_counter()
         render_s += t_map - t_render
         map_s += t_end - t_map
@@ -181,6 +192,7 @@ def map_and_score(
     out: dict[str, Any] = {
         "seed": seed,
         "conf": base_conf,
+        "class_conf": dict(own.class_conf) if own is not None else {},
         "frames": n_frames,
         "gt_total": len(world.ground_truth()),
         "gt_observable": len(gt),
@@ -189,11 +201,11 @@ def map_and_score(
         "map_s": map_s,
         "methods": {},
     }
-    for name, m, c in zip(names, methods, confs, strict=True):
+    for name, m, key in zip(names, methods, keys, strict=True):
         lms = m.landmarks()
         out["methods"][name] = {
-            "overall": score(lms, gt, sum(raw_by_class[c].values())),
-            "per_class": score_by_class(lms, gt, raw_by_class[c]),
+            "overall": score(lms, gt, sum(raw_by_class[key].values())),
+            "per_class": score_by_class(lms, gt, raw_by_class[key]),
         }
     return out
 
@@ -235,6 +247,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "noise": cfg.noise,
         "detector": cfg.detector,
         "conf": results[0]["conf"],
+        "class_conf": results[0]["class_conf"],
         "confirm": list(cfg.confirm) if cfg.confirm else None,
         "resolution": [cfg.width, cfg.height],
         "frames": sum(r["frames"] for r in results),

@@ -192,3 +192,24 @@ def test_score_threshold_comes_from_the_argument_then_the_tuned_metadata_then_th
     assert OnnxDetector(tuned)(np.zeros((32, 64, 3), np.uint8)).class_names == ("door", "bench")
     with pytest.raises(ModelError, match="semmap_conf"):
         OnnxDetector(_model(tmp_path / "bad.onnx", {**base, "semmap_conf": "high"}))
+
+
+def test_per_class_thresholds_from_metadata_in_the_detector_and_in_the_eval_harness(tmp_path: Path) -> None:
+    from engine.eval.harness import EvalConfig, Variant, run_building
+
+    base = {"names": "{0: 'door', 1: 'bench'}", "imgsz": f"[{S}, {S}]"}
+    path = _model(tmp_path / "per.onnx", {**base, "semmap_conf": '{"door": 0.85, "default": 0.3}'})
+    det = OnnxDetector(path)
+    assert (det.conf, det.class_conf) == (0.3, {"door": 0.85})
+    out = det(np.zeros((32, 64, 3), np.uint8))
+    assert out.class_names == ("door", "bench")  # the 0.6 door is under door's 0.85; the 0.7 bench passes 0.3
+    assert len(det.keep(out)) == 2
+    with pytest.raises(ModelError, match="names 'sofa'"):
+        OnnxDetector(_model(tmp_path / "sofa.onnx", {**base, "semmap_conf": '{"sofa": 0.5}'}))
+    # The harness feeds the base method the model's own thresholds and a variant its global one.
+    cfg = EvalConfig(seeds=(1,), methods=("naive",), detector=str(path), max_frames=3, workers=1,
+                     variants=(Variant(conf=0.5),))
+    r = run_building(1, cfg)
+    assert r["methods"]["naive"]["overall"]["raw_detections"] == 3 * 2
+    assert r["methods"]["semmap@c0.50"]["overall"]["raw_detections"] == 3 * 3
+    assert r["class_conf"] == {"door": 0.85}

@@ -77,3 +77,9 @@ def test_set_conf_stores_the_threshold_the_detector_then_uses(
     assert "in [0, 1]" in capsys.readouterr().err
     assert OnnxDetector(model).conf == 0.45  # a refused call leaves the file as it was
     assert main(["model", "set-conf", str(tmp_path / "missing.onnx"), "0.3"]) == 2
+    assert main(["model", "set-conf", str(model), "door=0.3,bench=0.6,default=0.4"]) == 0
+    per = OnnxDetector(model)
+    assert (per.conf, per.class_conf) == (0.4, {"door": 0.3, "bench": 0.6})
+    assert per.threshold("door") == 0.3 and per.threshold("fire_hydrant") == 0.4
+    assert main(["model", "set-conf", str(model), "sofa=0.3"]) == 2
+    assert "CLASS=SCORE" in capsys.readouterr().err
