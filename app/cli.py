@@ -164,6 +164,16 @@ def _confirm_list(text: str) -> tuple[tuple[int, int], ...]:
     return tuple(_confirm(v.strip()) for v in text.split(",") if v.strip())
 
 
+def _float_list(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or any(not v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got {text!r}")
+    return values
+
+
 def _conf_list(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
@@ -221,10 +231,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     full: dict[str, Any] = {}
     sweep = []
     variants = tuple(
-        Variant(conf=c, confirm=nm)
+        Variant(conf=c, confirm=nm, gate_m=g)
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
-        if args.sweep_conf or args.sweep_confirm
+        for g in (args.sweep_gate or (None,))
+        if args.sweep_conf or args.sweep_confirm or args.sweep_gate
     )
     for noise in noises:
         cfg = EvalConfig(
@@ -453,6 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run semmap at each of these thresholds on the same frames (a tuning sweep)")
     ev.add_argument("--sweep-confirm", type=_confirm_list, default=None, metavar="N/M,...",
                     help="also run semmap with each of these confirmation rules (crossed with --sweep-conf)")
+    ev.add_argument("--sweep-gate", type=_float_list, default=None, metavar="M1,M2,...",
+                    help="also run semmap with each of these association gates in metres (crossed with the others)")
     ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
@@ -16,6 +17,11 @@ def load(path: str | Path, threads: int = 1, conf: float | None = None) -> Calla
     from engine.detect.onnx_detector import load_detector
 
     model = load_detector(path, threads=threads, conf=conf)  # "model" = the shipped MS-YOLO INT8
+    per = "".join(f", {c} {v:g}" for c, v in model.class_conf.items())
+    logging.getLogger("semmap.detector").info(
+        "server-side detector %s: %d classes at %d px, %d thread(s), score threshold %g%s",
+        model.info.path, len(model.class_names), model.input_size, threads, model.conf, per,
+    )
 
     def detect(bgr: NDArray[np.uint8]) -> Detections:
         return model(np.ascontiguousarray(bgr[..., ::-1]))

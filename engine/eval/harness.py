@@ -46,19 +46,25 @@ class Variant:
     """Detections below this score are dropped before mapping (None: the run's ``conf``)."""
     confirm: tuple[int, int] | None = None
     """(N, M) for every class: confirmed once matched in N of the last M frames (None: the defaults)."""
+    gate_m: float | None = None
+    """Association gate for every class, metres (None: the defaults)."""
 
     @property
     def name(self) -> str:
-        parts = ([f"c{self.conf:.2f}"] if self.conf is not None else []) + (
-            [f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else []
+        parts = (
+            ([f"c{self.conf:.2f}"] if self.conf is not None else [])
+            + ([f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else [])
+            + ([f"g{self.gate_m:.2f}"] if self.gate_m is not None else [])
         )
         return "semmap@" + ("/".join(parts) or "default")
 
     def registrar_config(self) -> RegistrarConfig | None:
-        if self.confirm is None:
-            return None
-        n, m = self.confirm
-        return RegistrarConfig().with_all_policies(confirm_hits=n, confirm_window=m)
+        changes: dict[str, float | int] = {}
+        if self.confirm is not None:
+            changes.update(confirm_hits=self.confirm[0], confirm_window=self.confirm[1])
+        if self.gate_m is not None:
+            changes["gate_m"] = self.gate_m
+        return RegistrarConfig().with_all_policies(**changes) if changes else None
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,8 @@ class EvalConfig:
         for nm in [self.confirm, *(v.confirm for v in self.variants)]:
             if nm is not None:
                 RegistrarConfig().with_all_policies(confirm_hits=nm[0], confirm_window=nm[1])  # validates N, M
+        for v in self.variants:
+            v.registrar_config()  # validates the gate
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise InputError(f"unknown methods {bad}; expected some of: {', '.join(METHODS)}")

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from app.client import ClientStats, RobotClient, stream_frames
 from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
 from app.simrobot import SimSource, ensure_map, frame_messages, recorded_source
+from engine.detections import Detections
 from engine.pipeline import map_frame
 from engine.registration import Registrar
 from engine.tf import TransformBuffer
@@ -19,8 +21,11 @@ def messages(sequence: Path, max_frames: int | None = None) -> tuple[SimSource, 
     return src, src.hello(), list(frame_messages(src))
 
 
-def offline_landmarks(hello_msg: dict[str, Any], frames: list[dict[str, Any]]) -> list[Any]:
-    """The engine's result for the same messages, mapped in-process through the same decode path."""
+def offline_landmarks(
+    hello_msg: dict[str, Any], frames: list[dict[str, Any]], detector: Callable[[Any], Detections] | None = None
+) -> list[Any]:
+    """The engine's result for the same messages, mapped in-process through the same decode path
+    (with the frames' own detections, or ``detector`` run on their decoded BGR colour as the server does)."""
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
@@ -30,9 +35,14 @@ def offline_landmarks(hello_msg: dict[str, Any], frames: list[dict[str, Any]]) -
         for e in parse_tf_edges(msg.get("tf")):
             tf.add(e.parent, e.child, e.stamp_ns, e.T)
         f = decode_frame(msg, hello)
-        assert f.detections is not None
+        if detector is not None:
+            assert f.color is not None
+            det = detector(f.color)
+        else:
+            assert f.detections is not None
+            det = f.detections
         T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
-        map_frame(reg, f.detections, f.depth_m, hello.intrinsics, T, f.stamp_ns)
+        map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns)
     return reg.landmarks()
 
 

@@ -79,6 +79,9 @@ def test_eval_config_refuses_unknown_names() -> None:
         EvalConfig(variants=(Variant(confirm=(6, 5)),))
     with pytest.raises(InputError, match=r"in \[0, 1\]"):
         EvalConfig(conf=1.5)
+    with pytest.raises(InputError, match="gate_m"):
+        EvalConfig(variants=(Variant(gate_m=-0.1),))
+    assert Variant(conf=0.4, confirm=(4, 6), gate_m=0.5).name == "semmap@c0.40/4of6/g0.50"
 
 
 def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> None:

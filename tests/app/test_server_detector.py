@@ -1,0 +1,42 @@
+"""The service running the shipped MS-YOLO itself (SEMMAP_DETECTOR=model): robots send colour and depth only."""
+
+from __future__ import annotations
+
+import json
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.detector import load
+from app.simrobot import frame_messages
+from tests.app.helpers import messages, offline_landmarks, stream
+
+pytestmark = pytest.mark.slow
+
+
+def test_server_side_detection_maps_what_the_engine_maps_offline(
+    server_factory: Any, sequence_dir: Path, tmp_path: Path
+) -> None:
+    src, hello, _ = messages(sequence_dir)
+    frames = list(frame_messages(src, detections=False))
+    assert all(f.get("detections") is None for f in frames)
+    # A low threshold on both sides (SEMMAP_DETECTOR_CONF on the server) so that the short patrol confirms
+    # landmarks whatever the shipped model's tuned threshold is: this test is about the path, not the model.
+    detect = load("model", threads=1, conf=0.1)
+    expected = offline_landmarks(hello, frames, detector=detect)
+    assert expected, "the shipped model should confirm at least one landmark on the recorded patrol"
+
+    server = server_factory(f"sqlite:///{tmp_path / 'semmap.db'}", SEMMAP_DETECTOR="model",
+                            SEMMAP_DETECTOR_CONF="0.1").start()
+    stats = stream(server.ws, src, hello, frames)
+    assert stats.accepted == len(frames) and stats.rejected == 0, stats
+    with urllib.request.urlopen(f"{server.http}/api/v1/maps/{src.map_name}/landmarks", timeout=30) as r:
+        served = json.loads(r.read())
+    assert [(lm["engine_id"], lm["class_name"]) for lm in served] == [(lm.id, lm.class_name) for lm in expected]
+    for got, want in zip(served, expected, strict=True):
+        assert got["footprint"]["cx"] == pytest.approx(want.footprint.cx, abs=1e-6)
+        assert got["footprint"]["cy"] == pytest.approx(want.footprint.cy, abs=1e-6)
+        assert got["n_observations"] == want.n_observations
+    assert "msyolo-320-int8.onnx" in server.log() and "score threshold 0.1" in server.log()
