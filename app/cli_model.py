@@ -14,6 +14,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -161,9 +162,12 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
         import onnx
     except ImportError:
         raise InputError("semmap model set-conf needs the onnx package (pip install -e '.[dev]')") from None
-    text = parse_conf_spec(args.conf)
     path = Path(args.model)
-    before = OnnxDetector(path).conf  # a ModelError for a file that is not a semmap detector
+    # A ModelError for a file that is not a semmap detector; an explicit threshold skips the stored one, so
+    # a model whose semmap_conf is broken can be repaired here.
+    before = OnnxDetector(path, conf=0.25)
+    old = before.info.metadata.get("semmap_conf", "none (0.25)")
+    text = parse_conf_spec(args.conf, before.class_names)
     model = onnx.load(str(path))
     props = {p.key: p.value for p in model.metadata_props}
     props["semmap_conf"] = text
@@ -174,16 +178,19 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
         model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
     tmp = path.with_name(path.name + ".tmp")
     onnx.save(model, str(tmp))
-    tmp.replace(path)  # never a half-written model file
-    after = OnnxDetector(path)
+    try:
+        after = OnnxDetector(tmp)  # never replace a working model with one that does not load
+    except Exception:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
     per = "".join(f", {c} {v:g}" for c, v in after.class_conf.items())
-    print(f"{path}: threshold {before:g} -> {after.conf:g}{per}")
+    print(f"{path}: semmap_conf {old} -> threshold {after.conf:g}{per}")
     return 0
 
 
-def parse_conf_spec(spec: str) -> str:
-    """``0.4`` or ``door=0.4,bench=0.3[,default=0.25]`` -> the ``semmap_conf`` metadata text."""
-    from engine.classes import CLASSES
+def parse_conf_spec(spec: str, classes: Sequence[str]) -> str:
+    """``0.4`` or ``door=0.4,bench=0.3[,default=0.25]`` (``classes``: the model's) -> ``semmap_conf`` text."""
     from engine.errors import InputError
 
     def score(v: str) -> float:
@@ -201,9 +208,10 @@ def parse_conf_spec(spec: str) -> str:
     for part in (p.strip() for p in spec.split(",") if p.strip()):
         k, sep, v = part.partition("=")
         k = k.strip()
-        if not sep or (k != "default" and k not in CLASSES):
+        if not sep or (k != "default" and k not in classes):
             raise InputError(
-                f"conf: expected CLASS=SCORE with a class of {', '.join(CLASSES)} or default, got {part!r}"
+                f"conf: expected CLASS=SCORE with one of the model's classes ({', '.join(classes)}) or default, "
+                f"got {part!r}"
             )
         out[k] = score(v.strip())
     return json.dumps(out)

@@ -44,10 +44,11 @@ def _images(data_dir: Path, imgsz: int, n: int) -> Any:
 
     from engine.detect.onnx_detector import letterbox
 
-    every = sorted((data_dir / "images" / "train").glob("*.jpg"))
+    folder = data_dir / "images" / "train"
+    every = sorted(p for p in folder.glob("*") if p.suffix.lower() in {".jpg", ".jpeg", ".png", ".bmp"})
     paths = every[:: max(1, len(every) // n)][:n]
     if not paths:
-        raise SystemExit(f"semmap: error: no training images under {data_dir / 'images' / 'train'}")
+        raise SystemExit(f"semmap: error: no training images (jpg, png, bmp) under {folder}")
     xs = []
     for p in paths:
         boxed, _ = letterbox(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB), imgsz)
@@ -102,8 +103,8 @@ def checkpoint_from_onnx(arch: str, onnx_path: Path, data_yaml: Path, out: Path,
     probe_inits = {i.name: numpy_helper.to_array(i) for i in probe.graph.initializer}
     trained_inits = {i.name: numpy_helper.to_array(i) for i in trained.graph.initializer}
     if {k: v.shape for k, v in probe_inits.items()} != {k: v.shape for k, v in trained_inits.items()}:
-        raise SystemExit(f"semmap: error: {onnx_path} is not a {arch} export with {len(classes)} classes "
-                         "(its initializers differ from this architecture's)")
+        raise SystemExit(f"semmap: error: {onnx_path} is not a {arch} export with {len(classes)} classes made by "
+                         "this torch/ultralytics (its initializers' names or shapes differ from a fresh export's)")
 
     mapping: dict[str, str] = {}
     for iname, arr in probe_inits.items():
@@ -149,21 +150,48 @@ def checkpoint_from_onnx(arch: str, onnx_path: Path, data_yaml: Path, out: Path,
             bn.running_var.copy_(var)
             bn.weight.copy_(torch.sqrt(var + bn.eps))
             bn.bias.copy_(shift + mu)
-        after = _first(model(x[:4]))
+        full = model(x[:4])
+        after = _first(full)
+        proto = _prototypes(full, imgsz)
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    onnx_out = sess.run(None, {sess.get_inputs()[0].name: x[:1].numpy()})[0]
-    err_onnx = float(np.abs(onnx_out - after[:1].numpy()).max())
+    onnx_det, onnx_proto = sess.run(None, {sess.get_inputs()[0].name: x[:1].numpy()})
+    nc = len(classes)
+    got = after[:1].numpy()
+    # Each part against its own scale: boxes are pixels, class scores in [0, 1], coefficients and prototypes free.
+    parts = {
+        "boxes": (onnx_det[:, :4], got[:, :4]),
+        "class scores": (onnx_det[:, 4 : 4 + nc], got[:, 4 : 4 + nc]),
+        "mask coefficients": (onnx_det[:, 4 + nc :], got[:, 4 + nc :]),
+        "prototypes": (onnx_proto, proto[:1].numpy()),
+    }
+    errs = {k: (float(np.abs(a - b).max()), float(np.abs(a).max())) for k, (a, b) in parts.items()}
     err_restat = float((ref - after).abs().max())
-    scale = float(np.abs(onnx_out).max())
-    print(f"recovered {len(mapping)} initializers -> {len(set(mapping.values()))} parameters; "
-          f"max |torch - onnx| = {err_onnx:.2e} (output scale {scale:.1f}), BN re-estimation changed outputs by "
-          f"{err_restat:.2e}")
-    if err_onnx > 1e-3 * max(1.0, scale):
-        raise SystemExit(f"semmap: error: the recovered network does not reproduce {onnx_path} "
-                         f"(max difference {err_onnx:.3g})")
+    print(f"recovered {len(mapping)} initializers -> {len(set(mapping.values()))} parameters; max |torch - onnx|: "
+          + ", ".join(f"{k} {e:.1e} (of {m:.2g})" for k, (e, m) in errs.items())
+          + f"; BN re-estimation changed outputs by {err_restat:.1e}")
+    bad = [k for k, (e, m) in errs.items() if e > 1e-3 * max(1.0, m)]
+    if bad:
+        raise SystemExit(f"semmap: error: the recovered network does not reproduce {onnx_path}: {', '.join(bad)} "
+                         "differ")
     model.train()
     _save(model, out)
     return out
+
+
+def _prototypes(out: Any, imgsz: int) -> Any:
+    """The mask prototypes (batch, nm, S/4, S/4) somewhere in the model's nested eval output."""
+    import torch
+
+    stack = [out]
+    while stack:
+        o = stack.pop()
+        if isinstance(o, torch.Tensor) and o.ndim == 4 and o.shape[-1] == imgsz // 4:
+            return o
+        if isinstance(o, (tuple, list)):
+            stack.extend(o)
+        elif isinstance(o, dict):
+            stack.extend(o.values())
+    raise SystemExit("semmap: error: no mask prototypes in the model's output")
 
 
 def _first(out: Any) -> Any:
@@ -189,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", required=True, help="dataset folder (classes; training images for BN statistics)")
     p.add_argument("--out", required=True, help="checkpoint to write (.pt)")
     a = p.parse_args(argv)
-    out = checkpoint_from_onnx(a.arch, Path(a.onnx), Path(a.data) / "data.yaml", Path(a.out))
+    data = Path(a.data)
+    out = checkpoint_from_onnx(a.arch, Path(a.onnx), data if data.is_file() else data / "data.yaml", Path(a.out))
     print(f"wrote {out}")
     return 0
 

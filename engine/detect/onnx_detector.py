@@ -167,17 +167,27 @@ class RawDetections:
 
 
 def decode(
-    output0: F32, nc: int, conf: float = 0.25, iou: float = 0.7, max_det: int = 100, max_candidates: int = 3000
+    output0: F32,
+    nc: int,
+    conf: float | Sequence[float] | NDArray[np.float32] = 0.25,
+    iou: float = 0.7,
+    max_det: int = 100,
+    max_candidates: int = 3000,
 ) -> RawDetections:
-    """YOLOv8-seg head output ``(1, 4 + nc + nm, A)`` to instances: best class per anchor, score >= ``conf``,
-    class-aware NMS at ``iou``, at most ``max_det`` (best first)."""
+    """YOLOv8-seg head output ``(1, 4 + nc + nm, A)`` to instances: best class per anchor, score >= ``conf``
+    (one threshold, or one per class id), class-aware NMS at ``iou``, at most ``max_det`` (best first)."""
     if output0.ndim != 3 or output0.shape[0] != 1 or output0.shape[1] < 4 + nc:
         raise InputError(f"output0: expected (1, 4 + {nc} + nm, anchors), got {output0.shape}")
     pred = output0[0].T  # (A, 4 + nc + nm)
     cls_scores = pred[:, 4 : 4 + nc]
     class_ids = np.argmax(cls_scores, axis=1)
     scores = cls_scores[np.arange(len(pred)), class_ids]
-    cand = np.flatnonzero(scores >= conf)
+    thr = np.asarray(conf, dtype=np.float32)
+    if thr.ndim == 1:
+        if thr.shape != (nc,):
+            raise InputError(f"conf: expected one threshold or {nc} (one per class), got {thr.shape[0]}")
+        thr = thr[class_ids]
+    cand = np.flatnonzero(scores >= thr)
     if len(cand) > max_candidates:
         cand = cand[np.argsort(-scores[cand], kind="stable")[:max_candidates]]
     xyxy = xywh_to_xyxy(pred[cand, :4].astype(np.float32))
@@ -307,9 +317,9 @@ class OnnxDetector:
 
     def keep(self, det: Detections) -> Detections:
         """The detections that pass their class's threshold (the detector's own filter, for cached output)."""
-        scores = det.scores.tolist()
-        ok = [i for i, c in enumerate(det.class_names) if scores[i] >= self.threshold(c)]
-        return det if len(ok) == len(det) else det[np.asarray(ok, dtype=np.intp)]
+        need = np.asarray([self.threshold(c) for c in det.class_names], dtype=np.float32)
+        ok = np.flatnonzero(det.scores >= need)  # float32 on both sides, as in decode
+        return det if len(ok) == len(det) else det[ok]
 
     def _read_info(self, p: Path) -> ModelInfo:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
@@ -358,12 +368,8 @@ class OnnxDetector:
     def __call__(self, image: NDArray[np.uint8]) -> Detections:
         x, lb = self.preprocess(image)
         out0, protos = self.run(x)
-        lowest = min([self.conf, *self.class_conf.values()])
-        raw = decode(out0, len(self.class_names), lowest, self.iou, self.max_det)
-        if self.class_conf and len(raw.scores):
-            need = np.asarray([self.threshold(c) for c in self.class_names], np.float32)[raw.class_ids]
-            ok = raw.scores >= need
-            raw = RawDetections(raw.xyxy[ok], raw.scores[ok], raw.class_ids[ok], raw.coefficients[ok])
+        thr = [self.threshold(c) for c in self.class_names] if self.class_conf else self.conf
+        raw = decode(out0, len(self.class_names), thr, self.iou, self.max_det)
         if len(raw.scores) == 0:
             return Detections.empty(lb.height, lb.width)
         masks = masks_from_prototypes(raw.coefficients, protos[0], raw.xyxy, lb, self.input_size)

@@ -52,19 +52,22 @@ class Variant:
     @property
     def name(self) -> str:
         parts = (
-            ([f"c{self.conf:.2f}"] if self.conf is not None else [])
+            ([f"c{self.conf:g}"] if self.conf is not None else [])
             + ([f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else [])
-            + ([f"g{self.gate_m:.2f}"] if self.gate_m is not None else [])
+            + ([f"g{self.gate_m:g}"] if self.gate_m is not None else [])
         )
         return "semmap@" + ("/".join(parts) or "default")
 
-    def registrar_config(self) -> RegistrarConfig | None:
+    def registrar_config(self, base: RegistrarConfig | None = None) -> RegistrarConfig | None:
+        """The run's registrar settings (``base``, e.g. from ``--confirm``) with this variant's changes."""
         changes: dict[str, float | int] = {}
         if self.confirm is not None:
             changes.update(confirm_hits=self.confirm[0], confirm_window=self.confirm[1])
         if self.gate_m is not None:
             changes["gate_m"] = self.gate_m
-        return RegistrarConfig().with_all_policies(**changes) if changes else None
+        if not changes:
+            return base
+        return (base or RegistrarConfig()).with_all_policies(**changes)
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,11 @@ class EvalConfig:
                 RegistrarConfig().with_all_policies(confirm_hits=nm[0], confirm_window=nm[1])  # validates N, M
         for v in self.variants:
             v.registrar_config()  # validates the gate
+        names = [v.name for v in self.variants]
+        if len(set(names)) != len(names) or set(names) & set(self.methods):
+            raise InputError(f"sweep variants repeat: {names}")
+        if not self.methods and not self.variants:
+            raise InputError("no methods to run; expected some of: " + ", ".join(METHODS))
         bad = [m for m in self.methods if m not in METHODS]
         if bad:
             raise InputError(f"unknown methods {bad}; expected some of: {', '.join(METHODS)}")
@@ -151,7 +159,7 @@ def map_and_score(
         base_registrar = RegistrarConfig().with_all_policies(confirm_hits=cfg.confirm[0], confirm_window=cfg.confirm[1])
     methods: list[Method] = [
         SemmapMethod(base_registrar) if m == "semmap" else make_method(m) for m in cfg.methods
-    ] + [SemmapMethod(v.registrar_config()) for v in cfg.variants]
+    ] + [SemmapMethod(v.registrar_config(base_registrar)) for v in cfg.variants]
     names = cfg.method_names()
     buf = TransformBuffer(cache_ns=30_000_000_000)
     buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)

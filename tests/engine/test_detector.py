@@ -203,13 +203,19 @@ def test_per_class_thresholds_from_metadata_in_the_detector_and_in_the_eval_harn
     assert (det.conf, det.class_conf) == (0.3, {"door": 0.85})
     out = det(np.zeros((32, 64, 3), np.uint8))
     assert out.class_names == ("door", "bench")  # the 0.6 door is under door's 0.85; the 0.7 bench passes 0.3
-    assert len(det.keep(out)) == 2
+    everything = OnnxDetector(path, conf=0.0)(np.zeros((32, 64, 3), np.uint8))
+    assert len(everything) == 4 and det.keep(everything).class_names == ("door", "bench")
+    low_door = OnnxDetector(_model(tmp_path / "low.onnx", {**base, "semmap_conf": '{"door": 0.05, "default": 0.8}'}))
+    got = low_door(np.zeros((32, 64, 3), np.uint8))
+    assert got.class_names == ("door", "door", "door")  # 0.9, 0.6 and the 0.1 door; the 0.7 bench is under 0.8
+    np.testing.assert_allclose(got.scores, [0.9, 0.6, 0.1], rtol=1e-6)
     with pytest.raises(ModelError, match="names 'sofa'"):
         OnnxDetector(_model(tmp_path / "sofa.onnx", {**base, "semmap_conf": '{"sofa": 0.5}'}))
     # The harness feeds the base method the model's own thresholds and a variant its global one.
     cfg = EvalConfig(seeds=(1,), methods=("naive",), detector=str(path), max_frames=3, workers=1,
-                     variants=(Variant(conf=0.5),))
+                     variants=(Variant(conf=0.5), Variant(conf=0.05)))
     r = run_building(1, cfg)
     assert r["methods"]["naive"]["overall"]["raw_detections"] == 3 * 2
-    assert r["methods"]["semmap@c0.50"]["overall"]["raw_detections"] == 3 * 3
+    assert r["methods"]["semmap@c0.5"]["overall"]["raw_detections"] == 3 * 3
+    assert r["methods"]["semmap@c0.05"]["overall"]["raw_detections"] == 3 * 4  # the detector ran at the lowest
     assert r["class_conf"] == {"door": 0.85}

@@ -81,18 +81,24 @@ def test_eval_config_refuses_unknown_names() -> None:
         EvalConfig(conf=1.5)
     with pytest.raises(InputError, match="gate_m"):
         EvalConfig(variants=(Variant(gate_m=-0.1),))
-    assert Variant(conf=0.4, confirm=(4, 6), gate_m=0.5).name == "semmap@c0.40/4of6/g0.50"
+    with pytest.raises(InputError, match="repeat"):
+        EvalConfig(variants=(Variant(conf=0.5), Variant(conf=0.5)))
+    with pytest.raises(InputError, match="no methods"):
+        EvalConfig(methods=())
+    assert Variant(conf=0.4, confirm=(4, 6), gate_m=0.5).name == "semmap@c0.4/4of6/g0.5"
 
 
 def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> None:
-    variants = (Variant(), Variant(conf=0.9), Variant(confirm=(1, 1)), Variant(confirm=(5, 5)))
-    r = run_building(1, EvalConfig(seeds=(1,), methods=("semmap",), max_frames=250, workers=1, variants=variants))
+    variants = (Variant(), Variant(gate_m=0.3), Variant(conf=0.9), Variant(confirm=(1, 1)), Variant(confirm=(5, 5)))
+    cfg = EvalConfig(seeds=(1,), methods=("semmap",), max_frames=250, workers=1, confirm=(2, 4), variants=variants)
+    r = run_building(1, cfg)
     m = {k: v["overall"] for k, v in r["methods"].items()}
-    assert set(m) == {"semmap", "semmap@default", "semmap@c0.90", "semmap@1of1", "semmap@5of5"}
-    assert m["semmap@default"] == m["semmap"]  # same frames, same detections, same registrar: same map
+    assert set(m) == {"semmap", "semmap@default", "semmap@g0.3", "semmap@c0.9", "semmap@1of1", "semmap@5of5"}
+    # Same frames, detections and registrar settings (the run's --confirm 2/4, the default gate 0.3): same map.
+    assert m["semmap@default"] == m["semmap"] and m["semmap@g0.3"] == m["semmap"]
     assert m["semmap"]["landmarks"] >= 3
     # A higher threshold keeps fewer detections; a looser rule confirms more tracks than a stricter one.
-    assert m["semmap@c0.90"]["raw_detections"] < m["semmap"]["raw_detections"]
+    assert m["semmap@c0.9"]["raw_detections"] < m["semmap"]["raw_detections"]
     assert m["semmap@1of1"]["landmarks"] > m["semmap@5of5"]["landmarks"]
 
 

@@ -90,7 +90,7 @@ def test_recover_rebuilds_a_trainable_checkpoint_that_reproduces_the_onnx_export
     import onnxruntime as ort
 
     from models.export import export_fp32
-    from models.recover import _first, _save, checkpoint_from_onnx
+    from models.recover import _first, _prototypes, _save, checkpoint_from_onnx
 
     data = _tiny_dataset(tmp_path)
     torch.manual_seed(1)
@@ -113,13 +113,18 @@ def test_recover_rebuilds_a_trainable_checkpoint_that_reproduces_the_onnx_export
     rec = torch.load(out, weights_only=False)["model"].eval()
     x = torch.rand(1, 3, 320, 320)
     with torch.no_grad():
-        want = _first(src(x)).numpy()
-        got = _first(rec(x)).numpy()
+        want_full, got_full = src(x), rec(x)
+    want, got = _first(want_full).numpy(), _first(got_full).numpy()
+    want_p, got_p = _prototypes(want_full, 320).numpy(), _prototypes(got_full, 320).numpy()
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
-    onnx_out = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
-    scale = np.abs(want).max()
-    assert np.abs(got - want).max() < 1e-3 * scale
-    assert np.abs(got - onnx_out).max() < 1e-3 * scale
+    onnx_out, onnx_p = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})
+    # boxes (pixels), class scores ([0, 1]), mask coefficients, prototypes: each within 1e-3 of its own scale
+    for sl in (slice(0, 4), slice(4, 10), slice(10, None)):
+        tol = 1e-3 * max(1.0, float(np.abs(want[:, sl]).max()))
+        assert np.abs(got[:, sl] - want[:, sl]).max() < tol
+        assert np.abs(got[:, sl] - onnx_out[:, sl]).max() < tol
+    tol = 1e-3 * max(1.0, float(np.abs(want_p).max()))
+    assert np.abs(got_p - want_p).max() < tol and np.abs(got_p - onnx_p).max() < tol
     # Trainable again: BatchNorm layers are back, with statistics near their inputs'.
     bns = [m for m in rec.modules() if isinstance(m, torch.nn.BatchNorm2d)]
     assert len(bns) == sum(isinstance(m, torch.nn.BatchNorm2d) for m in src.modules())

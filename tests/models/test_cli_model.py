@@ -72,10 +72,11 @@ def test_set_conf_stores_the_threshold_the_detector_then_uses(
     after = OnnxDetector(model)
     assert after.conf == 0.45 and after.info.metadata["semmap_conf_note"] == "sweep on seeds 6,7"
     assert after.class_names == before.class_names and after.input_size == before.input_size
-    assert "-> 0.45" in capsys.readouterr().out
+    assert "threshold 0.45" in capsys.readouterr().out
+    saved = model.read_bytes()
     assert main(["model", "set-conf", str(model), "1.5"]) == 2
     assert "in [0, 1]" in capsys.readouterr().err
-    assert OnnxDetector(model).conf == 0.45  # a refused call leaves the file as it was
+    assert model.read_bytes() == saved  # a refused call leaves the file as it was
     assert main(["model", "set-conf", str(tmp_path / "missing.onnx"), "0.3"]) == 2
     assert main(["model", "set-conf", str(model), "door=0.3,bench=0.6,default=0.4"]) == 0
     per = OnnxDetector(model)
