@@ -31,7 +31,7 @@ from app.settings import Settings
 from engine.detections import Detections
 from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
 from engine.pipeline import map_frame
-from engine.registration import LandmarkEvent, Registrar
+from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
 from engine.tf import TransformBuffer
 
 log = logging.getLogger("semmap.service")
@@ -102,7 +102,8 @@ class MapWorker:
     def _load(self) -> None:
         with self.service.sessions() as db:
             rows = load_map_landmarks(db, self.map_id)
-            self.registrar = Registrar.from_state(registrar_state(rows)) if rows else Registrar()
+            cfg = self.service.registrar_config
+            self.registrar = Registrar.from_state(registrar_state(rows), cfg) if rows else Registrar(cfg)
             self.db_ids: dict[int, int] = {r.engine_id: r.id for r in rows}
             self._engine_ids = {v: k for k, v in self.db_ids.items()}
         self._flushed: dict[int, float] = {}
@@ -488,6 +489,7 @@ class Service:
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self.metrics = Metrics()
         self.bus = EventBus()
+        self.registrar_config = registrar_config(settings)
         self.detector = load_detector(settings)
         self.detector_name = "edge" if self.detector is None else settings.detector
         self._maps: dict[int, MapWorker] = {}
@@ -596,6 +598,17 @@ class Service:
             except Exception:
                 log.exception("map %d: could not save landmarks at shutdown", w.map_id)
         self.engine.dispose()
+
+
+def registrar_config(settings: Settings) -> RegistrarConfig | None:
+    """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for (None: the defaults)."""
+    changes: dict[str, float | int] = {}
+    if settings.registrar_confirm:
+        n, m = (int(v) for v in settings.registrar_confirm.split("/"))
+        changes.update(confirm_hits=n, confirm_window=m)
+    if settings.registrar_gate_m is not None:
+        changes["gate_m"] = settings.registrar_gate_m
+    return RegistrarConfig().with_all_policies(**changes) if changes else None  # InputError for N > M
 
 
 def load_detector(settings: Settings) -> Callable[[Any], Detections] | None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -28,6 +28,14 @@ class Settings(BaseSettings):
         default=None, ge=0, le=1,
         description="score threshold of the server's detector (default: the model's tuned semmap_conf, else 0.25)",
     )
+    registrar_confirm: str | None = Field(
+        default=None, pattern=r"^\d+/\d+$",
+        description="N/M: a landmark is confirmed once matched in N of the last M frames, every class (default: "
+        "the per-class defaults, 3/5); tune it for a detector with `semmap eval --sweep-confirm`",
+    )
+    registrar_gate_m: float | None = Field(
+        default=None, gt=0, description="association gate in metres, every class (default: 0.30)"
+    )
     queue_frames: int = Field(default=8, ge=1, le=1024, description="unprocessed frames kept per robot")
     max_message_mb: float = Field(default=32.0, gt=0, description="websocket messages larger than this are refused")
     landmark_flush_s: float = Field(default=2.0, ge=0, description="how often a landmark's fused points are saved")
@@ -39,6 +47,15 @@ class Settings(BaseSettings):
         "since viser has no authentication)",
     )
     log_level: str = "info"
+
+    @field_validator("registrar_confirm")
+    @classmethod
+    def _confirm_n_of_m(cls, v: str | None) -> str | None:
+        if v is not None:
+            n, m = (int(x) for x in v.split("/"))
+            if not 1 <= n <= m:
+                raise ValueError(f"expected N/M with 1 <= N <= M, got {v!r}")
+        return v
 
     def sqlite_path(self) -> Path | None:
         prefix = "sqlite:///"
