@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 
 from app.detector import load
-from app.simrobot import frame_messages
-from tests.app.helpers import messages, offline_landmarks, stream
+from app.simrobot import frame_messages, recorded_source
+from tests.app.helpers import offline_landmarks, stream
 
 pytestmark = pytest.mark.slow
 
@@ -19,17 +19,16 @@ pytestmark = pytest.mark.slow
 def test_server_side_detection_maps_what_the_engine_maps_offline(
     server_factory: Any, sequence_dir: Path, tmp_path: Path
 ) -> None:
-    src, hello, _ = messages(sequence_dir)
+    src = recorded_source(sequence_dir)
+    hello = src.hello()
     frames = list(frame_messages(src, detections=False))
+    assert len(frames) == 160
     assert all(f.get("detections") is None for f in frames)
-    # A low threshold on both sides (SEMMAP_DETECTOR_CONF on the server) so that the short patrol confirms
-    # landmarks whatever the shipped model's tuned threshold is: this test is about the path, not the model.
-    detect = load("model", threads=1, conf=0.1)
+    detect = load("model", threads=1)  # the shipped model with its tuned per-class thresholds
     expected = offline_landmarks(hello, frames, detector=detect)
     assert expected, "the shipped model should confirm at least one landmark on the recorded patrol"
 
-    server = server_factory(f"sqlite:///{tmp_path / 'semmap.db'}", SEMMAP_DETECTOR="model",
-                            SEMMAP_DETECTOR_CONF="0.1").start()
+    server = server_factory(f"sqlite:///{tmp_path / 'semmap.db'}", SEMMAP_DETECTOR="model").start()
     stats = stream(server.ws, src, hello, frames)
     assert stats.accepted == len(frames) and stats.rejected == 0, stats
     with urllib.request.urlopen(f"{server.http}/api/v1/maps/{src.map_name}/landmarks", timeout=30) as r:
@@ -39,4 +38,4 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
         assert got["footprint"]["cx"] == pytest.approx(want.footprint.cx, abs=1e-6)
         assert got["footprint"]["cy"] == pytest.approx(want.footprint.cy, abs=1e-6)
         assert got["n_observations"] == want.n_observations
-    assert "msyolo-320-int8.onnx" in server.log() and "score threshold 0.1" in server.log()
+    assert "msyolo-320-int8.onnx" in server.log() and "door 0.45" in server.log()
