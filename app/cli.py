@@ -6,7 +6,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -164,24 +164,22 @@ def _confirm_list(text: str) -> tuple[tuple[int, int], ...]:
     return tuple(_confirm(v.strip()) for v in text.split(",") if v.strip())
 
 
-def _float_list(text: str) -> tuple[float, ...]:
+def _numbers(text: str, ok: Callable[[float], bool], what: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values or any(not v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got {text!r}")
+        values = ()
+    if not values or not all(ok(v) for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}")
     return values
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    return _numbers(text, lambda v: v > 0, "positive numbers")
 
 
 def _conf_list(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated scores in [0, 1], got {text!r}") from None
-    if not values or any(not 0.0 <= v <= 1.0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected comma-separated scores in [0, 1], got {text!r}")
-    return values
+    return _numbers(text, lambda v: 0.0 <= v <= 1.0, "scores in [0, 1]")
 
 
 def _int_list(text: str) -> tuple[int, ...]:
