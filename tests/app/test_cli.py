@@ -103,3 +103,22 @@ def test_eval_refuses_bad_arguments() -> None:
     assert bad.returncode == 2 and "comma-separated integers" in bad.stderr
     bad = semmap("eval", "--resolution", "300x300", check=False)
     assert bad.returncode == 2 and "4:3" in bad.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--sweep-conf", "0.3,1.5"], "scores in [0, 1]"),
+        (["--sweep-gate", "0.3,-1"], "positive numbers"),
+        (["--confirm", "6/5"], "1 <= N <= M"),
+        (["--sweep-confirm", "3/5,x"], "N/M"),
+    ],
+)
+def test_eval_tuning_options_refuse_bad_values(
+    args: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--frames", "1", *args])
+    assert e.value.code == 2 and message in capsys.readouterr().err
