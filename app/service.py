@@ -32,6 +32,7 @@ from engine.detections import Detections
 from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
 from engine.pipeline import map_frame
 from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
+from engine.registration.config import uniform_config
 from engine.tf import TransformBuffer
 
 log = logging.getLogger("semmap.service")
@@ -602,13 +603,11 @@ class Service:
 
 def registrar_config(settings: Settings) -> RegistrarConfig | None:
     """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for (None: the defaults)."""
-    changes: dict[str, float | int] = {}
+    confirm = None
     if settings.registrar_confirm:
         n, m = (int(v) for v in settings.registrar_confirm.split("/"))
-        changes.update(confirm_hits=n, confirm_window=m)
-    if settings.registrar_gate_m is not None:
-        changes["gate_m"] = settings.registrar_gate_m
-    return RegistrarConfig().with_all_policies(**changes) if changes else None  # InputError for N > M
+        confirm = (n, m)
+    return uniform_config(confirm, settings.registrar_gate_m)
 
 
 def load_detector(settings: Settings) -> Callable[[Any], Detections] | None:

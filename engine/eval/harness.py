@@ -29,6 +29,7 @@ from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import pool, public, score, score_by_class
 from engine.observation import Observation, extract_observations
 from engine.registration import RegistrarConfig, View
+from engine.registration.config import uniform_config
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
 from engine.sim.run import SimFrame, make_run
@@ -60,14 +61,7 @@ class Variant:
 
     def registrar_config(self, base: RegistrarConfig | None = None) -> RegistrarConfig | None:
         """The run's registrar settings (``base``, e.g. from ``--confirm``) with this variant's changes."""
-        changes: dict[str, float | int] = {}
-        if self.confirm is not None:
-            changes.update(confirm_hits=self.confirm[0], confirm_window=self.confirm[1])
-        if self.gate_m is not None:
-            changes["gate_m"] = self.gate_m
-        if not changes:
-            return base
-        return (base or RegistrarConfig()).with_all_policies(**changes)
+        return uniform_config(self.confirm, self.gate_m, base)
 
 
 @dataclass(frozen=True)
@@ -93,11 +87,9 @@ class EvalConfig:
         for c in [self.conf, *(v.conf for v in self.variants)]:
             if c is not None and not 0.0 <= c <= 1.0:
                 raise InputError(f"confidence thresholds must be in [0, 1], got {c}")
-        for nm in [self.confirm, *(v.confirm for v in self.variants)]:
-            if nm is not None:
-                RegistrarConfig().with_all_policies(confirm_hits=nm[0], confirm_window=nm[1])  # validates N, M
+        uniform_config(self.confirm)  # validates N, M
         for v in self.variants:
-            v.registrar_config()  # validates the gate
+            v.registrar_config()  # validates its rule and gate
         names = [v.name for v in self.variants]
         if len(set(names)) != len(names) or set(names) & set(self.methods):
             raise InputError(f"sweep variants repeat: {names}")
@@ -154,9 +146,7 @@ def map_and_score(
     if model is not None:
         model.conf = min([*confs, *model.class_conf.values()])
         model.class_conf = {}
-    base_registrar = None
-    if cfg.confirm is not None:
-        base_registrar = RegistrarConfig().with_all_policies(confirm_hits=cfg.confirm[0], confirm_window=cfg.confirm[1])
+    base_registrar = uniform_config(cfg.confirm)
     methods: list[Method] = [
         SemmapMethod(base_registrar) if m == "semmap" else make_method(m) for m in cfg.methods
     ] + [SemmapMethod(v.registrar_config(base_registrar)) for v in cfg.variants]
@@ -166,9 +156,8 @@ def map_and_score(
     seen_frames: dict[int, int] = {}
     min_px = max(int(noise.detector.min_pixels * (K.width * K.height) / (640 * 480)), 20)
     # What each method is fed: "own" = the model's thresholds, a number = every class at that score.
-    keys: list[Any] = [("own" if own is not None else c) for c in confs[: len(cfg.methods)]] + [
-        (v.conf if v.conf is not None else ("own" if own is not None else base_conf)) for v in cfg.variants
-    ]
+    base_key: Any = "own" if own is not None else base_conf
+    keys: list[Any] = [base_key] * len(cfg.methods) + [v.conf if v.conf is not None else base_key for v in cfg.variants]
     raw_by_class: dict[Any, dict[str, int]] = {k: {} for k in keys}  # detections kept, per threshold
     render_s = map_s = 0.0
     n_frames = 0

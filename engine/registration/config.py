@@ -114,3 +114,18 @@ class RegistrarConfig:
         """A copy with the same change applied to every class's policy."""
         policies = {name: replace(p, **changes) for name, p in self.policies.items()}  # type: ignore[arg-type]
         return replace(self, policies=MappingProxyType(policies))
+
+
+def uniform_config(
+    confirm: tuple[int, int] | None = None, gate_m: float | None = None, base: RegistrarConfig | None = None
+) -> RegistrarConfig | None:
+    """``base`` (or the defaults) with an (N, M) confirmation rule and/or a gate applied to every class;
+    ``base`` itself when neither is given. InputError for an invalid rule or gate."""
+    changes: dict[str, float | int] = {}
+    if confirm is not None:
+        changes.update(confirm_hits=confirm[0], confirm_window=confirm[1])
+    if gate_m is not None:
+        changes["gate_m"] = gate_m
+    if not changes:
+        return base
+    return (base or RegistrarConfig()).with_all_policies(**changes)
