@@ -142,6 +142,9 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
         "resolution": "640x480",
         "window": args.window,
         "depth_format": args.depth_format,
+        "threads": args.threads,
+        "spin": args.spin,
+        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "paths": {},
     }
     paths = ["oracle", "model"] if args.detector == "both" else [args.detector]
@@ -156,8 +159,12 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
                 continue
             from app.detector import load
 
-            detector = load(model, args.threads)
-            env = {"SEMMAP_DETECTOR": str(model.resolve()), "SEMMAP_DETECTOR_THREADS": str(args.threads)}
+            detector = load(model, args.threads, spin=args.spin)
+            env = {
+                "SEMMAP_DETECTOR": str(model.resolve()),
+                "SEMMAP_DETECTOR_THREADS": str(args.threads),
+                "SEMMAP_DETECTOR_SPIN": "1" if args.spin else "0",
+            }
         print(f"[{path}] rendering {args.frames} frames of building {args.seed} ...", flush=True)
         src, hello, frames = _frames(args.frames, args.seed, path == "oracle", args.depth_format)
         base = _engine_only(hello, frames, detector)
@@ -203,6 +210,7 @@ def add_bench_ingest(bench_sub: Any) -> None:
         "--model", default=str(ROOT / "models" / "weights" / "msyolo-320-int8.onnx"), help="ONNX model (shipped INT8)"
     )
     bi.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the model (default 1)")
+    bi.add_argument("--spin", action="store_true", help="let the model's onnxruntime threads busy-wait")
     bi.add_argument("--window", type=int, default=4, help="unacknowledged frames allowed (default 4)")
     bi.add_argument("--depth-format", default="raw+zstd", choices=["raw+zstd", "raw+lz4", "raw", "png16"])
     bi.add_argument("--json", metavar="PATH", help="write the report as JSON here")

@@ -132,13 +132,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for n, _ in pairs:
         if n.startswith("yolov8n-seg-") and n.endswith("-fp32"):
             baselines[int(n.split("-")[2])] = n
-    res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds, baselines=baselines)
+    if args.period_ms < 0:
+        raise InputError(f"--period-ms: expected 0 (back to back) or a positive period, got {args.period_ms:g}")
+    res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds, baselines=baselines,
+                       spin=args.spin, period_ms=args.period_ms)
     res["frame"] = {"path": str(frame_path), "width": frame.shape[1], "height": frame.shape[0]}
     if args.json_path == "-":
         print(json.dumps(res, indent=2))
         return 0
+    pace = f"paced at {args.period_ms:g} ms" if args.period_ms else "back to back"
     print(
-        f"onnxruntime {args.threads} thread(s), {args.rounds} rounds interleaved, frame {frame.shape[1]}x"
+        f"onnxruntime {args.threads} thread(s), {'spinning' if args.spin else 'no spinning'}, {pace}, "
+        f"{args.rounds} rounds interleaved, frame {frame.shape[1]}x"
         f"{frame.shape[0]}; network median / p95, whole detector median, ratio to YOLOv8n-seg FP32 same size"
     )
     print(f"{'model':<24} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
@@ -271,6 +276,11 @@ def add_model_commands(sub: Any) -> None:
     )
     b.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     b.add_argument("--rounds", type=int, default=50)
+    b.add_argument("--spin", action="store_true",
+                   help="let onnxruntime's worker threads busy-wait (faster with --threads 2, burns the cores)")
+    b.add_argument("--period-ms", type=float, default=0.0, metavar="MS",
+                   help="time a paced stream: idle between calls to fill this period (33 = 30 Hz; default 0: "
+                        "back to back)")
     b.add_argument("--frame", default=None, help="RGB image to run the detector on (default: a shipped val frame)")
     b.add_argument(
         "--json",

@@ -12,15 +12,18 @@ from numpy.typing import NDArray
 from engine.detections import Detections
 
 
-def load(path: str | Path, threads: int = 1, conf: float | None = None) -> Callable[[NDArray[np.uint8]], Detections]:
+def load(
+    path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False
+) -> Callable[[NDArray[np.uint8]], Detections]:
     """A callable BGR image -> Detections (frames are decoded by OpenCV, the model wants RGB)."""
     from engine.detect.onnx_detector import load_detector
 
-    model = load_detector(path, threads=threads, conf=conf)  # "model" = the shipped MS-YOLO INT8
+    model = load_detector(path, threads=threads, conf=conf, spin=spin)  # "model" = the shipped MS-YOLO INT8
     per = "".join(f", {c} {v:g}" for c, v in model.class_conf.items())
     logging.getLogger("semmap.detector").info(
-        "server-side detector %s: %d classes at %d px, %d thread(s), score threshold %g%s",
-        model.info.path, len(model.class_names), model.input_size, threads, model.conf, per,
+        "server-side detector %s: %d classes at %d px, %d thread(s)%s, score threshold %g%s",
+        model.info.path, len(model.class_names), model.input_size, threads, " spinning" if spin else "",
+        model.conf, per,
     )
 
     def detect(bgr: NDArray[np.uint8]) -> Detections:

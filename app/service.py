@@ -616,4 +616,4 @@ def load_detector(settings: Settings) -> Callable[[Any], Detections] | None:
         return None
     from app.detector import load
 
-    return load(settings.detector, settings.detector_threads, settings.detector_conf)
+    return load(settings.detector, settings.detector_threads, settings.detector_conf, settings.detector_spin)

@@ -23,7 +23,12 @@ class Settings(BaseSettings):
         "MS-YOLO INT8 (models/weights/); or the path "
         "of an MS-YOLO ONNX model run by the server",
     )
-    detector_threads: int = 1
+    detector_threads: int = Field(default=1, ge=1, le=64, description="onnxruntime threads of the server's detector")
+    detector_spin: bool = Field(
+        default=False,
+        description="let the detector's onnxruntime threads busy-wait (with detector_threads 2: MS-YOLO INT8 "
+        "about 1.3x faster per frame, but the spinning thread takes the core that mapping would use)",
+    )
     detector_conf: float | None = Field(
         default=None, ge=0, le=1,
         description="score threshold of the server's detector (default: the model's tuned semmap_conf, else 0.25)",

@@ -3,7 +3,14 @@
 Each model is timed on the same letterboxed input (``session.run`` only: the network) and, end to end, on
 a real frame (letterbox + network + decode + NMS + masks at frame size). Models are interleaved round by
 round so that a noisy neighbour slows all of them alike (each round starts with one untimed run of the
-model, as in a stream); medians and p95 are reported, never means. Sessions do not spin between runs.
+model, as in a stream); medians and p95 are reported, never means. Sessions do not spin unless asked;
+spinning sessions are timed one model after another (an idle spinning session slows the others).
+
+``period_ms`` > 0 times a paced stream instead, one model after another: no untimed run, and before each
+timed call the CPU idles for what is left of the period after that model's previous call (a camera at
+1000 / period_ms Hz with nothing else to do). Measured on this 2-core VM, an idle gap makes the next run
+markedly slower (MS-YOLO INT8 at 320: 13.7 ms back to back, 20.3 ms at 30 Hz, one thread-pool session
+alone): the idle cores are handed back and must be woken.
 """
 
 from __future__ import annotations
@@ -36,6 +43,8 @@ def bench_models(
     rounds: int = 50,
     warmup: int = 5,
     baselines: Mapping[int, str] | None = None,
+    spin: bool = False,
+    period_ms: float = 0.0,
 ) -> dict[str, Any]:
     """Time every case; returns ``{"models": {name: {...}}, "threads", "rounds", "cpu_count"}``.
 
@@ -43,27 +52,29 @@ def bench_models(
     call on ``frame`` (RGB uint8 (H, W, 3)), detections on that frame, input size and precision.
     ``baselines`` maps an input size to the case name every model of that size is compared with:
     ``ratio_to_baseline`` = the model's network median / the baseline's (sizes without one get none).
+    ``spin``: onnxruntime's worker threads busy-wait (see :class:`OnnxDetector`); ``period_ms``: see above.
     """
-    dets = {c.name: OnnxDetector(c.path, threads=threads) for c in cases}
+    if period_ms < 0:
+        raise ValueError(f"period_ms must be >= 0, got {period_ms}")
+    dets = {c.name: OnnxDetector(c.path, threads=threads, spin=spin) for c in cases}
     inputs = {n: d.preprocess(frame)[0] for n, d in dets.items()}
-    for n, d in dets.items():
-        for _ in range(warmup):
-            d.run(inputs[n])
-            d(frame)
     net: dict[str, list[float]] = {n: [] for n in dets}
     e2e: dict[str, list[float]] = {n: [] for n in dets}
-    for _ in range(rounds):
+    interleaved = not spin and not period_ms
+    if interleaved:
         for n, d in dets.items():
-            # one untimed run first: a detector in a stream runs back to back with warm caches and arena; the
-            # first run after another model's (cold, 100s of MB of activations at 640) measured up to 1.6x slower
-            d.run(inputs[n])
-            t0 = time.perf_counter()
-            d.run(inputs[n])
-            t1 = time.perf_counter()
-            d(frame)
-            t2 = time.perf_counter()
-            net[n].append((t1 - t0) * 1e3)
-            e2e[n].append((t2 - t1) * 1e3)
+            _warm(d, inputs[n], frame, warmup)
+        for _ in range(rounds):
+            for n, d in dets.items():
+                _time(d, inputs[n], frame, 1, 0.0, net[n], e2e[n])
+    else:
+        # One model at a time, as the service runs it: a spinning pool of an idle session steals the cores
+        # from the next model (measured 2x slower interleaved), and a paced stream of one model keeps its
+        # weights in cache between frames, which interleaving the others would not.
+        for n, d in dets.items():
+            time.sleep(0.5)  # the previous model's spinning threads go back to sleep
+            _warm(d, inputs[n], frame, warmup)
+            _time(d, inputs[n], frame, rounds, period_ms / 1e3, net[n], e2e[n])
     out: dict[str, Any] = {}
     for c in cases:
         d = dets[c.name]
@@ -82,5 +93,43 @@ def bench_models(
         if ref in out:
             r["baseline"] = ref
             r["ratio_to_baseline"] = r["median_ms"] / out[ref]["median_ms"]
-    return {"models": out, "threads": threads, "rounds": rounds, "cpu_count": os.cpu_count(),
+    return {"models": out, "threads": threads, "rounds": rounds, "spin": spin, "period_ms": period_ms,
+            "interleaved": interleaved,
+            "cpu_count": os.cpu_count(),
             "baselines": {str(k): v for k, v in base.items()}}
+
+
+def _warm(d: OnnxDetector, x: NDArray[np.float32], frame: NDArray[np.uint8], n: int) -> None:
+    for _ in range(n):
+        d.run(x)
+        d(frame)
+
+
+def _time(
+    d: OnnxDetector,
+    x: NDArray[np.float32],
+    frame: NDArray[np.uint8],
+    rounds: int,
+    period: float,
+    net: list[float],
+    e2e: list[float],
+) -> None:
+    """Append ``rounds`` network and whole-detector times (ms); ``period`` > 0 (s) paces the calls."""
+    last_net = last_e2e = 0.0
+    for _ in range(rounds):
+        if period:
+            time.sleep(max(0.0, period - last_net))
+        else:
+            # one untimed run first: a detector in a stream runs back to back with warm caches and arena; the
+            # first run after another model's (cold, 100s of MB of activations at 640) measured up to 1.6x slower
+            d.run(x)
+        t0 = time.perf_counter()
+        d.run(x)
+        last_net = time.perf_counter() - t0
+        if period:
+            time.sleep(max(0.0, period - last_e2e))
+        t1 = time.perf_counter()
+        d(frame)
+        last_e2e = time.perf_counter() - t1
+        net.append(last_net * 1e3)
+        e2e.append(last_e2e * 1e3)

@@ -271,14 +271,22 @@ def _tuned_thresholds(text: str, class_names: Sequence[str], p: Path) -> tuple[f
 class OnnxDetector:
     """YOLOv8-seg ONNX model on onnxruntime. Call it with an RGB uint8 image (H, W, 3).
 
-    ``threads`` is onnxruntime's intra-op thread count (1 keeps one core free for mapping); ``conf`` is
+    ``threads`` is onnxruntime's intra-op thread count (1 keeps one core free for mapping); ``spin`` lets
+    its worker threads busy-wait for work instead of sleeping (faster with ``threads`` > 1, measured
+    10.5 vs 15 ms for MS-YOLO INT8 at 320 on 2 cores, but it burns the other core); ``conf`` is
     the minimum class score (None: the model's tuned ``semmap_conf`` metadata, else 0.25), ``iou`` the
     same-class NMS overlap, ``max_det`` the most instances kept.
     Raises :class:`engine.errors.ModelError` for a missing, corrupt or wrongly shaped model.
     """
 
     def __init__(
-        self, path: str | Path, threads: int = 1, conf: float | None = None, iou: float = 0.7, max_det: int = 100
+        self,
+        path: str | Path,
+        threads: int = 1,
+        conf: float | None = None,
+        iou: float = 0.7,
+        max_det: int = 100,
+        spin: bool = False,
     ) -> None:
         if threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
@@ -296,9 +304,11 @@ class OnnxDetector:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
-        # No busy-waiting between runs: on a 2-core robot computer the spinning pool steals the cores that
-        # mapping (and any other session) needs; measured, it also inflated interleaved benchmarks.
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        # Busy-waiting is off by default: on a 2-core robot computer the spinning pool steals the core that
+        # mapping (and any other session) needs. Without it a second thread buys almost nothing for the INT8
+        # model (each of its ~100 small ops pays a thread wake-up), so the service runs one thread.
+        so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+        self.spin = spin
         try:
             self.session = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
@@ -402,6 +412,6 @@ def resolve_model_path(spec: str) -> Path:
     return p
 
 
-def load_detector(path: str | Path, threads: int = 1, conf: float | None = None) -> OnnxDetector:
+def load_detector(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> OnnxDetector:
     """The detector the service and ``semmap eval --detector model|PATH.onnx`` run."""
-    return OnnxDetector(resolve_model_path(str(path)), threads=threads, conf=conf)
+    return OnnxDetector(resolve_model_path(str(path)), threads=threads, conf=conf, spin=spin)

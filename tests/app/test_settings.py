@@ -34,3 +34,36 @@ def test_bad_registrar_or_detector_settings_are_refused(monkeypatch: pytest.Monk
     monkeypatch.setenv("SEMMAP_DETECTOR_CONF", "1.5")
     with pytest.raises(ValidationError, match="detector_conf"):
         Settings()
+
+
+def test_detector_threading_settings_reach_onnxruntime(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.service import load_detector
+
+    monkeypatch.setenv("SEMMAP_DETECTOR", "model")
+    assert (Settings().detector_threads, Settings().detector_spin) == (1, False)  # leave a core to mapping
+    monkeypatch.setenv("SEMMAP_DETECTOR_THREADS", "2")
+    monkeypatch.setenv("SEMMAP_DETECTOR_SPIN", "1")
+    s = Settings()
+    assert (s.detector_threads, s.detector_spin) == (2, True)
+    detect = load_detector(s)
+    assert detect is not None
+    model = detect.__closure__[0].cell_contents  # type: ignore[attr-defined]
+    so = model.session.get_session_options()
+    assert so.intra_op_num_threads == 2 and so.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    monkeypatch.setenv("SEMMAP_DETECTOR_THREADS", "0")
+    with pytest.raises(ValidationError, match="detector_threads"):
+        Settings()
+
+
+def test_one_blas_thread_unless_the_user_sets_it() -> None:
+    import os
+    import subprocess
+    import sys
+
+    code = "import app, numpy, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "1"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "2"

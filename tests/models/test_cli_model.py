@@ -84,3 +84,30 @@ def test_set_conf_stores_the_threshold_the_detector_then_uses(
     assert per.threshold("door") == 0.3 and per.threshold("fire_hydrant") == 0.4
     assert main(["model", "set-conf", str(model), "sofa=0.3"]) == 2
     assert "CLASS=SCORE" in capsys.readouterr().err
+
+
+def test_bench_times_the_shipped_model_in_each_mode_and_refuses_a_bad_period(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    weights = Path(__file__).parents[2] / "models" / "weights"
+    ms_, base_ = "msyolo-320-int8", "yolov8n-seg-320-fp32"  # a yolov8n-seg-*-fp32 name is its size's baseline
+    models = ["--models", f"{ms_}={weights / 'msyolo-320-int8.onnx'}", f"{base_}={weights / 'yolov8n-seg-320.onnx'}"]
+    runs = {}
+    for mode, extra in {"default": [], "spin": ["--spin"], "paced": ["--spin", "--period-ms", "40"]}.items():
+        out = tmp_path / f"{mode}.json"
+        assert main(["model", "bench", *models, "--rounds", "3", "--json", str(out), *extra]) == 0
+        runs[mode] = json.loads(out.read_text())
+    assert [(r["spin"], r["period_ms"], r["interleaved"]) for r in runs.values()] == [
+        (False, 0.0, True), (True, 0.0, False), (True, 40.0, False)
+    ]
+    for r in runs.values():
+        ms, base = r["models"][ms_], r["models"][base_]
+        assert ms["precision"] == "int8-qdq" and base["precision"] == "fp32" and ms["imgsz"] == 320
+        assert 0 < ms["median_ms"] <= ms["p95_ms"] and ms["e2e_median_ms"] > 0
+        assert base["ratio_to_baseline"] == 1.0 and ms["ratio_to_baseline"] == ms["median_ms"] / base["median_ms"]
+        # the threading mode changes the time, never what the model finds on the frame
+        assert ms["detections_on_frame"] == runs["default"]["models"][ms_]["detections_on_frame"] > 0
+    assert main(["model", "bench", *models, "--period-ms", "-5"]) == 2
+    assert "--period-ms" in capsys.readouterr().err
