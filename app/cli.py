@@ -204,7 +204,9 @@ def _resolution(text: str) -> tuple[int, int]:
 
 def _conf_text(run: dict[str, Any]) -> str:
     per = run.get("class_conf") or {}
-    return f"{run['conf']:.2f}" + ("".join(f", {c} {v:.2f}" for c, v in per.items()))
+    rules = run.get("class_confirm") or {}
+    return (f"{run['conf']:.2f}" + "".join(f", {c} {v:.2f}" for c, v in per.items())
+            + ("; semmap's tuned rules " + ", ".join(f"{c} {r}" for c, r in rules.items()) if rules else ""))
 
 
 def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str, float]]:

@@ -161,23 +161,78 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_set_conf(args: argparse.Namespace) -> int:
     """Write the tuned score threshold into the model's metadata (``semmap_conf``), in place."""
     from engine.detect.onnx_detector import OnnxDetector
-    from engine.errors import InputError
 
-    try:
-        import onnx
-    except ImportError:
-        raise InputError("semmap model set-conf needs the onnx package (pip install -e '.[dev]')") from None
     path = Path(args.model)
     # A ModelError for a file that is not a semmap detector; an explicit threshold skips the stored one, so
     # a model whose semmap_conf is broken can be repaired here.
     before = OnnxDetector(path, conf=0.25)
     old = before.info.metadata.get("semmap_conf", "none (0.25)")
-    text = parse_conf_spec(args.conf, before.class_names)
+    after = _rewrite_metadata(path, "semmap_conf", parse_conf_spec(args.conf, before.class_names), args.note)
+    per = "".join(f", {c} {v:g}" for c, v in after.class_conf.items())
+    print(f"{path}: semmap_conf {old} -> threshold {after.conf:g}{per}")
+    return 0
+
+
+def cmd_set_confirm(args: argparse.Namespace) -> int:
+    """Write the registrar's tuned per-class confirmation rules into the model's metadata (``semmap_confirm``)."""
+    from engine.detect.onnx_detector import OnnxDetector, parse_confirm_rule
+    from engine.errors import InputError
+
+    path = Path(args.model)
+    try:
+        before = OnnxDetector(path, conf=0.25)
+        old = before.info.metadata.get("semmap_confirm", "none")
+    except Exception as e:  # a broken semmap_confirm is what this command repairs
+        if "semmap_confirm" not in str(e):
+            raise
+        old = "unreadable"
+        import onnx
+
+        names = [p.value for p in onnx.load(str(path), load_external_data=False).metadata_props
+                 if p.key == "semmap_classes"]
+        class_names = json.loads(names[0]) if names else []
+    else:
+        class_names = list(before.class_names)
+    rules: dict[str, str] = {}
+    if args.rules.strip().lower() != "none":
+        for part in (p.strip() for p in args.rules.split(",") if p.strip()):
+            k, sep, v = part.partition("=")
+            k = k.strip()
+            if not sep or k not in class_names:
+                raise InputError(f"rules: expected CLASS=N/M with one of the model's classes ({', '.join(class_names)})"
+                                 f", got {part!r}")
+            try:
+                n, m = parse_confirm_rule(v.strip())
+            except ValueError as e:
+                raise InputError(f"rules: {k}: {e}") from None
+            rules[k] = f"{n}/{m}"
+        if not rules:
+            raise InputError("rules: expected CLASS=N/M,... or none")
+    after = _rewrite_metadata(path, "semmap_confirm", json.dumps(rules) if rules else None, args.note)
+    new = ", ".join(f"{c} {n}/{m}" for c, (n, m) in after.class_confirm.items()) or "none (the registrar's defaults)"
+    print(f"{path}: semmap_confirm {old} -> {new}")
+    return 0
+
+
+def _rewrite_metadata(path: Path, key: str, text: str | None, note: str | None) -> Any:
+    """Set (``text``) or remove (None) one metadata entry, and ``KEY_note``; replaces the file only once the
+    rewritten model loads. Returns the rewritten model's OnnxDetector."""
+    from engine.detect.onnx_detector import OnnxDetector
+    from engine.errors import InputError
+
+    try:
+        import onnx
+    except ImportError:
+        raise InputError("rewriting model metadata needs the onnx package (pip install -e '.[dev]')") from None
     model = onnx.load(str(path))
     props = {p.key: p.value for p in model.metadata_props}
-    props["semmap_conf"] = text
-    if args.note:
-        props["semmap_conf_note"] = args.note
+    if text is None:
+        props.pop(key, None)
+        props.pop(f"{key}_note", None)
+    else:
+        props[key] = text
+        if note:
+            props[f"{key}_note"] = note
     del model.metadata_props[:]
     for k, v in props.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
@@ -189,9 +244,7 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
         tmp.unlink(missing_ok=True)
         raise
     tmp.replace(path)
-    per = "".join(f", {c} {v:g}" for c, v in after.class_conf.items())
-    print(f"{path}: semmap_conf {old} -> threshold {after.conf:g}{per}")
-    return 0
+    return after
 
 
 def parse_conf_spec(spec: str, classes: Sequence[str]) -> str:
@@ -304,6 +357,19 @@ def add_model_commands(sub: Any) -> None:
     sc.add_argument("conf", help="a score in [0, 1] for every class, or CLASS=SCORE,...[,default=SCORE]")
     sc.add_argument("--note", default=None, help="how it was chosen (kept in the metadata as semmap_conf_note)")
     sc.set_defaults(func=cmd_set_conf)
+
+    sr = actions.add_parser(
+        "set-confirm",
+        help="store the registrar's tuned per-class confirmation rules (N of the last M frames) in an ONNX model",
+        description="Store confirmation rules chosen with `semmap eval --sweep-confirm` on buildings you do not "
+        "report on as the model's semmap_confirm metadata: the service and semmap eval then map this "
+        "detector's detections with them (SEMMAP_REGISTRAR_CONFIRM / --confirm override them for every "
+        "class). Classes not named keep the registrar's defaults (3/5).",
+    )
+    sr.add_argument("model", help="ONNX model file (rewritten in place)")
+    sr.add_argument("rules", help="CLASS=N/M,... (e.g. door=5/8,fire_hydrant=5/8), or none to remove them")
+    sr.add_argument("--note", default=None, help="how they were chosen (kept as semmap_confirm_note)")
+    sr.set_defaults(func=cmd_set_confirm)
 
     d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations")
     dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")

@@ -3,30 +3,43 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from engine.detections import Detections
 
+if TYPE_CHECKING:
+    from engine.detect.onnx_detector import OnnxDetector
 
-def load(
-    path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False
-) -> Callable[[NDArray[np.uint8]], Detections]:
-    """A callable BGR image -> Detections (frames are decoded by OpenCV, the model wants RGB)."""
+
+class ServerDetector:
+    """Call it with a BGR image (frames are decoded by OpenCV, the model wants RGB) -> Detections."""
+
+    def __init__(self, model: OnnxDetector) -> None:
+        self.model = model
+
+    @property
+    def class_confirm(self) -> dict[str, tuple[int, int]]:
+        """The registrar rules the model was tuned with (``semmap model set-confirm``)."""
+        return self.model.class_confirm
+
+    def __call__(self, bgr: NDArray[np.uint8]) -> Detections:
+        return self.model(np.ascontiguousarray(bgr[..., ::-1]))
+
+
+def load(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> ServerDetector:
+    """The detector ``path`` names ("model" = the shipped MS-YOLO INT8, or an .onnx file), logged."""
     from engine.detect.onnx_detector import load_detector
 
-    model = load_detector(path, threads=threads, conf=conf, spin=spin)  # "model" = the shipped MS-YOLO INT8
+    model = load_detector(path, threads=threads, conf=conf, spin=spin)
     per = "".join(f", {c} {v:g}" for c, v in model.class_conf.items())
+    rules = "".join(f", {c} {n}/{m}" for c, (n, m) in model.class_confirm.items())
     logging.getLogger("semmap.detector").info(
-        "server-side detector %s: %d classes at %d px, %d thread(s)%s, score threshold %g%s",
+        "server-side detector %s: %d classes at %d px, %d thread(s)%s, score threshold %g%s%s",
         model.info.path, len(model.class_names), model.input_size, threads, " spinning" if spin else "",
-        model.conf, per,
+        model.conf, per, f"; tuned confirmation rules{rules}" if rules else "",
     )
-
-    def detect(bgr: NDArray[np.uint8]) -> Detections:
-        return model(np.ascontiguousarray(bgr[..., ::-1]))
-
-    return detect
+    return ServerDetector(model)

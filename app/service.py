@@ -13,9 +13,9 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy import select, update
@@ -32,8 +32,11 @@ from engine.detections import Detections
 from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
 from engine.pipeline import map_frame
 from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
-from engine.registration.config import uniform_config
+from engine.registration.config import per_class_confirm, uniform_config
 from engine.tf import TransformBuffer
+
+if TYPE_CHECKING:
+    from app.detector import ServerDetector
 
 log = logging.getLogger("semmap.service")
 
@@ -490,8 +493,8 @@ class Service:
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self.metrics = Metrics()
         self.bus = EventBus()
-        self.registrar_config = registrar_config(settings)
         self.detector = load_detector(settings)
+        self.registrar_config = registrar_config(settings, self.detector.class_confirm if self.detector else None)
         self.detector_name = "edge" if self.detector is None else settings.detector
         self._maps: dict[int, MapWorker] = {}
         self._maps_lock = threading.Lock()
@@ -601,16 +604,18 @@ class Service:
         self.engine.dispose()
 
 
-def registrar_config(settings: Settings) -> RegistrarConfig | None:
-    """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for (None: the defaults)."""
-    confirm = None
+def registrar_config(
+    settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None
+) -> RegistrarConfig | None:
+    """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for; without a rule, the
+    server detector's ``tuned`` per-class rules (its model's semmap_confirm); None: the defaults."""
     if settings.registrar_confirm:
         n, m = (int(v) for v in settings.registrar_confirm.split("/"))
-        confirm = (n, m)
-    return uniform_config(confirm, settings.registrar_gate_m)
+        return uniform_config((n, m), settings.registrar_gate_m)
+    return uniform_config(None, settings.registrar_gate_m, per_class_confirm(tuned or {}))
 
 
-def load_detector(settings: Settings) -> Callable[[Any], Detections] | None:
+def load_detector(settings: Settings) -> ServerDetector | None:
     """None for edge inference; otherwise the ONNX detector the settings name."""
     if settings.detector in ("", "edge"):
         return None

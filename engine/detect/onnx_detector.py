@@ -268,6 +268,39 @@ def _tuned_thresholds(text: str, class_names: Sequence[str], p: Path) -> tuple[f
     return default, out
 
 
+def parse_confirm_rule(text: str) -> tuple[int, int]:
+    """``"N/M"`` -> (N, M) with 1 <= N <= M; ValueError otherwise."""
+    n_text, sep, m_text = text.partition("/")
+    if not sep or not n_text.strip().isdigit() or not m_text.strip().isdigit():
+        raise ValueError(f"expected a rule N/M such as 5/8, got {text!r}")
+    n, m = int(n_text), int(m_text)
+    if not 1 <= n <= m:
+        raise ValueError(f"a rule N/M needs 1 <= N <= M, got {text!r}")
+    return n, m
+
+
+def _tuned_confirm(text: str, class_names: Sequence[str], p: Path) -> dict[str, tuple[int, int]]:
+    """``semmap_confirm`` metadata: ``{"class": "N/M", ...}``, the registrar rule tuned for this detector's
+    classes (the others keep the registrar's defaults)."""
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_confirm {text!r} is not an object of "
+                         'class rules such as {"door": "5/8"}')
+    out: dict[str, tuple[int, int]] = {}
+    for k, v in value.items():
+        if k not in class_names:
+            raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_confirm names {k!r}, not one of the "
+                             f"model's classes {list(class_names)}")
+        try:
+            out[k] = parse_confirm_rule(v if isinstance(v, str) else "")
+        except ValueError as e:
+            raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_confirm {k}: {e}") from None
+    return out
+
+
 class OnnxDetector:
     """YOLOv8-seg ONNX model on onnxruntime. Call it with an RGB uint8 image (H, W, 3).
 
@@ -321,6 +354,12 @@ class OnnxDetector:
         """Per-class thresholds (from the model's tuned metadata), which override ``conf``."""
         if conf is None and "semmap_conf" in self.info.metadata:
             self.conf, self.class_conf = _tuned_thresholds(self.info.metadata["semmap_conf"], self.class_names, p)
+        self.class_confirm: dict[str, tuple[int, int]] = {}
+        """The registrar's (N, M) confirmation rule tuned for this detector, per class (``semmap_confirm``
+        metadata; written by ``semmap model set-confirm``). The detector does not apply it: whoever maps its
+        detections does (the service and ``semmap eval``), unless told another rule."""
+        if "semmap_confirm" in self.info.metadata:
+            self.class_confirm = _tuned_confirm(self.info.metadata["semmap_confirm"], self.class_names, p)
 
     def threshold(self, class_name: str) -> float:
         return self.class_conf.get(class_name, self.conf)

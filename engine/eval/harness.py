@@ -29,7 +29,7 @@ from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import pool, public, score, score_by_class
 from engine.observation import Observation, extract_observations
 from engine.registration import RegistrarConfig, View
-from engine.registration.config import uniform_config
+from engine.registration.config import per_class_confirm, uniform_config
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
 from engine.sim.run import SimFrame, make_run
@@ -146,7 +146,9 @@ def map_and_score(
     if model is not None:
         model.conf = min([*confs, *model.class_conf.values()])
         model.class_conf = {}
-    base_registrar = uniform_config(cfg.confirm)
+    # semmap's rule: --confirm for every class, else the one the model was tuned with (semmap_confirm), if any.
+    own_confirm = model.class_confirm if model is not None and cfg.confirm is None else {}
+    base_registrar = uniform_config(cfg.confirm) if cfg.confirm else per_class_confirm(own_confirm)
     methods: list[Method] = [
         SemmapMethod(base_registrar) if m == "semmap" else make_method(m) for m in cfg.methods
     ] + [SemmapMethod(v.registrar_config(base_registrar)) for v in cfg.variants]
@@ -198,6 +200,7 @@ def map_and_score(
         "seed": seed,
         "conf": base_conf,
         "class_conf": dict(own.class_conf) if own is not None else {},
+        "class_confirm": {c: f"{n}/{m}" for c, (n, m) in own_confirm.items()},
         "frames": n_frames,
         "gt_total": len(world.ground_truth()),
         "gt_observable": len(gt),
@@ -254,6 +257,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "conf": results[0]["conf"],
         "class_conf": results[0]["class_conf"],
         "confirm": list(cfg.confirm) if cfg.confirm else None,
+        "class_confirm": results[0]["class_confirm"],
         "resolution": [cfg.width, cfg.height],
         "frames": sum(r["frames"] for r in results),
         "wall_s": time.perf_counter() - t0,

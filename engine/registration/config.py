@@ -129,3 +129,16 @@ def uniform_config(
     if not changes:
         return base
     return (base or RegistrarConfig()).with_all_policies(**changes)
+
+
+def per_class_confirm(
+    rules: Mapping[str, tuple[int, int]], base: RegistrarConfig | None = None
+) -> RegistrarConfig | None:
+    """``base`` (or the defaults) with an (N, M) confirmation rule for each class ``rules`` names, e.g. a
+    detector's tuned ``{"door": (5, 8)}``; ``base`` itself when ``rules`` is empty."""
+    if not rules:
+        return base
+    cfg = base or RegistrarConfig()
+    for name, (n, m) in rules.items():
+        cfg = cfg.with_policy(name, confirm_hits=n, confirm_window=m)
+    return cfg

@@ -47,8 +47,7 @@ def test_detector_threading_settings_reach_onnxruntime(monkeypatch: pytest.Monke
     assert (s.detector_threads, s.detector_spin) == (2, True)
     detect = load_detector(s)
     assert detect is not None
-    model = detect.__closure__[0].cell_contents  # type: ignore[attr-defined]
-    so = model.session.get_session_options()
+    so = detect.model.session.get_session_options()
     assert so.intra_op_num_threads == 2 and so.get_session_config_entry("session.intra_op.allow_spinning") == "1"
     monkeypatch.setenv("SEMMAP_DETECTOR_THREADS", "0")
     with pytest.raises(ValidationError, match="detector_threads"):
@@ -67,3 +66,17 @@ def test_one_blas_thread_unless_the_user_sets_it() -> None:
     out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
                          capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "2"
+
+
+def test_a_detector_s_tuned_rules_apply_unless_the_settings_name_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    tuned = {"door": (5, 8)}
+    cfg = registrar_config(Settings(), tuned)
+    assert cfg is not None
+    assert (cfg.policy("door").confirm_hits, cfg.policy("door").confirm_window) == (5, 8)
+    assert (cfg.policy("bench").confirm_hits, cfg.policy("bench").confirm_window) == (3, 5)
+    monkeypatch.setenv("SEMMAP_REGISTRAR_GATE_M", "0.4")
+    cfg = registrar_config(Settings(), tuned)
+    assert cfg is not None and cfg.policy("door").confirm_hits == 5 and cfg.policy("bench").gate_m == 0.4
+    monkeypatch.setenv("SEMMAP_REGISTRAR_CONFIRM", "2/4")
+    cfg = registrar_config(Settings(), tuned)
+    assert cfg is not None and all(cfg.policy(c).confirm_hits == 2 for c in CLASSES)

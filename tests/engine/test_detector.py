@@ -219,3 +219,33 @@ def test_per_class_thresholds_from_metadata_in_the_detector_and_in_the_eval_harn
     assert r["methods"]["semmap@c0.5"]["overall"]["raw_detections"] == 3 * 3
     assert r["methods"]["semmap@c0.05"]["overall"]["raw_detections"] == 3 * 4  # the detector ran at the lowest
     assert r["class_conf"] == {"door": 0.85}
+
+
+def test_tuned_confirmation_rules_from_metadata_reach_semmap_in_the_eval_harness(tmp_path: Path) -> None:
+    from engine.eval.harness import EvalConfig, Variant, run_building
+    from engine.registration.config import DEFAULT_POLICIES, RegistrarConfig, per_class_confirm
+
+    base = {"names": "{0: 'door', 1: 'bench'}", "imgsz": f"[{S}, {S}]"}
+    assert OnnxDetector(_model(tmp_path / "plain.onnx")).class_confirm == {}
+    strict = _model(tmp_path / "strict.onnx", {**base, "semmap_confirm": '{"door": "9/9", "bench": "9/9"}'})
+    loose = _model(tmp_path / "loose.onnx", {**base, "semmap_confirm": '{"door": "1/1", "bench": "1/1"}'})
+    assert OnnxDetector(strict).class_confirm == {"door": (9, 9), "bench": (9, 9)}
+    for bad, match in [('{"sofa": "5/8"}', "names 'sofa'"), ('{"door": "9/8"}', "1 <= N <= M"),
+                       ('"5/8"', "not an object"), ('{"door": 5}', "expected a rule N/M")]:
+        with pytest.raises(ModelError, match=match):
+            OnnxDetector(_model(tmp_path / "bad.onnx", {**base, "semmap_confirm": bad}))
+    cfg = per_class_confirm({"door": (5, 8)})
+    assert cfg is not None and (cfg.policy("door").confirm_hits, cfg.policy("door").confirm_window) == (5, 8)
+    assert cfg.policy("bench") == DEFAULT_POLICIES["bench"] and per_class_confirm({}) is None
+    assert per_class_confirm({}, RegistrarConfig()) == RegistrarConfig()
+    # The same detections every frame: 9 of 9 confirms nothing in 6 frames, 1 of 1 confirms at once; --confirm
+    # (here a variant's rule) replaces the model's rules for every class.
+    got = {}
+    for name, path in [("strict", strict), ("loose", loose)]:
+        cfg6 = EvalConfig(seeds=(1,), methods=("semmap",), detector=str(path), max_frames=6, workers=1, conf=0.5,
+                          variants=(Variant(confirm=(2, 3)),))
+        r = run_building(1, cfg6)
+        got[name] = {k: v["overall"]["landmarks"] for k, v in r["methods"].items()}
+        assert r["class_confirm"] == {c: f"{n}/{m}" for c, (n, m) in OnnxDetector(path).class_confirm.items()}
+    assert got["strict"]["semmap"] == 0 < got["loose"]["semmap"]
+    assert got["strict"]["semmap@2of3"] == got["loose"]["semmap@2of3"]

@@ -111,3 +111,28 @@ def test_bench_times_the_shipped_model_in_each_mode_and_refuses_a_bad_period(
         assert ms["detections_on_frame"] == runs["default"]["models"][ms_]["detections_on_frame"] > 0
     assert main(["model", "bench", *models, "--period-ms", "-5"]) == 2
     assert "--period-ms" in capsys.readouterr().err
+
+
+def test_set_confirm_stores_rules_that_the_detector_reads_and_can_remove_them(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from engine.detect.onnx_detector import OnnxDetector
+
+    model = tmp_path / "m.onnx"
+    shutil.copy(Path(__file__).parents[2] / "models" / "weights" / "msyolo-320-int8.onnx", model)
+    conf = OnnxDetector(model).class_conf
+    assert main(["model", "set-confirm", str(model), "door=5/8, fire_hydrant=4/6", "--note", "seeds 6,7"]) == 0
+    tuned = OnnxDetector(model)
+    assert tuned.class_confirm == {"door": (5, 8), "fire_hydrant": (4, 6)} and tuned.class_conf == conf
+    assert tuned.info.metadata["semmap_confirm_note"] == "seeds 6,7"
+    assert "door 5/8, fire_hydrant 4/6" in capsys.readouterr().out
+    saved = model.read_bytes()
+    for bad, match in [("sofa=5/8", "CLASS=N/M"), ("door=8/5", "1 <= N <= M"), ("door=five", "N/M"), (",", "none")]:
+        assert main(["model", "set-confirm", str(model), bad]) == 2
+        assert match in capsys.readouterr().err
+    assert model.read_bytes() == saved  # refused calls leave the file as it was
+    assert main(["model", "set-confirm", str(model), "none"]) == 0
+    plain = OnnxDetector(model)
+    assert plain.class_confirm == {} and "semmap_confirm_note" not in plain.info.metadata
