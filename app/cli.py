@@ -150,14 +150,12 @@ def cmd_rgbd(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- eval
 def _confirm(text: str) -> tuple[int, int]:
-    n, sep, m = text.partition("/")
+    from engine.registration.config import parse_confirm_rule
+
     try:
-        nm = (int(n), int(m))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected N/M (matched in N of the last M frames), got {text!r}") from None
-    if not sep or not 1 <= nm[0] <= nm[1]:
-        raise argparse.ArgumentTypeError(f"expected N/M with 1 <= N <= M, got {text!r}")
-    return nm
+        return parse_confirm_rule(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{e} (matched in N of the last M frames)") from None
 
 
 def _confirm_list(text: str) -> tuple[tuple[int, int], ...]:
@@ -456,10 +454,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--frames", type=int, default=None, help="at most this many frames per building")
     ev.add_argument("--workers", type=int, default=2, help="buildings mapped in parallel (default 2)")
     ev.add_argument("--conf", type=float, default=None,
-                    help="detector confidence threshold (default: 0.25 for a model, all oracle detections)")
+                    help="detector confidence threshold for every class (default: the model's tuned "
+                         "semmap_conf, else 0.25; the oracle's detections are all kept)")
     ev.add_argument("--confirm", type=_confirm, default=None, metavar="N/M",
                     help="semmap's confirmation rule for every class: matched in N of the last M frames "
-                         "(default: the per-class defaults, 3/5)")
+                         "(default: the model's tuned semmap_confirm rules, else the per-class defaults, 3/5)")
     ev.add_argument("--sweep-conf", type=_conf_list, default=None, metavar="C1,C2,...",
                     help="also run semmap at each of these thresholds on the same frames (a tuning sweep)")
     ev.add_argument("--sweep-confirm", type=_confirm_list, default=None, metavar="N/M,...",

@@ -175,8 +175,9 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
 
 def cmd_set_confirm(args: argparse.Namespace) -> int:
     """Write the registrar's tuned per-class confirmation rules into the model's metadata (``semmap_confirm``)."""
-    from engine.detect.onnx_detector import OnnxDetector, parse_confirm_rule
+    from engine.detect.onnx_detector import OnnxDetector
     from engine.errors import InputError
+    from engine.registration.config import parse_confirm_rule
 
     path = Path(args.model)
     try:

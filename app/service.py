@@ -32,7 +32,7 @@ from engine.detections import Detections
 from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
 from engine.pipeline import map_frame
 from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
-from engine.registration.config import per_class_confirm, uniform_config
+from engine.registration.config import parse_confirm_rule, per_class_confirm, uniform_config
 from engine.tf import TransformBuffer
 
 if TYPE_CHECKING:
@@ -610,8 +610,7 @@ def registrar_config(
     """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for; without a rule, the
     server detector's ``tuned`` per-class rules (its model's semmap_confirm); None: the defaults."""
     if settings.registrar_confirm:
-        n, m = (int(v) for v in settings.registrar_confirm.split("/"))
-        return uniform_config((n, m), settings.registrar_gate_m)
+        return uniform_config(parse_confirm_rule(settings.registrar_confirm), settings.registrar_gate_m)
     return uniform_config(None, settings.registrar_gate_m, per_class_confirm(tuned or {}))
 
 

@@ -7,6 +7,8 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from engine.registration.config import parse_confirm_rule
+
 
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SEMMAP_", env_file=".env", extra="ignore")
@@ -57,9 +59,7 @@ class Settings(BaseSettings):
     @classmethod
     def _confirm_n_of_m(cls, v: str | None) -> str | None:
         if v is not None:
-            n, m = (int(x) for x in v.split("/"))
-            if not 1 <= n <= m:
-                raise ValueError(f"expected N/M with 1 <= N <= M, got {v!r}")
+            parse_confirm_rule(v)  # ValueError: pydantic reports it against the field
         return v
 
     def sqlite_path(self) -> Path | None:

@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from engine.classes import canonical_class
 from engine.detections import Detections
 from engine.errors import InputError, ModelError
+from engine.registration.config import parse_confirm_rule
 
 F32 = NDArray[np.float32]
 
@@ -266,17 +267,6 @@ def _tuned_thresholds(text: str, class_names: Sequence[str], p: Path) -> tuple[f
         out[k] = float(v)
     default = out.pop("default", DEFAULT_CONF)
     return default, out
-
-
-def parse_confirm_rule(text: str) -> tuple[int, int]:
-    """``"N/M"`` -> (N, M) with 1 <= N <= M; ValueError otherwise."""
-    n_text, sep, m_text = text.partition("/")
-    if not sep or not n_text.strip().isdigit() or not m_text.strip().isdigit():
-        raise ValueError(f"expected a rule N/M such as 5/8, got {text!r}")
-    n, m = int(n_text), int(m_text)
-    if not 1 <= n <= m:
-        raise ValueError(f"a rule N/M needs 1 <= N <= M, got {text!r}")
-    return n, m
 
 
 def _tuned_confirm(text: str, class_names: Sequence[str], p: Path) -> dict[str, tuple[int, int]]:

@@ -116,6 +116,17 @@ class RegistrarConfig:
         return replace(self, policies=MappingProxyType(policies))
 
 
+def parse_confirm_rule(text: str) -> tuple[int, int]:
+    """``"N/M"`` -> (N, M) with 1 <= N <= M; ValueError otherwise."""
+    n_text, sep, m_text = text.partition("/")
+    if not sep or not n_text.strip().isdigit() or not m_text.strip().isdigit():
+        raise ValueError(f"expected a rule N/M such as 5/8, got {text!r}")
+    n, m = int(n_text), int(m_text)
+    if not 1 <= n <= m:
+        raise ValueError(f"a rule N/M needs 1 <= N <= M, got {text!r}")
+    return n, m
+
+
 def uniform_config(
     confirm: tuple[int, int] | None = None, gate_m: float | None = None, base: RegistrarConfig | None = None
 ) -> RegistrarConfig | None:
