@@ -42,12 +42,13 @@ def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detect
     from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
     from engine.pipeline import map_frame
     from engine.registration import Registrar
+    from engine.registration.config import per_class_confirm
     from engine.tf import TransformBuffer
 
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
-    reg = Registrar()
+    reg = Registrar(per_class_confirm(detector.class_confirm) if detector is not None else None)  # as the server
     packed = [pack(f) for f in frames]
     times = []
     for raw in packed:

@@ -12,7 +12,7 @@ from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
 from app.simrobot import SimSource, ensure_map, frame_messages, recorded_source
 from engine.detections import Detections
 from engine.pipeline import map_frame
-from engine.registration import Registrar
+from engine.registration import Registrar, RegistrarConfig
 from engine.tf import TransformBuffer
 
 
@@ -22,14 +22,18 @@ def messages(sequence: Path, max_frames: int | None = None) -> tuple[SimSource, 
 
 
 def offline_landmarks(
-    hello_msg: dict[str, Any], frames: list[dict[str, Any]], detector: Callable[[Any], Detections] | None = None
+    hello_msg: dict[str, Any],
+    frames: list[dict[str, Any]],
+    detector: Callable[[Any], Detections] | None = None,
+    config: RegistrarConfig | None = None,
 ) -> list[Any]:
     """The engine's result for the same messages, mapped in-process through the same decode path
-    (with the frames' own detections, or ``detector`` run on their decoded BGR colour as the server does)."""
+    (with the frames' own detections, or ``detector`` run on their decoded BGR colour as the server does),
+    by a registrar with ``config`` (None: the defaults)."""
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
-    reg = Registrar()
+    reg = Registrar(config)
     for raw in frames:
         msg = unpack(pack(raw))
         for e in parse_tf_edges(msg.get("tf")):

@@ -11,6 +11,7 @@ import pytest
 
 from app.detector import load
 from app.simrobot import frame_messages, recorded_source
+from engine.registration.config import per_class_confirm
 from tests.app.helpers import offline_landmarks, stream
 
 pytestmark = pytest.mark.slow
@@ -24,8 +25,9 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
     frames = list(frame_messages(src, detections=False))
     assert len(frames) == 160
     assert all(f.get("detections") is None for f in frames)
-    detect = load("model", threads=1)  # the shipped model with its tuned per-class thresholds
-    expected = offline_landmarks(hello, frames, detector=detect)
+    detect = load("model", threads=1)  # the shipped model with its tuned per-class thresholds and rules
+    assert detect.class_confirm, "the shipped model carries its tuned registrar rules (semmap model set-confirm)"
+    expected = offline_landmarks(hello, frames, detector=detect, config=per_class_confirm(detect.class_confirm))
     assert expected, "the shipped model should confirm at least one landmark on the recorded patrol"
 
     server = server_factory(f"sqlite:///{tmp_path / 'semmap.db'}", SEMMAP_DETECTOR="model").start()
@@ -39,3 +41,4 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
         assert got["footprint"]["cy"] == pytest.approx(want.footprint.cy, abs=1e-6)
         assert got["n_observations"] == want.n_observations
     assert "msyolo-320-int8.onnx" in server.log() and "door 0.45" in server.log()
+    assert "tuned confirmation rules, door 5/8" in server.log()
