@@ -7,4 +7,6 @@ import os
 # it and its idle threads then busy-wait, which on 2 cores took the core from onnxruntime: measured with
 # `semmap model bench --spin`, MS-YOLO INT8 at 320 went from 24.2 ms to 11.1 ms with one BLAS thread. The
 # service's ingest rate was the same either way (`semmap bench ingest --detector model`: within noise).
+BLAS_THREADS_SET_HERE = "OPENBLAS_NUM_THREADS" not in os.environ
+"""True when the variable below is semmap's default, not the user's (the training env does not inherit it)."""
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

@@ -40,15 +40,17 @@ def _frames(
 
 def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detector: Any) -> dict[str, Any]:
     from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
+    from app.service import registrar_config
+    from app.settings import Settings
     from engine.pipeline import map_frame
     from engine.registration import Registrar
-    from engine.registration.config import per_class_confirm
     from engine.tf import TransformBuffer
 
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
-    reg = Registrar(per_class_confirm(detector.class_confirm) if detector is not None else None)  # as the server
+    # the registrar settings the service subprocess will run with (its environment is this one's)
+    reg = Registrar(registrar_config(Settings(), detector.class_confirm if detector is not None else None))
     packed = [pack(f) for f in frames]
     times = []
     for raw in packed:

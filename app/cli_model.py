@@ -12,8 +12,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -57,6 +59,10 @@ def _run_in_train_env(module: str, argv: list[str]) -> int:
         )
         return 2
     env = dict(os.environ)
+    import app
+
+    if app.BLAS_THREADS_SET_HERE:
+        env.pop("OPENBLAS_NUM_THREADS", None)  # training wants every BLAS thread; that default is the service's
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
     return subprocess.call([str(py), "-m", f"models.{module}", *argv], env=env)
 
@@ -132,8 +138,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for n, _ in pairs:
         if n.startswith("yolov8n-seg-") and n.endswith("-fp32"):
             baselines[int(n.split("-")[2])] = n
-    if args.period_ms < 0:
-        raise InputError(f"--period-ms: expected 0 (back to back) or a positive period, got {args.period_ms:g}")
+    if not 0 <= args.period_ms <= 10_000:
+        raise InputError(f"--period-ms: expected 0 (back to back) or a period up to 10000 ms, got {args.period_ms:g}")
     res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds, baselines=baselines,
                        spin=args.spin, period_ms=args.period_ms)
     res["frame"] = {"path": str(frame_path), "width": frame.shape[1], "height": frame.shape[0]}
@@ -143,7 +149,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     pace = f"paced at {args.period_ms:g} ms" if args.period_ms else "back to back"
     print(
         f"onnxruntime {args.threads} thread(s), {'spinning' if args.spin else 'no spinning'}, {pace}, "
-        f"{args.rounds} rounds interleaved, frame {frame.shape[1]}x"
+        f"{args.rounds} rounds {'interleaved' if res['interleaved'] else 'one model after another'}, "
+        f"frame {frame.shape[1]}x"
         f"{frame.shape[0]}; network median / p95, whole detector median, ratio to YOLOv8n-seg FP32 same size"
     )
     print(f"{'model':<24} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
@@ -180,28 +187,20 @@ def cmd_set_confirm(args: argparse.Namespace) -> int:
     from engine.registration.config import parse_confirm_rule
 
     path = Path(args.model)
-    try:
-        before = OnnxDetector(path, conf=0.25)
-        old = before.info.metadata.get("semmap_confirm", "none")
-    except Exception as e:  # a broken semmap_confirm is what this command repairs
-        if "semmap_confirm" not in str(e):
-            raise
-        old = "unreadable"
-        import onnx
-
-        names = [p.value for p in onnx.load(str(path), load_external_data=False).metadata_props
-                 if p.key == "semmap_classes"]
-        class_names = json.loads(names[0]) if names else []
-    else:
-        class_names = list(before.class_names)
+    # rules=False skips the stored semmap_confirm, so that a model whose rules are broken can be repaired here
+    before = OnnxDetector(path, conf=0.25, rules=False)
+    old = before.info.metadata.get("semmap_confirm", "none")
+    class_names = list(before.class_names)
     rules: dict[str, str] = {}
+    if args.rules.strip().lower() == "none" and args.note:
+        raise InputError("--note describes rules; `none` removes them (and their note)")
     if args.rules.strip().lower() != "none":
         for part in (p.strip() for p in args.rules.split(",") if p.strip()):
             k, sep, v = part.partition("=")
             k = k.strip()
-            if not sep or k not in class_names:
-                raise InputError(f"rules: expected CLASS=N/M with one of the model's classes ({', '.join(class_names)})"
-                                 f", got {part!r}")
+            if not sep or k not in class_names or k in rules:
+                raise InputError(f"rules: expected CLASS=N/M, each class once, one of the model's classes "
+                                 f"({', '.join(class_names)}), got {part!r}")
             try:
                 n, m = parse_confirm_rule(v.strip())
             except ValueError as e:
@@ -227,9 +226,10 @@ def _rewrite_metadata(path: Path, key: str, text: str | None, note: str | None) 
         raise InputError("rewriting model metadata needs the onnx package (pip install -e '.[dev]')") from None
     model = onnx.load(str(path))
     props = {p.key: p.value for p in model.metadata_props}
+    if text is None or (props.get(key) != text and not note):
+        props.pop(f"{key}_note", None)  # a note about other values would mislead
     if text is None:
         props.pop(key, None)
-        props.pop(f"{key}_note", None)
     else:
         props[key] = text
         if note:
@@ -237,11 +237,14 @@ def _rewrite_metadata(path: Path, key: str, text: str | None, note: str | None) 
     del model.metadata_props[:]
     for k, v in props.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-    tmp = path.with_name(path.name + ".tmp")
-    onnx.save(model, str(tmp))
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
     try:
+        onnx.save(model, str(tmp))
+        shutil.copymode(path, tmp)
         after = OnnxDetector(tmp)  # never replace a working model with one that does not load
-    except Exception:
+    except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     tmp.replace(path)

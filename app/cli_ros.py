@@ -92,11 +92,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
         progress = Progress("replay", bag.n_depth, enabled=not args.quiet)
         if args.offline:
             detector = None
+            config = None
             if args.detector:
                 from app.detector import load
+                from engine.registration.config import per_class_confirm
 
                 detector = load(args.detector)
-            result = replay_offline(bag, detector, progress, occupancy=not args.no_occupancy)
+                config = per_class_confirm(detector.class_confirm)  # the rules tuned with it, as the service
+            result = replay_offline(bag, detector, progress, occupancy=not args.no_occupancy, config=config)
             summary = result.summary
             paths = write_offline(result, args.out, map_name, bag)
         else:

@@ -29,7 +29,7 @@ from typing import Any
 
 import websockets
 from websockets.asyncio.client import ClientConnection
-from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 
 from app.protocol import pack, unpack
 
@@ -105,7 +105,10 @@ class RobotClient:
             )
         except InvalidStatus as exc:
             raise ClientError(f"{self.url}: server answered HTTP {exc.response.status_code}") from exc
-        except OSError as exc:
+        except InvalidHandshake as exc:
+            # e.g. a connection that a dying server had accepted and then dropped mid-handshake
+            raise ClientError(f"{self.url}: websocket handshake failed: {exc}") from exc
+        except (OSError, TimeoutError) as exc:
             raise ClientError(f"{self.url}: cannot connect: {exc}") from exc
         hello = dict(self.hello)
         if self.welcome.get("session_id"):

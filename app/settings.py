@@ -29,7 +29,7 @@ class Settings(BaseSettings):
     detector_spin: bool = Field(
         default=False,
         description="let the detector's onnxruntime threads busy-wait (with detector_threads 2: MS-YOLO INT8 "
-        "about 1.3x faster per frame, but the spinning thread takes the core that mapping would use)",
+        "about 1.4x faster per frame, but the spinning thread takes the core that mapping would use)",
     )
     detector_conf: float | None = Field(
         default=None, ge=0, le=1,
@@ -38,7 +38,8 @@ class Settings(BaseSettings):
     registrar_confirm: str | None = Field(
         default=None, pattern=r"^\d+/\d+$",
         description="N/M: a landmark is confirmed once matched in N of the last M frames, every class (default: "
-        "the per-class defaults, 3/5); tune it for a detector with `semmap eval --sweep-confirm`",
+        "the server detector's tuned semmap_confirm rules, else the per-class defaults, 3/5); tune it for a "
+        "detector with `semmap eval --sweep-confirm`",
     )
     registrar_gate_m: float | None = Field(
         default=None, gt=0, description="association gate in metres, every class (default: 0.30)"

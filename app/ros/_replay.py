@@ -25,7 +25,7 @@ from engine.depth import encode_depth
 from engine.detections import Detections
 from engine.occupancy import GridConfig, LogOddsGrid, OccupancyMap
 from engine.pipeline import map_frame
-from engine.registration import Landmark, Registrar
+from engine.registration import Landmark, Registrar, RegistrarConfig
 from engine.transforms import F64
 
 Detector = Callable[[NDArray[np.uint8]], Detections]
@@ -96,14 +96,16 @@ def replay_offline(
     detector: Detector | None = None,
     progress: Callable[[int], None] | None = None,
     occupancy: bool = True,
+    config: RegistrarConfig | None = None,
 ) -> OfflineResult:
-    """Map every posed frame of ``bag`` in-process; ``occupancy`` also builds a log-odds grid."""
+    """Map every posed frame of ``bag`` in-process; ``occupancy`` also builds a log-odds grid; ``config``: the
+    registrar's settings (None: the defaults)."""
     if bag.plan.detections is None and detector is None:
         raise _no_detections(bag)
     if detector is not None and bag.plan.detections is None and bag.plan.color is None:
         raise BagError(f"--detector needs colour images and the bag has none; topics used: {bag.plan.describe()}")
     t0 = time.perf_counter()
-    reg = Registrar()
+    reg = Registrar(config)
     grid = LogOddsGrid(GridConfig()) if occupancy else None
     poses: list[tuple[int, F64]] = []
     extra_drops: dict[str, int] = {}

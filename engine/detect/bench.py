@@ -9,8 +9,8 @@ spinning sessions are timed one model after another (an idle spinning session sl
 ``period_ms`` > 0 times a paced stream instead, one model after another: no untimed run, and before each
 timed call the CPU idles for what is left of the period after that model's previous call (a camera at
 1000 / period_ms Hz with nothing else to do). Measured on this 2-core VM, an idle gap makes the next run
-markedly slower (MS-YOLO INT8 at 320: 13.7 ms back to back, 20.3 ms at 30 Hz, one thread-pool session
-alone): the idle cores are handed back and must be woken.
+markedly slower (MS-YOLO INT8 at 320, 2 threads: 15.3 ms back to back, 19.3 ms at 30 Hz; spinning 10.7
+and 14.9 ms): the idle cores are handed back and must be woken.
 """
 
 from __future__ import annotations

@@ -285,7 +285,7 @@ def _tuned_confirm(text: str, class_names: Sequence[str], p: Path) -> dict[str, 
             raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_confirm names {k!r}, not one of the "
                              f"model's classes {list(class_names)}")
         try:
-            out[k] = parse_confirm_rule(v if isinstance(v, str) else "")
+            out[k] = parse_confirm_rule(v if isinstance(v, str) else repr(v))
         except ValueError as e:
             raise ModelError(f"detector model {str(p)!r}: bad metadata: semmap_confirm {k}: {e}") from None
     return out
@@ -296,9 +296,10 @@ class OnnxDetector:
 
     ``threads`` is onnxruntime's intra-op thread count (1 keeps one core free for mapping); ``spin`` lets
     its worker threads busy-wait for work instead of sleeping (faster with ``threads`` > 1, measured
-    10.5 vs 15 ms for MS-YOLO INT8 at 320 on 2 cores, but it burns the other core); ``conf`` is
+    10.7 vs 15.3 ms for MS-YOLO INT8 at 320 on 2 cores, but it burns the other core); ``conf`` is
     the minimum class score (None: the model's tuned ``semmap_conf`` metadata, else 0.25), ``iou`` the
-    same-class NMS overlap, ``max_det`` the most instances kept.
+    same-class NMS overlap, ``max_det`` the most instances kept; ``rules=False`` ignores the model's tuned
+    registrar rules (``semmap_confirm``, see ``class_confirm``).
     Raises :class:`engine.errors.ModelError` for a missing, corrupt or wrongly shaped model.
     """
 
@@ -310,6 +311,7 @@ class OnnxDetector:
         iou: float = 0.7,
         max_det: int = 100,
         spin: bool = False,
+        rules: bool = True,
     ) -> None:
         if threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
@@ -348,7 +350,7 @@ class OnnxDetector:
         """The registrar's (N, M) confirmation rule tuned for this detector, per class (``semmap_confirm``
         metadata; written by ``semmap model set-confirm``). The detector does not apply it: whoever maps its
         detections does (the service and ``semmap eval``), unless told another rule."""
-        if "semmap_confirm" in self.info.metadata:
+        if rules and "semmap_confirm" in self.info.metadata:
             self.class_confirm = _tuned_confirm(self.info.metadata["semmap_confirm"], self.class_names, p)
 
     def threshold(self, class_name: str) -> float:

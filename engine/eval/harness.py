@@ -79,7 +79,8 @@ class EvalConfig:
     """Detector confidence threshold for every method (None: the model's own, see OnnxDetector; the oracle's
     detections are all kept)."""
     confirm: tuple[int, int] | None = None
-    """semmap's (N, M) confirmation rule for every class (None: the per-class defaults)."""
+    """semmap's (N, M) confirmation rule for every class (None: the model's tuned ``semmap_confirm`` rules,
+    else the per-class defaults)."""
     variants: tuple[Variant, ...] = ()
     """Extra semmap runs on the same frames and detections, scored like methods (a parameter sweep)."""
 

@@ -136,3 +136,32 @@ def test_set_confirm_stores_rules_that_the_detector_reads_and_can_remove_them(
     assert main(["model", "set-confirm", str(model), "none"]) == 0
     plain = OnnxDetector(model)
     assert plain.class_confirm == {} and "semmap_confirm_note" not in plain.info.metadata
+
+
+def test_set_confirm_repairs_broken_rules_and_never_leaves_a_half_written_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    import onnx
+
+    from engine.detect.onnx_detector import OnnxDetector
+    from engine.errors import ModelError
+
+    model = tmp_path / "m.onnx"
+    shutil.copy(Path(__file__).parents[2] / "models" / "weights" / "msyolo-320-int8.onnx", model)
+    m = onnx.load(str(model))
+    for p in m.metadata_props:
+        if p.key == "semmap_confirm":
+            p.value = '{"door": "eight of ten"}'
+    onnx.save(m, str(model))
+    with pytest.raises(ModelError, match="semmap_confirm door"):
+        OnnxDetector(model)
+    assert main(["model", "set-confirm", str(model), "door=3/4"]) == 0
+    fixed = OnnxDetector(model)
+    assert fixed.class_confirm == {"door": (3, 4)}
+    assert "semmap_confirm_note" not in fixed.info.metadata  # the old note described other rules
+    assert main(["model", "set-confirm", str(model), "door=3/4,door=5/8"]) == 2
+    assert "each class once" in capsys.readouterr().err
+    assert main(["model", "set-confirm", str(model), "none", "--note", "why"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]  # no temporary files left
