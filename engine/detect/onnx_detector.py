@@ -333,7 +333,6 @@ class OnnxDetector:
         # mapping (and any other session) needs. Without it a second thread buys almost nothing for the INT8
         # model (each of its ~100 small ops pays a thread wake-up), so the service runs one thread.
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
-        self.spin = spin
         try:
             self.session = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
