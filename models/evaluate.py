@@ -5,6 +5,12 @@
 Runs ultralytics' segmentation validator (the same metric code the trainer reports; an ONNX file runs on
 onnxruntime through ultralytics' backend) at the model's input size, conf 0.001, IoU 0.7, as ultralytics
 validates. Several weights are evaluated on the same images and printed side by side.
+
+``--by-size`` adds mask AP50 per object size, COCO-style (small < 32^2, medium 32^2-96^2, large > 96^2 pixels
+of the label's area in the dataset's image; in a range, ground truth of other sizes and detections matched to
+it are ignored, 101-point interpolation). It runs the ONNX file through semmap's own detector
+(``engine.detect.OnnxDetector``: the service's letterbox, decode, NMS and masks at conf 0.01), so it also
+checks that the deployed path scores what ultralytics' validator does.
 """
 
 from __future__ import annotations
@@ -37,6 +43,123 @@ def evaluate(weights: Path, data: Path, imgsz: int, split: str = "val") -> dict[
     return out
 
 
+SIZE_RANGES = {"all": (0.0, float("inf")), "small": (0.0, 32.0**2), "medium": (32.0**2, 96.0**2),
+               "large": (96.0**2, float("inf"))}
+
+
+def _ap101(tp: Any, scores: Any, n_gt: int) -> float:
+    import numpy as np
+
+    if n_gt == 0:
+        return float("nan")
+    if len(scores) == 0:
+        return 0.0
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    hits = np.asarray(tp, dtype=np.float64)[order]
+    ctp, cfp = np.cumsum(hits), np.cumsum(1.0 - hits)
+    recall = ctp / n_gt
+    precision = ctp / np.maximum(ctp + cfp, 1e-12)
+    precision = np.maximum.accumulate(precision[::-1])[::-1]  # the precision envelope
+    idx = np.searchsorted(recall, np.linspace(0.0, 1.0, 101), side="left")
+    return float(np.mean([precision[i] if i < len(precision) else 0.0 for i in idx]))
+
+
+def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float = 0.01,
+                     iou: float = 0.5) -> dict[str, Any]:
+    """Mask AP at ``iou`` per class and size range, from semmap's detector on ``split``'s labelled images."""
+    import cv2
+    import numpy as np
+    import yaml
+
+    from engine.detect.onnx_detector import OnnxDetector
+
+    if weights.suffix != ".onnx":
+        raise SystemExit(f"semmap: error: --by-size needs an .onnx file, got {weights}")
+    cfg = yaml.safe_load(data.read_text())
+    root = Path(cfg.get("path") or data.parent)
+    names = [cfg["names"][k] for k in sorted(cfg["names"])]
+    det = OnnxDetector(weights, conf=conf, threads=2)
+    det.class_conf = {}
+    images = sorted((root / cfg[split]).glob("*.jpg"))
+    if not images:
+        raise SystemExit(f"semmap: error: no .jpg images under {root / cfg[split]}")
+    # per class and range: [(score, matched, pred_area)], GT count
+    rec: dict[tuple[str, str], list[tuple[float, int]]] = {}
+    n_gt: dict[tuple[str, str], int] = {}
+    n_instances = 0
+    for img_path in images:
+        bgr = cv2.imread(str(img_path))
+        if bgr is None:
+            raise SystemExit(f"semmap: error: cannot read {img_path}")
+        h, w = bgr.shape[:2]
+        out = det(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        label = root / "labels" / Path(cfg[split]).name / (img_path.stem + ".txt")
+        gts: list[tuple[str, Any]] = []
+        for line in (label.read_text().splitlines() if label.exists() else []):
+            v = line.split()
+            poly = (np.asarray(v[1:], dtype=np.float64).reshape(-1, 2) * [w, h]).round().astype(np.int32)
+            m = np.zeros((h, w), np.uint8)
+            cv2.fillPoly(m, [poly], 1)
+            gts.append((names[int(v[0])], m.astype(bool)))
+        n_instances += len(gts)
+        for c in names:
+            g = [m for n, m in gts if n == c]
+            p = [i for i in range(len(out)) if out.class_names[i] == c]
+            p.sort(key=lambda i: -float(out.scores[i]))
+            ious = np.array([[(out.masks[i] & gm).sum() / max((out.masks[i] | gm).sum(), 1) for gm in g] for i in p])
+            g_area = np.array([gm.sum() for gm in g], dtype=np.float64)
+            for rname, (lo, hi) in SIZE_RANGES.items():
+                ignore = ~((g_area >= lo) & (g_area < hi)) if len(g) else np.zeros(0, bool)
+                n_gt[(c, rname)] = n_gt.get((c, rname), 0) + int((~ignore).sum())
+                taken = np.zeros(len(g), bool)
+                rows = rec.setdefault((c, rname), [])
+                for k, i in enumerate(p):
+                    best, best_iou = -1, iou
+                    for j in sorted(range(len(g)), key=lambda j: bool(ignore[j])):  # real GT before ignored
+                        if taken[j] or ious[k, j] < best_iou:
+                            continue
+                        if best >= 0 and not ignore[best] and ignore[j]:
+                            break
+                        best, best_iou = j, ious[k, j]
+                    if best >= 0:
+                        taken[best] = True
+                        if not ignore[best]:
+                            rows.append((float(out.scores[i]), 1))
+                        continue
+                    area = float(out.masks[i].sum())
+                    if lo <= area < hi:
+                        rows.append((float(out.scores[i]), 0))
+    result: dict[str, Any] = {"weights": str(weights), "split": split, "images": len(images),
+                              "instances": n_instances, "conf": conf, "iou": iou, "mask_ap50": {}}
+    for rname in SIZE_RANGES:
+        per = {}
+        for c in names:
+            rows = rec.get((c, rname), [])
+            ap = _ap101([t for _, t in rows], [s for s, _ in rows], n_gt.get((c, rname), 0))
+            per[c] = {"ap50": None if ap != ap else ap, "instances": n_gt.get((c, rname), 0)}
+        valid = [v["ap50"] for v in per.values() if v["ap50"] is not None]
+        result["mask_ap50"][rname] = {"mAP50": float(np.mean(valid)) if valid else None,
+                                      "instances": sum(v["instances"] for v in per.values()), "per_class": per}
+    return result
+
+
+def _size_table(results: list[dict[str, Any]]) -> str:
+    lines = [f"mask AP50 by object size (semmap's detector, conf {results[0]['conf']}; small < 32^2 px, "
+             f"large > 96^2 px in the dataset's images)",
+             f"{'weights':<34} {'class':<18} " + " ".join(f"{r:>13}" for r in SIZE_RANGES)]
+    for r in results:
+        name = Path(r["weights"]).name
+        for c in ["all", *r["mask_ap50"]["all"]["per_class"]]:
+            cells = []
+            for k in SIZE_RANGES:
+                part = r["mask_ap50"][k]
+                ap = part["mAP50"] if c == "all" else part["per_class"][c]["ap50"]
+                n = part["instances"] if c == "all" else part["per_class"][c]["instances"]
+                cells.append(f"{'-' if ap is None else f'{ap:.3f}':>6} ({n:>4})")
+            lines.append(f"{name if c == 'all' else '':<34} {c:<18} " + " ".join(cells))
+    return "\n".join(lines)
+
+
 def _table(results: list[dict[str, Any]]) -> str:
     lines = []
     head = f"{'weights':<34} {'part':<5} {'class':<18} {'P':>6} {'R':>6} {'mAP50':>6} {'50-95':>6}"
@@ -58,6 +181,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder holding data.yaml")
     p.add_argument("--imgsz", type=int, default=320)
     p.add_argument("--split", default="val")
+    p.add_argument("--by-size", action="store_true",
+                   help="also mask AP50 per object size (small/medium/large), from semmap's own detector (.onnx)")
     p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
                    help="JSON: printed after the table, or written to PATH")
 
@@ -77,6 +202,12 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"semmap: error: weights {w!r} do not exist")
         results.append(evaluate(wp, data_yaml, a.imgsz, a.split))
     print(_table(results))
+    if a.by_size:
+        sized = [evaluate_by_size(Path(w), data_yaml, a.split) for w in a.weights]
+        print()
+        print(_size_table(sized))
+        for r, z in zip(results, sized, strict=True):
+            r["mask_ap50_by_size"] = z
     payload = json.dumps(results if len(results) > 1 else results[0], indent=2) + "\n"
     if a.json_path == "-":
         print(payload, end="")

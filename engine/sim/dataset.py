@@ -8,7 +8,8 @@ Layout (what ``ultralytics`` reads)::
     OUT/manifest.json             which building seeds went to which split, counts per class
 
 Train and validation frames come from different buildings, so validation buildings are unseen.
-Polygons are the outer contours of the ground-truth instance masks (largest part of each mask).
+Polygons are the outer contours of the ground-truth instance masks; an instance seen in pieces keeps
+every piece, joined into one polygon (see :func:`mask_polygon`).
 """
 
 from __future__ import annotations
@@ -29,16 +30,46 @@ from engine.sim.robot import RobotConfig, T_from_xyyaw, patrol
 from engine.sim.world import generate_world
 
 
-def mask_polygon(mask: NDArray[np.bool_], epsilon_px: float = 1.0) -> NDArray[np.float64] | None:
-    """The largest outer contour of ``mask`` as (N, 2) pixel coordinates, simplified; None if < 3 points."""
+def mask_polygon(
+    mask: NDArray[np.bool_], epsilon_px: float = 1.0, min_part_px: int = 20
+) -> NDArray[np.float64] | None:
+    """The outer contour of ``mask`` as one (N, 2) polygon of pixel coordinates, simplified; None if < 3 points.
+
+    An instance seen in pieces (an open door's two jambs when its lintel is out of view, a bin behind a
+    chair leg) keeps every piece of at least ``min_part_px`` pixels: the pieces are joined into one polygon
+    by zero-width bridges between their nearest points, as Ultralytics' own COCO converter does
+    (``merge_multi_segment``), so a label covers the whole instance rather than its largest piece.
+    """
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not contours:
+    parts: list[NDArray[np.float64]] = []
+    for c in sorted(contours, key=cv2.contourArea, reverse=True):
+        if parts and cv2.contourArea(c) < min_part_px:
+            continue
+        c = cv2.approxPolyDP(c, epsilon_px, True).reshape(-1, 2)
+        if len(c) >= 3:
+            parts.append(c.astype(np.float64))
+    if not parts:
         return None
-    c = max(contours, key=cv2.contourArea)
-    c = cv2.approxPolyDP(c, epsilon_px, True).reshape(-1, 2)
-    if len(c) < 3:
-        return None
-    return c.astype(np.float64)
+    return parts[0] if len(parts) == 1 else _bridge(parts)
+
+
+def _bridge(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """Closed polygons -> one polygon visiting each in turn (nearest next) through zero-width bridges."""
+    order, rest = [parts[0]], parts[1:]
+    while rest:  # chain each next piece to the nearest one already in
+        last = order[-1]
+        k = min(range(len(rest)), key=lambda i: float(np.min(np.linalg.norm(last[:, None] - rest[i][None], axis=2))))
+        order.append(rest.pop(k))
+
+    def walk(k: int, entry: int) -> list[NDArray[np.float64]]:
+        ring = np.roll(order[k], -entry, axis=0)
+        if k + 1 == len(order):
+            return [ring, ring[:1]]
+        d = np.linalg.norm(ring[:, None] - order[k + 1][None], axis=2)
+        x, e = np.unravel_index(int(np.argmin(d)), d.shape)
+        return [ring[: x + 1], *walk(k + 1, int(e)), ring[x:], ring[:1]]
+
+    return np.concatenate(walk(0, 0))
 
 
 def _views_with_objects(world: Any, poses: NDArray[np.float64], n: int, rng: np.random.Generator) -> list[int]:

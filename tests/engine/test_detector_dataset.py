@@ -94,3 +94,34 @@ def test_labelme_unknown_label_or_line_shape_is_an_input_error(tmp_path: Path) -
     (tmp_path / "c.json").write_text("{not json")
     with pytest.raises(InputError, match="expected a Labelme JSON"):
         labelme_to_yolo(tmp_path / "c.json")
+
+
+def test_an_instance_seen_in_pieces_is_labelled_whole() -> None:
+    """An open door with its lintel out of view is two jambs: the label must cover both, as one polygon
+    (the earlier exporter kept the largest piece, labelling one jamb a door and the other background)."""
+    import cv2
+    import numpy as np
+
+    from engine.sim.dataset import mask_polygon
+
+    mask = np.zeros((120, 160), bool)
+    mask[10:100, 20:32] = True  # left jamb
+    mask[10:100, 120:134] = True  # right jamb, the larger piece
+    mask[110:113, 70:73] = True  # 9 px of noise: below min_part_px, dropped
+    poly = mask_polygon(mask)
+    assert poly is not None
+    filled = np.zeros(mask.shape, np.uint8)
+    cv2.fillPoly(filled, [np.round(poly).astype(np.int32)], 1)
+    both = mask.copy()
+    both[110:113, 70:73] = False
+    covered = (filled.astype(bool) & both).sum() / both.sum()
+    assert covered > 0.97, covered
+    assert filled[10:100, 20:32].mean() > 0.95 and filled[10:100, 120:134].mean() > 0.95
+    # The bridge between the pieces has no area: the gap between the jambs stays background.
+    assert filled[30:90, 40:110].mean() < 0.02
+    assert not filled[110:113, 70:73].any()
+
+    one = np.zeros((60, 80), bool)
+    one[10:40, 10:40] = True
+    square = mask_polygon(one)
+    assert square is not None and len(square) == 4  # a single piece is labelled as before

@@ -1,0 +1,60 @@
+"""`semmap model eval --by-size`: COCO-style mask AP50 per object size through semmap's own detector."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import pytest
+
+from engine.detect.onnx_detector import resolve_model_path
+from engine.sim.dataset import export_yolo_seg
+from models.evaluate import SIZE_RANGES, _ap101, evaluate_by_size
+
+
+def test_ap101_matches_a_hand_computed_ranking() -> None:
+    assert _ap101([1, 1], [0.9, 0.8], 2) == pytest.approx(1.0)
+    # TP, FP, TP over 2 objects: precision 1 up to recall 0.5 (51 of the 101 points), 2/3 beyond (50 points).
+    assert _ap101([1, 0, 1], [0.9, 0.8, 0.7], 2) == pytest.approx((51 + 50 * 2 / 3) / 101)
+    # The ranking is by score, not by the order given.
+    assert _ap101([1, 0, 1], [0.7, 0.8, 0.9], 2) == pytest.approx((51 + 50 * 2 / 3) / 101)
+    assert _ap101([1], [0.5], 4) == pytest.approx(26 / 101)  # recall 0.25 at best
+    assert _ap101([], [], 3) == 0.0
+    assert math.isnan(_ap101([], [], 0))
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ds") / "d"
+    export_yolo_seg(out, n_images=8, val_fraction=0.5, images_per_building=4)
+    return out
+
+
+def test_sizes_partition_the_instances_and_wrong_labels_score_lower(tiny_dataset: Path, tmp_path: Path) -> None:
+    model = resolve_model_path("model")
+    good = evaluate_by_size(model, tiny_dataset / "data.yaml")
+    ranges = good["mask_ap50"]
+    assert good["images"] == 4 and good["instances"] > 0
+    assert ranges["all"]["instances"] == good["instances"]
+    assert sum(ranges[r]["instances"] for r in ("small", "medium", "large")) == good["instances"]
+    for r in SIZE_RANGES:
+        for v in ranges[r]["per_class"].values():
+            assert v["ap50"] is None or 0.0 <= v["ap50"] <= 1.0
+    assert ranges["all"]["mAP50"] is not None and ranges["all"]["mAP50"] > 0.2
+
+    # The same images with every label moved to another class: the detector's masks now match nothing.
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_dataset, bad)
+    (bad / "data.yaml").write_text((tiny_dataset / "data.yaml").read_text().replace(str(tiny_dataset), str(bad)))
+    for f in (bad / "labels" / "val").glob("*.txt"):
+        lines = [ln.split(" ", 1) for ln in f.read_text().splitlines()]
+        f.write_text("".join(f"{(int(c) + 1) % 6} {rest}\n" for c, rest in lines))
+    wrong = evaluate_by_size(model, bad / "data.yaml")
+    assert wrong["instances"] == good["instances"]
+    assert wrong["mask_ap50"]["all"]["mAP50"] < 0.5 * ranges["all"]["mAP50"]
+
+
+def test_by_size_refuses_a_checkpoint(tiny_dataset: Path) -> None:
+    with pytest.raises(SystemExit, match=r"needs an \.onnx file"):
+        evaluate_by_size(Path("w.pt"), tiny_dataset / "data.yaml")
