@@ -64,9 +64,50 @@ def _ap101(tp: Any, scores: Any, n_gt: int) -> float:
     return float(np.mean([precision[i] if i < len(precision) else 0.0 for i in idx]))
 
 
+def match_in_range(ious: Any, gt_area: Any, pred_area: Any, scores: Any, lo: float, hi: float,
+                   iou: float = 0.5) -> tuple[list[tuple[float, int]], int]:
+    """One image, one class, one size range, as ``COCOeval.evaluateImg`` does it: detections (rows of ``ious``,
+    any order) matched greedily by score to ground truth (columns) at IoU >= ``iou``, preferring ground truth
+    in the range; ground truth outside ``lo <= area < hi`` is ignored, and so are detections matched to it or
+    left unmatched with their own area outside the range. Returns ((score, 1 = TP / 0 = FP), ...) and the
+    number of ground-truth objects in the range."""
+    import numpy as np
+
+    g_area = np.asarray(gt_area, dtype=np.float64).reshape(-1)
+    ignore = ~((g_area >= lo) & (g_area < hi))
+    order_gt = sorted(range(len(g_area)), key=lambda j: bool(ignore[j]))  # in-range ground truth first
+    taken = np.zeros(len(g_area), bool)
+    rows: list[tuple[float, int]] = []
+    for k in sorted(range(len(scores)), key=lambda k: -float(scores[k])):
+        best, best_iou = -1, iou
+        for j in order_gt:
+            if taken[j] or ious[k][j] < best_iou:
+                continue
+            if best >= 0 and not ignore[best] and ignore[j]:
+                break
+            best, best_iou = j, float(ious[k][j])
+        if best >= 0:
+            taken[best] = True
+            if not ignore[best]:
+                rows.append((float(scores[k]), 1))
+        elif lo <= float(pred_area[k]) < hi:
+            rows.append((float(scores[k]), 0))
+    return rows, int((~ignore).sum())
+
+
+def _label_dir(images_dir: Path) -> Path:
+    """Ultralytics' rule: the last ``images`` in the path becomes ``labels``."""
+    parts = list(images_dir.parts)
+    if "images" not in parts:
+        raise SystemExit(f"semmap: error: {images_dir} has no 'images' folder in its path; cannot find labels")
+    k = len(parts) - 1 - parts[::-1].index("images")
+    return Path(*parts[:k], "labels", *parts[k + 1:])
+
+
 def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float = 0.01,
                      iou: float = 0.5) -> dict[str, Any]:
-    """Mask AP at ``iou`` per class and size range, from semmap's detector on ``split``'s labelled images."""
+    """Mask AP at ``iou`` per class and size range (half-open: ``lo <= area < hi`` pixels), from semmap's
+    detector on ``split``'s labelled images."""
     import cv2
     import numpy as np
     import yaml
@@ -76,15 +117,26 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
     if weights.suffix != ".onnx":
         raise SystemExit(f"semmap: error: --by-size needs an .onnx file, got {weights}")
     cfg = yaml.safe_load(data.read_text())
-    root = Path(cfg.get("path") or data.parent)
-    names = [cfg["names"][k] for k in sorted(cfg["names"])]
+    root = Path(cfg.get("path") or ".")
+    if not root.is_absolute():
+        root = data.parent / root
+    from engine.classes import canonical_class
+
+    names = [canonical_class(str(cfg["names"][k])) for k in sorted(cfg["names"])]
+    if not isinstance(cfg.get(split), str):
+        raise SystemExit(f"semmap: error: data.yaml's {split!r} must be one folder, got {cfg.get(split)!r}")
+    images_dir = root / cfg[split]
+    labels_dir = _label_dir(images_dir)
     det = OnnxDetector(weights, conf=conf, threads=2)
     det.class_conf = {}
-    images = sorted((root / cfg[split]).glob("*.jpg"))
+    if list(det.class_names) != names:
+        raise SystemExit(f"semmap: error: the model's classes {list(det.class_names)} are not data.yaml's {names}")
+    images = sorted(images_dir.glob("*.jpg"))
     if not images:
-        raise SystemExit(f"semmap: error: no .jpg images under {root / cfg[split]}")
-    # per class and range: [(score, matched, pred_area)], GT count
-    rec: dict[tuple[str, str], list[tuple[float, int]]] = {}
+        raise SystemExit(f"semmap: error: no .jpg images under {images_dir}")
+    if not any(labels_dir.glob("*.txt")):
+        raise SystemExit(f"semmap: error: no label files under {labels_dir}")
+    rec: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (class, range) -> [(score, TP?)]
     n_gt: dict[tuple[str, str], int] = {}
     n_instances = 0
     for img_path in images:
@@ -93,10 +145,12 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
             raise SystemExit(f"semmap: error: cannot read {img_path}")
         h, w = bgr.shape[:2]
         out = det(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        label = root / "labels" / Path(cfg[split]).name / (img_path.stem + ".txt")
+        label = labels_dir / (img_path.stem + ".txt")
         gts: list[tuple[str, Any]] = []
         for line in (label.read_text().splitlines() if label.exists() else []):
             v = line.split()
+            if not v:
+                continue
             poly = (np.asarray(v[1:], dtype=np.float64).reshape(-1, 2) * [w, h]).round().astype(np.int32)
             m = np.zeros((h, w), np.uint8)
             cv2.fillPoly(m, [poly], 1)
@@ -105,30 +159,14 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
         for c in names:
             g = [m for n, m in gts if n == c]
             p = [i for i in range(len(out)) if out.class_names[i] == c]
-            p.sort(key=lambda i: -float(out.scores[i]))
-            ious = np.array([[(out.masks[i] & gm).sum() / max((out.masks[i] | gm).sum(), 1) for gm in g] for i in p])
-            g_area = np.array([gm.sum() for gm in g], dtype=np.float64)
+            ious = [[(out.masks[i] & gm).sum() / max((out.masks[i] | gm).sum(), 1) for gm in g] for i in p]
+            g_area = [float(gm.sum()) for gm in g]
+            p_area = [float(out.masks[i].sum()) for i in p]
+            scores = [float(out.scores[i]) for i in p]
             for rname, (lo, hi) in SIZE_RANGES.items():
-                ignore = ~((g_area >= lo) & (g_area < hi)) if len(g) else np.zeros(0, bool)
-                n_gt[(c, rname)] = n_gt.get((c, rname), 0) + int((~ignore).sum())
-                taken = np.zeros(len(g), bool)
-                rows = rec.setdefault((c, rname), [])
-                for k, i in enumerate(p):
-                    best, best_iou = -1, iou
-                    for j in sorted(range(len(g)), key=lambda j: bool(ignore[j])):  # real GT before ignored
-                        if taken[j] or ious[k, j] < best_iou:
-                            continue
-                        if best >= 0 and not ignore[best] and ignore[j]:
-                            break
-                        best, best_iou = j, ious[k, j]
-                    if best >= 0:
-                        taken[best] = True
-                        if not ignore[best]:
-                            rows.append((float(out.scores[i]), 1))
-                        continue
-                    area = float(out.masks[i].sum())
-                    if lo <= area < hi:
-                        rows.append((float(out.scores[i]), 0))
+                rows, n = match_in_range(ious, g_area, p_area, scores, lo, hi, iou)
+                rec.setdefault((c, rname), []).extend(rows)
+                n_gt[(c, rname)] = n_gt.get((c, rname), 0) + n
     result: dict[str, Any] = {"weights": str(weights), "split": split, "images": len(images),
                               "instances": n_instances, "conf": conf, "iou": iou, "mask_ap50": {}}
     for rname in SIZE_RANGES:
@@ -195,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     data_yaml = data / "data.yaml" if data.is_dir() else data
     if not data_yaml.is_file():
         raise SystemExit(f"semmap: error: no data.yaml at {data_yaml}")
+    if a.by_size and any(Path(w).suffix != ".onnx" for w in a.weights):
+        raise SystemExit("semmap: error: --by-size needs .onnx weights (it runs semmap's own detector)")
     results = []
     for w in a.weights:
         wp = Path(w)

@@ -117,9 +117,22 @@ def test_an_instance_seen_in_pieces_is_labelled_whole() -> None:
     covered = (filled.astype(bool) & both).sum() / both.sum()
     assert covered > 0.97, covered
     assert filled[10:100, 20:32].mean() > 0.95 and filled[10:100, 120:134].mean() > 0.95
-    # The bridge between the pieces has no area: the gap between the jambs stays background.
-    assert filled[30:90, 40:110].mean() < 0.02
+    # A bridge adds a 1-pixel line at most: the gap between the jambs stays background.
+    assert filled[10:100, 40:110].mean() < 0.02
     assert not filled[110:113, 70:73].any()
+
+    # Three pieces in a row: the middle one is entered by one bridge and left by another; every piece is
+    # covered, the gaps are not.
+    row = np.zeros((60, 200), bool)
+    for x0 in (10, 80, 150):
+        row[20:40, x0 : x0 + 30] = True
+    p3 = mask_polygon(row)
+    assert p3 is not None
+    f3 = np.zeros(row.shape, np.uint8)
+    cv2.fillPoly(f3, [np.round(p3).astype(np.int32)], 1)
+    for x0 in (10, 80, 150):
+        assert f3[20:40, x0 : x0 + 30].mean() > 0.97
+    assert f3[:, 45:75].mean() < 0.02 and f3[:, 115:145].mean() < 0.02
 
     one = np.zeros((60, 80), bool)
     one[10:40, 10:40] = True

@@ -10,7 +10,7 @@ import pytest
 
 from engine.detect.onnx_detector import resolve_model_path
 from engine.sim.dataset import export_yolo_seg
-from models.evaluate import SIZE_RANGES, _ap101, evaluate_by_size
+from models.evaluate import SIZE_RANGES, _ap101, _label_dir, evaluate_by_size, match_in_range
 
 
 def test_ap101_matches_a_hand_computed_ranking() -> None:
@@ -22,6 +22,29 @@ def test_ap101_matches_a_hand_computed_ranking() -> None:
     assert _ap101([1], [0.5], 4) == pytest.approx(26 / 101)  # recall 0.25 at best
     assert _ap101([], [], 3) == 0.0
     assert math.isnan(_ap101([], [], 0))
+
+
+def test_matching_in_a_size_range_follows_cocoeval() -> None:
+    small = (0.0, 100.0)
+    # Two detections on one object: the higher score is the TP, the other a FP (whatever the input order).
+    assert match_in_range([[0.6], [0.9]], [50], [50, 50], [0.3, 0.8], *small) == ([(0.8, 1), (0.3, 0)], 1)
+    # A detection on an object of another size is ignored, not a FP; the object is not counted.
+    assert match_in_range([[0.9]], [500], [500], [0.8], *small) == ([], 0)
+    # Unmatched detections count as FP only when their own area is in the range.
+    assert match_in_range([[0.1], [0.1]], [50], [50, 500], [0.8, 0.7], *small) == ([(0.8, 0)], 1)
+    # Overlapping an in-range object (IoU 0.6) and a larger, ignored one (IoU 0.9): the in-range one is taken.
+    assert match_in_range([[0.9, 0.6]], [500, 50], [60], [0.8], *small) == ([(0.8, 1)], 1)
+    # Below the IoU threshold nothing matches.
+    assert match_in_range([[0.49]], [50], [50], [0.8], *small, iou=0.5) == ([(0.8, 0)], 1)
+    # Sizes are half-open: 100 px is not small.
+    assert match_in_range([[0.9]], [100], [100], [0.8], *small) == ([], 0)
+
+
+def test_labels_are_found_where_ultralytics_looks() -> None:
+    assert _label_dir(Path("/d/images/val")) == Path("/d/labels/val")
+    assert _label_dir(Path("/d/valid/images")) == Path("/d/valid/labels")
+    with pytest.raises(SystemExit, match="no 'images' folder"):
+        _label_dir(Path("/d/pictures/val"))
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +78,12 @@ def test_sizes_partition_the_instances_and_wrong_labels_score_lower(tiny_dataset
     assert wrong["mask_ap50"]["all"]["mAP50"] < 0.5 * ranges["all"]["mAP50"]
 
 
-def test_by_size_refuses_a_checkpoint(tiny_dataset: Path) -> None:
+def test_by_size_refuses_a_checkpoint_and_a_dataset_without_labels(tiny_dataset: Path, tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match=r"needs an \.onnx file"):
         evaluate_by_size(Path("w.pt"), tiny_dataset / "data.yaml")
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_dataset, bare)
+    (bare / "data.yaml").write_text((tiny_dataset / "data.yaml").read_text().replace(str(tiny_dataset), str(bare)))
+    shutil.rmtree(bare / "labels" / "val")
+    with pytest.raises(SystemExit, match="no label files"):
+        evaluate_by_size(resolve_model_path("model"), bare / "data.yaml")
