@@ -28,8 +28,9 @@ class Settings(BaseSettings):
     detector_threads: int = Field(default=1, ge=1, le=64, description="onnxruntime threads of the server's detector")
     detector_spin: bool = Field(
         default=False,
-        description="let the detector's onnxruntime threads busy-wait (with detector_threads 2: MS-YOLO INT8 "
-        "about 1.4x faster per frame, but the spinning thread takes the core that mapping would use)",
+        description="let the detector's onnxruntime threads busy-wait while a frame is detected (they stop when it "
+        "is done; with detector_threads 2: MS-YOLO INT8 about 1.4x faster per frame, but during detection the "
+        "spinning thread holds the core that mapping would use)",
     )
     detector_conf: float | None = Field(
         default=None, ge=0, le=1,

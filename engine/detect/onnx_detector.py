@@ -295,8 +295,9 @@ class OnnxDetector:
     """YOLOv8-seg ONNX model on onnxruntime. Call it with an RGB uint8 image (H, W, 3).
 
     ``threads`` is onnxruntime's intra-op thread count (1 keeps one core free for mapping); ``spin`` lets
-    its worker threads busy-wait for work instead of sleeping (faster with ``threads`` > 1, measured
-    10.7 vs 15.3 ms for MS-YOLO INT8 at 320 on 2 cores, but it burns the other core); ``conf`` is
+    its worker threads busy-wait for work instead of sleeping while a frame is being detected, and stop as
+    soon as it is done (``session.force_spinning_stop``): faster with ``threads`` > 1, measured 10.7 vs
+    15.3 ms for MS-YOLO INT8 at 320 on 2 cores, and no CPU burnt between frames; ``conf`` is
     the minimum class score (None: the model's tuned ``semmap_conf`` metadata, else 0.25), ``iou`` the
     same-class NMS overlap, ``max_det`` the most instances kept; ``rules=False`` ignores the model's tuned
     registrar rules (``semmap_confirm``, see ``class_confirm``).
@@ -331,8 +332,12 @@ class OnnxDetector:
         so.log_severity_level = 3
         # Busy-waiting is off by default: on a 2-core robot computer the spinning pool steals the core that
         # mapping (and any other session) needs. Without it a second thread buys almost nothing for the INT8
-        # model (each of its ~100 small ops pays a thread wake-up), so the service runs one thread.
+        # model (each of its ~100 small ops pays a thread wake-up), so the service runs one thread. With it,
+        # the pool stops spinning the moment a run returns (onnxruntime's own default spins on after a run):
+        # same latency within a run, none of the idle busy-wait that slowed other sessions between frames.
         so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spin else "0")
+        if spin:
+            so.add_session_config_entry("session.force_spinning_stop", "1")
         try:
             self.session = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types

@@ -49,6 +49,7 @@ def test_detector_threading_settings_reach_onnxruntime(monkeypatch: pytest.Monke
     assert detect is not None
     so = detect.model.session.get_session_options()
     assert so.intra_op_num_threads == 2 and so.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    assert so.get_session_config_entry("session.force_spinning_stop") == "1"  # no busy-wait between frames
     monkeypatch.setenv("SEMMAP_DETECTOR_THREADS", "0")
     with pytest.raises(ValidationError, match="detector_threads"):
         Settings()
