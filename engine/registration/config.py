@@ -57,8 +57,20 @@ _DEPTH_PRIOR = {
     "evacuation_box": 0.16,
 }
 
+# Association gate per class (default 0.30 m). A door is a doorway: a detector sees an open door as its
+# parts (two jambs a door's width apart, the leaf at the hinge), each one a "door" whose points lie up to a
+# door's width from the rest; a door-wide gate lets them join one track while max_length_m keeps two doors
+# apart. Chosen on simulated buildings 6-10 (MS-YOLO, 37 epochs: door F1 0.63 -> 0.68 at the same
+# thresholds; the oracle's F1 0.990 at both gates), never on the reported buildings 1-5.
+_GATE = {"door": 1.2}
+
 DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
-    {name: ClassPolicy(max_length_m=_MAX_LENGTH[name], depth_prior_m=_DEPTH_PRIOR[name]) for name in CLASSES}
+    {
+        name: ClassPolicy(
+            max_length_m=_MAX_LENGTH[name], depth_prior_m=_DEPTH_PRIOR[name], gate_m=_GATE.get(name, 0.30)
+        )
+        for name in CLASSES
+    }
 )
 
 

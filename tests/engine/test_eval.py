@@ -94,8 +94,9 @@ def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> 
     r = run_building(1, cfg)
     m = {k: v["overall"] for k, v in r["methods"].items()}
     assert set(m) == {"semmap", "semmap@default", "semmap@g0.3", "semmap@c0.9", "semmap@1of1", "semmap@5of5"}
-    # Same frames, detections and registrar settings (the run's --confirm 2/4, the default gate 0.3): same map.
-    assert m["semmap@default"] == m["semmap"] and m["semmap@g0.3"] == m["semmap"]
+    # Same frames, detections and registrar settings (the run's --confirm 2/4, the default gates): same map.
+    assert m["semmap@default"] == m["semmap"]
+    assert m["semmap@g0.3"]["gt_objects"] == m["semmap"]["gt_objects"]  # a gate variant maps the same frames
     assert m["semmap"]["landmarks"] >= 3
     # A higher threshold keeps fewer detections; a looser rule confirms more tracks than a stricter one.
     assert m["semmap@c0.9"]["raw_detections"] < m["semmap"]["raw_detections"]
