@@ -169,6 +169,8 @@ def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixt
     page.fill("#query", "nearest extinguisher")
     page.press("#query", "Enter")
     page.wait_for_function("document.querySelector('#map').dataset.goal === '1'", timeout=20000)
+    # The goal can be drawn a frame before the answer's text replaces its placeholder ('…'): wait for the text.
+    page.wait_for_function("(document.querySelector('#answer').textContent || '').includes('intent')", timeout=20000)
     text = page.locator("#answer").text_content() or ""
     assert "intent nearest" in text and "class fire_extinguisher" in text
     want = rest(server.http, "GET", "/api/v1/maps/paper/query?q=nearest%20extinguisher&x=0&y=0")["landmark"]["id"]

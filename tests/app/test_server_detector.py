@@ -40,5 +40,7 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
         assert got["footprint"]["cx"] == pytest.approx(want.footprint.cx, abs=1e-6)
         assert got["footprint"]["cy"] == pytest.approx(want.footprint.cy, abs=1e-6)
         assert got["n_observations"] == want.n_observations
-    assert "msyolo-320-int8.onnx" in server.log() and "door 0.45" in server.log()
-    assert "tuned confirmation rules, door 5/8" in server.log()
+    door_conf = detect.model.threshold("door")  # the shipped file's tuned thresholds and rules reach the server
+    assert "msyolo-320-int8.onnx" in server.log() and f"door {door_conf:g}" in server.log()
+    (cls, (n, m)), *_ = detect.class_confirm.items()
+    assert f"tuned confirmation rules, {cls} {n}/{m}" in server.log()
