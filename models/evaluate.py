@@ -96,12 +96,13 @@ def match_in_range(ious: Any, gt_area: Any, pred_area: Any, scores: Any, lo: flo
 
 
 def _label_dir(images_dir: Path) -> Path:
-    """Ultralytics' rule: the last ``images`` in the path becomes ``labels``."""
-    parts = list(images_dir.parts)
-    if "images" not in parts:
+    """Ultralytics' rule (``engine.detect.dataset.labels_dir``), or a clear error."""
+    from engine.detect.dataset import labels_dir
+
+    found = labels_dir(images_dir)
+    if found is None:
         raise SystemExit(f"semmap: error: {images_dir} has no 'images' folder in its path; cannot find labels")
-    k = len(parts) - 1 - parts[::-1].index("images")
-    return Path(*parts[:k], "labels", *parts[k + 1:])
+    return found
 
 
 def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float = 0.01,
@@ -112,7 +113,10 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
     import numpy as np
     import yaml
 
+    from engine.classes import canonical_class
+    from engine.detect.dataset import dataset_names
     from engine.detect.onnx_detector import OnnxDetector
+    from engine.errors import InputError
 
     if weights.suffix != ".onnx":
         raise SystemExit(f"semmap: error: --by-size needs an .onnx file, got {weights}")
@@ -120,9 +124,10 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
     root = Path(cfg.get("path") or ".")
     if not root.is_absolute():
         root = data.parent / root
-    from engine.classes import canonical_class
-
-    names = [canonical_class(str(cfg["names"][k])) for k in sorted(cfg["names"])]
+    try:
+        names = [canonical_class(n) for n in dataset_names(cfg, data)]
+    except InputError as e:
+        raise SystemExit(f"semmap: error: {e}") from None
     if not isinstance(cfg.get(split), str):
         raise SystemExit(f"semmap: error: data.yaml's {split!r} must be one folder, got {cfg.get(split)!r}")
     images_dir = root / cfg[split]

@@ -45,7 +45,8 @@ class DatasetReport:
                 "errors": self.errors, "ok": self.ok}
 
 
-def _names(data: dict[str, Any], path: Path) -> list[str]:
+def dataset_names(data: dict[str, Any], path: Path) -> list[str]:
+    """The class names of a parsed data.yaml (``names`` as a list or an {id: name} map numbered from 0)."""
     names = data.get("names")
     if isinstance(names, dict):
         keys = sorted(names)
@@ -83,7 +84,7 @@ def check_label_line(line: str, nc: int) -> str | None:
     return None
 
 
-def _labels_dir(img_dir: Path) -> Path | None:
+def labels_dir(img_dir: Path) -> Path | None:
     """``.../images/split`` -> ``.../labels/split`` (the last ``images`` part, as ultralytics maps it)."""
     parts = list(img_dir.parts)
     if "images" not in parts:
@@ -109,7 +110,7 @@ def validate_dataset(root: str | Path, expect_classes: tuple[str, ...] | None = 
         raise InputError(f"{data_yaml}: not valid YAML: {e}") from e
     if not isinstance(data, dict):
         raise InputError(f"{data_yaml}: expected a mapping with path/train/val/names")
-    names = _names(data, data_yaml)
+    names = dataset_names(data, data_yaml)
     base = Path(str(data.get("path") or data_yaml.parent))
     if not base.is_absolute():
         base = data_yaml.parent / base
@@ -132,7 +133,7 @@ def validate_dataset(root: str | Path, expect_classes: tuple[str, ...] | None = 
         if not img_dir.is_dir():
             report.errors.append(f"{img_dir}: {split} image folder missing")
             continue
-        label_dir = _labels_dir(img_dir)
+        label_dir = labels_dir(img_dir)
         if label_dir is None or not label_dir.is_dir():
             report.errors.append(f"{img_dir}: no labels folder (expected .../labels/<split> beside .../images/<split>)")
             continue
