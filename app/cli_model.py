@@ -305,6 +305,16 @@ def cmd_dataset_labelme(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_dataset_pack(args: argparse.Namespace) -> int:
+    from app.progress import Progress
+    from engine.detect import pack_dataset
+
+    r = pack_dataset(args.src, args.out, args.imgsz, args.quality, progress=Progress("pack", 1))
+    print(f"packed {r['images']} images ({r['instances']}) into {r['out']}: {r['bytes'] / 1e6:.1f} MB at "
+          f"{r['imgsz']} px, JPEG quality {r['quality']}")
+    return 0
+
+
 def add_model_commands(sub: Any) -> None:
     """Register ``semmap model`` on the top-level subparsers."""
     model = sub.add_parser("model", help="the MS-YOLO detector: info, train, export, eval, bench, dataset")
@@ -375,7 +385,7 @@ def add_model_commands(sub: Any) -> None:
     sr.add_argument("--note", default=None, help="how they were chosen (kept as semmap_confirm_note)")
     sr.set_defaults(func=cmd_set_confirm)
 
-    d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations")
+    d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations; pack a copy")
     dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
     v = dsub.add_parser("validate", help="bad polygons, class ids out of range, labels without images, class names")
     v.add_argument("dir", help="dataset folder holding data.yaml")
@@ -386,3 +396,12 @@ def add_model_commands(sub: Any) -> None:
     lm.add_argument("src", help="folder of Labelme .json files")
     lm.add_argument("--out", required=True, help="labels folder to write (one .txt per image)")
     lm.set_defaults(func=cmd_dataset_labelme)
+    pk = dsub.add_parser("pack", help="a shrunk copy (images at the training size) to carry to another machine",
+                         description="Copy a valid dataset with its images shrunk to --imgsz on the long side (the "
+                         "size the trainer letterboxes them to anyway) and re-encoded as JPEG; labels unchanged; "
+                         "the new data.yaml resolves its splits beside itself. See models/gpu_train.sh.")
+    pk.add_argument("src", help="dataset folder holding data.yaml")
+    pk.add_argument("--out", required=True, help="new folder to write")
+    pk.add_argument("--imgsz", type=int, default=320, help="long side in pixels (default 320); never enlarged")
+    pk.add_argument("--quality", type=int, default=85, help="JPEG quality 1-100 (default 85)")
+    pk.set_defaults(func=cmd_dataset_pack)

@@ -26,12 +26,38 @@ PAPER_AUGMENT: dict[str, float] = {
 }
 
 
+def read_results_csv(path: Path) -> dict[str, list[Any]]:
+    """``results.csv`` as {column: values} (numbers as floats), what ultralytics' trainer reads it as with polars."""
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.reader(f))
+    except OSError:
+        return {}
+    if not rows:
+        return {}
+
+    def value(v: str) -> Any:
+        try:
+            return float(v)
+        except ValueError:
+            return v
+
+    return {k: [value(r[i]) for r in rows[1:] if i < len(r)] for i, k in enumerate(rows[0])}
+
+
 def make_trainer(arch: str, overrides: dict[str, Any]) -> Any:
     from ultralytics.models.yolo.segment import SegmentationTrainer
 
     from models.msyolo import MSYOLO_YAML, YOLOV8_SEG_YAML, MSYOLOSeg
 
-    class MSYOLOTrainer(SegmentationTrainer):  # type: ignore[misc]
+    class Trainer(SegmentationTrainer):  # type: ignore[misc]
+        # ultralytics reads results.csv back with polars at every checkpoint, and polars is its one 50 MB
+        # dependency: the csv module does the same, so a machine without polars (a GPU box that takes only
+        # carried wheels) trains too. (With --no-plots nothing else imports polars.)
+        def read_results_csv(self) -> dict[str, list[Any]]:
+            return read_results_csv(Path(self.csv))
+
+    class MSYOLOTrainer(Trainer):
         def get_model(self, cfg: Any = None, weights: Any = None, verbose: bool = True) -> Any:
             model = self.set_model_names_for_load(MSYOLOSeg(MSYOLO_YAML, nc=self.data["nc"], verbose=verbose))
             if weights:
@@ -41,7 +67,7 @@ def make_trainer(arch: str, overrides: dict[str, Any]) -> Any:
     if arch == "msyolo":
         return MSYOLOTrainer(overrides={"model": str(MSYOLO_YAML), **overrides})
     if arch == "yolov8n-seg":
-        return SegmentationTrainer(overrides={"model": str(YOLOV8_SEG_YAML), **overrides})
+        return Trainer(overrides={"model": str(YOLOV8_SEG_YAML), **overrides})
     raise SystemExit(f"unknown --arch {arch!r}; choose msyolo or yolov8n-seg")
 
 
@@ -87,6 +113,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--device", default="cpu", help="cpu, or a CUDA device index such as 0 (see models/gpu.py)")
+    p.add_argument("--amp", action="store_true",
+                   help="mixed precision on CUDA (ultralytics' AMP check downloads a model: leave off when offline)")
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
+                   help="ultralytics' label and result plots (--no-plots: needs neither polars nor fonts)")
     p.add_argument("--project", default="runs/train")
     p.add_argument("--name", default=None, help="run folder name (default: the arch)")
     p.add_argument("--close-mosaic", type=int, default=3)
@@ -121,13 +152,13 @@ def main(argv: list[str] | None = None) -> int:
         "epochs": a.epochs,
         "batch": a.batch,
         "workers": a.workers,
-        "device": "cpu",
+        "device": a.device,
         "project": str(Path(a.project).resolve()),
         "name": name,
         "exist_ok": True,
         "pretrained": False,
-        "amp": False,
-        "plots": True,
+        "amp": a.amp,
+        "plots": a.plots,
         "val": a.val,
         "close_mosaic": a.close_mosaic,
         "patience": a.patience,

@@ -2,13 +2,20 @@
 
 - :class:`OnnxDetector` (``onnx_detector``): onnxruntime only (no torch); letterbox, decode, class-aware
   NMS, prototype masks at the frame's resolution; class names and input size from the model's metadata.
-- ``dataset``: check a YOLO-seg training set, convert Labelme polygons (the paper's annotations) to it.
+- ``dataset``: check a YOLO-seg training set, convert Labelme polygons (the paper's annotations) to it,
+  pack a shrunk copy to train on another machine.
 - ``bench``: latency medians of ONNX models on this CPU.
 
 Training, export and the architecture live in ``models/`` (torch + ultralytics, the ``train`` extra).
 """
 
-from engine.detect.dataset import DatasetReport, convert_labelme_folder, labelme_to_yolo, validate_dataset
+from engine.detect.dataset import (
+    DatasetReport,
+    convert_labelme_folder,
+    labelme_to_yolo,
+    pack_dataset,
+    validate_dataset,
+)
 from engine.detect.onnx_detector import ModelInfo, OnnxDetector, load_detector
 
 __all__ = [
@@ -18,5 +25,6 @@ __all__ = [
     "convert_labelme_folder",
     "labelme_to_yolo",
     "load_detector",
+    "pack_dataset",
     "validate_dataset",
 ]

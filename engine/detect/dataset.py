@@ -13,6 +13,7 @@ Labelme (the paper's annotation tool) stores one JSON per image with ``shapes`` 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -210,3 +211,70 @@ def convert_labelme_folder(src: str | Path, out_labels: str | Path) -> dict[str,
         (out / f"{Path(image).stem}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
         n += len(lines)
     return {"files": len(files), "instances": n}
+
+
+def pack_dataset(
+    src: str | Path,
+    out: str | Path,
+    imgsz: int = 320,
+    quality: int = 85,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """A smaller copy of a valid dataset for another machine: images shrunk to ``imgsz`` on the long side.
+
+    A trainer at ``--imgsz`` letterboxes every image to that size anyway, so shrinking beforehand loses only
+    what JPEG at ``quality`` loses (640x480 simulated frames: 86 KB each, about 13 KB at 320 and quality 85).
+    Labels are normalised polygons and are copied unchanged. The new ``data.yaml`` has no ``path``: the
+    splits resolve beside it wherever the folder is moved. Refuses a dataset with problems (see
+    :func:`validate_dataset`) and an ``out`` that already holds one.
+    """
+    import cv2
+
+    if imgsz < 32:
+        raise InputError(f"imgsz must be at least 32, got {imgsz}")
+    if not 1 <= quality <= 100:
+        raise InputError(f"quality must be in 1..100, got {quality}")
+    report = validate_dataset(src, expect_classes=None)
+    if not report.ok:
+        raise InputError(f"{src}: {len(report.errors)} problem(s), first: {report.errors[0]} "
+                         "(see `semmap model dataset validate`)")
+    out = Path(out)
+    if (out / "data.yaml").exists():
+        raise InputError(f"{out} already holds a dataset; choose another --out")
+    data_yaml = Path(src) / "data.yaml" if Path(src).is_dir() else Path(src)
+    data = yaml.safe_load(data_yaml.read_text())
+    base = Path(report.root)
+    jobs: list[tuple[str, Path, Path | None]] = []
+    for split in ("train", "val"):
+        img_dir = base / str(data[split])
+        lbl_dir = labels_dir(img_dir)
+        for p in sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+            lbl = lbl_dir / f"{p.stem}.txt" if lbl_dir is not None else None
+            jobs.append((split, p, lbl if lbl is not None and lbl.is_file() else None))
+    for split in ("train", "val"):
+        (out / "images" / split).mkdir(parents=True, exist_ok=True)
+        (out / "labels" / split).mkdir(parents=True, exist_ok=True)
+    nbytes = 0
+    for k, (split, img_path, lbl) in enumerate(jobs, 1):
+        img = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(f"{img_path}: not a readable image")
+        h, w = img.shape[:2]
+        s = imgsz / max(h, w)
+        if s < 1.0:
+            img = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if not ok:
+            raise InputError(f"{img_path}: could not encode it as JPEG")
+        (out / "images" / split / f"{img_path.stem}.jpg").write_bytes(buf.tobytes())
+        nbytes += len(buf)
+        if lbl is not None:
+            text = lbl.read_bytes()
+            (out / "labels" / split / lbl.name).write_bytes(text)
+            nbytes += len(text)
+        if progress:
+            progress(k, len(jobs))
+    names = "\n".join(f"  {i}: {n}" for i, n in enumerate(report.names))
+    (out / "data.yaml").write_text(f"train: images/train\nval: images/val\nnames:\n{names}\n")
+    return {"images": report.images, "instances": report.instances, "imgsz": imgsz, "quality": quality,
+            "bytes": nbytes, "out": str(out)}

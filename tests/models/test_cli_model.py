@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import cv2
+import numpy as np
 import pytest
+import yaml
 
 from app.cli import main
 from app.cli_model import argv_from_namespace
 from engine.classes import CLASSES
+from engine.detect import validate_dataset
 
 
 def test_arguments_are_handed_to_the_training_env_as_typed() -> None:
@@ -165,3 +169,48 @@ def test_set_confirm_repairs_broken_rules_and_never_leaves_a_half_written_file(
     assert "each class once" in capsys.readouterr().err
     assert main(["model", "set-confirm", str(model), "none", "--note", "why"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.onnx"]  # no temporary files left
+
+
+def _small_dataset(root: Path, sizes: dict[str, tuple[int, int]]) -> Path:
+    """A valid dataset: one image per split, of the given (width, height), with a label, plus one without."""
+    root.mkdir(parents=True)
+    names = "\n".join(f"  {i}: {c}" for i, c in enumerate(CLASSES))
+    (root / "data.yaml").write_text(f"path: {root}\ntrain: images/train\nval: images/val\nnames:\n{names}\n")
+    rng = np.random.default_rng(0)
+    for split, (w, h) in sizes.items():
+        (root / "images" / split).mkdir(parents=True)
+        (root / "labels" / split).mkdir(parents=True)
+        img = (rng.random((h, w, 3)) * 255).astype(np.uint8)
+        cv2.imwrite(str(root / "images" / split / "a.png"), img)
+        cv2.imwrite(str(root / "images" / split / "empty.jpg"), img)
+        (root / "labels" / split / "a.txt").write_text("1 0.1 0.1 0.4 0.1 0.4 0.6\n0 0.5 0.5 0.9 0.5 0.9 0.9\n")
+    return root
+
+
+def test_dataset_pack_shrinks_images_keeps_labels_and_resolves_where_it_is_moved(tmp_path: Path) -> None:
+    src = _small_dataset(tmp_path / "src", {"train": (640, 480), "val": (200, 100)})
+    out = tmp_path / "packed"
+    assert main(["model", "dataset", "pack", str(src), "--out", str(out), "--imgsz", "320", "--quality", "90"]) == 0
+    assert cv2.imread(str(out / "images" / "train" / "a.jpg")).shape == (240, 320, 3)  # long side 320
+    assert cv2.imread(str(out / "images" / "val" / "a.jpg")).shape == (100, 200, 3)  # never enlarged
+    assert (out / "images" / "train" / "empty.jpg").exists() and not (out / "labels" / "train" / "empty.txt").exists()
+    for split in ("train", "val"):
+        assert (out / "labels" / split / "a.txt").read_bytes() == (src / "labels" / split / "a.txt").read_bytes()
+    data = yaml.safe_load((out / "data.yaml").read_text())
+    assert "path" not in data and data["names"] == dict(enumerate(CLASSES))
+    moved = tmp_path / "elsewhere"
+    out.rename(moved)
+    report = validate_dataset(moved)
+    assert report.ok and report.images == {"train": 2, "val": 2} and report.instances["door"] == 2
+
+
+def test_dataset_pack_refuses_a_bad_dataset_and_an_occupied_out(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    src = _small_dataset(tmp_path / "src", {"train": (64, 48), "val": (64, 48)})
+    assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "a")]) == 0
+    assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "a")]) == 2
+    assert "already holds a dataset" in capsys.readouterr().err
+    (src / "labels" / "val" / "a.txt").write_text("7 0.1 0.1 0.4 0.1 0.4 0.6\n")
+    assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "b")]) == 2
+    assert "class id 7 out of range" in capsys.readouterr().err and not (tmp_path / "b").exists()
