@@ -310,7 +310,8 @@ def cmd_dataset_pack(args: argparse.Namespace) -> int:
     from engine.detect import pack_dataset
 
     r = pack_dataset(args.src, args.out, args.imgsz, args.quality, progress=Progress("pack", 1))
-    print(f"packed {r['images']} images ({r['instances']}) into {r['out']}: {r['bytes'] / 1e6:.1f} MB at "
+    print(f"packed {r['images']['train']} train + {r['images']['val']} val images "
+          f"({sum(r['instances'].values())} instances) into {r['out']}: {r['bytes'] / 1e6:.1f} MB at "
           f"{r['imgsz']} px, JPEG quality {r['quality']}")
     return 0
 
@@ -402,6 +403,7 @@ def add_model_commands(sub: Any) -> None:
                          "the new data.yaml resolves its splits beside itself. See models/gpu_train.sh.")
     pk.add_argument("src", help="dataset folder holding data.yaml")
     pk.add_argument("--out", required=True, help="new folder to write")
-    pk.add_argument("--imgsz", type=int, default=320, help="long side in pixels (default 320); never enlarged")
+    pk.add_argument("--imgsz", type=int, default=320,
+                    help="long side in pixels (default 320; at least the size you will train at); never enlarged")
     pk.add_argument("--quality", type=int, default=85, help="JPEG quality 1-100 (default 85)")
     pk.set_defaults(func=cmd_dataset_pack)

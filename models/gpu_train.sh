@@ -3,30 +3,51 @@
 # shipped weights, and bring back the checkpoints and curves. Export, tuning and evaluation then run here, on
 # the CPU, exactly as after a CPU run (models/weights/MODEL_CARD.md, "Training on a GPU").
 #
-# That machine has torch, torchvision, opencv-python-headless, onnx, matplotlib and scipy but no ultralytics,
-# and nothing can be fetched there; what travels (tracked + untracked-not-ignored files + carried paths) is
-# capped at 64 MiB, and models/weights alone is 54 MB. So, here, first:
+# That machine has torch, torchvision, onnx, onnxruntime, opencv-python-headless, matplotlib, scipy, pyyaml,
+# psutil, requests and pillow, but no ultralytics, and nothing can be fetched there; what travels (tracked +
+# untracked-not-ignored files + carried paths) is capped at 64 MiB, and models/weights alone is 54 MB. So, here:
 #
-#   semmap model dataset pack out/dataset2 --out .gpu/dataset        # images at 320: about 27 MB
-#   cp models/weights/msyolo-320.onnx .gpu/init.onnx                   # the warm start (skip: from scratch)
+#   semmap model dataset pack out/dataset2 --out .gpu/dataset          # images at 320: about 27 MB
+#   cp models/weights/msyolo-320.onnx .gpu/init-msyolo.onnx              # warm start (none: from scratch)
+#   cp models/weights/yolov8n-seg-320.onnx .gpu/init-yolov8n-seg.onnx    # only to train the baseline too
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
 #       --platform manylinux2014_x86_64 -d .gpu/whl ultralytics==8.4.190 ultralytics-thop==2.2.3
-#   git rm -r -q --cached models/weights && echo /models/weights/ >> .git/info/exclude   # keep them here
+#   git rm -r -q --cached models/weights && echo /models/weights/ >> .git/info/exclude   # files stay on disk
 #
 # then `run` with command "bash models/gpu_train.sh" (env before it: ARCH=yolov8n-seg, HOURS=0.1, ...),
-# carry [".gpu"], timeout_s 600; and afterwards, here: `git reset -q -- models/weights` and delete the
-# /models/weights/ line from .git/info/exclude. Leave HOURS well inside the call: the machine's start, the
-# transfers and the final validation count too. Checked here on the CPU with DEVICE=cpu and polars hidden.
+# carry [".gpu"], timeout_s 600. Until you undo the last step, DO NOT COMMIT (the index holds the weights'
+# deletion); undo it right after the call: `git reset -q -- models/weights` and delete the /models/weights/
+# line from .git/info/exclude; `git status --short models/weights` must print nothing. Leave HOURS well inside
+# the call: the machine's start, the transfers and the final validation count too. A failed or stopped run
+# still brings back what it has (last.pt first). Checked here on the CPU with DEVICE=cpu and polars hidden.
 set -euo pipefail
 : "${OUT:?run through the device tool, or set OUT to a folder for the results}"
 ARCH=${ARCH:-msyolo}
 HOURS=${HOURS:-0.11}
 DEVICE=${DEVICE:-0}
+IMGSZ=${IMGSZ:-320}
 BATCH=${BATCH:-64}
 WORKERS=${WORKERS:-12}
 PACK=${PACK:-.gpu}
 EXTRA=${EXTRA:-}
 [ -f "$PACK/dataset/data.yaml" ] || { echo "no $PACK/dataset/data.yaml: see the top of $0" >&2; exit 2; }
+
+log="$OUT/train.log"
+runs=$(mktemp -d)
+d="$runs/$ARCH"
+copy_back() {
+    local rc=$?
+    for f in last best; do cp "$d/weights/$f.pt" "$OUT/$ARCH-$f.pt" 2>/dev/null || true; done
+    for f in results.csv args.yaml curves.png; do cp "$d/$f" "$OUT/$ARCH-$f" 2>/dev/null || true; done
+    tail -n 5 "$d/results.csv" 2>/dev/null | cut -c1-200 || true
+    if [ "$rc" -ne 0 ]; then
+        echo "gpu_train.sh: failed (exit $rc); the log's end:" >&2
+        tail -n 60 "$log" >&2 || true
+    fi
+    echo "brought back: $(ls "$OUT" | tr '\n' ' ')"
+}
+trap copy_back EXIT
+trap 'exit 143' TERM INT
 
 if ! python3 -c 'import ultralytics' 2>/dev/null; then
     ls "$PACK"/whl/*.whl >/dev/null 2>&1 || { echo "no ultralytics and no $PACK/whl/*.whl: see $0" >&2; exit 2; }
@@ -35,22 +56,12 @@ if ! python3 -c 'import ultralytics' 2>/dev/null; then
     export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
 fi
 export PYTHONPATH=$PWD:${PYTHONPATH:-} PYTHONUNBUFFERED=1 YOLO_OFFLINE=1 MPLBACKEND=Agg
-log="$OUT/train.log"
 { date -u; nvidia-smi -L 2>/dev/null || true; python3 -c 'import torch; print("torch", torch.__version__,
   "cuda", torch.cuda.is_available())'; } | tee "$log"
 
 init=()
-[ -f "$PACK/init.onnx" ] && init=(--init "$PACK/init.onnx")
-runs=$(mktemp -d)
+[ -f "$PACK/init-$ARCH.onnx" ] && init=(--init "$PACK/init-$ARCH.onnx")
 # shellcheck disable=SC2086  # EXTRA is a list of further models.train options
-python3 -m models.train --arch "$ARCH" --data "$PACK/dataset" --imgsz 320 --time "$HOURS" --batch "$BATCH" \
+python3 -m models.train --arch "$ARCH" --data "$PACK/dataset" --imgsz "$IMGSZ" --time "$HOURS" --batch "$BATCH" \
     --workers "$WORKERS" --threads 4 --device "$DEVICE" --cache ram --no-plots --project "$runs" --name "$ARCH" \
-    "${init[@]}" $EXTRA 2>&1 | tr '\r' '\n' | { grep -v '━' || true; } >> "$log"
-d="$runs/$ARCH"
-cp "$d/weights/best.pt" "$OUT/$ARCH-best.pt"
-cp "$d/weights/last.pt" "$OUT/$ARCH-last.pt"
-cp "$d/results.csv" "$OUT/$ARCH-results.csv"
-cp "$d/args.yaml" "$OUT/$ARCH-args.yaml"
-[ -f "$d/curves.png" ] && cp "$d/curves.png" "$OUT/$ARCH-curves.png"
-tail -n 5 "$d/results.csv" | cut -c1-200
-echo "done: $(ls "$OUT")"
+    ${init[@]+"${init[@]}"} $EXTRA 2>&1 | tr '\r' '\n' >> "$log"

@@ -27,7 +27,7 @@ PAPER_AUGMENT: dict[str, float] = {
 
 
 def read_results_csv(path: Path) -> dict[str, list[Any]]:
-    """``results.csv`` as {column: values} (numbers as floats), what ultralytics' trainer reads it as with polars."""
+    """``results.csv`` as {column: values} (ints, floats), what ultralytics' trainer reads it as with polars."""
     try:
         with path.open(newline="") as f:
             rows = list(csv.reader(f))
@@ -37,10 +37,12 @@ def read_results_csv(path: Path) -> dict[str, list[Any]]:
         return {}
 
     def value(v: str) -> Any:
-        try:
-            return float(v)
-        except ValueError:
-            return v
+        for kind in (int, float):
+            try:
+                return kind(v)
+            except ValueError:
+                pass
+        return v
 
     return {k: [value(r[i]) for r in rows[1:] if i < len(r)] for i, k in enumerate(rows[0])}
 
@@ -51,7 +53,7 @@ def make_trainer(arch: str, overrides: dict[str, Any]) -> Any:
     from models.msyolo import MSYOLO_YAML, YOLOV8_SEG_YAML, MSYOLOSeg
 
     class Trainer(SegmentationTrainer):  # type: ignore[misc]
-        # ultralytics reads results.csv back with polars at every checkpoint, and polars is its one 50 MB
+        # ultralytics reads results.csv back with polars at every checkpoint, and polars is its one 52 MB
         # dependency: the csv module does the same, so a machine without polars (a GPU box that takes only
         # carried wheels) trains too. (With --no-plots nothing else imports polars.)
         def read_results_csv(self) -> dict[str, list[Any]]:
@@ -113,7 +115,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
-    p.add_argument("--device", default="cpu", help="cpu, or a CUDA device index such as 0 (see models/gpu.py)")
+    p.add_argument("--device", default="cpu", help="cpu, or a CUDA device index such as 0 (see models/gpu_train.sh)")
     p.add_argument("--amp", action="store_true",
                    help="mixed precision on CUDA (ultralytics' AMP check downloads a model: leave off when offline)")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,

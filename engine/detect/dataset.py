@@ -143,6 +143,12 @@ def validate_dataset(root: str | Path, expect_classes: tuple[str, ...] | None = 
         if not images:
             report.errors.append(f"{img_dir}: no images")
         stems = {p.stem for p in images}
+        if len(stems) < len(images):
+            seen: dict[str, str] = {}
+            for p in images:
+                if p.stem in seen:
+                    report.errors.append(f"{p}: same name as {seen[p.stem]}: both would read {p.stem}.txt")
+                seen.setdefault(p.stem, p.name)
         for lbl in sorted(label_dir.glob("*.txt")):
             if lbl.stem not in stems:
                 report.errors.append(f"{lbl}: label without an image (missing {img_dir / lbl.stem}.jpg)")
@@ -225,8 +231,9 @@ def pack_dataset(
     A trainer at ``--imgsz`` letterboxes every image to that size anyway, so shrinking beforehand loses only
     what JPEG at ``quality`` loses (640x480 simulated frames: 86 KB each, about 13 KB at 320 and quality 85).
     Labels are normalised polygons and are copied unchanged. The new ``data.yaml`` has no ``path``: the
-    splits resolve beside it wherever the folder is moved. Refuses a dataset with problems (see
-    :func:`validate_dataset`) and an ``out`` that already holds one.
+    splits resolve beside it wherever the folder is moved; only ``train`` and ``val`` are copied (a ``test``
+    split or other keys are not). Refuses a dataset with problems (see :func:`validate_dataset`) and an
+    ``out`` that exists and is not empty (a half-written earlier try included).
     """
     import cv2
 
@@ -239,8 +246,8 @@ def pack_dataset(
         raise InputError(f"{src}: {len(report.errors)} problem(s), first: {report.errors[0]} "
                          "(see `semmap model dataset validate`)")
     out = Path(out)
-    if (out / "data.yaml").exists():
-        raise InputError(f"{out} already holds a dataset; choose another --out")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"{out} exists and is not empty; choose another --out")
     data_yaml = Path(src) / "data.yaml" if Path(src).is_dir() else Path(src)
     data = yaml.safe_load(data_yaml.read_text())
     base = Path(report.root)
@@ -255,6 +262,7 @@ def pack_dataset(
         (out / "images" / split).mkdir(parents=True, exist_ok=True)
         (out / "labels" / split).mkdir(parents=True, exist_ok=True)
     nbytes = 0
+    written = dict.fromkeys(("train", "val"), 0)
     for k, (split, img_path, lbl) in enumerate(jobs, 1):
         img = cv2.imread(str(img_path), cv2.IMREAD_COLOR)
         if img is None:
@@ -267,6 +275,7 @@ def pack_dataset(
         if not ok:
             raise InputError(f"{img_path}: could not encode it as JPEG")
         (out / "images" / split / f"{img_path.stem}.jpg").write_bytes(buf.tobytes())
+        written[split] += 1
         nbytes += len(buf)
         if lbl is not None:
             text = lbl.read_bytes()
@@ -274,7 +283,7 @@ def pack_dataset(
             nbytes += len(text)
         if progress:
             progress(k, len(jobs))
-    names = "\n".join(f"  {i}: {n}" for i, n in enumerate(report.names))
-    (out / "data.yaml").write_text(f"train: images/train\nval: images/val\nnames:\n{names}\n")
-    return {"images": report.images, "instances": report.instances, "imgsz": imgsz, "quality": quality,
+    data_out = {"train": "images/train", "val": "images/val", "names": dict(enumerate(report.names))}
+    (out / "data.yaml").write_text(yaml.safe_dump(data_out, sort_keys=False))
+    return {"images": written, "instances": report.instances, "imgsz": imgsz, "quality": quality,
             "bytes": nbytes, "out": str(out)}

@@ -210,7 +210,16 @@ def test_dataset_pack_refuses_a_bad_dataset_and_an_occupied_out(
     src = _small_dataset(tmp_path / "src", {"train": (64, 48), "val": (64, 48)})
     assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "a")]) == 0
     assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "a")]) == 2
-    assert "already holds a dataset" in capsys.readouterr().err
+    assert "exists and is not empty" in capsys.readouterr().err
     (src / "labels" / "val" / "a.txt").write_text("7 0.1 0.1 0.4 0.1 0.4 0.6\n")
     assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "b")]) == 2
     assert "class id 7 out of range" in capsys.readouterr().err and not (tmp_path / "b").exists()
+
+
+def test_two_images_of_one_name_are_a_dataset_problem(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src = _small_dataset(tmp_path / "src", {"train": (64, 48), "val": (64, 48)})
+    assert validate_dataset(src).ok
+    cv2.imwrite(str(src / "images" / "train" / "a.jpg"), np.zeros((48, 64, 3), np.uint8))  # beside a.png
+    report = validate_dataset(src)
+    assert [e for e in report.errors if e.endswith("a.png: same name as a.jpg: both would read a.txt")]
+    assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "p")]) == 2

@@ -25,8 +25,9 @@ def test_results_csv_reads_as_ultralytics_reads_it_with_polars() -> None:
     pl = pytest.importorskip("polars")
     real = REPO / "models" / "weights" / "training" / "msyolo" / "results-stage4.csv"
     ours = read_results_csv(real)
-    assert len(ours["epoch"]) == 19 and ours["metrics/mAP50(M)"][0] == pytest.approx(0.54049, abs=1e-4)
-    assert ours == pl.read_csv(real.read_bytes(), infer_schema_length=None).to_dict(as_series=False)
+    assert len(ours["epoch"]) == 19 and ours["metrics/mAP50(M)"][0] == pytest.approx(0.54059, abs=1e-6)
+    theirs = pl.read_csv(real.read_bytes(), infer_schema_length=None).to_dict(as_series=False)
+    assert ours == theirs and [type(v[0]) for v in ours.values()] == [type(v[0]) for v in theirs.values()]
     assert read_results_csv(REPO / "no-such.csv") == {}
 
 
