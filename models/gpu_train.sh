@@ -5,21 +5,15 @@
 #
 # That machine has torch, torchvision, onnx, onnxruntime, opencv-python-headless, matplotlib, scipy, pyyaml,
 # psutil, requests and pillow, but no ultralytics, and nothing can be fetched there; what travels (tracked +
-# untracked-not-ignored files + carried paths) is capped at 64 MiB, and models/weights alone is 54 MB. So, here:
-#
-#   semmap model dataset pack out/dataset2 --out .gpu/dataset          # images at 320: about 27 MB
-#   cp models/weights/msyolo-320.onnx .gpu/init-msyolo.onnx              # warm start (none: from scratch)
-#   cp models/weights/yolov8n-seg-320.onnx .gpu/init-yolov8n-seg.onnx    # only to train the baseline too
-#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-#       --platform manylinux2014_x86_64 -d .gpu/whl ultralytics==8.4.190 ultralytics-thop==2.2.3
-#   git rm -r -q --cached models/weights && echo /models/weights/ >> .git/info/exclude   # files stay on disk
-#
-# then `run` with command "bash models/gpu_train.sh" (env before it: ARCH=yolov8n-seg, HOURS=0.1, ...),
-# carry [".gpu"], timeout_s 600. Until you undo the last step, DO NOT COMMIT (the index holds the weights'
-# deletion); undo it right after the call: `git reset -q -- models/weights` and delete the /models/weights/
-# line from .git/info/exclude; `git status --short models/weights` must print nothing. Leave HOURS well inside
-# the call: the machine's start, the transfers and the final validation count too. A failed or stopped run
-# still brings back what it has (last.pt first). Checked here on the CPU with DEVICE=cpu and polars hidden.
+# untracked-not-ignored files + carried paths) is capped at 64 MiB, and models/weights alone is 54 MB. So, here,
+# first `bash models/gpu_prepare.sh prepare`: it packs out/dataset2 at 320 into .gpu/dataset (27 MB), copies
+# the warm starts (.gpu/init-ARCH.onnx; delete one to train that arch from scratch), downloads the ultralytics
+# wheels into .gpu/whl, takes models/weights out of git's index (the files stay) and prints the size that will
+# travel. Then `run` with command "bash models/gpu_train.sh" (env before it: ARCH=yolov8n-seg, HOURS=0.1, ...),
+# carry [".gpu"], timeout_s 600; then at once `bash models/gpu_prepare.sh restore` (commit nothing before it).
+# Leave HOURS well inside the call: the machine's start, the transfers and the final validation count too. A
+# failed or stopped run still brings back what it has (last.pt first). Checked here on the CPU with DEVICE=cpu
+# and polars hidden.
 set -euo pipefail
 : "${OUT:?run through the device tool, or set OUT to a folder for the results}"
 ARCH=${ARCH:-msyolo}
