@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -278,6 +279,12 @@ def test_a_restarted_robot_starts_a_new_session_a_reconnect_continues(
     assert dup.accepted == 6 + 2  # frames 6 and 7 were new; 0-5 were skipped by the client
     assert new["resumed"] is False and new["last_seq"] == -1 and new["session_id"] != resumed["session_id"]
     assert stats.accepted == 12 and stats is not dup
-    sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
+    # The server ends a session when it sees the socket close, just after the client returns: poll briefly.
+    deadline = time.monotonic() + 10.0
+    while True:
+        sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
+        if all(s["ended_at"] is not None for s in sessions) or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
     assert [s["last_seq"] for s in sessions] == [7, 11]
     assert sessions[0]["ended_at"] is not None and sessions[1]["ended_at"] is not None
