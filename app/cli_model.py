@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -135,9 +136,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     frame = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     cases = [BenchCase(n, p) for n, p in pairs]
     baselines = {}
-    for n, _ in pairs:
-        if n.startswith("yolov8n-seg-") and n.endswith("-fp32"):
-            baselines[int(n.split("-")[2])] = n
+    for n, _ in pairs:  # the default names: yolov8n-seg-320-fp32 is the ratio's baseline at 320
+        m = re.fullmatch(r"yolov8n-seg-(\d+)-fp32", n)
+        if m:
+            baselines[int(m[1])] = n
     if not 0 <= args.period_ms <= 10_000:
         raise InputError(f"--period-ms: expected 0 (back to back) or a period up to 10000 ms, got {args.period_ms:g}")
     res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds, baselines=baselines,

@@ -115,6 +115,10 @@ def test_bench_times_the_shipped_model_in_each_mode_and_refuses_a_bad_period(
         assert ms["detections_on_frame"] == runs["default"]["models"][ms_]["detections_on_frame"] > 0
     assert main(["model", "bench", *models, "--period-ms", "-5"]) == 2
     assert "--period-ms" in capsys.readouterr().err
+    # any other name is just a name: timed, with no ratio (this one used to crash the name parsing)
+    other = ["--models", f"yolov8n-seg-fp32={weights / 'yolov8n-seg-320.onnx'}"]
+    assert main(["model", "bench", *other, "--rounds", "2", "--json", str(tmp_path / "o.json")]) == 0
+    assert json.loads((tmp_path / "o.json").read_text())["models"]["yolov8n-seg-fp32"]["median_ms"] > 0
 
 
 def test_set_confirm_stores_rules_that_the_detector_reads_and_can_remove_them(
