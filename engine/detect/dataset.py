@@ -95,6 +95,11 @@ def labels_dir(img_dir: Path) -> Path | None:
     return Path(*parts)
 
 
+def _images(img_dir: Path) -> list[Path]:
+    """The images of one split folder, by name (what :func:`validate_dataset` checks and ultralytics reads)."""
+    return sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
 def validate_dataset(root: str | Path, expect_classes: tuple[str, ...] | None = CLASSES) -> DatasetReport:
     """Check a YOLO-seg dataset folder; every problem found is listed in ``report.errors`` (path: what).
 
@@ -138,7 +143,7 @@ def validate_dataset(root: str | Path, expect_classes: tuple[str, ...] | None = 
         if label_dir is None or not label_dir.is_dir():
             report.errors.append(f"{img_dir}: no labels folder (expected .../labels/<split> beside .../images/<split>)")
             continue
-        images = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        images = _images(img_dir)
         report.images[split] = len(images)
         if not images:
             report.errors.append(f"{img_dir}: no images")
@@ -255,7 +260,7 @@ def pack_dataset(
     for split in ("train", "val"):
         img_dir = base / str(data[split])
         lbl_dir = labels_dir(img_dir)
-        for p in sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+        for p in _images(img_dir):
             lbl = lbl_dir / f"{p.stem}.txt" if lbl_dir is not None else None
             jobs.append((split, p, lbl if lbl is not None and lbl.is_file() else None))
     for split in ("train", "val"):
