@@ -219,6 +219,21 @@ def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str
     return out
 
 
+def format_causes(causes: dict[str, dict[str, dict[str, int]]]) -> str:
+    """``--errors``' counts: per class, semmap's wrong landmarks and missed objects by cause."""
+    titles = {"wrong_landmarks": "wrong landmarks", "missed_objects": "missed objects"}
+    lines = ["semmap's errors by likeliest cause (wrong landmark: unmatched; missed: unmatched object):"]
+    for kind, title in titles.items():
+        per = causes.get(kind, {})
+        total = sum(sum(c.values()) for c in per.values())
+        lines.append(f"  {title}: {total}")
+        for cls in CLASSES:
+            if per.get(cls):
+                parts = sorted(per[cls].items(), key=lambda kv: (-kv[1], kv[0]))
+                lines.append(f"    {cls:<18} " + ", ".join(f"{cause} {n}" for cause, n in parts))
+    return "\n".join(lines)
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from engine.eval import EvalConfig, Variant, evaluate, format_table
     from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
@@ -239,6 +254,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = EvalConfig(
             seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
+            errors=args.errors,
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
@@ -266,6 +282,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 for cls, (name, f1) in best.items():
                     print(f"  {cls:<18} {name:<22} F1 {f1:.3f}")
                 report["_sweep_best_per_class"] = {c: n for c, (n, _f) in best.items()}
+        if "_errors" in report:
+            print(format_causes(report["_errors"]["causes"]))
         full[noise] = report
         sweep.append((noise, {m: report[m]["overall"]["f1"] for m in methods}))
     if len(sweep) > 1:
@@ -465,6 +483,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run semmap with each of these confirmation rules (crossed with --sweep-conf)")
     ev.add_argument("--sweep-gate", type=_float_list, default=None, metavar="M1,M2,...",
                     help="also run semmap with each of these association gates in metres (crossed with the others)")
+    ev.add_argument("--errors", action="store_true",
+                    help="list semmap's wrong landmarks and missed objects with their likeliest causes "
+                         "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "
+                         "each one with positions in the --json report under _errors")
     ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)

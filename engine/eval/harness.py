@@ -20,13 +20,15 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
 from engine.detect.onnx_detector import load_detector, resolve_model_path
+from engine.detections import Detections
 from engine.errors import InputError
 from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
-from engine.eval.metrics import pool, public, score, score_by_class
+from engine.eval.metrics import error_causes, explain_errors, pool, public, score, score_by_class
 from engine.observation import Observation, extract_observations
 from engine.registration import RegistrarConfig, View
 from engine.registration.config import per_class_confirm, uniform_config
@@ -83,6 +85,8 @@ class EvalConfig:
     else the per-class defaults)."""
     variants: tuple[Variant, ...] = ()
     """Extra semmap runs on the same frames and detections, scored like methods (a parameter sweep)."""
+    errors: bool = False
+    """Also list semmap's wrong landmarks and missed objects with their likeliest causes (``--errors``)."""
 
     def __post_init__(self) -> None:
         for c in [self.conf, *(v.conf for v in self.variants)]:
@@ -94,6 +98,8 @@ class EvalConfig:
         names = [v.name for v in self.variants]
         if len(set(names)) != len(names) or set(names) & set(self.methods):
             raise InputError(f"sweep variants repeat: {names}")
+        if self.errors and "semmap" not in self.methods:
+            raise InputError("listing errors needs the semmap method")
         if not self.methods and not self.variants:
             raise InputError("no methods to run; expected some of: " + ", ".join(METHODS))
         bad = [m for m in self.methods if m not in METHODS]
@@ -162,6 +168,7 @@ def map_and_score(
     base_key: Any = "own" if own is not None else base_conf
     keys: list[Any] = [base_key] * len(cfg.methods) + [v.conf if v.conf is not None else base_key for v in cfg.variants]
     raw_by_class: dict[Any, dict[str, int]] = {k: {} for k in keys}  # detections kept, per threshold
+    detected: dict[int, int] = {}  # --errors: frames with a detection of an object's class mostly on it (semmap's)
     render_s = map_s = 0.0
     n_frames = 0
     t_render = time.perf_counter()  # time spent inside the frame source (rendering, or reading)
@@ -188,6 +195,9 @@ def map_and_score(
             tally = raw_by_class[key]
             for name in kept.class_names:
                 tally[name] = tally.get(name, 0) + 1
+            if cfg.errors and key == base_key:
+                for i in _detected_objects(kept, frame.instance_ids, classes):
+                    detected[i] = detected.get(i, 0) + 1
         view = View(K, T, frame.depth_m)
         for m, key in zip(methods, keys, strict=True):
             m.step(frame.stamp_ns, by_key[key], view)
@@ -216,7 +226,23 @@ def map_and_score(
             "overall": score(lms, gt, sum(raw_by_class[key].values())),
             "per_class": score_by_class(lms, gt, raw_by_class[key]),
         }
+        if cfg.errors and name == "semmap":
+            others = [o.ground_truth() for o in world.objects if not o.detectable]
+            out["errors"] = {"seed": seed, **explain_errors(lms, gt, others, seen=seen_frames, detected=detected)}
     return out
+
+
+def _detected_objects(det: Detections, instance_ids: NDArray[np.int32], classes: dict[int, str]) -> set[int]:
+    """Objects that a detection of their own class lies mostly on (the majority instance under its mask)."""
+    hit: set[int] = set()
+    for name, mask in zip(det.class_names, det.masks, strict=True):
+        ids = instance_ids[mask]
+        if ids.size:
+            vals, counts = np.unique(ids, return_counts=True)
+            i = int(vals[np.argmax(counts)])
+            if classes.get(i) == name:
+                hit.add(i)
+    return hit
 
 
 def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
@@ -267,6 +293,9 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "peak_rss_mb": peak_kb / 1024,
         "buildings": [{k: r[k] for k in ("seed", "frames", "gt_total", "gt_observable", "seconds")} for r in results],
     }
+    if cfg.errors:
+        listed = [r["errors"] for r in results]
+        report["_errors"] = {"causes": error_causes(listed), "buildings": listed}
     return report
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -11,6 +11,7 @@ from scipy.optimize import linear_sum_assignment
 
 from engine.classes import CLASSES
 from engine.eval.methods import MappedObject
+from engine.footprint import Footprint
 from engine.sim.world import GroundTruthObject
 
 MATCH_M = 0.5
@@ -110,3 +111,100 @@ def pool(parts: Sequence[dict[str, Any]]) -> dict[str, Any]:
 def public(result: dict[str, Any]) -> dict[str, Any]:
     """Drop the private per-pair lists."""
     return {k: v for k, v in result.items() if not k.startswith("_")}
+
+
+NEAR_M = 1.0
+"""How far :func:`explain_errors` looks for the object a wrong landmark was meant to be (and back)."""
+
+
+def explain_errors(
+    landmarks: Sequence[MappedObject],
+    gt: Sequence[GroundTruthObject],
+    others: Sequence[GroundTruthObject] = (),
+    radius: float = MATCH_M,
+    seen: dict[int, int] | None = None,
+    detected: dict[int, int] | None = None,
+) -> dict[str, list[dict[str, Any]]]:
+    """Every wrong landmark and every missed object, with the likeliest cause (a diagnostic, ``--errors``).
+
+    A landmark without a match is a ``duplicate`` (a same-class object within ``radius`` is matched to
+    another landmark), ``misplaced`` (an unmatched same-class object within 1 m), ``wrong class`` (an
+    object of another class within ``radius``), ``distractor <kind>`` (one of ``others``, the world's
+    undetectable things such as a door's swung leaf, within ``radius``) or ``nothing there``. A missed
+    object is ``misplaced`` (an unmatched same-class landmark within 1 m) or ``not mapped``; given
+    ``detected`` (object id -> frames in which a detection of its class lay mostly on it) that is split into
+    ``not detected`` and ``detected, not mapped``. ``seen`` (id -> frames in view) and ``detected`` are
+    reported with each missed object.
+    """
+    pairs = match(landmarks, gt, radius)
+    lm_done = {i for i, _, _ in pairs}
+    gt_done = {j for _, j, _ in pairs}
+
+    def dist(a: Footprint, b: Footprint) -> float:
+        return math.hypot(a.cx - b.cx, a.cy - b.cy)
+
+    def shape(f: Footprint) -> dict[str, float]:
+        return {"x": round(f.cx, 3), "y": round(f.cy, 3), "length": round(f.length, 3), "width": round(f.width, 3)}
+
+    def nearest(f: Footprint, pool: Sequence[Any], among: Iterable[int]) -> tuple[int, float]:
+        """The closest of ``pool[k]`` for k in ``among`` to ``f``: (index, distance), (-1, inf) if none."""
+        return min(((k, dist(f, pool[k].footprint)) for k in among), key=lambda kd: kd[1], default=(-1, math.inf))
+
+    wrong = []
+    for i, lm in enumerate(landmarks):
+        if i in lm_done:
+            continue
+        f = lm.footprint
+        same = lm.class_name
+        kin = [j for j, g in enumerate(gt) if g.class_name == same]
+        j_taken, d_taken = nearest(f, gt, (j for j in kin if j in gt_done))
+        j_free, d_free = nearest(f, gt, (j for j in kin if j not in gt_done))
+        j_cls, d_cls = nearest(f, gt, (j for j, g in enumerate(gt) if g.class_name != same))
+        k_oth, d_oth = nearest(f, others, range(len(others)))
+        if d_taken <= radius:
+            cause, near, d = "duplicate", gt[j_taken], d_taken
+        elif d_free <= NEAR_M:
+            cause, near, d = "misplaced", gt[j_free], d_free
+        elif d_cls <= radius:
+            cause, near, d = "wrong class", gt[j_cls], d_cls
+        elif d_oth <= radius:
+            cause, near, d = f"distractor {others[k_oth].class_name}", others[k_oth], d_oth
+        else:
+            cause, near, d = "nothing there", None, min(d_taken, d_free, d_cls, d_oth)
+        wrong.append({
+            "class": same, "cause": cause, **shape(f),
+            "near": None if near is None else {"id": near.id, "class": near.class_name, **shape(near.footprint)},
+            "distance_m": None if math.isinf(d) else round(d, 3),
+        })  # fmt: skip
+    missed = []
+    for j, g in enumerate(gt):
+        if j in gt_done:
+            continue
+        free = (i for i, lm in enumerate(landmarks) if lm.class_name == g.class_name and i not in lm_done)
+        i, d = nearest(g.footprint, landmarks, free)
+        close = d <= NEAR_M
+        if close:
+            cause = "misplaced"
+        elif detected is None:
+            cause = "not mapped"
+        else:
+            cause = "detected, not mapped" if detected.get(g.id, 0) else "not detected"
+        missed.append({
+            "class": g.class_name, "id": g.id, "cause": cause, **shape(g.footprint),
+            "near": shape(landmarks[i].footprint) if close else None,
+            "distance_m": None if math.isinf(d) else round(d, 3),
+            **({"seen_frames": seen.get(g.id, 0)} if seen is not None else {}),
+            **({"detected_frames": detected.get(g.id, 0)} if detected is not None else {}),
+        })  # fmt: skip
+    return {"wrong_landmarks": wrong, "missed_objects": missed}
+
+
+def error_causes(errors: Sequence[dict[str, list[dict[str, Any]]]]) -> dict[str, dict[str, dict[str, int]]]:
+    """Counts of :func:`explain_errors` causes, pooled: {"wrong_landmarks"|"missed_objects": {class: {cause: n}}}."""
+    out: dict[str, dict[str, dict[str, int]]] = {"wrong_landmarks": {}, "missed_objects": {}}
+    for e in errors:
+        for kind in out:
+            for r in e.get(kind, ()):
+                per = out[kind].setdefault(r["class"], {})
+                per[r["cause"]] = per.get(r["cause"], 0) + 1
+    return out

@@ -122,3 +122,22 @@ def test_eval_tuning_options_refuse_bad_values(
     with pytest.raises(SystemExit) as e:
         main(["eval", "--frames", "1", *args])
     assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_eval_errors_lists_causes_in_the_output_and_the_json(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import main
+
+    out = tmp_path / "eval.json"
+    args = ["eval", "--seeds", "6", "--frames", "600", "--workers", "1", "--method", "semmap", "--quiet"]
+    assert main([*args, "--errors", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    report = json.loads(out.read_text())
+    causes, listed = report["_errors"]["causes"], report["_errors"]["buildings"]
+    missed = sum(n for per in causes["missed_objects"].values() for n in per.values())
+    assert missed == report["semmap"]["overall"]["gt_objects"] - report["semmap"]["overall"]["true_positives"] > 0
+    assert [b["seed"] for b in listed] == [6] and len(listed[0]["missed_objects"]) == missed
+    assert f"missed objects: {missed}" in text and "semmap's errors by likeliest cause" in text
+    assert main(["eval", "--frames", "1", "--method", "paper", "--errors"]) == 2
+    assert "listing errors needs the semmap method" in capsys.readouterr().err

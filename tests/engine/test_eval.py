@@ -16,7 +16,7 @@ from engine.eval import (
     run_building,
     score,
 )
-from engine.eval.metrics import oversegmented
+from engine.eval.metrics import error_causes, explain_errors, oversegmented
 from engine.sim.world import GroundTruthObject
 
 
@@ -54,6 +54,39 @@ def test_close_neighbours_mapped_once_each_are_not_oversegmented() -> None:
     gt = [_gt(1, 0, 0), _gt(2, 0.3, 0)]  # two bins 0.3 m apart
     assert oversegmented([_lm(0, 0), _lm(0.3, 0)], gt) == 0
     assert oversegmented([_lm(0, 0), _lm(0.05, 0), _lm(0.3, 0)], gt) == 1
+
+
+def test_errors_are_listed_with_their_likeliest_cause() -> None:
+    gt = [_gt(1, 0, 0, "door"), _gt(2, 5, 0), _gt(3, 10, 0, "bench"), _gt(4, 40, 0, "fire_hydrant")]
+    others = [_gt(99, 20.3, 0, "door_leaf")]
+    lms = [
+        _lm(0.7, 0, "door"),  # 0.7 m from the door: misplaced (and the door missed for it)
+        _lm(5.1, 0), _lm(5.3, 0),  # the bin twice: the second is a duplicate
+        _lm(10.2, 0, "fire_extinguisher"),  # where the bench is: wrong class (and the bench not mapped)
+        _lm(20, 0, "door"),  # on a swung door leaf
+        _lm(30, 0, "door"),  # nothing there
+    ]
+    e = explain_errors(lms, gt, others)
+    wrong = {(r["class"], r["x"]): r for r in e["wrong_landmarks"]}
+    assert {k: r["cause"] for k, r in wrong.items()} == {
+        ("door", 0.7): "misplaced", ("rubbish_bin", 5.3): "duplicate", ("fire_extinguisher", 10.2): "wrong class",
+        ("door", 20.0): "distractor door_leaf", ("door", 30.0): "nothing there",
+    }  # fmt: skip
+    assert wrong[("door", 0.7)]["near"]["id"] == 1 and wrong[("door", 0.7)]["distance_m"] == pytest.approx(0.7)
+    assert wrong[("rubbish_bin", 5.3)]["near"]["id"] == 2 and wrong[("door", 20.0)]["near"]["id"] == 99
+    missed = {r["id"]: r for r in e["missed_objects"]}
+    assert {i: r["cause"] for i, r in missed.items()} == {1: "misplaced", 3: "not mapped", 4: "not mapped"}
+    assert missed[1]["near"]["x"] == 0.7 and missed[3]["near"] is None and missed[4]["distance_m"] is None
+    causes = error_causes([e, e])
+    assert causes["wrong_landmarks"]["door"] == {"misplaced": 2, "distractor door_leaf": 2, "nothing there": 2}
+    assert causes["missed_objects"] == {"door": {"misplaced": 2}, "bench": {"not mapped": 2},
+                                        "fire_hydrant": {"not mapped": 2}}  # fmt: skip
+    assert explain_errors([_lm(0, 0)], [_gt(1, 0.1, 0)]) == {"wrong_landmarks": [], "missed_objects": []}
+    # Given detection counts, "not mapped" tells a detector miss from a mapping one.
+    e = explain_errors(lms, gt, others, seen={3: 40, 4: 12}, detected={3: 7})
+    missed = {r["id"]: r for r in e["missed_objects"]}
+    row = {i: (r["cause"], r["seen_frames"], r["detected_frames"]) for i, r in missed.items()}
+    assert row[3] == ("detected, not mapped", 40, 7) and row[4] == ("not detected", 12, 0)
 
 
 def test_baselines_behave_as_specified() -> None:
@@ -101,6 +134,21 @@ def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> 
     # A higher threshold keeps fewer detections; a looser rule confirms more tracks than a stricter one.
     assert m["semmap@c0.9"]["raw_detections"] < m["semmap"]["raw_detections"]
     assert m["semmap@1of1"]["landmarks"] > m["semmap@5of5"]["landmarks"]
+
+
+def test_error_listing_accounts_for_every_unmatched_landmark_and_object() -> None:
+    cfg = EvalConfig(seeds=(6,), methods=("semmap",), max_frames=600, workers=1, errors=True)
+    r = run_building(6, cfg)
+    m, e = r["methods"]["semmap"]["overall"], r["errors"]
+    assert e["seed"] == 6
+    assert len(e["wrong_landmarks"]) == m["landmarks"] - m["true_positives"]
+    assert len(e["missed_objects"]) == m["gt_objects"] - m["true_positives"]
+    assert e["missed_objects"], "building 6's first 600 frames miss some objects (a test that can fail)"
+    # The oracle detects what it sees: a missed object was in view, and detected unless the noise dropped it.
+    assert all(r["seen_frames"] >= cfg.min_gt_frames for r in e["missed_objects"])
+    assert any(r["detected_frames"] > 0 for r in e["missed_objects"])
+    with pytest.raises(InputError, match="semmap"):
+        EvalConfig(methods=("paper",), errors=True)
 
 
 @pytest.mark.slow
