@@ -208,13 +208,14 @@ def _conf_text(run: dict[str, Any]) -> str:
 
 
 def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str, float]]:
-    """For each class, the sweep variant with the highest F1 (ties: higher precision, then the earlier one)."""
+    """For each class, the sweep variant with the highest F1 (ties: higher precision, then the higher threshold,
+    which keeps fewer stray detections, then the earlier one)."""
     out: dict[str, tuple[str, float]] = {}
     for cls in CLASSES:
-        rows = [(v.name, report[v.name]["per_class"].get(cls)) for v in variants]
-        scored = [(n, r) for n, r in rows if r and r["gt_objects"]]
+        rows = [(v.name, v.conf, report[v.name]["per_class"].get(cls)) for v in variants]
+        scored = [(n, c, r) for n, c, r in rows if r and r["gt_objects"]]
         if scored:
-            n, r = max(scored, key=lambda nr: (nr[1]["f1"], nr[1]["precision"]))
+            n, _c, r = max(scored, key=lambda ncr: (ncr[2]["f1"], ncr[2]["precision"], ncr[1] or 0.0))
             out[cls] = (n, r["f1"])
     return out
 

@@ -216,6 +216,82 @@ def cmd_set_confirm(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_variant(name: str) -> dict[str, Any]:
+    """A sweep variant's name (``semmap@c0.55/3of5``, ``semmap@5of8``, ``semmap@default``) -> its settings."""
+    from engine.errors import InputError
+
+    head, _, rest = name.partition("@")
+    out: dict[str, Any] = {"conf": None, "confirm": None, "gate_m": None}
+    if head != "semmap" or not rest:
+        raise InputError(f"not a semmap sweep variant: {name!r}")
+    for part in rest.split("/"):
+        rule = re.fullmatch(r"(\d+)of(\d+)", part)
+        try:
+            if rule:
+                out["confirm"] = f"{rule[1]}/{rule[2]}"
+            elif part.startswith("c"):
+                out["conf"] = float(part[1:])
+            elif part.startswith("g"):
+                out["gate_m"] = float(part[1:])
+            elif part != "default":
+                raise ValueError(part)
+        except ValueError:
+            raise InputError(f"not a semmap sweep variant: {name!r}") from None
+    return out
+
+
+def cmd_apply_sweep(args: argparse.Namespace) -> int:
+    """Store each class's best sweep setting (``semmap eval --sweep-* --json``) in ONNX models' metadata."""
+    from engine.detect.onnx_detector import OnnxDetector
+    from engine.errors import InputError
+
+    try:
+        report = json.loads(Path(args.sweep).read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{args.sweep}: not a readable JSON report: {e}") from None
+    best = report.get("_sweep_best_per_class") if isinstance(report, dict) else None
+    if not best:
+        raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "
+                         "--json FILE` with one --noise preset")
+    chosen = {cls: parse_variant(name) for cls, name in best.items()}
+    gated = [cls for cls, v in chosen.items() if v["gate_m"] is not None]
+    if gated:
+        raise InputError(f"the best settings for {', '.join(gated)} change the association gate, which a model "
+                         "file cannot store; sweep --sweep-conf and --sweep-confirm only")
+    run = report.get("_run", {})
+    note = args.note or (
+        f"per class, best F1 of `semmap eval` sweep {Path(args.sweep).name} on buildings "
+        f"{','.join(str(s) for s in run.get('seeds', []))} (detector {run.get('detector', '?')})"
+    )
+    print(f"{args.sweep}: buildings {run.get('seeds')}, detector {run.get('detector')}; per class:")
+    for cls, name in best.items():
+        f1 = report.get(name, {}).get("per_class", {}).get(cls, {}).get("f1")
+        print(f"  {cls:<18} {name:<22} F1 {f1:.3f}" if f1 is not None else f"  {cls:<18} {name}")
+    models = []
+    for model in args.models:  # every file checked before any is rewritten
+        path = Path(model)
+        before = OnnxDetector(path)  # its current thresholds and rules: what a variant left unchanged ran with
+        unknown = sorted(set(chosen) - set(before.class_names))
+        if unknown:
+            raise InputError(f"{path}: the sweep has classes the model lacks: {', '.join(unknown)}")
+        models.append((path, before))
+    for path, before in models:
+        conf = {c: before.class_conf.get(c, before.conf) for c in before.class_names}
+        rules = {c: f"{n}/{m}" for c, (n, m) in before.class_confirm.items()}
+        for cls, v in chosen.items():
+            if v["conf"] is not None:
+                conf[cls] = v["conf"]
+            if v["confirm"] is not None:
+                rules[cls] = v["confirm"]
+        _rewrite_metadata(path, "semmap_conf", json.dumps({**conf, "default": before.conf}), note)
+        after = _rewrite_metadata(path, "semmap_confirm", json.dumps(rules) if rules else None, note)
+        per = ", ".join(f"{c} {after.class_conf.get(c, after.conf):g} {'/'.join(map(str, after.class_confirm[c]))}"
+                        if c in after.class_confirm else f"{c} {after.class_conf.get(c, after.conf):g}"
+                        for c in after.class_names)  # fmt: skip
+        print(f"{path}: {per}")
+    return 0
+
+
 def _rewrite_metadata(path: Path, key: str, text: str | None, note: str | None) -> Any:
     """Set (``text``) or remove (None) one metadata entry, and ``KEY_note``; replaces the file only once the
     rewritten model loads. Returns the rewritten model's OnnxDetector."""
@@ -387,6 +463,20 @@ def add_model_commands(sub: Any) -> None:
     sr.add_argument("rules", help="CLASS=N/M,... (e.g. door=5/8,fire_hydrant=5/8), or none to remove them")
     sr.add_argument("--note", default=None, help="how they were chosen (kept as semmap_confirm_note)")
     sr.set_defaults(func=cmd_set_confirm)
+
+    ap = actions.add_parser(
+        "apply-sweep",
+        help="store each class's best threshold and rule from a `semmap eval` sweep in ONNX models",
+        description="Read the JSON report of `semmap eval --sweep-conf ... --sweep-confirm ... --json FILE` (run "
+        "on buildings you do not report on, with the detector these models share) and store, per class, "
+        "the setting with the best F1 there (ties: higher precision, then the earlier variant) as the "
+        "models' semmap_conf and semmap_confirm metadata; what a variant did not change keeps the model's "
+        "current value. The same as set-conf and set-confirm with those values, for several files at once.",
+    )
+    ap.add_argument("sweep", help="the sweep's JSON report")
+    ap.add_argument("models", nargs="+", help="ONNX model files (rewritten in place), e.g. all four sizes/precisions")
+    ap.add_argument("--note", default=None, help="how it was chosen (default: the sweep's buildings and detector)")
+    ap.set_defaults(func=cmd_apply_sweep)
 
     d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations; pack a copy")
     dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")

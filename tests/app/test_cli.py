@@ -141,3 +141,19 @@ def test_eval_errors_lists_causes_in_the_output_and_the_json(
     assert f"missed objects: {missed}" in text and "semmap's errors by likeliest cause" in text
     assert main(["eval", "--frames", "1", "--method", "paper", "--errors"]) == 2
     assert "listing errors needs the semmap method" in capsys.readouterr().err
+
+
+def test_best_per_class_reproduces_the_shipped_settings_from_their_sweep() -> None:
+    """Ties (equal F1 and precision) go to the higher threshold: session 6's stored values, from its report."""
+    from app.cli import best_per_class
+    from engine.eval import Variant
+
+    path = Path(__file__).parents[2] / "models" / "weights" / "training" / "msyolo" / "sweep-seeds6-10-stage5.json"
+    report = json.loads(path.read_text())
+    confs = [0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65]
+    variants = [Variant(conf=c, confirm=r) for c in confs for r in [(3, 5), (5, 8)]]
+    assert {c: n for c, (n, _f1) in best_per_class(report, variants).items()} == {
+        "door": "semmap@c0.55/3of5", "rubbish_bin": "semmap@c0.35/3of5", "bench": "semmap@c0.65/3of5",
+        "fire_extinguisher": "semmap@c0.55/3of5", "fire_hydrant": "semmap@c0.65/3of5",
+        "evacuation_box": "semmap@c0.6/3of5",
+    }  # fmt: skip

@@ -227,3 +227,58 @@ def test_two_images_of_one_name_are_a_dataset_problem(tmp_path: Path, capsys: py
     report = validate_dataset(src)
     assert [e for e in report.errors if e.endswith("a.png: same name as a.jpg: both would read a.txt")]
     assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "p")]) == 2
+
+
+def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+    import shutil
+
+    from app.cli_model import parse_variant
+    from engine.detect.onnx_detector import OnnxDetector
+
+    weights = Path(__file__).parents[2] / "models" / "weights"
+    models = [tmp_path / "a.onnx", tmp_path / "b.onnx"]
+    shutil.copy(weights / "msyolo-320-int8.onnx", models[0])
+    shutil.copy(weights / "msyolo-320.onnx", models[1])
+    before = OnnxDetector(models[0])
+    sweep = tmp_path / "sweep.json"
+    assert main([
+        "eval", "--seeds", "6", "--frames", "200", "--workers", "1", "--method", "semmap", "--quiet",
+        "--detector", str(models[0]), "--sweep-conf", "0.3,0.7", "--sweep-confirm", "3/5,1/1", "--json", str(sweep),
+    ]) == 0  # fmt: skip
+    report = json.loads(sweep.read_text())
+    best = report["_sweep_best_per_class"]
+    assert best and set(best) <= set(CLASSES)
+    capsys.readouterr()
+    assert main(["model", "apply-sweep", str(sweep), *map(str, models)]) == 0
+    out = capsys.readouterr().out
+    for m in models:
+        det = OnnxDetector(m)
+        for cls in CLASSES:
+            if cls in best:
+                v = parse_variant(best[cls])
+                assert det.threshold(cls) == v["conf"] and "/".join(map(str, det.class_confirm[cls])) == v["confirm"]
+            else:  # a class the buildings did not hold keeps what it had
+                assert det.threshold(cls) == before.threshold(cls)
+        assert det.conf == before.conf and "buildings 6" in det.info.metadata["semmap_conf_note"]
+        assert str(m) in out
+    # Refusals leave every file as it was: no sweep in the report, a gate (no model can store it), a bad file.
+    saved = [m.read_bytes() for m in models]
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps({"semmap": report["semmap"]}))
+    gated = tmp_path / "gated.json"
+    gated.write_text(json.dumps({**report, "_sweep_best_per_class": {**best, "door": "semmap@c0.3/g0.5"}}))
+    for args, message in [
+        ([str(plain), str(models[0])], "no sweep"),
+        ([str(gated), str(models[0])], "association gate"),
+        ([str(sweep), str(models[0]), str(tmp_path / "missing.onnx")], "missing.onnx"),
+        ([str(tmp_path / "none.json"), str(models[0])], "not a readable JSON report"),
+    ]:
+        assert main(["model", "apply-sweep", *args]) == 2
+        assert message in capsys.readouterr().err
+    assert [m.read_bytes() for m in models] == saved
+    assert parse_variant("semmap@default") == {"conf": None, "confirm": None, "gate_m": None}
+    with pytest.raises(Exception, match="not a semmap sweep variant"):
+        parse_variant("semmap@x0.3")
