@@ -176,6 +176,10 @@ def _float_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: v > 0, "positive numbers")
 
 
+def _nonneg_list(text: str) -> tuple[float, ...]:
+    return _numbers(text, lambda v: v >= 0, "numbers >= 0")
+
+
 def _conf_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: 0.0 <= v <= 1.0, "scores in [0, 1]")
 
@@ -245,11 +249,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
     full: dict[str, Any] = {}
     sweep = []
     variants = tuple(
-        Variant(conf=c, confirm=nm, gate_m=g)
+        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d)
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
         for g in (args.sweep_gate or (None,))
-        if args.sweep_conf or args.sweep_confirm or args.sweep_gate
+        for d in (args.sweep_door_min or (None,))
+        if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min
     )
     for noise in noises:
         cfg = EvalConfig(
@@ -484,6 +489,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also run semmap with each of these confirmation rules (crossed with --sweep-conf)")
     ev.add_argument("--sweep-gate", type=_float_list, default=None, metavar="M1,M2,...",
                     help="also run semmap with each of these association gates in metres (crossed with the others)")
+    ev.add_argument("--sweep-door-min", type=_nonneg_list, default=None, metavar="M1,M2,...",
+                    help="also run semmap with doors confirmed only once their points span at least this many "
+                         "metres (0: no condition; crossed with the others)")
     ev.add_argument("--errors", action="store_true",
                     help="list semmap's wrong landmarks and missed objects with their likeliest causes "
                          "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "

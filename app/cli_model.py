@@ -221,7 +221,7 @@ def parse_variant(name: str) -> dict[str, Any]:
     from engine.errors import InputError
 
     head, _, rest = name.partition("@")
-    out: dict[str, Any] = {"conf": None, "confirm": None, "gate_m": None}
+    out: dict[str, Any] = {"conf": None, "confirm": None, "gate_m": None, "door_min_m": None}
     if head != "semmap" or not rest:
         raise InputError(f"not a semmap sweep variant: {name!r}")
     for part in rest.split("/"):
@@ -233,6 +233,8 @@ def parse_variant(name: str) -> dict[str, Any]:
                 out["conf"] = float(part[1:])
             elif part.startswith("g"):
                 out["gate_m"] = float(part[1:])
+            elif part.startswith("dmin"):
+                out["door_min_m"] = float(part[4:])
             elif part != "default":
                 raise ValueError(part)
         except ValueError:
@@ -254,10 +256,10 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
         raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "
                          "--json FILE` with one --noise preset")
     chosen = {cls: parse_variant(name) for cls, name in best.items()}
-    gated = [cls for cls, v in chosen.items() if v["gate_m"] is not None]
+    gated = [cls for cls, v in chosen.items() if v["gate_m"] is not None or v["door_min_m"] is not None]
     if gated:
-        raise InputError(f"the best settings for {', '.join(gated)} change the association gate, which a model "
-                         "file cannot store; sweep --sweep-conf and --sweep-confirm only")
+        raise InputError(f"the best settings for {', '.join(gated)} change the association gate or the doors' "
+                         "minimum length, which a model file cannot store; sweep --sweep-conf and --sweep-confirm only")
     run = report.get("_run", {})
     note = args.note or (
         f"per class, best F1 of `semmap eval` sweep {Path(args.sweep).name} on buildings "

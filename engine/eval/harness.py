@@ -51,6 +51,8 @@ class Variant:
     """(N, M) for every class: confirmed once matched in N of the last M frames (None: the defaults)."""
     gate_m: float | None = None
     """Association gate for every class, metres (None: the defaults)."""
+    door_min_m: float | None = None
+    """Doors' ``min_length_m``, metres: confirmed only once this long (None: the default)."""
 
     @property
     def name(self) -> str:
@@ -58,12 +60,16 @@ class Variant:
             ([f"c{self.conf:g}"] if self.conf is not None else [])
             + ([f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else [])
             + ([f"g{self.gate_m:g}"] if self.gate_m is not None else [])
+            + ([f"dmin{self.door_min_m:g}"] if self.door_min_m is not None else [])
         )
         return "semmap@" + ("/".join(parts) or "default")
 
     def registrar_config(self, base: RegistrarConfig | None = None) -> RegistrarConfig | None:
         """The run's registrar settings (``base``, e.g. from ``--confirm``) with this variant's changes."""
-        return uniform_config(self.confirm, self.gate_m, base)
+        cfg = uniform_config(self.confirm, self.gate_m, base)
+        if self.door_min_m is not None:
+            cfg = (cfg or RegistrarConfig()).with_policy("door", min_length_m=self.door_min_m)
+        return cfg
 
 
 @dataclass(frozen=True)

@@ -26,12 +26,18 @@ class ClassPolicy:
     depth_prior_m: float = 0.0
     """Amodal completion: a camera sees an object's front, not its back. A footprint thinner than
     this typical depth is widened to it, away from where the object was seen from."""
+    min_length_m: float = 0.0
+    """A tentative track is confirmed only once the full extent of its points is at least this long
+    (0: no condition). A door seen only as one jamb lies half a doorway from the door's centre; with
+    this it waits, still tentative, for the rest of the doorway instead of becoming a misplaced landmark."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.confirm_hits <= self.confirm_window):
             raise InputError(f"need 1 <= confirm_hits <= confirm_window, got {self.confirm_hits}/{self.confirm_window}")
         if self.gate_m <= 0 or self.max_length_m <= 0:
             raise InputError(f"gate_m and max_length_m must be positive, got {self.gate_m}, {self.max_length_m}")
+        if not 0 <= self.min_length_m < self.max_length_m:
+            raise InputError(f"need 0 <= min_length_m < max_length_m, got {self.min_length_m}, {self.max_length_m}")
 
 
 # Longest plausible footprint per class (real objects, with margin for depth noise).

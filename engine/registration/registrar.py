@@ -124,7 +124,10 @@ class Registrar:
                 events.append(LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, frame, "observed"))
             else:
                 pol = cfg.policy(track.class_name)
-                if track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits:
+                if (
+                    track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits
+                    and track.gate_fp.length >= pol.min_length_m
+                ):
                     event = self._confirm(track, stamp_ns, frame)
                     if event is not None:
                         events.append(event)
@@ -141,7 +144,7 @@ class Registrar:
             matched_tracks.add(id(track))
             self._tracks.append(track)
             pol = cfg.policy(track.class_name)
-            if pol.confirm_hits <= 1:
+            if pol.confirm_hits <= 1 and track.gate_fp.length >= pol.min_length_m:
                 event = self._confirm(track, stamp_ns, frame)
                 if event is not None:
                     events.append(event)

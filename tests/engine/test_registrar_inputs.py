@@ -57,3 +57,26 @@ def test_unknown_observation_class_is_refused() -> None:
     object.__setattr__(o, "class_name", "sofa")
     with pytest.raises(InputError, match="unknown"):
         Registrar().step(0, [o])
+
+
+def _jamb(x: float, stamp: int):  # type: ignore[no-untyped-def]
+    """A door jamb: 0.1 m along a wall on y = 0 (through its 0.19 m depth), 2 m high."""
+    rng = np.random.default_rng(stamp)
+    pts = np.column_stack([rng.uniform(-0.05, 0.05, 300) + x, rng.uniform(-0.095, 0.095, 300), rng.uniform(0, 2, 300)])
+    return observation_from_points("door", pts, stamp)
+
+
+def test_a_door_with_a_minimum_length_waits_for_the_rest_of_its_doorway() -> None:
+    plain = Registrar()
+    waiting = Registrar(RegistrarConfig().with_policy("door", min_length_m=0.6))
+    for r in (plain, waiting):
+        for k in range(6):  # only the west jamb is in view: a misplaced landmark, or a track that waits
+            r.step(k, [_jamb(0.0, k)])
+    assert [lm.footprint.length < 0.3 for lm in plain.landmarks()] == [True]
+    assert waiting.landmarks() == [] and len(waiting.tentative()) == 1
+    for k in range(6, 9):  # then the east jamb of the 1 m doorway: it joins the same track (door gate 1.2 m)
+        waiting.step(k, [_jamb(1.0, k)])
+    (door,) = waiting.landmarks()
+    assert door.footprint.length > 0.9 and abs(door.footprint.cx - 0.5) < 0.1
+    with pytest.raises(InputError, match="min_length_m"):
+        ClassPolicy(min_length_m=3.5, max_length_m=3.0)
