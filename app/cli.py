@@ -214,12 +214,17 @@ def _conf_text(run: dict[str, Any]) -> str:
 def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str, float]]:
     """For each class, the sweep variant with the highest F1 (ties: higher precision, then the higher threshold,
     which keeps fewer stray detections, then the earlier one)."""
+    run = report.get("_run", {})
+    own = (run.get("class_conf") or {}, float(run.get("conf") or 0.0))  # what a variant without a threshold ran at
     out: dict[str, tuple[str, float]] = {}
     for cls in CLASSES:
-        rows = [(v.name, v.conf, report[v.name]["per_class"].get(cls)) for v in variants]
+        rows = [
+            (v.name, v.conf if v.conf is not None else own[0].get(cls, own[1]), report[v.name]["per_class"].get(cls))
+            for v in variants
+        ]
         scored = [(n, c, r) for n, c, r in rows if r and r["gt_objects"]]
         if scored:
-            n, _c, r = max(scored, key=lambda ncr: (ncr[2]["f1"], ncr[2]["precision"], ncr[1] or 0.0))
+            n, _c, r = max(scored, key=lambda ncr: (ncr[2]["f1"], ncr[2]["precision"], ncr[1]))
             out[cls] = (n, r["f1"])
     return out
 
@@ -284,7 +289,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                       f"{o['landmarks']:>5}{o['gt_objects']:>5}")
             best = best_per_class(report, variants)
             if best:
-                print("best variant per class (F1, then precision; the registrar maps each class on its own):")
+                print("best variant per class (F1, then precision, then the higher threshold; the registrar maps each "
+                      "class on its own):")
                 for cls, (name, f1) in best.items():
                     print(f"  {cls:<18} {name:<22} F1 {f1:.3f}")
                 report["_sweep_best_per_class"] = {c: n for c, (n, _f) in best.items()}

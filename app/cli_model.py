@@ -251,42 +251,68 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
         report = json.loads(Path(args.sweep).read_text())
     except (OSError, ValueError) as e:
         raise InputError(f"{args.sweep}: not a readable JSON report: {e}") from None
-    best = report.get("_sweep_best_per_class") if isinstance(report, dict) else None
+    if not isinstance(report, dict):
+        raise InputError(f"{args.sweep}: not a semmap eval report")
+    presets = [k for k, v in report.items() if isinstance(v, dict) and "_sweep_best_per_class" in v]
+    if "_sweep_best_per_class" not in report and presets:
+        raise InputError(f"{args.sweep}: a report of several --noise presets ({', '.join(presets)}); tune with one "
+                         "preset (the default) and apply that report")
+    best = report.get("_sweep_best_per_class")
     if not best:
         raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "
                          "--json FILE` with one --noise preset")
-    chosen = {cls: parse_variant(name) for cls, name in best.items()}
-    gated = [cls for cls, v in chosen.items() if v["gate_m"] is not None or v["door_min_m"] is not None]
-    if gated:
-        raise InputError(f"the best settings for {', '.join(gated)} change the association gate or the doors' "
-                         "minimum length, which a model file cannot store; sweep --sweep-conf and --sweep-confirm only")
     run = report.get("_run", {})
+    if run.get("detector", "oracle") == "oracle":
+        raise InputError(f"{args.sweep}: the sweep ran the oracle detector, whose scores say nothing about a "
+                         "model's; sweep with --detector MODEL.onnx")
+    # What a variant did not change ran with the run's settings: --conf / --confirm for every class if given,
+    # else the sweep detector's own per-class values (the registrar's defaults where it had none).
+    run_conf = {c: float(v) for c, v in (run.get("class_conf") or {}).items()}
+    run_rules: dict[str, str] = dict(run.get("class_confirm") or {})
+    if run.get("confirm"):
+        run_rules = {c: "{}/{}".format(*run["confirm"]) for c in best}
+    chosen = {}
+    for cls, name in best.items():
+        v = parse_variant(name)
+        if v["gate_m"] is not None or (cls == "door" and v["door_min_m"] is not None):
+            raise InputError(f"the best setting for {cls} ({name}) changes the association gate or the doors' "
+                             "minimum length, which a model file cannot store; sweep --sweep-conf and "
+                             "--sweep-confirm only")
+        chosen[cls] = {
+            "conf": v["conf"] if v["conf"] is not None else run_conf.get(cls, float(run.get("conf", 0.25))),
+            "confirm": v["confirm"] if v["confirm"] is not None else run_rules.get(cls),
+        }
     note = args.note or (
         f"per class, best F1 of `semmap eval` sweep {Path(args.sweep).name} on buildings "
-        f"{','.join(str(s) for s in run.get('seeds', []))} (detector {run.get('detector', '?')})"
+        f"{','.join(str(s) for s in run.get('seeds', []))} (detector {run.get('detector')})"
     )
     print(f"{args.sweep}: buildings {run.get('seeds')}, detector {run.get('detector')}; per class:")
     for cls, name in best.items():
         f1 = report.get(name, {}).get("per_class", {}).get(cls, {}).get("f1")
         print(f"  {cls:<18} {name:<22} F1 {f1:.3f}" if f1 is not None else f"  {cls:<18} {name}")
     models = []
-    for model in args.models:  # every file checked before any is rewritten
+    for model in args.models:  # every file loads and has the sweep's classes before any is rewritten
         path = Path(model)
-        before = OnnxDetector(path)  # its current thresholds and rules: what a variant left unchanged ran with
+        before = OnnxDetector(path)
         unknown = sorted(set(chosen) - set(before.class_names))
         if unknown:
             raise InputError(f"{path}: the sweep has classes the model lacks: {', '.join(unknown)}")
+        if path.name != Path(str(run.get("detector"))).name:
+            print(f"  note: {path} is not the sweep's detector file; its classes' settings are taken as they are")
         models.append((path, before))
     for path, before in models:
         conf = {c: before.class_conf.get(c, before.conf) for c in before.class_names}
         rules = {c: f"{n}/{m}" for c, (n, m) in before.class_confirm.items()}
         for cls, v in chosen.items():
-            if v["conf"] is not None:
-                conf[cls] = v["conf"]
-            if v["confirm"] is not None:
+            conf[cls] = v["conf"]
+            if v["confirm"] is None:
+                rules.pop(cls, None)  # the registrar's default rule, as in the sweep
+            else:
                 rules[cls] = v["confirm"]
-        _rewrite_metadata(path, "semmap_conf", json.dumps({**conf, "default": before.conf}), note)
-        after = _rewrite_metadata(path, "semmap_confirm", json.dumps(rules) if rules else None, note)
+        after = _rewrite_metadata(path, {
+            "semmap_conf": json.dumps({**conf, "default": before.conf}),
+            "semmap_confirm": json.dumps(rules) if rules else None,
+        }, note=note)  # fmt: skip
         per = ", ".join(f"{c} {after.class_conf.get(c, after.conf):g} {'/'.join(map(str, after.class_confirm[c]))}"
                         if c in after.class_confirm else f"{c} {after.class_conf.get(c, after.conf):g}"
                         for c in after.class_names)  # fmt: skip
@@ -294,9 +320,12 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rewrite_metadata(path: Path, key: str, text: str | None, note: str | None) -> Any:
-    """Set (``text``) or remove (None) one metadata entry, and ``KEY_note``; replaces the file only once the
-    rewritten model loads. Returns the rewritten model's OnnxDetector."""
+def _rewrite_metadata(
+    path: Path, key: str | dict[str, str | None], text: str | None = None, note: str | None = None
+) -> Any:
+    """Set (``text``) or remove (None) one metadata entry, and ``KEY_note`` (``key`` may instead map several
+    keys to their texts, all with one ``note``, in one rewrite); replaces the file only once the rewritten
+    model loads. Returns the rewritten model's OnnxDetector."""
     from engine.detect.onnx_detector import OnnxDetector
     from engine.errors import InputError
 
@@ -306,14 +335,15 @@ def _rewrite_metadata(path: Path, key: str, text: str | None, note: str | None) 
         raise InputError("rewriting model metadata needs the onnx package (pip install -e '.[dev]')") from None
     model = onnx.load(str(path))
     props = {p.key: p.value for p in model.metadata_props}
-    if text is None or (props.get(key) != text and not note):
-        props.pop(f"{key}_note", None)  # a note about other values would mislead
-    if text is None:
-        props.pop(key, None)
-    else:
-        props[key] = text
-        if note:
-            props[f"{key}_note"] = note
+    for k, t in (key if isinstance(key, dict) else {key: text}).items():
+        if t is None or (props.get(k) != t and not note):
+            props.pop(f"{k}_note", None)  # a note about other values would mislead
+        if t is None:
+            props.pop(k, None)
+        else:
+            props[k] = t
+            if note:
+                props[f"{k}_note"] = note
     del model.metadata_props[:]
     for k, v in props.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
@@ -471,9 +501,10 @@ def add_model_commands(sub: Any) -> None:
         help="store each class's best threshold and rule from a `semmap eval` sweep in ONNX models",
         description="Read the JSON report of `semmap eval --sweep-conf ... --sweep-confirm ... --json FILE` (run "
         "on buildings you do not report on, with the detector these models share) and store, per class, "
-        "the setting with the best F1 there (ties: higher precision, then the earlier variant) as the "
-        "models' semmap_conf and semmap_confirm metadata; what a variant did not change keeps the model's "
-        "current value. The same as set-conf and set-confirm with those values, for several files at once.",
+        "the setting with the best F1 there (ties: higher precision, then the higher threshold) as the "
+        "models' semmap_conf and semmap_confirm metadata; what a variant did not change is stored as the sweep "
+        "ran it (its --conf/--confirm, else the sweep detector's own values). The same as set-conf and "
+        "set-confirm with those values, for several files at once; a file whose load fails is not rewritten.",
     )
     ap.add_argument("sweep", help="the sweep's JSON report")
     ap.add_argument("models", nargs="+", help="ONNX model files (rewritten in place), e.g. all four sizes/precisions")

@@ -239,14 +239,16 @@ def map_and_score(
 
 
 def _detected_objects(det: Detections, instance_ids: NDArray[np.int32], classes: dict[int, str]) -> set[int]:
-    """Objects that a detection of their own class lies mostly on (the majority instance under its mask)."""
+    """Objects that a detection of their own class lies on: the object with the most pixels under its mask,
+    if they are at least a quarter of the mask (a mask that bleeds past a thin object still counts)."""
     hit: set[int] = set()
     for name, mask in zip(det.class_names, det.masks, strict=True):
         ids = instance_ids[mask]
-        if ids.size:
-            vals, counts = np.unique(ids, return_counts=True)
-            i = int(vals[np.argmax(counts)])
-            if classes.get(i) == name:
+        vals, counts = np.unique(ids, return_counts=True)
+        objects = [(int(n), int(i)) for i, n in zip(vals, counts, strict=True) if int(i) in classes]
+        if objects:
+            n, i = max(objects)
+            if classes[i] == name and 4 * n >= ids.size:
                 hit.add(i)
     return hit
 

@@ -128,7 +128,8 @@ def explain_errors(
     """Every wrong landmark and every missed object, with the likeliest cause (a diagnostic, ``--errors``).
 
     A landmark without a match is a ``duplicate`` (a same-class object within ``radius`` is matched to
-    another landmark), ``misplaced`` (an unmatched same-class object within 1 m), ``wrong class`` (an
+    another landmark), ``misplaced`` (an unmatched same-class object within 1 m), ``offset duplicate`` (a
+    matched one within 1 m), ``wrong class`` (an
     object of another class within ``radius``), ``distractor <kind>`` (one of ``others``, the world's
     undetectable things such as a door's swung leaf, within ``radius``) or ``nothing there``. A missed
     object is ``misplaced`` (an unmatched same-class landmark within 1 m) or ``not mapped``; given
@@ -165,6 +166,8 @@ def explain_errors(
             cause, near, d = "duplicate", gt[j_taken], d_taken
         elif d_free <= NEAR_M:
             cause, near, d = "misplaced", gt[j_free], d_free
+        elif d_taken <= NEAR_M:  # e.g. one jamb of a door that is mapped (as well) elsewhere
+            cause, near, d = "offset duplicate", gt[j_taken], d_taken
         elif d_cls <= radius:
             cause, near, d = "wrong class", gt[j_cls], d_cls
         elif d_oth <= radius:

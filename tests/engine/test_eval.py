@@ -65,12 +65,14 @@ def test_errors_are_listed_with_their_likeliest_cause() -> None:
         _lm(10.2, 0, "fire_extinguisher"),  # where the bench is: wrong class (and the bench not mapped)
         _lm(20, 0, "door"),  # on a swung door leaf
         _lm(30, 0, "door"),  # nothing there
+        _lm(5.8, 0),  # 0.8 m from the bin, which is mapped: an offset duplicate (one jamb of a door, say)
     ]
     e = explain_errors(lms, gt, others)
     wrong = {(r["class"], r["x"]): r for r in e["wrong_landmarks"]}
     assert {k: r["cause"] for k, r in wrong.items()} == {
         ("door", 0.7): "misplaced", ("rubbish_bin", 5.3): "duplicate", ("fire_extinguisher", 10.2): "wrong class",
         ("door", 20.0): "distractor door_leaf", ("door", 30.0): "nothing there",
+        ("rubbish_bin", 5.8): "offset duplicate",
     }  # fmt: skip
     assert wrong[("door", 0.7)]["near"]["id"] == 1 and wrong[("door", 0.7)]["distance_m"] == pytest.approx(0.7)
     assert wrong[("rubbish_bin", 5.3)]["near"]["id"] == 2 and wrong[("door", 20.0)]["near"]["id"] == 99

@@ -272,7 +272,13 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     gated.write_text(json.dumps({**report, "_sweep_best_per_class": {**best, "door": "semmap@c0.3/g0.5"}}))
     dmin = tmp_path / "dmin.json"
     dmin.write_text(json.dumps({**report, "_sweep_best_per_class": {**best, "door": "semmap@c0.3/dmin0.5"}}))
+    oracle = tmp_path / "oracle.json"
+    oracle.write_text(json.dumps({**report, "_run": {**report["_run"], "detector": "oracle"}}))
+    presets = tmp_path / "presets.json"
+    presets.write_text(json.dumps({"default": report, "harsh": report}))
     for args, message in [
+        ([str(oracle), str(models[0])], "oracle"),
+        ([str(presets), str(models[0])], "several --noise presets"),
         ([str(plain), str(models[0])], "no sweep"),
         ([str(gated), str(models[0])], "association gate"),
         ([str(dmin), str(models[0])], "minimum length"),
@@ -287,3 +293,21 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
         "conf": 0.4, "confirm": "5/8", "gate_m": 0.5, "door_min_m": 0.6}
     with pytest.raises(Exception, match="not a semmap sweep variant"):
         parse_variant("semmap@x0.3")
+
+    # A variant that left the threshold or the rule alone ran with the sweep's own: that is what is stored.
+    own = tmp_path / "own.json"
+    run = {**report["_run"], "class_conf": {"door": 0.42}, "conf": 0.3, "confirm": None, "class_confirm": {}}
+    own.write_text(json.dumps({**report, "_run": run, "_sweep_best_per_class": {"door": "semmap@1of1",
+                                                                                "bench": "semmap@c0.5"}}))
+    uniform = tmp_path / "uniform.json"
+    run = {**report["_run"], "class_conf": {}, "conf": 0.35, "confirm": [4, 6], "class_confirm": {}}
+    uniform.write_text(json.dumps({**report, "_run": run, "_sweep_best_per_class": {"door": "semmap@5of8",
+                                                                                    "bench": "semmap@c0.5"}}))
+    assert main(["model", "apply-sweep", str(own), str(models[0])]) == 0
+    det = OnnxDetector(models[0])
+    assert (det.threshold("door"), det.class_confirm["door"]) == (0.42, (1, 1))
+    assert det.threshold("bench") == 0.5 and "bench" not in det.class_confirm  # the registrar's default, as swept
+    assert main(["model", "apply-sweep", str(uniform), str(models[0])]) == 0
+    det = OnnxDetector(models[0])
+    assert (det.threshold("door"), det.class_confirm["door"]) == (0.35, (5, 8))
+    assert (det.threshold("bench"), det.class_confirm["bench"]) == (0.5, (4, 6))
