@@ -11,7 +11,8 @@
 #
 # Every step writes its JSON and text under OUTDIR; nothing under models/weights changes. Ship by copying the
 # four .onnx files there once the numbers say so. Needs .venv (make setup) and .venv-train (see the model card)
-# and DATA from `semmap sim dataset` (default out/dataset2). Env: WORKERS (default 2), SKIP_640=1.
+# and DATA from `semmap sim dataset` (default out/dataset2). Env: WORKERS (default 2), SKIP_640=1, TUNE_FROM=SWEEP.json
+# (store that earlier sweep's choices instead of sweeping again: quicker, but tuned on another model's scores).
 set -euo pipefail
 [[ $# -ge 2 ]] || { sed -n 2,15p "$0"; exit 2; }
 WEIGHTS=$1
@@ -37,12 +38,17 @@ log "mAP on $DATA val"
 $SEMMAP model eval --weights "$OUT/msyolo-320.onnx" "$OUT/msyolo-320-int8.onnx" --data "$DATA" --by-size \
     --json "$OUT/eval-320.json" 2>&1 | tee "$OUT/eval-320.txt" | tail -8
 
-log "sweep on buildings 6-10"
-$SEMMAP eval --seeds 6,7,8,9,10 --detector "$OUT/msyolo-320-int8.onnx" --method semmap --workers "$WORKERS" --quiet \
-    --sweep-conf 0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.65 --sweep-confirm 3/5,5/8 \
-    --json "$OUT/sweep-seeds6-10.json" > "$OUT/sweep-seeds6-10.txt" 2>&1
-sed -n '/best variant per class/,/^$/p' "$OUT/sweep-seeds6-10.txt"
-$SEMMAP model apply-sweep "$OUT/sweep-seeds6-10.json" "${files[@]}"
+if [[ -n ${TUNE_FROM:-} ]]; then
+    log "thresholds and rules from $TUNE_FROM"
+    $SEMMAP model apply-sweep "$TUNE_FROM" "${files[@]}"
+else
+    log "sweep on buildings 6-10"
+    $SEMMAP eval --seeds 6,7,8,9,10 --detector "$OUT/msyolo-320-int8.onnx" --method semmap --workers "$WORKERS" \
+        --quiet --sweep-conf 0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.55,0.6,0.65 --sweep-confirm 3/5,5/8 \
+        --json "$OUT/sweep-seeds6-10.json" > "$OUT/sweep-seeds6-10.txt" 2>&1
+    sed -n '/best variant per class/,/^$/p' "$OUT/sweep-seeds6-10.txt"
+    $SEMMAP model apply-sweep "$OUT/sweep-seeds6-10.json" "${files[@]}"
+fi
 
 log "landmarks on buildings 1-5"
 $SEMMAP eval --seeds 1,2,3,4,5 --detector "$OUT/msyolo-320-int8.onnx" --workers "$WORKERS" --quiet --errors \
