@@ -257,7 +257,17 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
     if "_sweep_best_per_class" not in report and presets:
         raise InputError(f"{args.sweep}: a report of several --noise presets ({', '.join(presets)}); tune with one "
                          "preset (the default) and apply that report")
-    best = report.get("_sweep_best_per_class")
+    # Each class's best is recomputed from the variants' scores (the eval's own rule, best_per_class), so an
+    # older report whose stored choice predates a tie-break change gives today's answer.
+    from app.cli import best_per_class
+    from engine.eval import Variant
+
+    variants = []
+    for name in (k for k in report if k.startswith("semmap@")):
+        v = parse_variant(name)
+        rule = tuple(int(x) for x in v["confirm"].split("/")) if v["confirm"] else None
+        variants.append(Variant(conf=v["conf"], confirm=rule, gate_m=v["gate_m"], door_min_m=v["door_min_m"]))
+    best = {c: n for c, (n, _f1) in best_per_class(report, variants).items()} if variants else {}
     if not best:
         raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "
                          "--json FILE` with one --noise preset")

@@ -229,6 +229,13 @@ def test_two_images_of_one_name_are_a_dataset_problem(tmp_path: Path, capsys: py
     assert main(["model", "dataset", "pack", str(src), "--out", str(tmp_path / "p")]) == 2
 
 
+def _winning(report: dict, name: str, cls: str) -> dict:  # type: ignore[type-arg]
+    """``report`` with one more sweep variant, ``name``, that scores a perfect F1 on ``cls``."""
+    row = {**report["semmap"], "per_class": {**report["semmap"]["per_class"], cls: {"f1": 1.0, "precision": 1.0,
+                                                                                      "gt_objects": 1}}}
+    return {**report, name: row}
+
+
 def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -251,6 +258,8 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     report = json.loads(sweep.read_text())
     best = report["_sweep_best_per_class"]
     assert best and set(best) <= set(CLASSES)
+    # apply-sweep recomputes each class's best from the variants' scores: a stale stored choice is ignored
+    sweep.write_text(json.dumps({**report, "_sweep_best_per_class": {c: "semmap@c0.9" for c in best}}))
     capsys.readouterr()
     assert main(["model", "apply-sweep", str(sweep), *map(str, models)]) == 0
     out = capsys.readouterr().out
@@ -269,9 +278,9 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     plain = tmp_path / "plain.json"
     plain.write_text(json.dumps({"semmap": report["semmap"]}))
     gated = tmp_path / "gated.json"
-    gated.write_text(json.dumps({**report, "_sweep_best_per_class": {**best, "door": "semmap@c0.3/g0.5"}}))
+    gated.write_text(json.dumps(_winning(report, "semmap@c0.3/g0.5", "door")))
     dmin = tmp_path / "dmin.json"
-    dmin.write_text(json.dumps({**report, "_sweep_best_per_class": {**best, "door": "semmap@c0.3/dmin0.5"}}))
+    dmin.write_text(json.dumps(_winning(report, "semmap@c0.3/dmin0.5", "door")))
     oracle = tmp_path / "oracle.json"
     oracle.write_text(json.dumps({**report, "_run": {**report["_run"], "detector": "oracle"}}))
     presets = tmp_path / "presets.json"
@@ -297,12 +306,12 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     # A variant that left the threshold or the rule alone ran with the sweep's own: that is what is stored.
     own = tmp_path / "own.json"
     run = {**report["_run"], "class_conf": {"door": 0.42}, "conf": 0.3, "confirm": None, "class_confirm": {}}
-    own.write_text(json.dumps({**report, "_run": run, "_sweep_best_per_class": {"door": "semmap@1of1",
-                                                                                "bench": "semmap@c0.5"}}))
+    own.write_text(json.dumps(_winning(_winning({**report, "_run": run}, "semmap@1of1", "door"), "semmap@c0.5",
+                                       "bench")))  # fmt: skip
     uniform = tmp_path / "uniform.json"
     run = {**report["_run"], "class_conf": {}, "conf": 0.35, "confirm": [4, 6], "class_confirm": {}}
-    uniform.write_text(json.dumps({**report, "_run": run, "_sweep_best_per_class": {"door": "semmap@5of8",
-                                                                                    "bench": "semmap@c0.5"}}))
+    uniform.write_text(json.dumps(_winning(_winning({**report, "_run": run}, "semmap@5of8", "door"), "semmap@c0.5",
+                                           "bench")))  # fmt: skip
     assert main(["model", "apply-sweep", str(own), str(models[0])]) == 0
     det = OnnxDetector(models[0])
     assert (det.threshold("door"), det.class_confirm["door"]) == (0.42, (1, 1))
