@@ -218,28 +218,11 @@ def cmd_set_confirm(args: argparse.Namespace) -> int:
 
 def parse_variant(name: str) -> dict[str, Any]:
     """A sweep variant's name (``semmap@c0.55/3of5``, ``semmap@5of8``, ``semmap@default``) -> its settings."""
-    from engine.errors import InputError
+    from engine.eval import Variant
 
-    head, _, rest = name.partition("@")
-    out: dict[str, Any] = {"conf": None, "confirm": None, "gate_m": None, "door_min_m": None}
-    if head != "semmap" or not rest:
-        raise InputError(f"not a semmap sweep variant: {name!r}")
-    for part in rest.split("/"):
-        rule = re.fullmatch(r"(\d+)of(\d+)", part)
-        try:
-            if rule:
-                out["confirm"] = f"{rule[1]}/{rule[2]}"
-            elif part.startswith("c"):
-                out["conf"] = float(part[1:])
-            elif part.startswith("g"):
-                out["gate_m"] = float(part[1:])
-            elif part.startswith("dmin"):
-                out["door_min_m"] = float(part[4:])
-            elif part != "default":
-                raise ValueError(part)
-        except ValueError:
-            raise InputError(f"not a semmap sweep variant: {name!r}") from None
-    return out
+    v = Variant.from_name(name)
+    return {"conf": v.conf, "confirm": "{}/{}".format(*v.confirm) if v.confirm else None, "gate_m": v.gate_m,
+            "door_min_m": v.door_min_m}  # fmt: skip
 
 
 def cmd_apply_sweep(args: argparse.Namespace) -> int:
@@ -262,11 +245,7 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
     from app.cli import best_per_class
     from engine.eval import Variant
 
-    variants = []
-    for name in (k for k in report if k.startswith("semmap@")):
-        v = parse_variant(name)
-        rule = tuple(int(x) for x in v["confirm"].split("/")) if v["confirm"] else None
-        variants.append(Variant(conf=v["conf"], confirm=rule, gate_m=v["gate_m"], door_min_m=v["door_min_m"]))
+    variants = [Variant.from_name(k) for k in report if k.startswith("semmap@")]
     best = {c: n for c, (n, _f1) in best_per_class(report, variants).items()} if variants else {}
     if not best:
         raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "

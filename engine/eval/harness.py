@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import os
+import re
 import resource
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -63,6 +64,30 @@ class Variant:
             + ([f"dmin{self.door_min_m:g}"] if self.door_min_m is not None else [])
         )
         return "semmap@" + ("/".join(parts) or "default")
+
+    @classmethod
+    def from_name(cls, name: str) -> Variant:
+        """The inverse of :attr:`name` (``semmap@c0.55/3of5``, ``semmap@default``); InputError otherwise."""
+        head, _, rest = name.partition("@")
+        fields: dict[str, Any] = {}
+        try:
+            if head != "semmap" or not rest:
+                raise ValueError(name)
+            for part in rest.split("/"):
+                rule = re.fullmatch(r"(\d+)of(\d+)", part)
+                if rule:
+                    fields["confirm"] = (int(rule[1]), int(rule[2]))
+                elif part.startswith("dmin"):
+                    fields["door_min_m"] = float(part[4:])
+                elif part.startswith("c"):
+                    fields["conf"] = float(part[1:])
+                elif part.startswith("g"):
+                    fields["gate_m"] = float(part[1:])
+                elif part != "default":
+                    raise ValueError(part)
+        except ValueError:
+            raise InputError(f"not a semmap sweep variant: {name!r}") from None
+        return cls(**fields)
 
     def registrar_config(self, base: RegistrarConfig | None = None) -> RegistrarConfig | None:
         """The run's registrar settings (``base``, e.g. from ``--confirm``) with this variant's changes."""
