@@ -184,6 +184,13 @@ def _conf_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: 0.0 <= v <= 1.0, "scores in [0, 1]")
 
 
+def _on_off_list(text: str) -> tuple[bool, ...]:
+    words = [w.strip().lower() for w in text.split(",") if w.strip()]
+    if not words or any(w not in ("on", "off") for w in words) or len(set(words)) != len(words):
+        raise argparse.ArgumentTypeError(f"expected on, off or on,off, got {text!r}")
+    return tuple(w == "on" for w in words)
+
+
 def _int_list(text: str) -> tuple[int, ...]:
     try:
         values = tuple(int(v) for v in text.split(",") if v.strip())
@@ -254,18 +261,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     full: dict[str, Any] = {}
     sweep = []
     variants = tuple(
-        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d)
+        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d, doorways=dw)
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
         for g in (args.sweep_gate or (None,))
         for d in (args.sweep_door_min or (None,))
-        if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min
+        for dw in (args.sweep_doorways or (None,))
+        if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_doorways
     )
     for noise in noises:
         cfg = EvalConfig(
             seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
-            errors=args.errors,
+            errors=args.errors, doorways=not args.no_doorways,
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
@@ -498,6 +506,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--sweep-door-min", type=_nonneg_list, default=None, metavar="M1,M2,...",
                     help="also run semmap with doors confirmed only once their points span at least this many "
                          "metres (0: no condition; crossed with the others)")
+    ev.add_argument("--sweep-doorways", type=_on_off_list, default=None, metavar="on,off",
+                    help="also run semmap with door landmarks placed at the occupancy map's doorways (on) or "
+                         "where their points are (off), crossed with the others")
+    ev.add_argument("--no-doorways", action="store_true",
+                    help="semmap places door landmarks where their points are, not at the doorway the "
+                         "building's occupancy map shows (default: at the doorway)")
     ev.add_argument("--errors", action="store_true",
                     help="list semmap's wrong landmarks and missed objects with their likeliest causes "
                          "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "

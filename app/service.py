@@ -24,15 +24,17 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.auth import Keys
 from app.db.core import make_engine, prepare, session_factory
 from app.db.models import MapRow, RobotRow, SessionRow, utcnow
-from app.db.store import EventWrite, load_map_landmarks, persist_events, registrar_state
+from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.metrics import Metrics
 from app.protocol import Frame, Hello, ProtocolError, decode_frame
 from app.settings import Settings
 from engine.detections import Detections
 from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
+from engine.occupancy import OccupancyMap
 from engine.pipeline import map_frame
 from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
 from engine.registration.config import parse_confirm_rule, per_class_confirm, uniform_config
+from engine.registration.doorways import Doorways
 from engine.tf import TransformBuffer
 
 if TYPE_CHECKING:
@@ -107,7 +109,11 @@ class MapWorker:
         with self.service.sessions() as db:
             rows = load_map_landmarks(db, self.map_id)
             cfg = self.service.registrar_config
-            self.registrar = Registrar.from_state(registrar_state(rows), cfg) if rows else Registrar(cfg)
+            row = db.get(MapRow, self.map_id)
+            doorways = self.service.doorways(map_from_row(row) if row is not None else None)
+            self.registrar = (
+                Registrar.from_state(registrar_state(rows), cfg, doorways) if rows else Registrar(cfg, doorways)
+            )
             self.db_ids: dict[int, int] = {r.engine_id: r.id for r in rows}
             self._engine_ids = {v: k for k, v in self.db_ids.items()}
         self._flushed: dict[int, float] = {}
@@ -514,6 +520,18 @@ class Service:
                 worker = self._maps[map_id] = MapWorker(self, map_id)
             return worker
 
+    def doorways(self, grid: OccupancyMap | None) -> Doorways | None:
+        """Door placement on a map's grid (None without a grid, or with ``registrar_doorways`` off)."""
+        return Doorways(grid) if grid is not None and self.settings.registrar_doorways else None
+
+    def map_grid_changed(self, map_id: int, grid: OccupancyMap) -> None:
+        """A map's occupancy grid was replaced: its live registrar places doors on the new one."""
+        with self._maps_lock:
+            worker = self._maps.get(map_id)
+        if worker is not None:
+            with worker.lock:
+                worker.registrar.doorways = self.doorways(grid)
+
     def forget_map(self, map_id: int) -> None:
         with self._maps_lock:
             self._maps.pop(map_id, None)
@@ -604,9 +622,7 @@ class Service:
         self.engine.dispose()
 
 
-def registrar_config(
-    settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None
-) -> RegistrarConfig | None:
+def registrar_config(settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None) -> RegistrarConfig | None:
     """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for; without a rule, the
     server detector's ``tuned`` per-class rules (its model's semmap_confirm); None: the defaults."""
     if settings.registrar_confirm:

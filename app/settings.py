@@ -33,17 +33,25 @@ class Settings(BaseSettings):
         "spinning thread holds the core that mapping would use)",
     )
     detector_conf: float | None = Field(
-        default=None, ge=0, le=1,
+        default=None,
+        ge=0,
+        le=1,
         description="score threshold of the server's detector (default: the model's tuned semmap_conf, else 0.25)",
     )
     registrar_confirm: str | None = Field(
-        default=None, pattern=r"^\d+/\d+$",
+        default=None,
+        pattern=r"^\d+/\d+$",
         description="N/M: a landmark is confirmed once matched in N of the last M frames, every class (default: "
         "the server detector's tuned semmap_confirm rules, else the per-class defaults, 3/5); tune it for a "
         "detector with `semmap eval --sweep-confirm`",
     )
     registrar_gate_m: float | None = Field(
         default=None, gt=0, description="association gate in metres, every class (default: 0.30)"
+    )
+    registrar_doorways: bool = Field(
+        default=True,
+        description="place door landmarks at the doorway the map's occupancy grid shows (the gap in the wall "
+        "their points touch); a door seen only by one jamb or its swung leaf is otherwise half a doorway off",
     )
     queue_frames: int = Field(default=8, ge=1, le=1024, description="unprocessed frames kept per robot")
     max_message_mb: float = Field(default=32.0, gt=0, description="websocket messages larger than this are refused")

@@ -214,6 +214,7 @@ def import_map(
     description: str = Form(""),
     db: Session = Depends(_db),
     _p: Principal = ADMIN,
+    svc: Service = Depends(get_service),
 ) -> MapOut:
     grid = parse_map_upload(_read_upload(yaml_file, "yaml"), _read_upload(image, "image"), image.filename or "")
     row = db.scalars(select(MapRow).where(MapRow.name == name)).first()
@@ -224,6 +225,7 @@ def import_map(
         row.description = description
     set_map_grid(row, grid)
     db.commit()
+    svc.map_grid_changed(row.id, grid)
     return map_out(db, row)
 
 

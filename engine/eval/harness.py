@@ -33,6 +33,7 @@ from engine.eval.metrics import error_causes, explain_errors, pool, public, scor
 from engine.observation import Observation, extract_observations
 from engine.registration import RegistrarConfig, View
 from engine.registration.config import per_class_confirm, uniform_config
+from engine.registration.doorways import Doorways
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
 from engine.sim.run import SimFrame, make_run
@@ -54,6 +55,8 @@ class Variant:
     """Association gate for every class, metres (None: the defaults)."""
     door_min_m: float | None = None
     """Doors' ``min_length_m``, metres: confirmed only once this long (None: the default)."""
+    doorways: bool | None = None
+    """Doors placed at the occupancy map's doorways (None: as the run, ``EvalConfig.doorways``)."""
 
     @property
     def name(self) -> str:
@@ -62,6 +65,7 @@ class Variant:
             + ([f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else [])
             + ([f"g{self.gate_m:g}"] if self.gate_m is not None else [])
             + ([f"dmin{self.door_min_m:g}"] if self.door_min_m is not None else [])
+            + ([] if self.doorways is None else ["doorways" if self.doorways else "nodoorways"])
         )
         return "semmap@" + ("/".join(parts) or "default")
 
@@ -77,6 +81,8 @@ class Variant:
                 rule = re.fullmatch(r"(\d+)of(\d+)", part)
                 if rule:
                     fields["confirm"] = (int(rule[1]), int(rule[2]))
+                elif part in ("doorways", "nodoorways"):
+                    fields["doorways"] = part == "doorways"
                 elif part.startswith("dmin"):
                     fields["door_min_m"] = float(part[4:])
                 elif part.startswith("c"):
@@ -118,6 +124,9 @@ class EvalConfig:
     """Extra semmap runs on the same frames and detections, scored like methods (a parameter sweep)."""
     errors: bool = False
     """Also list semmap's wrong landmarks and missed objects with their likeliest causes (``--errors``)."""
+    doorways: bool = True
+    """semmap places door landmarks at the doorways of the building's occupancy map (the world's exact grid,
+    as a prior SLAM map would give it); False: where their points are."""
 
     def __post_init__(self) -> None:
         for c in [self.conf, *(v.conf for v in self.variants)]:
@@ -187,9 +196,16 @@ def map_and_score(
     # semmap's rule: --confirm for every class, else the one the model was tuned with (semmap_confirm), if any.
     own_confirm = model.class_confirm if model is not None and cfg.confirm is None else {}
     base_registrar = uniform_config(cfg.confirm) if cfg.confirm else per_class_confirm(own_confirm)
+    # The building's doorways, for semmap's door placement (built once, only if a run uses them).
+    wants = [cfg.doorways if v.doorways is None else v.doorways for v in cfg.variants]
+    doorways = Doorways(world.occupancy()) if cfg.doorways or any(wants) else None
+    base_doors = doorways if cfg.doorways else None
     methods: list[Method] = [
-        SemmapMethod(base_registrar) if m == "semmap" else make_method(m) for m in cfg.methods
-    ] + [SemmapMethod(v.registrar_config(base_registrar)) for v in cfg.variants]
+        SemmapMethod(base_registrar, base_doors) if m == "semmap" else make_method(m) for m in cfg.methods
+    ] + [
+        SemmapMethod(v.registrar_config(base_registrar), doorways if want else None)
+        for v, want in zip(cfg.variants, wants, strict=True)
+    ]
     names = cfg.method_names()
     buf = TransformBuffer(cache_ns=30_000_000_000)
     buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
@@ -243,6 +259,7 @@ def map_and_score(
         "conf": base_conf,
         "class_conf": dict(own.class_conf) if own is not None else {},
         "class_confirm": {c: f"{n}/{m}" for c, (n, m) in own_confirm.items()},
+        "doorways": cfg.doorways,
         "frames": n_frames,
         "gt_total": len(world.ground_truth()),
         "gt_observable": len(gt),
@@ -318,6 +335,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "class_conf": results[0]["class_conf"],
         "confirm": list(cfg.confirm) if cfg.confirm else None,
         "class_confirm": results[0]["class_confirm"],
+        "doorways": cfg.doorways,
         "resolution": [cfg.width, cfg.height],
         "frames": sum(r["frames"] for r in results),
         "wall_s": time.perf_counter() - t0,

@@ -21,6 +21,7 @@ from engine.errors import InputError
 from engine.footprint import Footprint
 from engine.observation import Observation
 from engine.registration import Registrar, RegistrarConfig, View
+from engine.registration.doorways import Doorways
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,8 @@ class SemmapMethod:
 
     name = "semmap"
 
-    def __init__(self, config: RegistrarConfig | None = None) -> None:
-        self.registrar = Registrar(config)
+    def __init__(self, config: RegistrarConfig | None = None, doorways: Doorways | None = None) -> None:
+        self.registrar = Registrar(config, doorways)
 
     def step(self, stamp_ns: int, observations: Sequence[Observation], view: View | None) -> None:
         self.registrar.step(stamp_ns, observations, view)

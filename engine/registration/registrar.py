@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -29,6 +29,7 @@ from engine.errors import InputError
 from engine.footprint import MIN_SIDE_FOR_OVERLAP_M, Footprint
 from engine.observation import Observation, voxel_keys
 from engine.registration.config import RegistrarConfig
+from engine.registration.doorways import Doorways
 from engine.registration.landmark import EventKind, Landmark, LandmarkEvent, LandmarkState, Track
 from engine.transforms import F64, as_transform, invert_transform
 
@@ -62,8 +63,11 @@ def _union_length(a: Footprint, b: Footprint) -> float:
 class Registrar:
     """Turns a stream of per-frame observations into unique, persistent landmarks."""
 
-    def __init__(self, config: RegistrarConfig | None = None) -> None:
+    def __init__(self, config: RegistrarConfig | None = None, doorways: Doorways | None = None) -> None:
         self.config = config or RegistrarConfig()
+        self.doorways = doorways
+        """The building's doorways (from its occupancy map): door landmarks are placed at the doorway
+        their points touch, and two door tracks at one doorway are one landmark. None: no map."""
         self._tracks: list[Track] = []
         self._retired: list[Track] = []
         self._deleted: list[Track] = []
@@ -85,7 +89,7 @@ class Registrar:
         tracks = [t for t in self._tracks if t.state is LandmarkState.CONFIRMED]
         if include_retired:
             tracks += self._retired
-        return sorted((t.snapshot() for t in tracks), key=lambda lm: lm.id)
+        return sorted((self._snapshot(t) for t in tracks), key=lambda lm: lm.id)
 
     def tentative(self) -> list[Landmark]:
         """Snapshots of the tentative tracks (not on the map; for viewers)."""
@@ -121,7 +125,7 @@ class Registrar:
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
             track.add_observation(obs, cfg.voxel_m, cfg.max_points)
             if track.state is LandmarkState.CONFIRMED:
-                events.append(LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, frame, "observed"))
+                events.append(LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, frame, "observed"))
             else:
                 pol = cfg.policy(track.class_name)
                 if (
@@ -184,20 +188,37 @@ class Registrar:
             host.view_sum += track.view_sum
             track.state = LandmarkState.RETIRED  # dropped from the live list at the end of the step
             self.stats["merged"] += 1
-            return LandmarkEvent(EventKind.UPDATED, host.snapshot(), stamp_ns, frame, "merged_duplicate")
+            return LandmarkEvent(EventKind.UPDATED, self._snapshot(host), stamp_ns, frame, "merged_duplicate")
         track.state = LandmarkState.CONFIRMED
         track.landmark_id = self._next_landmark_id
         self._next_landmark_id += 1
-        return LandmarkEvent(EventKind.CREATED, track.snapshot(), stamp_ns, frame, "confirmed")
+        return LandmarkEvent(EventKind.CREATED, self._snapshot(track), stamp_ns, frame, "confirmed")
+
+    def _snapshot(self, track: Track) -> Landmark:
+        """The track's snapshot; a door's footprint is the doorway it touches, where the map has one."""
+        lm = track.snapshot()
+        place = self._doorway(track)
+        if place is None:
+            return lm
+        return replace(lm, footprint=place, centroid=(place.cx, place.cy, lm.centroid[2]))
+
+    def _doorway(self, track: Track) -> Footprint | None:
+        if self.doorways is None or track.class_name != "door":
+            return None
+        return self.doorways.doorway(track.footprint)
+
+    def _merge_fp(self, track: Track) -> Footprint:
+        return self._doorway(track) or track.gate_fp
 
     def _duplicate_of(self, track: Track, among: Sequence[Track]) -> Track | None:
         best, best_overlap = None, self.config.merge_overlap
+        mine = self._merge_fp(track)
         for other in among:
             if other.state not in (LandmarkState.CONFIRMED, LandmarkState.DELETED):
                 continue
             if other.class_name != track.class_name:
                 continue
-            overlap = track.gate_fp.io_min(other.gate_fp)
+            overlap = mine.io_min(self._merge_fp(other))
             if overlap >= best_overlap:
                 best, best_overlap = other, overlap
         return best
@@ -284,9 +305,9 @@ class Registrar:
                 track.state = LandmarkState.RETIRED
                 self._tracks.remove(track)
                 self._retired.append(track)
-                events.append(LandmarkEvent(EventKind.RETIRED, track.snapshot(), stamp_ns, frame, "not_seen"))
+                events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, frame, "not_seen"))
             else:
-                events.append(LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, frame, "missed"))
+                events.append(LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, frame, "missed"))
         return events
 
     # ---------------------------------------------------------------- persistence
@@ -322,12 +343,14 @@ class Registrar:
         }
 
     @classmethod
-    def from_state(cls, state: dict[str, Any], config: RegistrarConfig | None = None) -> Registrar:
+    def from_state(
+        cls, state: dict[str, Any], config: RegistrarConfig | None = None, doorways: Doorways | None = None
+    ) -> Registrar:
         """A registrar that continues from :meth:`export_state` (tentative tracks start afresh)."""
         if not isinstance(state, dict) or state.get("version") != STATE_VERSION:
             got = state.get("version") if isinstance(state, dict) else type(state).__name__
             raise InputError(f"registrar state version {got!r} unsupported; expected {STATE_VERSION}")
-        reg = cls(config)
+        reg = cls(config, doorways)
         try:
             for item in state["landmarks"]:
                 reg._restore_track(item)
@@ -420,7 +443,7 @@ class Registrar:
             raise InputError(f"unknown class {class_name!r}; known classes: {', '.join(CLASSES)}")
         track = self._find(landmark_id)
         track.label = None if class_name == track.class_name else class_name
-        return LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, self.frame_index, "relabelled")
+        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "relabelled")
 
     def verify(self, landmark_id: int, verified: bool = True, stamp_ns: int = 0) -> LandmarkEvent:
         """Pin (or unpin) a landmark: pinned ones are never retired by negative evidence. Verifying
@@ -433,7 +456,7 @@ class Registrar:
             track.logodds = self.config.max_logodds
             track.n_missed = 0
             self._tracks.append(track)
-        return LandmarkEvent(EventKind.UPDATED, track.snapshot(), stamp_ns, self.frame_index, "verified")
+        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "verified")
 
     def delete(self, landmark_id: int, stamp_ns: int = 0) -> LandmarkEvent:
         """Remove a landmark (a false positive). Its points stay, so re-detections of the same object
@@ -442,7 +465,7 @@ class Registrar:
         self._list_for(track.state).remove(track)
         track.state = LandmarkState.DELETED
         self._deleted.append(track)
-        return LandmarkEvent(EventKind.RETIRED, track.snapshot(), stamp_ns, self.frame_index, "deleted")
+        return LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "deleted")
 
     def merge(self, keep_id: int, other_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
         """Two landmarks are one object: ``other`` is fused into ``keep`` and leaves the map."""
@@ -462,8 +485,10 @@ class Registrar:
         self._retired.append(other)
         self.stats["merged"] += 1
         return [
-            LandmarkEvent(EventKind.UPDATED, keep.snapshot(), stamp_ns, self.frame_index, f"merged:{other_id}"),
-            LandmarkEvent(EventKind.RETIRED, other.snapshot(), stamp_ns, self.frame_index, f"merged_into:{keep_id}"),
+            LandmarkEvent(EventKind.UPDATED, self._snapshot(keep), stamp_ns, self.frame_index, f"merged:{other_id}"),
+            LandmarkEvent(
+                EventKind.RETIRED, self._snapshot(other), stamp_ns, self.frame_index, f"merged_into:{keep_id}"
+            ),
         ]
 
     def split(self, landmark_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
@@ -500,9 +525,9 @@ class Registrar:
             new.keys, new.sums, new.counts = track.keys[part].copy(), track.sums[part].copy(), w[part].copy()
             new.refit(full=True)
             self._tracks.append(new)
-            events.append(LandmarkEvent(EventKind.CREATED, new.snapshot(), stamp_ns, self.frame_index, "split"))
+            events.append(LandmarkEvent(EventKind.CREATED, self._snapshot(new), stamp_ns, self.frame_index, "split"))
         self._list_for(track.state).remove(track)
         track.state = LandmarkState.RETIRED
         self._retired.append(track)
-        events.append(LandmarkEvent(EventKind.RETIRED, track.snapshot(), stamp_ns, self.frame_index, "split"))
+        events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "split"))
         return events

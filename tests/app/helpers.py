@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -11,8 +12,10 @@ from app.client import ClientStats, RobotClient, stream_frames
 from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
 from app.simrobot import SimSource, ensure_map, frame_messages, recorded_source
 from engine.detections import Detections
+from engine.occupancy import OccupancyMap
 from engine.pipeline import map_frame
 from engine.registration import Registrar, RegistrarConfig
+from engine.registration.doorways import Doorways
 from engine.tf import TransformBuffer
 
 
@@ -26,14 +29,20 @@ def offline_landmarks(
     frames: list[dict[str, Any]],
     detector: Callable[[Any], Detections] | None = None,
     config: RegistrarConfig | None = None,
+    grid: OccupancyMap | None = None,
 ) -> list[Any]:
     """The engine's result for the same messages, mapped in-process through the same decode path
     (with the frames' own detections, or ``detector`` run on their decoded BGR colour as the server does),
-    by a registrar with ``config`` (None: the defaults)."""
+    by a registrar with ``config`` (None: the defaults) placing doors on ``grid`` as the server does with
+    the map's grid (``ensure_map`` uploads it as map_server files; this reads it back the same way)."""
+    doorways = None
+    if grid is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            doorways = Doorways(OccupancyMap.load(grid.save(Path(tmp) / "map")))
     hello = parse_hello(unpack(pack(hello_msg)))
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
-    reg = Registrar(config)
+    reg = Registrar(config, doorways)
     for raw in frames:
         msg = unpack(pack(raw))
         for e in parse_tf_edges(msg.get("tf")):

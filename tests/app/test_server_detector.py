@@ -27,7 +27,9 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
     assert all(f.get("detections") is None for f in frames)
     detect = load("model", threads=1)  # the shipped model with its tuned per-class thresholds and rules
     assert detect.class_confirm, "the shipped model carries its tuned registrar rules (semmap model set-confirm)"
-    expected = offline_landmarks(hello, frames, detector=detect, config=per_class_confirm(detect.class_confirm))
+    expected = offline_landmarks(
+        hello, frames, detector=detect, config=per_class_confirm(detect.class_confirm), grid=src.world.occupancy()
+    )
     assert expected, "the shipped model should confirm at least one landmark on the recorded patrol"
 
     server = server_factory(f"sqlite:///{tmp_path / 'semmap.db'}", SEMMAP_DETECTOR="model").start()

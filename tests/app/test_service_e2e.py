@@ -30,7 +30,7 @@ def _landmarks(server: Any, map_name: str) -> list[dict[str, Any]]:
 
 def test_streamed_landmarks_equal_offline_engine(db_url: str, server_factory: Any, sequence_dir: Path) -> None:
     src, hello, frames = messages(sequence_dir)
-    expected = offline_landmarks(hello, frames)
+    expected = offline_landmarks(hello, frames, grid=src.world.occupancy())
     assert len(expected) >= 4, "the recorded patrol should confirm several landmarks"
 
     server = server_factory(db_url).start()
@@ -54,7 +54,7 @@ def test_streamed_landmarks_equal_offline_engine(db_url: str, server_factory: An
 
 def test_sigkill_mid_stream_loses_no_confirmed_landmark(db_url: str, server_factory: Any, sequence_dir: Path) -> None:
     src, hello, frames = messages(sequence_dir)
-    expected = offline_landmarks(hello, frames)
+    expected = offline_landmarks(hello, frames, grid=src.world.occupancy())
     server = server_factory(db_url).start()
     ensure_map(server.ws, src)
     confirmed_before: list[dict[str, Any]] = []

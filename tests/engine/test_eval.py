@@ -138,6 +138,18 @@ def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> 
     assert m["semmap@1of1"]["landmarks"] > m["semmap@5of5"]["landmarks"]
 
 
+def test_doors_are_placed_at_the_buildings_doorways() -> None:
+    # Building 6's first 600 frames (oracle): measured door F1 0.875 vs 0.750 and median centre error
+    # 0.04 m vs 0.23 m with and without the occupancy map's doorways.
+    cfg = EvalConfig(seeds=(6,), methods=("semmap",), max_frames=600, workers=1, variants=(Variant(doorways=False),))
+    r = run_building(6, cfg)
+    placed, plain = (r["methods"][k]["per_class"]["door"] for k in ("semmap", "semmap@nodoorways"))
+    assert placed["position_error_median_m"] < 0.1 < 0.15 < plain["position_error_median_m"]
+    assert placed["f1"] > plain["f1"] and r["doorways"] is True
+    assert Variant.from_name("semmap@c0.5/nodoorways") == Variant(conf=0.5, doorways=False)
+    assert Variant(doorways=True).name == "semmap@doorways"
+
+
 def test_error_listing_accounts_for_every_unmatched_landmark_and_object() -> None:
     cfg = EvalConfig(seeds=(6,), methods=("semmap",), max_frames=600, workers=1, errors=True)
     r = run_building(6, cfg)

@@ -1,0 +1,115 @@
+"""Door landmarks placed at the doorway the occupancy map shows (engine.registration.doorways)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from engine import InputError, Registrar, RegistrarConfig, observation_from_points
+from engine.footprint import Footprint
+from engine.occupancy import OccupancyMap
+from engine.registration.doorways import DoorwayConfig, Doorways
+
+RES = 0.05
+
+
+def _map() -> OccupancyMap:
+    """8 m x 4 m, origin (0, -2). A wall on y = 0 (0.15 m thick) from x = 0 to 8 with an open 1 m doorway at
+    x 3.0-4.0, and a closed one at x 6.0-7.0 (its leaf fills the opening). A row of bins stands 0.5 m in front
+    of the wall with a 1 m gap between two of them (x 0.6-1.0 and 2.0-2.4)."""
+    data = np.zeros((80, 160), np.int8)
+
+    def fill(x0: float, x1: float, y0: float, y1: float) -> None:
+        c0, c1 = round(x0 / RES), round(x1 / RES)
+        r0, r1 = round((y0 + 2) / RES), round((y1 + 2) / RES)
+        data[r0:r1, c0:c1] = 100
+
+    fill(0.0, 3.0, -0.075, 0.075)
+    fill(4.0, 8.0, -0.075, 0.075)
+    fill(6.0, 7.0, -0.025, 0.025)  # the closed door's leaf
+    fill(0.6, 1.0, 0.45, 0.85)
+    fill(2.0, 2.4, 0.45, 0.85)
+    return OccupancyMap(data, RES, (0.0, -2.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def doorways() -> Doorways:
+    return Doorways(_map())
+
+
+def _near(fp: Footprint | None, x: float, y: float, tol: float = 0.08) -> bool:
+    return fp is not None and math.hypot(fp.cx - x, fp.cy - y) <= tol
+
+
+def test_a_jamb_a_swung_leaf_and_a_frame_with_wall_all_go_to_the_doorway(doorways: Doorways) -> None:
+    west_jamb = Footprint(2.95, 0.0, 0.19, 0.1, math.pi / 2)
+    east_jamb = Footprint(4.05, 0.0, 0.19, 0.1, math.pi / 2)
+    leaf = Footprint(3.03, 0.55, 0.9, 0.05, math.pi / 2)  # hinged at the west jamb, swung into y > 0
+    jamb_and_wall = Footprint(4.4, 0.0, 0.9, 0.19, 0.0)  # east jamb and 0.8 m of the wall beside it
+    for fp in (west_jamb, east_jamb, leaf, jamb_and_wall):
+        place = doorways.doorway(fp)
+        assert _near(place, 3.5, 0.0), (fp, place)
+        assert place is not None and abs(place.length - 1.0) <= 0.1 and abs(math.sin(place.yaw)) < 0.1
+
+
+def test_no_doorway_at_a_closed_door_a_plain_wall_or_a_gap_between_bins(doorways: Doorways) -> None:
+    assert doorways.doorway(Footprint(6.5, 0.0, 1.0, 0.1, 0.0)) is None  # the closed door itself
+    assert doorways.doorway(Footprint(5.0, 0.0, 0.3, 0.15, 0.0)) is None  # wall, the doorways > 0.9 m away
+    # 0.5 m in front of the wall, between two bins 1 m apart: the wall line is the more occupied one
+    assert doorways.doorway(Footprint(1.5, 0.65, 0.3, 0.2, 0.0)) is None
+    # far from any wall: nothing to snap to
+    assert doorways.doorway(Footprint(3.5, 1.8, 0.5, 0.2, 0.0)) is None
+
+
+def test_a_doorway_further_than_the_limit_is_another_door(doorways: Doorways) -> None:
+    fp = Footprint(2.3, 0.0, 0.2, 0.15, 0.0)  # wall, 1.2 m from the doorway's centre
+    assert doorways.doorway(fp) is None
+    assert _near(Doorways(_map(), DoorwayConfig(max_shift_m=1.3, touch_m=0.8)).doorway(fp), 3.5, 0.0)
+
+
+def test_bad_config_is_refused() -> None:
+    with pytest.raises(InputError, match="min_width_m"):
+        DoorwayConfig(min_width_m=2.5, max_width_m=2.0)
+    with pytest.raises(InputError):
+        DoorwayConfig(flank_fraction=0.0)
+
+
+def _jamb(x: float, stamp: int):  # type: ignore[no-untyped-def]
+    """A door jamb on the wall y = 0: 0.1 m along it, through its depth, 2 m high."""
+    rng = np.random.default_rng(stamp)
+    pts = np.column_stack([rng.uniform(-0.05, 0.05, 300) + x, rng.uniform(-0.09, 0.09, 300), rng.uniform(0, 2, 300)])
+    return observation_from_points("door", pts, stamp)
+
+
+def test_the_registrar_places_doors_at_the_doorway_and_joins_its_two_jambs(doorways: Doorways) -> None:
+    # A door gate too small to join the jambs: without the map each becomes a landmark half a doorway off.
+    cfg = RegistrarConfig().with_policy("door", gate_m=0.3)
+    plain, placed = Registrar(cfg), Registrar(cfg, doorways)
+    created = []
+    for k in range(6):
+        plain.step(k, [_jamb(2.95, k)])
+        created += [e for e in placed.step(k, [_jamb(2.95, k)]) if e.kind.value == "created"]
+    for k in range(6, 12):
+        plain.step(k, [_jamb(4.05, k)])
+        placed.step(k, [_jamb(4.05, k)])
+    assert np.allclose(sorted(lm.footprint.cx for lm in plain.landmarks()), [2.95, 4.05], atol=0.03)
+    (door,) = placed.landmarks()
+    assert _near(door.footprint, 3.5, 0.0) and door.centroid[:2] == (door.footprint.cx, door.footprint.cy)
+    assert len(created) == 1 and _near(created[0].landmark.footprint, 3.5, 0.0)  # the event carries it too
+    assert placed.stats["merged"] == 1
+    # the stored points stay where they were seen; a restored registrar places the door again
+    assert not np.any(np.abs(placed.landmark_points(door.id)[:, 0] - 3.5) < 0.4)
+    again = Registrar.from_state(placed.export_state(), cfg, doorways)
+    assert _near(again.landmarks()[0].footprint, 3.5, 0.0)
+
+
+def test_other_classes_are_never_moved(doorways: Doorways) -> None:
+    rng = np.random.default_rng(0)
+    reg = Registrar(None, doorways)
+    for k in range(5):  # a bin standing in the doorway's jamb corner
+        pts = np.column_stack([rng.uniform(4.1, 4.4, 200), rng.uniform(0.1, 0.4, 200), rng.uniform(0, 0.6, 200)])
+        reg.step(k, [observation_from_points("rubbish_bin", pts, k)])
+    (lm,) = reg.landmarks()
+    assert abs(lm.footprint.cx - 4.25) < 0.05 and abs(lm.footprint.cy - 0.25) < 0.05
