@@ -51,7 +51,9 @@ def cmd_bench_engine(args: argparse.Namespace) -> int:
         f"  median {result['median_ms']:.2f} ms  p95 {result['p95_ms']:.2f} ms  "
         f"-> {result['frames_per_s']:.0f} frames/s (target >= {result['target_frames_per_s']:.0f}: "
         f"{'met' if result['meets_target'] else 'NOT met'})\n"
-        f"  stages: extract {result['extract_median_ms']:.2f} ms, register {result['register_median_ms']:.2f} ms\n"
+        f"  stages: extract {result['extract_median_ms']:.2f} ms, register {result['register_median_ms']:.2f} ms "
+        f"(p95 {result['register_p95_ms']:.2f}); register with the corridor's map (doors at its doorways) "
+        f"{result['register_with_doorways_median_ms']:.2f} ms (p95 {result['register_with_doorways_p95_ms']:.2f})\n"
         f"  baseline ({result['baseline']}): median {result['baseline_median_ms']:.2f} ms; "
         f"ratio engine/baseline {result['ratio_to_baseline']:.2f}"
     )
@@ -180,6 +182,10 @@ def _nonneg_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: v >= 0, "numbers >= 0")
 
 
+def _cos_list(text: str) -> tuple[float, ...]:
+    return _numbers(text, lambda v: -1.0 <= v < 1.0, "cosines in [-1, 1)")
+
+
 def _conf_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: 0.0 <= v <= 1.0, "scores in [0, 1]")
 
@@ -261,13 +267,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     full: dict[str, Any] = {}
     sweep = []
     variants = tuple(
-        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d, doorways=dw)
+        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d, doorways=dw, miss_view_cos=mv)
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
         for g in (args.sweep_gate or (None,))
         for d in (args.sweep_door_min or (None,))
         for dw in (args.sweep_doorways or (None,))
+        for mv in (args.sweep_miss_view_cos or (None,))
         if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_doorways
+        or args.sweep_miss_view_cos
     )
     for noise in noises:
         cfg = EvalConfig(
@@ -509,6 +517,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--sweep-doorways", type=_on_off_list, default=None, metavar="on,off",
                     help="also run semmap with door landmarks placed at the occupancy map's doorways (on) or "
                          "where their points are (off), crossed with the others")
+    ev.add_argument("--sweep-miss-view-cos", type=_cos_list, default=None, metavar="C1,C2,...",
+                    help="also run semmap counting a miss (negative evidence) only when the landmark is seen from "
+                         "within this cosine of the mean direction it was detected from (default 0.7; -1: from "
+                         "anywhere), crossed with the others")
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")

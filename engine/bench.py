@@ -24,7 +24,9 @@ import numpy as np
 from engine.camera import CameraIntrinsics
 from engine.detections import Detections
 from engine.observation import extract_observations
+from engine.occupancy import OccupancyMap
 from engine.registration import Registrar, View
+from engine.registration.doorways import Doorways
 from engine.synthetic import Box, camera_pose, oracle_detections, render
 from engine.transforms import F64, transform_points
 
@@ -52,6 +54,30 @@ def bench_scene() -> list[Box]:
     ]
     boxes += [Box(c, s, 0.0, name, i + 1) for i, (name, c, s) in enumerate(_OBJECTS)]
     return boxes
+
+
+def bench_grid(resolution: float = 0.05) -> OccupancyMap:
+    """The corridor's occupancy map as a prior SLAM map would show it, its doors open at mapping time: each box
+    in the 0.1-1.8 m band occupied, and a door-wide gap cut through the wall behind each door."""
+    x0, y0, x1, y1 = -2.0, -2.5, 11.0, 2.5
+    cols, rows = round((x1 - x0) / resolution), round((y1 - y0) / resolution)
+    data = np.zeros((rows, cols), np.int8)
+
+    def cells(b: Box) -> tuple[slice, slice]:
+        (cx, cy, _), (lx, ly, _) = b.centre, b.size
+        c0, c1 = round((cx - lx / 2 - x0) / resolution), round((cx + lx / 2 - x0) / resolution)
+        r0, r1 = round((cy - ly / 2 - y0) / resolution), round((cy + ly / 2 - y0) / resolution)
+        return slice(max(r0, 0), max(r1, r0 + 1)), slice(max(c0, 0), max(c1, c0 + 1))
+
+    boxes = bench_scene()
+    for b in boxes:  # all axis-aligned
+        if b.class_name != "door":
+            data[cells(b)] = 100
+    for b in boxes:
+        if b.class_name == "door":
+            (cx, cy, cz), (lx, _ly, lz) = b.centre, b.size
+            data[cells(Box((cx, cy, cz), (lx, 1.0, lz)))] = 0  # the doorway, through the wall
+    return OccupancyMap(data, resolution, (x0, y0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -96,10 +122,14 @@ def run_engine_bench(
         pinned = cpu
     K, frames = make_frames(n_frames, progress)
     instances = [len(f.detections) for f in frames]
-    per_frame, extract_ms, register_ms, baseline_ms = [], [], [], []
+    per_frame, extract_ms, register_ms, baseline_ms, doorways_ms = [], [], [], [], []
     landmarks = 0
+    grid = bench_grid()
+    placed: list[tuple[float, float]] = []
     for _ in range(rounds):
         reg = Registrar()
+        # the same frames again with the corridor's map: doors placed at its doorways (as the service does)
+        reg_d = Registrar(None, Doorways(grid))
         for f in frames:
             t0 = time.perf_counter()
             transform_points(f.T_map_camera, K.backproject_image(f.depth_m))
@@ -108,11 +138,18 @@ def run_engine_bench(
             t2 = time.perf_counter()
             reg.step(f.stamp_ns, obs, View(K, f.T_map_camera, f.depth_m))
             t3 = time.perf_counter()
+            reg_d.step(f.stamp_ns, obs, View(K, f.T_map_camera, f.depth_m))
+            doorways_ms.append((time.perf_counter() - t3) * 1e3)
             baseline_ms.append((t1 - t0) * 1e3)
             extract_ms.append((t2 - t1) * 1e3)
             register_ms.append((t3 - t2) * 1e3)
             per_frame.append((t3 - t1) * 1e3)
         landmarks = len(reg.landmarks())
+        placed = [
+            (round(lm.footprint.cx, 2), round(lm.footprint.cy, 2))
+            for lm in reg_d.landmarks()
+            if lm.class_name == "door"
+        ]
     median = statistics.median(per_frame)
     base = statistics.median(baseline_ms)
     return {
@@ -122,6 +159,10 @@ def run_engine_bench(
         "p95_ms": _pctl(per_frame, 95),
         "extract_median_ms": statistics.median(extract_ms),
         "register_median_ms": statistics.median(register_ms),
+        "register_with_doorways_median_ms": statistics.median(doorways_ms),
+        "register_with_doorways_p95_ms": _pctl(doorways_ms, 95),
+        "register_p95_ms": _pctl(register_ms, 95),
+        "doors_placed_at": placed,
         "baseline": "full-frame back-projection of the 640x480 depth image into the map frame",
         "baseline_median_ms": base,
         "ratio_to_baseline": median / base,

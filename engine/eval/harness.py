@@ -57,6 +57,8 @@ class Variant:
     """Doors' ``min_length_m``, metres: confirmed only once this long (None: the default)."""
     doorways: bool | None = None
     """Doors placed at the occupancy map's doorways (None: as the run, ``EvalConfig.doorways``)."""
+    miss_view_cos: float | None = None
+    """``RegistrarConfig.miss_view_cos`` (None: the default)."""
 
     @property
     def name(self) -> str:
@@ -66,6 +68,7 @@ class Variant:
             + ([f"g{self.gate_m:g}"] if self.gate_m is not None else [])
             + ([f"dmin{self.door_min_m:g}"] if self.door_min_m is not None else [])
             + ([] if self.doorways is None else ["doorways" if self.doorways else "nodoorways"])
+            + ([f"mv{self.miss_view_cos:g}"] if self.miss_view_cos is not None else [])
         )
         return "semmap@" + ("/".join(parts) or "default")
 
@@ -83,6 +86,8 @@ class Variant:
                     fields["confirm"] = (int(rule[1]), int(rule[2]))
                 elif part in ("doorways", "nodoorways"):
                     fields["doorways"] = part == "doorways"
+                elif part.startswith("mv"):
+                    fields["miss_view_cos"] = float(part[2:])
                 elif part.startswith("dmin"):
                     fields["door_min_m"] = float(part[4:])
                 elif part.startswith("c"):
@@ -100,6 +105,8 @@ class Variant:
         cfg = uniform_config(self.confirm, self.gate_m, base)
         if self.door_min_m is not None:
             cfg = (cfg or RegistrarConfig()).with_policy("door", min_length_m=self.door_min_m)
+        if self.miss_view_cos is not None:
+            cfg = replace(cfg or RegistrarConfig(), miss_view_cos=self.miss_view_cos)
         return cfg
 
 
@@ -276,7 +283,9 @@ def map_and_score(
         }
         if cfg.errors and name == "semmap":
             others = [o.ground_truth() for o in world.objects if not o.detectable]
-            out["errors"] = {"seed": seed, **explain_errors(lms, gt, others, seen=seen_frames, detected=detected)}
+            retired = m.retired() if isinstance(m, SemmapMethod) else []
+            found = explain_errors(lms, gt, others, seen=seen_frames, detected=detected, retired=retired)
+            out["errors"] = {"seed": seed, **found}
     return out
 
 

@@ -54,6 +54,14 @@ class SemmapMethod:
     def landmarks(self) -> list[MappedObject]:
         return [MappedObject(lm.class_name, lm.footprint, lm.z_min, lm.z_max) for lm in self.registrar.landmarks()]
 
+    def retired(self) -> list[MappedObject]:
+        """Landmarks that negative evidence took off the map (for ``--errors``)."""
+        return [
+            MappedObject(lm.class_name, lm.footprint, lm.z_min, lm.z_max)
+            for lm in self.registrar.landmarks(include_retired=True)
+            if lm.state.value == "retired"
+        ]
+
 
 class NaiveMethod:
     """Every detection becomes a landmark."""

@@ -124,6 +124,7 @@ def explain_errors(
     radius: float = MATCH_M,
     seen: dict[int, int] | None = None,
     detected: dict[int, int] | None = None,
+    retired: Sequence[MappedObject] = (),
 ) -> dict[str, list[dict[str, Any]]]:
     """Every wrong landmark and every missed object, with the likeliest cause (a diagnostic, ``--errors``).
 
@@ -134,8 +135,9 @@ def explain_errors(
     undetectable things such as a door's swung leaf, within ``radius``) or ``nothing there``. A missed
     object is ``misplaced`` (an unmatched same-class landmark within 1 m) or ``not mapped``; given
     ``detected`` (object id -> frames in which a detection of its class lay mostly on it) that is split into
-    ``not detected`` and ``detected, not mapped``. ``seen`` (id -> frames in view) and ``detected`` are
-    reported with each missed object.
+    ``not detected`` and ``detected, not mapped``; an object that a same-class landmark among ``retired`` (taken
+    off the map by negative evidence) lies within ``radius`` of is ``mapped, then retired``. ``seen`` (id ->
+    frames in view) and ``detected`` are reported with each missed object.
     """
     pairs = match(landmarks, gt, radius)
     lm_done = {i for i, _, _ in pairs}
@@ -186,8 +188,11 @@ def explain_errors(
         free = (i for i, lm in enumerate(landmarks) if lm.class_name == g.class_name and i not in lm_done)
         i, d = nearest(g.footprint, landmarks, free)
         close = d <= NEAR_M
+        _, d_ret = nearest(g.footprint, retired, (k for k, r in enumerate(retired) if r.class_name == g.class_name))
         if close:
             cause = "misplaced"
+        elif d_ret <= radius:
+            cause = "mapped, then retired"
         elif detected is None:
             cause = "not mapped"
         else:

@@ -10,7 +10,9 @@ line, between two stretches of wall.
 
 1. scan straight lines through the landmark's neighbourhood, every ``angle_step_deg`` and every
    cell of offset up to ``offset_m`` to either side of its centre; along each, mark the samples
-   whose cell is occupied;
+   whose cell is occupied. The wall is the direction with the most occupied line (found on a coarser
+   set of lines first); only lines within ``wall_tolerance_deg`` of it, and at least ``wall_fraction``
+   as occupied as the best one (so not a line past objects standing in front of the wall), go on;
 2. a doorway on a line is a non-occupied run of ``min_width_m`` to ``max_width_m`` with wall on both
    sides: at least ``flank_fraction`` of the ``flank_m`` before and after it occupied (a line across a
    wall, or past a row of bins, has no such flanks);
@@ -97,25 +99,21 @@ class Doorways:
 
     def _find(self, fp: Footprint) -> Footprint | None:
         cfg = self.config
-        th, off, s = self._thetas, self._offsets, self._s
+        th_all, off, s = self._thetas, self._offsets, self._s
+        c0 = np.array([fp.cx, fp.cy])
+        # The wall: the direction whose best line is the most occupied (found on every other offset and
+        # sample). Only lines along it count: a line crossing walls or furniture at a slant can show a "gap"
+        # between two stretches of wall.
+        coarse = self._occupied_along(c0, th_all, off[::2], s[::2]).sum(axis=2).max(axis=1)
+        along = _axial_diff(th_all, th_all[int(np.argmax(coarse))]) <= math.radians(cfg.wall_tolerance_deg) + 1e-9
+        th = th_all[along]
         u = np.stack([np.cos(th), np.sin(th)], axis=1)  # (T, 2) along the line
         n = np.stack([-np.sin(th), np.cos(th)], axis=1)  # (T, 2) across it
-        # sample points (T, O, S, 2)
-        pts = (
-            np.array([fp.cx, fp.cy])[None, None, None, :]
-            + u[:, None, None, :] * s[None, None, :, None]
-            + n[:, None, None, :] * off[None, :, None, None]
-        )
-        occ3 = self._lookup(pts.reshape(-1, 2)).reshape(len(th), len(off), len(s))
-        # The wall: the direction whose best line is the most occupied. Only lines along it count (a
-        # line crossing walls or furniture at a slant can show a "gap" between two stretches of wall).
+        occ3 = self._occupied_along(c0, th, off, s)
         # A line along the wall, not past objects standing in front of it: at least wall_fraction as
         # occupied as the best line.
         count = occ3.sum(axis=2)  # (T, O)
-        wall = count.max(axis=1)
-        along = _axial_diff(th, th[int(np.argmax(wall))]) <= math.radians(cfg.wall_tolerance_deg) + 1e-9
-        in_wall = along[:, None] & (count >= cfg.wall_fraction * wall.max())
-        occ3 = occ3 & in_wall[:, :, None]
+        occ3 = occ3 & (count >= cfg.wall_fraction * count.max())[:, :, None]
         occ = occ3.reshape(len(th) * len(off), len(s))
         runs = _gaps(occ, self._flank_n, cfg.flank_fraction)
         if runs is None:
@@ -128,7 +126,7 @@ class Doorways:
             return None
         ti, oi = np.divmod(line, len(off))
         mid = s[0] + (a + b - 1) / 2 * self._step
-        centre = np.array([fp.cx, fp.cy]) + u[ti] * mid[:, None] + n[ti] * off[oi][:, None]
+        centre = c0 + u[ti] * mid[:, None] + n[ti] * off[oi][:, None]
         near = np.hypot(centre[:, 0] - fp.cx, centre[:, 1] - fp.cy) <= cfg.max_shift_m
         keep = [
             k for k in np.flatnonzero(near) if _segment_to_rect(centre[k], u[ti[k]], width[k] / 2, fp) <= cfg.touch_m
@@ -148,6 +146,19 @@ class Doorways:
         length = float(np.median(width[members]))
         side = min(fp.width, length)
         return Footprint(float(c[0]), float(c[1]), length, side, _wrap_half_pi(yaw))
+
+    def _occupied_along(
+        self, centre: NDArray[np.float64], th: NDArray[np.float64], off: NDArray[np.float64], s: NDArray[np.float64]
+    ) -> NDArray[np.bool_]:
+        """Occupancy (T, O, S) at ``centre + s·u(th) + off·n(th)`` for every direction, offset and sample."""
+        u = np.stack([np.cos(th), np.sin(th)], axis=1)
+        n = np.stack([-np.sin(th), np.cos(th)], axis=1)
+        pts = (
+            centre[None, None, None, :]
+            + u[:, None, None, :] * s[None, None, :, None]
+            + n[:, None, None, :] * off[None, :, None, None]
+        )
+        return self._lookup(pts.reshape(-1, 2)).reshape(len(th), len(off), len(s))
 
     def _lookup(self, xy: NDArray[np.float64]) -> NDArray[np.bool_]:
         col, row = self.grid.world_to_cell(xy)

@@ -54,6 +54,17 @@ def _distance_to_rect(px: float, py: float, fp: Footprint) -> float:
     return math.hypot(max(along, 0.0), max(across, 0.0))
 
 
+def _close(a: Footprint, b: Footprint, tol_m: float = 0.05) -> bool:
+    """The same footprint for a doorway lookup: centre, length and width within ``tol_m``, yaw within 3 degrees."""
+    dyaw = abs(a.yaw - b.yaw) % math.pi
+    return (
+        math.hypot(a.cx - b.cx, a.cy - b.cy) <= tol_m
+        and abs(a.length - b.length) <= tol_m
+        and abs(a.width - b.width) <= tol_m
+        and min(dyaw, math.pi - dyaw) <= math.radians(3.0)
+    )
+
+
 def _union_length(a: Footprint, b: Footprint) -> float:
     pts = np.concatenate((a._corners, b._corners)).astype(np.float32)
     (_, _), (w, h), _ = cv2.minAreaRect(pts)
@@ -68,6 +79,7 @@ class Registrar:
         self.doorways = doorways
         """The building's doorways (from its occupancy map): door landmarks are placed at the doorway
         their points touch, and two door tracks at one doorway are one landmark. None: no map."""
+        self._doorway_cache: dict[int, tuple[Doorways, Footprint, Footprint | None]] = {}
         self._tracks: list[Track] = []
         self._retired: list[Track] = []
         self._deleted: list[Track] = []
@@ -205,7 +217,18 @@ class Registrar:
     def _doorway(self, track: Track) -> Footprint | None:
         if self.doorways is None or track.class_name != "door":
             return None
-        return self.doorways.doorway(track.footprint)
+        # Looked up again only once the door's footprint has moved (a lookup costs milliseconds, and a
+        # confirmed door's footprint barely changes from frame to frame).
+        fp = track.footprint
+        hit = self._doorway_cache.get(track.track_id)
+        if hit is not None and hit[0] is self.doorways and _close(hit[1], fp):
+            return hit[2]
+        place = self.doorways.doorway(fp)
+        if len(self._doorway_cache) >= 1024:  # forget tracks that are gone
+            live = {t.track_id for t in (*self._tracks, *self._retired, *self._deleted)}
+            self._doorway_cache = {k: v for k, v in self._doorway_cache.items() if k in live}
+        self._doorway_cache[track.track_id] = (self.doorways, fp, place)
+        return place
 
     def _merge_fp(self, track: Track) -> Footprint:
         return self._doorway(track) or track.gate_fp
@@ -299,6 +322,12 @@ class Registrar:
             )
             if vis.mean() < cfg.min_visible_fraction:
                 continue
+            if cfg.miss_view_cos > -1:
+                ray = track.centroid[:2] - cam[:2]
+                mean = track.view_sum
+                norm = float(np.hypot(*ray) * np.hypot(*mean))
+                if norm > 1e-9 and float(ray @ mean) / norm < cfg.miss_view_cos:
+                    continue
             track.logodds -= cfg.miss_logodds
             track.n_missed += 1
             if track.logodds < cfg.retire_logodds:

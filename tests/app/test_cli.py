@@ -50,7 +50,8 @@ def test_bench_engine_writes_the_documented_json(tmp_path: Path) -> None:
     path = tmp_path / "bench.json"
     semmap("bench", "engine", "--frames", "4", "--rounds", "2", "--quiet", "--json", str(path))
     result = json.loads(path.read_text())
-    for key in ("frames_per_s", "median_ms", "p95_ms", "baseline_median_ms", "ratio_to_baseline"):
+    for key in ("frames_per_s", "median_ms", "p95_ms", "baseline_median_ms", "ratio_to_baseline",
+                "register_with_doorways_median_ms", "register_with_doorways_p95_ms"):  # fmt: skip
         assert result[key] > 0
     assert result["instances_per_frame_median"] == 10 and result["frames_timed"] == 8
 

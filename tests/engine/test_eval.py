@@ -89,6 +89,9 @@ def test_errors_are_listed_with_their_likeliest_cause() -> None:
     missed = {r["id"]: r for r in e["missed_objects"]}
     row = {i: (r["cause"], r["seen_frames"], r["detected_frames"]) for i, r in missed.items()}
     assert row[3] == ("detected, not mapped", 40, 7) and row[4] == ("not detected", 12, 0)
+    # A landmark that negative evidence took off the map where the object stands: mapped, then retired.
+    e = explain_errors(lms, gt, others, seen={3: 40, 4: 12}, detected={3: 7}, retired=[_lm(10.1, 0, "bench")])
+    assert {r["id"]: r["cause"] for r in e["missed_objects"]}[3] == "mapped, then retired"
 
 
 def test_baselines_behave_as_specified() -> None:
@@ -148,6 +151,7 @@ def test_doors_are_placed_at_the_buildings_doorways() -> None:
     assert placed["f1"] > plain["f1"] and r["doorways"] is True
     assert Variant.from_name("semmap@c0.5/nodoorways") == Variant(conf=0.5, doorways=False)
     assert Variant(doorways=True).name == "semmap@doorways"
+    assert Variant.from_name("semmap@mv-1") == Variant(miss_view_cos=-1.0)
 
 
 def test_error_listing_accounts_for_every_unmatched_landmark_and_object() -> None:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from engine import EventKind, Footprint, Registrar, RegistrarConfig, TransformBuffer, extract_observations
+from engine import EventKind, Footprint, InputError, Registrar, RegistrarConfig, TransformBuffer, extract_observations
 from engine.synthetic import Box, camera_pose, oracle_detections, render
 from engine.transforms import transform_from_xyz_rpy
 from tests.engine.scene import K_SMALL, WALL, arc, bin_at, drive, view_frame
@@ -158,3 +159,21 @@ def test_fused_footprint_recovers_the_object_size() -> None:
     (lm,) = reg.landmarks()
     assert abs(lm.footprint.length - 1.6) < 0.2 and abs(lm.footprint.width - 0.5) < 0.06
     assert lm.footprint.iou(Footprint(3.0, 0.0, 1.6, 0.5, 0.0)) > 0.8
+
+
+def test_misses_from_a_side_it_was_never_detected_from_do_not_retire_it() -> None:
+    """Detected head-on from x < 3 only; then, gone, seen only from 60 degrees off that direction. By default
+    that is no evidence (a detector misses objects at angles it never detected them from); with
+    ``miss_view_cos=-1`` it is, and the landmark is retired. Seen head-on, it is retired either way (above)."""
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    a = math.radians(60)
+    side = [camera_pose(3.0 - 1.6 * math.cos(a), -1.6 * math.sin(a), a)]
+    regs = {cos: Registrar(RegistrarConfig(miss_view_cos=cos)) for cos in (0.7, -1.0)}
+    for reg in regs.values():
+        drive(reg, world, arc(6))
+        assert len(reg.landmarks()) == 1
+        drive(reg, [WALL], side * 20, start_ns=10**9)
+    assert len(regs[0.7].landmarks()) == 1 and regs[0.7].landmarks()[0].n_missed == 0
+    assert regs[-1.0].landmarks() == []
+    with pytest.raises(InputError, match="miss_view_cos"):
+        RegistrarConfig(miss_view_cos=1.5)
