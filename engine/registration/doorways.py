@@ -12,7 +12,8 @@ line, between two stretches of wall.
    cell of offset up to ``offset_m`` to either side of its centre; along each, mark the samples
    whose cell is occupied. The wall is the direction with the most occupied line (found on a coarser
    set of lines first); only lines within ``wall_tolerance_deg`` of it, and at least ``wall_fraction``
-   as occupied as the best one (so not a line past objects standing in front of the wall), go on;
+   as occupied as the best one, go on: the wall's core, not a line past objects standing in front of
+   it, nor one along its face, where a closed door's recess shows as a gap;
 2. a doorway on a line is a non-occupied run of ``min_width_m`` to ``max_width_m`` with wall on both
    sides: at least ``flank_fraction`` of the ``flank_m`` before and after it occupied (a line across a
    wall, or past a row of bins, has no such flanks);
@@ -21,10 +22,11 @@ line, between two stretches of wall.
 4. the same doorway shows up on many nearby lines: group the runs by centre (``group_m``) and take the
    largest group; the doorway is its median centre, direction and width.
 
-A closed door shows no gap (its leaf is occupied), so its landmark keeps its own footprint, as do
-doors where the map has none (unknown cells count as not occupied, so an unmapped doorway can count
-as open: the flanks must still be wall). Everything runs on a numpy grid, a few milliseconds per
-call, and results are cached per footprint (rounded to ``cache_m``).
+A closed door shows no gap through the wall (its leaf is occupied), so its landmark keeps its own
+footprint, as do doors where the map has none (unknown cells count as not occupied, so an unmapped
+doorway can count as open: the flanks must still be wall). Everything runs on a numpy grid, a few
+milliseconds per call; results are cached per footprint (rounded to ``cache_m``), and the registrar
+looks a door up again only once its footprint has moved.
 """
 
 from __future__ import annotations
@@ -56,8 +58,9 @@ class DoorwayConfig:
     angle_step_deg: float = 3.0
     wall_tolerance_deg: float = 6.0
     """Lines within this angle of the wall's direction (the most occupied one) are scanned for gaps."""
-    wall_fraction: float = 0.5
-    """... and only those at least this fraction as occupied as the most occupied line."""
+    wall_fraction: float = 0.9
+    """... and only those at least this fraction as occupied as the most occupied line. (0.5 also took the
+    recess of a closed door in the wall's faces for a doorway: its centre 5-10 cm off, its length short.)"""
     group_m: float = 0.2
     cache_m: float = 0.05
 

@@ -27,8 +27,9 @@ def _map() -> OccupancyMap:
         data[r0:r1, c0:c1] = 100
 
     fill(0.0, 3.0, -0.075, 0.075)
-    fill(4.0, 8.0, -0.075, 0.075)
-    fill(6.0, 7.0, -0.025, 0.025)  # the closed door's leaf
+    fill(4.0, 6.0, -0.075, 0.075)
+    fill(7.0, 8.0, -0.075, 0.075)
+    fill(6.0, 7.0, -0.03, 0.03)  # the closed door's leaf: the wall's core, a recess in both faces
     fill(0.6, 1.0, 0.45, 0.85)
     fill(2.0, 2.4, 0.45, 0.85)
     return OccupancyMap(data, RES, (0.0, -2.0, 0.0))
@@ -56,6 +57,9 @@ def test_a_jamb_a_swung_leaf_and_a_frame_with_wall_all_go_to_the_doorway(doorway
 
 def test_no_doorway_at_a_closed_door_a_plain_wall_or_a_gap_between_bins(doorways: Doorways) -> None:
     assert doorways.doorway(Footprint(6.5, 0.0, 1.0, 0.1, 0.0)) is None  # the closed door itself
+    assert _map().data[38:42, 130].tolist() == [0, 100, 100, 0]  # (its leaf is thinner than the wall)
+    # with lines along the wall's faces allowed, its recess would pass for a doorway
+    assert _near(Doorways(_map(), DoorwayConfig(wall_fraction=0.5)).doorway(Footprint(6.5, 0.0, 1.0, 0.1, 0.0)), 6.5, 0)
     assert doorways.doorway(Footprint(5.0, 0.0, 0.3, 0.15, 0.0)) is None  # wall, the doorways > 0.9 m away
     # 0.5 m in front of the wall, between two bins 1 m apart: the wall line is the more occupied one
     assert doorways.doorway(Footprint(1.5, 0.65, 0.3, 0.2, 0.0)) is None
