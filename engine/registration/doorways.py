@@ -25,8 +25,7 @@ line, between two stretches of wall.
 A closed door shows no gap through the wall (its leaf is occupied), so its landmark keeps its own
 footprint, as do doors where the map has none (unknown cells count as not occupied, so an unmapped
 doorway can count as open: the flanks must still be wall). Everything runs on a numpy grid, a few
-milliseconds per call; results are cached per footprint (rounded to ``cache_m``), and the registrar
-looks a door up again only once its footprint has moved.
+milliseconds per call; the registrar looks a door up again only once its footprint has moved.
 """
 
 from __future__ import annotations
@@ -62,14 +61,13 @@ class DoorwayConfig:
     """... and only those at least this fraction as occupied as the most occupied line. (0.5 also took the
     recess of a closed door in the wall's faces for a doorway: its centre 5-10 cm off, its length short.)"""
     group_m: float = 0.2
-    cache_m: float = 0.05
 
     def __post_init__(self) -> None:
         if not 0 < self.min_width_m < self.max_width_m:
             raise InputError(f"need 0 < min_width_m < max_width_m, got {self.min_width_m}, {self.max_width_m}")
         if min(self.flank_m, self.max_shift_m, self.offset_m, self.angle_step_deg, self.group_m) <= 0:
             raise InputError(f"DoorwayConfig distances and steps must be positive: {self}")
-        if not 0 < self.flank_fraction <= 1 or self.touch_m < 0 or self.cache_m <= 0:
+        if not 0 < self.flank_fraction <= 1 or self.touch_m < 0:
             raise InputError(f"invalid DoorwayConfig: {self}")
 
 
@@ -87,20 +85,10 @@ class Doorways:
         reach = cfg.max_shift_m + cfg.max_width_m / 2 + cfg.flank_m + res
         self._s = np.arange(-reach, reach + 1e-9, self._step)
         self._flank_n = max(1, round(cfg.flank_m / self._step))
-        self._cache: dict[tuple[int, ...], Footprint | None] = {}
 
     def doorway(self, fp: Footprint) -> Footprint | None:
         """The doorway the footprint ``fp`` touches, as a footprint along the wall (length: the clear
         opening, width: the landmark's own), or None when the map shows none near it."""
-        q = self.config.cache_m
-        key = (round(fp.cx / q), round(fp.cy / q), round(fp.length / q), round(fp.width / q), round(fp.yaw * 20))
-        if key not in self._cache:
-            if len(self._cache) > 4096:
-                self._cache.clear()
-            self._cache[key] = self._find(fp)
-        return self._cache[key]
-
-    def _find(self, fp: Footprint) -> Footprint | None:
         cfg = self.config
         th_all, off, s = self._thetas, self._offsets, self._s
         c0 = np.array([fp.cx, fp.cy])
