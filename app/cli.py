@@ -520,7 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--sweep-miss-view-cos", type=_cos_list, default=None, metavar="C1,C2,...",
                     help="also run semmap counting a miss (negative evidence) only when the landmark is seen from "
                          "within this cosine of the mean direction it was detected from (default 0.7; -1: from "
-                         "anywhere), crossed with the others")
+                         "anywhere; write --sweep-miss-view-cos=-1,0.7 when a list starts with a negative "
+                         "value), crossed with the others")
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")

@@ -57,8 +57,9 @@ def bench_scene() -> list[Box]:
 
 
 def bench_grid(resolution: float = 0.05) -> OccupancyMap:
-    """The corridor's occupancy map as a prior SLAM map would show it, its doors open at mapping time: each box
-    in the 0.1-1.8 m band occupied, and a door-wide gap cut through the wall behind each door."""
+    """The corridor's occupancy map as a prior SLAM map would show it, its doors open at mapping time: every box
+    but the doors occupied (all stand in the 0.1-1.8 m band), and a door-wide gap cut through the wall behind each
+    door."""
     x0, y0, x1, y1 = -2.0, -2.5, 11.0, 2.5
     cols, rows = round((x1 - x0) / resolution), round((y1 - y0) / resolution)
     data = np.zeros((rows, cols), np.int8)

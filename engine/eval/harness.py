@@ -45,7 +45,8 @@ from engine.transforms import F64
 
 @dataclass(frozen=True)
 class Variant:
-    """semmap with another detector confidence threshold and/or confirmation rule (``--sweep-*``)."""
+    """semmap with other settings on the same frames and detections (``--sweep-*``): threshold, confirmation
+    rule, gate, doors' minimum length, door placement at doorways, negative-evidence directions."""
 
     conf: float | None = None
     """Detections below this score are dropped before mapping (None: the run's ``conf``)."""

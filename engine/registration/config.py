@@ -101,10 +101,14 @@ class RegistrarConfig:
     retire_logodds: float = -1.0
     miss_view_cos: float = 0.7
     """A miss counts only when the camera looks at the landmark from within this cosine (0.7: 45 degrees) of
-    the mean direction it was detected from (-1: from anywhere). A detector that misses an object seen from a
-    side it was never detected from says little about whether the object is still there. Chosen on
-    simulated buildings 6-10 (stage-6 MS-YOLO: F1 0.942 -> 0.950 at 0.7 and 0.87, 0.943 at 0.5; 3 doors
-    fewer retired), never on the reported buildings 1-5."""
+    the mean direction it was detected from (-1: from anywhere; a landmark with no detection direction, e.g.
+    imported, counts misses from anywhere). A detector that misses an object seen from a side it was seldom
+    detected from says little about whether the object is still there. Chosen on simulated buildings 6-10
+    (stage-6 MS-YOLO: F1 0.942 -> 0.950 at 0.7 and 0.87, 0.943 at 0.5; 3 doors fewer retired), never on the
+    reported buildings 1-5. Limits: the mean of widely spread directions is a poor summary (an object passed
+    along a corridor is seen from both ends), a histogram of bearings would be better; and the simulated
+    buildings have no removed objects, so what this costs in retiring objects that are really gone was not
+    measured."""
     min_visible_fraction: float = 0.6
     """A miss counts only when this fraction of the landmark's sample points is in view and unoccluded."""
     visible_min_range_m: float = 0.4
@@ -124,7 +128,6 @@ class RegistrarConfig:
             raise InputError("need retire_logodds < 0 < max_logodds")
         if not -1 <= self.miss_view_cos < 1:
             raise InputError(f"miss_view_cos must be in [-1, 1), got {self.miss_view_cos}")
-
 
     def policy(self, class_name: str) -> ClassPolicy:
         return self.policies[class_name]

@@ -20,7 +20,7 @@ line, between two stretches of wall.
 3. keep the runs whose centre lies within ``max_shift_m`` of the landmark's centre and whose segment
    the landmark's footprint comes within ``touch_m`` of;
 4. the same doorway shows up on many nearby lines: group the runs by centre (``group_m``) and take the
-   largest group; the doorway is its median centre, direction and width.
+   largest group; the doorway is its median centre and width, and the mean of its directions.
 
 A closed door shows no gap through the wall (its leaf is occupied), so its landmark keeps its own
 footprint, as do doors where the map has none (unknown cells count as not occupied, so an unmapped
@@ -65,9 +65,11 @@ class DoorwayConfig:
     def __post_init__(self) -> None:
         if not 0 < self.min_width_m < self.max_width_m:
             raise InputError(f"need 0 < min_width_m < max_width_m, got {self.min_width_m}, {self.max_width_m}")
-        if min(self.flank_m, self.max_shift_m, self.offset_m, self.angle_step_deg, self.group_m) <= 0:
+        if min(self.flank_m, self.max_shift_m, self.offset_m, self.angle_step_deg, self.group_m) <= 0 or not (
+            0 <= self.wall_tolerance_deg < 90
+        ):
             raise InputError(f"DoorwayConfig distances and steps must be positive: {self}")
-        if not 0 < self.flank_fraction <= 1 or self.touch_m < 0:
+        if not 0 < self.flank_fraction <= 1 or not 0 < self.wall_fraction <= 1 or self.touch_m < 0:
             raise InputError(f"invalid DoorwayConfig: {self}")
 
 

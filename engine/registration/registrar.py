@@ -183,7 +183,7 @@ class Registrar:
 
     def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent | None:
         cfg = self.config
-        if self._duplicate_of(track, self._deleted) is not None:
+        if self._duplicate_of(track, self._deleted, placed=False) is not None:
             # An operator deleted this object: its re-detections never reach the map again.
             track.state = LandmarkState.RETIRED
             self.stats["suppressed"] += 1
@@ -215,7 +215,7 @@ class Registrar:
         return replace(lm, footprint=place, centroid=(place.cx, place.cy, lm.centroid[2]))
 
     def _doorway(self, track: Track) -> Footprint | None:
-        if self.doorways is None or track.class_name != "door":
+        if self.doorways is None or (track.label or track.class_name) != "door":
             return None
         # Looked up again only once the door's footprint has moved (a lookup costs milliseconds, and a
         # confirmed door's footprint barely changes from frame to frame).
@@ -233,15 +233,18 @@ class Registrar:
     def _merge_fp(self, track: Track) -> Footprint:
         return self._doorway(track) or track.gate_fp
 
-    def _duplicate_of(self, track: Track, among: Sequence[Track]) -> Track | None:
+    def _duplicate_of(self, track: Track, among: Sequence[Track], placed: bool = True) -> Track | None:
+        """The landmark among ``among`` that ``track`` duplicates; ``placed``: doors compared at their doorways
+        (not for deleted landmarks: deleting a false door must not suppress a real one at that doorway)."""
         best, best_overlap = None, self.config.merge_overlap
-        mine = self._merge_fp(track)
+        fp = self._merge_fp if placed else (lambda t: t.gate_fp)
+        mine = fp(track)
         for other in among:
             if other.state not in (LandmarkState.CONFIRMED, LandmarkState.DELETED):
                 continue
             if other.class_name != track.class_name:
                 continue
-            overlap = mine.io_min(self._merge_fp(other))
+            overlap = mine.io_min(fp(other))
             if overlap >= best_overlap:
                 best, best_overlap = other, overlap
         return best

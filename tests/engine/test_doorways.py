@@ -117,3 +117,26 @@ def test_other_classes_are_never_moved(doorways: Doorways) -> None:
         reg.step(k, [observation_from_points("rubbish_bin", pts, k)])
     (lm,) = reg.landmarks()
     assert abs(lm.footprint.cx - 4.25) < 0.05 and abs(lm.footprint.cy - 0.25) < 0.05
+
+
+def test_a_deleted_false_door_does_not_suppress_the_real_one_at_its_doorway(doorways: Doorways) -> None:
+    cfg = RegistrarConfig().with_policy("door", gate_m=0.3)
+    reg = Registrar(cfg, doorways)
+    for k in range(6):
+        reg.step(k, [_jamb(2.95, k)])
+    (first,) = reg.landmarks()
+    reg.delete(first.id)  # the operator calls it a false door
+    for k in range(6, 12):  # the east jamb, 1.1 m away: placed at the same doorway, but another track's points
+        reg.step(k, [_jamb(4.05, k)])
+    (door,) = reg.landmarks()
+    assert door.id != first.id and _near(door.footprint, 3.5, 0.0)
+
+
+def test_placement_follows_the_operators_label(doorways: Doorways) -> None:
+    reg = Registrar(RegistrarConfig().with_policy("door", gate_m=0.3), doorways)
+    for k in range(6):
+        jamb = _jamb(2.95, k)
+        reg.step(k, [observation_from_points("fire_hydrant", jamb.points_map, k)])
+    assert not _near(reg.landmarks()[0].footprint, 3.5, 0.0)
+    reg.relabel(1, "door")
+    assert _near(reg.landmarks()[0].footprint, 3.5, 0.0)
