@@ -622,7 +622,9 @@ class Service:
         self.engine.dispose()
 
 
-def registrar_config(settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None) -> RegistrarConfig | None:
+def registrar_config(
+    settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None
+) -> RegistrarConfig | None:
     """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for; without a rule, the
     server detector's ``tuned`` per-class rules (its model's semmap_confirm); None: the defaults."""
     if settings.registrar_confirm:

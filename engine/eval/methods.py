@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from engine.errors import InputError
 from engine.footprint import Footprint
 from engine.observation import Observation
-from engine.registration import Registrar, RegistrarConfig, View
+from engine.registration import Landmark, LandmarkState, Registrar, RegistrarConfig, View
 from engine.registration.doorways import Doorways
 
 
@@ -52,15 +52,16 @@ class SemmapMethod:
         self.registrar.step(stamp_ns, observations, view)
 
     def landmarks(self) -> list[MappedObject]:
-        return [MappedObject(lm.class_name, lm.footprint, lm.z_min, lm.z_max) for lm in self.registrar.landmarks()]
+        return self._mapped(self.registrar.landmarks())
 
     def retired(self) -> list[MappedObject]:
         """Landmarks that negative evidence took off the map (for ``--errors``)."""
-        return [
-            MappedObject(lm.class_name, lm.footprint, lm.z_min, lm.z_max)
-            for lm in self.registrar.landmarks(include_retired=True)
-            if lm.state.value == "retired"
-        ]
+        lms = self.registrar.landmarks(include_retired=True)
+        return self._mapped([lm for lm in lms if lm.state is LandmarkState.RETIRED])
+
+    @staticmethod
+    def _mapped(lms: Sequence[Landmark]) -> list[MappedObject]:
+        return [MappedObject(lm.class_name, lm.footprint, lm.z_min, lm.z_max) for lm in lms]
 
 
 class NaiveMethod:
