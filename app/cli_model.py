@@ -155,6 +155,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"frame {frame.shape[1]}x"
         f"{frame.shape[0]}; network median / p95, whole detector median, ratio to YOLOv8n-seg FP32 same size"
     )
+    vnni = {True: "has", False: "has no", None: "may or may not have"}[res["cpu_vnni"]]
+    print(f"this CPU {vnni} VNNI (8-bit dot products): without it INT8 may be no faster than FP32 (model card)")
     print(f"{'model':<24} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
     for n, r in res["models"].items():
         ratio = f"{r['ratio_to_baseline']:.2f}" if "ratio_to_baseline" in r else "-"

@@ -5,7 +5,15 @@
 
 writes ``<out>.onnx`` (FP32, opset 17, static 1x3xSxS) and ``<out>-int8.onnx``: static QDQ quantisation with
 unsigned 8-bit activations and per-channel signed 8-bit weights, calibrated (min-max) on letterboxed
-training images. Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread,
+training images. ``--from-onnx FP32.onnx`` quantises an exported FP32 file again (no torch needed for that step).
+
+The weights use 7 of their 8 bits (onnxruntime's ``reduce_range``) unless ``--full-range``: onnxruntime's x86
+u8s8 convolution multiplies activation/weight byte pairs and adds each pair into a signed 16-bit lane
+(``vpmaddubsw``) on CPUs without VNNI (AVX2, pre-VNNI AVX-512), which saturates when both pairs are large
+(255 x 127 x 2 > 32767). Measured on an AVX2-only AMD EPYC here: the stage-6 MS-YOLO INT8 file with full-range
+weights scored mask mAP50 0.591 against its FP32 file's 0.696 (0.696 for both on the VNNI machine that
+exported it). With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, so every x86 CPU computes the same
+result. Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread,
 same run) QDQ on every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around
 SiLU, Add, Concat cost what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
 (an untrained checkpoint, training running beside it: ratios only).
@@ -91,8 +99,9 @@ class _Reader:
 
 
 def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int = 200,
-                op_types: tuple[str, ...] = ("Conv",)) -> Path:
-    """Static QDQ INT8 (uint8 activations, per-channel int8 weights), min-max calibrated on training images."""
+                op_types: tuple[str, ...] = ("Conv",), reduce_range: bool = True) -> Path:
+    """Static QDQ INT8 (uint8 activations, per-channel int8 weights), min-max calibrated on training images;
+    ``reduce_range``: weights in [-64, 63] (7 bits), which no x86 kernel saturates (see the module's notes)."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -110,15 +119,20 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
             per_channel=True,
             calibrate_method=CalibrationMethod.MinMax,
             op_types_to_quantize=list(op_types),
+            reduce_range=reduce_range,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
     _set_metadata(out, {"semmap_precision": "int8-qdq", "semmap_calibration_images": str(n_calib),
-                        "semmap_quantized_ops": json.dumps(list(op_types))})
+                        "semmap_quantized_ops": json.dumps(list(op_types)),
+                        "semmap_weight_bits": "7" if reduce_range else "8"})
     return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--weights", required=True, help="ultralytics checkpoint (best.pt)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--weights", help="ultralytics checkpoint (best.pt)")
+    src.add_argument("--from-onnx", metavar="FP32.onnx",
+                     help="an exported FP32 file: quantise it again instead of exporting (writes OUT-int8.onnx only)")
     p.add_argument("--data", required=True, help="dataset folder (its training images calibrate INT8)")
     p.add_argument("--imgsz", type=int, default=320)
     p.add_argument("--out", required=True, help="output path without suffix: writes OUT.onnx and OUT-int8.onnx")
@@ -126,6 +140,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-int8", action="store_true")
     p.add_argument("--int8-ops", nargs="+", default=["Conv"], metavar="OP",
                    help="ONNX op types to quantise (default: Conv; e.g. Conv MatMul)")
+    p.add_argument("--full-range", action="store_true",
+                   help="8-bit weights instead of 7: accurate only on CPUs with VNNI (the module's notes)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -133,11 +149,19 @@ def main(argv: list[str] | None = None) -> int:
     add_arguments(p)
     a = p.parse_args(argv)
     out = Path(a.out)
-    fp32 = export_fp32(Path(a.weights), a.imgsz, out.with_name(out.name + ".onnx"))
-    print(f"FP32: {fp32} ({fp32.stat().st_size / 1e6:.1f} MB)")
+    if a.from_onnx:
+        fp32 = Path(a.from_onnx)
+        if not fp32.is_file():
+            p.error(f"--from-onnx: {fp32} does not exist")
+        if a.no_int8:
+            p.error("--from-onnx only quantises: it cannot go with --no-int8")
+        out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        fp32 = export_fp32(Path(a.weights), a.imgsz, out.with_name(out.name + ".onnx"))
+        print(f"FP32: {fp32} ({fp32.stat().st_size / 1e6:.1f} MB)")
     if not a.no_int8:
         q = export_int8(fp32, Path(a.data), a.imgsz, out.with_name(out.name + "-int8.onnx"), a.calib_images,
-                        tuple(a.int8_ops))
+                        tuple(a.int8_ops), reduce_range=not a.full_range)
         print(f"INT8 QDQ: {q} ({q.stat().st_size / 1e6:.1f} MB)")
     return 0
 

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from engine.detect.onnx_detector import OnnxDetector
+from engine.detect.onnx_detector import OnnxDetector, cpu_has_vnni
 
 
 @dataclass(frozen=True)
@@ -82,6 +82,7 @@ def bench_models(
             "path": str(c.path),
             "imgsz": d.input_size,
             "precision": d.info.metadata.get("semmap_precision", "unknown"),
+            "weight_bits": d.info.metadata.get("semmap_weight_bits"),
             "median_ms": float(np.median(net[c.name])),
             "p95_ms": float(np.percentile(net[c.name], 95)),
             "e2e_median_ms": float(np.median(e2e[c.name])),
@@ -96,6 +97,7 @@ def bench_models(
     return {"models": out, "threads": threads, "rounds": rounds, "spin": spin, "period_ms": period_ms,
             "interleaved": interleaved,
             "cpu_count": os.cpu_count(),
+            "cpu_vnni": cpu_has_vnni(),
             "baselines": {str(k): v for k, v in base.items()}}
 
 

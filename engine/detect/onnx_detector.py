@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import ast
 import json
+import logging
 import os
+import platform
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -343,6 +345,11 @@ class OnnxDetector:
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
             raise ModelError(f"detector model {str(p)!r} is not a loadable ONNX model: {e}") from e
         self.info = self._read_info(p)
+        if saturation_risk(self.info.metadata):
+            logging.getLogger("semmap.detector").warning(
+                "%s is INT8 with full 8-bit weights and this CPU has no VNNI: onnxruntime's u8s8 convolutions "
+                "saturate here and detections will be worse than the model's; quantise it again with 7-bit weights "
+                "(semmap model export --from-onnx FP32.onnx --data DATASET --out OUT)", p)
         self.input_name = self.session.get_inputs()[0].name
         self.conf: float = DEFAULT_CONF if conf is None else conf
         """Score threshold of classes without their own in ``class_conf``."""
@@ -445,6 +452,37 @@ def resolve_model_path(spec: str) -> Path:
     if not p.is_file():
         raise ModelError(f"detector model {str(p)!r} does not exist (expected an .onnx file from semmap model export)")
     return p
+
+
+_VNNI_FLAGS = {"avx512_vnni", "avx_vnni", "amx_int8"}
+
+
+def cpu_has_vnni(cpuinfo: str | None = None) -> bool | None:
+    """Whether this x86 CPU has an 8-bit dot-product instruction (AVX512-VNNI, AVX-VNNI or AMX): from
+    ``cpuinfo`` text (default: ``/proc/cpuinfo``). None where that cannot be told (not Linux, not x86)."""
+    if cpuinfo is None:
+        if platform.system() != "Linux" or platform.machine().lower() not in ("x86_64", "amd64"):
+            return None
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            return None
+    for line in cpuinfo.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == "flags":
+            return bool(_VNNI_FLAGS & set(value.split()))
+    return None
+
+
+def saturation_risk(metadata: Mapping[str, str], cpuinfo: str | None = None) -> bool:
+    """True for an INT8 model with full 8-bit weights on an x86 CPU without VNNI: onnxruntime's u8s8
+    convolution adds byte-pair products in 16-bit lanes there and saturates (``models/export.py``; measured:
+    mask mAP50 0.591 instead of 0.696). Files exported with 7-bit weights (``semmap_weight_bits`` 7) are safe."""
+    if not metadata.get("semmap_precision", "").startswith("int8"):
+        return False
+    if metadata.get("semmap_weight_bits") == "7":
+        return False
+    return cpu_has_vnni(cpuinfo) is False
 
 
 def load_detector(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> OnnxDetector:

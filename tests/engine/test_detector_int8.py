@@ -1,0 +1,68 @@
+"""The shipped INT8 detector finds what its FP32 original finds, on this machine's CPU.
+
+onnxruntime's x86 u8s8 convolution saturates on CPUs without VNNI when the weights use all 8 bits (see
+``models/export.py``); the shipped INT8 files use 7-bit weights so that they compute the same on every x86
+CPU. This test runs both files on rendered frames of an unseen validation building (1034) and fails where the
+INT8 file loses FP32's detections: measured on an AVX2-only CPU, the earlier full-range stage-6 MS-YOLO file
+matched 58 of 71 FP32 detections (0.82), the 7-bit file 67 of 71 (0.94); YOLOv8n-seg 64 and 65 of 65.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from engine.detect.onnx_detector import OnnxDetector, cpu_has_vnni, saturation_risk
+from engine.sim.render import Renderer
+from engine.sim.robot import RobotConfig, T_from_xyyaw, patrol
+from engine.sim.world import generate_world
+
+WEIGHTS = Path(__file__).parents[2] / "models" / "weights"
+
+
+def _frames(n: int = 40, step: int = 100) -> list[np.ndarray]:
+    world = generate_world(1034)
+    robot = RobotConfig(width=640, height=480)
+    _, poses = patrol(world, robot)
+    renderer, K, T_bc = Renderer(world), robot.intrinsics(), robot.T_base_camera()
+    picks = poses[:: step][:n]
+    return [renderer.render(K, T_from_xyyaw(*map(float, p)) @ T_bc, True).color for p in picks]
+
+
+def _matched(ref: OnnxDetector, other: OnnxDetector, frames: list[np.ndarray]) -> tuple[int, int]:
+    """(FP32 detections, those the other model also finds: same class, mask IoU >= 0.5)."""
+    total = found = 0
+    for img in frames:
+        a, b = ref(img), other(img)
+        for k in range(len(a)):
+            total += 1
+            ious = [
+                (a.masks[k] & b.masks[j]).sum() / max((a.masks[k] | b.masks[j]).sum(), 1)
+                for j in range(len(b))
+                if b.class_names[j] == a.class_names[k]
+            ]
+            found += max(ious, default=0.0) >= 0.5
+    return total, found
+
+
+@pytest.mark.parametrize("name", ["msyolo-320", "yolov8n-seg-320"])
+def test_shipped_int8_finds_what_fp32_finds_on_this_cpu(name: str) -> None:
+    fp32, int8 = WEIGHTS / f"{name}.onnx", WEIGHTS / f"{name}-int8.onnx"
+    ref, q = OnnxDetector(fp32, conf=0.3), OnnxDetector(int8, conf=0.3)
+    assert q.info.metadata.get("semmap_weight_bits") == "7", "shipped INT8 files need 7-bit weights"
+    total, found = _matched(ref, q, _frames())
+    assert total >= 20, f"too few FP32 detections ({total}) to compare"
+    assert found / total >= 0.9, f"INT8 matched only {found} of {total} FP32 detections (cpu_has_vnni={cpu_has_vnni()})"
+
+
+def test_cpu_flags_decide_the_saturation_warning() -> None:
+    avx2 = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n"
+    vnni = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 avx512f avx512_vnni\n"
+    assert cpu_has_vnni(avx2) is False and cpu_has_vnni(vnni) is True
+    assert cpu_has_vnni("processor\t: 0\nFeatures\t: fp asimd\n") is None  # not x86 flags: unknown
+    full = {"semmap_precision": "int8-qdq"}
+    assert saturation_risk(full, avx2) and not saturation_risk(full, vnni)
+    assert not saturation_risk({**full, "semmap_weight_bits": "7"}, avx2)
+    assert not saturation_risk({"semmap_precision": "fp32"}, avx2)
