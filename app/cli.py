@@ -267,15 +267,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     full: dict[str, Any] = {}
     sweep = []
     variants = tuple(
-        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d, doorways=dw, miss_view_cos=mv)
+        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d, bench_min_m=b, doorways=dw, miss_view_cos=mv)
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
         for g in (args.sweep_gate or (None,))
         for d in (args.sweep_door_min or (None,))
+        for b in (args.sweep_bench_min or (None,))
         for dw in (args.sweep_doorways or (None,))
         for mv in (args.sweep_miss_view_cos or (None,))
-        if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_doorways
-        or args.sweep_miss_view_cos
+        if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_bench_min
+        or args.sweep_doorways or args.sweep_miss_view_cos
     )
     for noise in noises:
         cfg = EvalConfig(
@@ -514,6 +515,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--sweep-door-min", type=_nonneg_list, default=None, metavar="M1,M2,...",
                     help="also run semmap with doors confirmed only once their points span at least this many "
                          "metres (0: no condition; crossed with the others)")
+    ev.add_argument("--sweep-bench-min", type=_nonneg_list, default=None, metavar="M1,M2,...",
+                    help="also run semmap with benches confirmed only once their points span at least this many "
+                         "metres (a chair is not a bench; 0: no condition; crossed with the others)")
     ev.add_argument("--sweep-doorways", type=_on_off_list, default=None, metavar="on,off",
                     help="also run semmap with door landmarks placed at the occupancy map's doorways (on) or "
                          "where their points are (off), crossed with the others")

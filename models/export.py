@@ -11,9 +11,8 @@ The weights use 7 of their 8 bits (onnxruntime's ``reduce_range``) unless ``--fu
 u8s8 convolution multiplies activation/weight byte pairs and adds each pair into a signed 16-bit lane
 (``vpmaddubsw``) on CPUs without VNNI (AVX2, pre-VNNI AVX-512), which saturates when both pairs are large
 (255 x 127 x 2 > 32767). Measured on an AVX2-only AMD EPYC here: the stage-6 MS-YOLO INT8 file with full-range
-weights scored mask mAP50 0.591 against its FP32 file's 0.696 (0.696 for both on the VNNI machine that
-exported it). With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, so every x86 CPU computes the same
-result. Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread,
+weights scored mask mAP50 0.591 against its FP32 file's 0.696 (0.696 for both on the machine that exported it).
+With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, which no kernel saturates: 0.687. Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread,
 same run) QDQ on every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around
 SiLU, Add, Concat cost what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
 (an untrained checkpoint, training running beside it: ratios only).

@@ -46,7 +46,7 @@ from engine.transforms import F64
 @dataclass(frozen=True)
 class Variant:
     """semmap with other settings on the same frames and detections (``--sweep-*``): threshold, confirmation
-    rule, gate, doors' minimum length, door placement at doorways, negative-evidence directions."""
+    rule, gate, doors' and benches' minimum length, door placement at doorways, negative-evidence directions."""
 
     conf: float | None = None
     """Detections below this score are dropped before mapping (None: the run's ``conf``)."""
@@ -56,6 +56,8 @@ class Variant:
     """Association gate for every class, metres (None: the defaults)."""
     door_min_m: float | None = None
     """Doors' ``min_length_m``, metres: confirmed only once this long (None: the default)."""
+    bench_min_m: float | None = None
+    """Benches' ``min_length_m``, metres (None: the default)."""
     doorways: bool | None = None
     """Doors placed at the occupancy map's doorways (None: as the run, ``EvalConfig.doorways``)."""
     miss_view_cos: float | None = None
@@ -68,6 +70,7 @@ class Variant:
             + ([f"{self.confirm[0]}of{self.confirm[1]}"] if self.confirm is not None else [])
             + ([f"g{self.gate_m:g}"] if self.gate_m is not None else [])
             + ([f"dmin{self.door_min_m:g}"] if self.door_min_m is not None else [])
+            + ([f"bmin{self.bench_min_m:g}"] if self.bench_min_m is not None else [])
             + ([] if self.doorways is None else ["doorways" if self.doorways else "nodoorways"])
             + ([f"mv{self.miss_view_cos:g}"] if self.miss_view_cos is not None else [])
         )
@@ -91,6 +94,8 @@ class Variant:
                     fields["miss_view_cos"] = float(part[2:])
                 elif part.startswith("dmin"):
                     fields["door_min_m"] = float(part[4:])
+                elif part.startswith("bmin"):
+                    fields["bench_min_m"] = float(part[4:])
                 elif part.startswith("c"):
                     fields["conf"] = float(part[1:])
                 elif part.startswith("g"):
@@ -106,6 +111,8 @@ class Variant:
         cfg = uniform_config(self.confirm, self.gate_m, base)
         if self.door_min_m is not None:
             cfg = (cfg or RegistrarConfig()).with_policy("door", min_length_m=self.door_min_m)
+        if self.bench_min_m is not None:
+            cfg = (cfg or RegistrarConfig()).with_policy("bench", min_length_m=self.bench_min_m)
         if self.miss_view_cos is not None:
             cfg = replace(cfg or RegistrarConfig(), miss_view_cos=self.miss_view_cos)
         return cfg

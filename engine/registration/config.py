@@ -70,10 +70,19 @@ _DEPTH_PRIOR = {
 # thresholds; the oracle's F1 0.990 at both gates), never on the reported buildings 1-5.
 _GATE = {"door": 1.2}
 
+# Shortest plausible footprint per class before a track is confirmed (default 0: none). A bench seats two or more
+# (the simulator's are 1.2-2.0 m long); a chair taken for a bench is 0.4-0.6 m. Chosen on simulated buildings
+# 6-10 (7-bit INT8 MS-YOLO: F1 0.952 -> 0.956 at 0.8 and 1.0 m, one chair fewer, no bench lost; 0.6 m changed
+# nothing), never on the reported buildings 1-5, whose error listing (chairs taken for benches) prompted it.
+_MIN_LENGTH = {"bench": 0.8}
+
 DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
     {
         name: ClassPolicy(
-            max_length_m=_MAX_LENGTH[name], depth_prior_m=_DEPTH_PRIOR[name], gate_m=_GATE.get(name, 0.30)
+            max_length_m=_MAX_LENGTH[name],
+            depth_prior_m=_DEPTH_PRIOR[name],
+            gate_m=_GATE.get(name, 0.30),
+            min_length_m=_MIN_LENGTH.get(name, 0.0),
         )
         for name in CLASSES
     }

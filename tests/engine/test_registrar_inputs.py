@@ -80,3 +80,26 @@ def test_a_door_with_a_minimum_length_waits_for_the_rest_of_its_doorway() -> Non
     assert door.footprint.length > 0.9 and abs(door.footprint.cx - 0.5) < 0.1
     with pytest.raises(InputError, match="min_length_m"):
         ClassPolicy(min_length_m=3.5, max_length_m=3.0)
+
+
+def _seat(x: float, length: float, stamp: int):  # type: ignore[no-untyped-def]
+    """A seat ``length`` m along a wall on y = 0, 0.45 m deep and high."""
+    rng = np.random.default_rng(stamp)
+    n = 400
+    along = rng.uniform(-length / 2, length / 2, n) + x
+    pts = np.column_stack([along, rng.uniform(0.05, 0.5, n), rng.uniform(0, 0.45, n)])
+    return observation_from_points("bench", pts, stamp)
+
+
+def test_a_chair_sized_bench_is_never_confirmed_a_bench_sized_one_is() -> None:
+    assert RegistrarConfig().policy("bench").min_length_m == 0.8
+    reg = Registrar()
+    for k in range(10):
+        reg.step(k, [_seat(0.0, 0.45, k), _seat(5.0, 1.5, k)])
+    (bench,) = reg.landmarks()
+    assert abs(bench.footprint.cx - 5.0) < 0.1 and bench.footprint.length > 1.3
+    assert [t.footprint.length < 0.6 for t in reg.tentative()] == [True]  # the chair waits, off the map
+    plain = Registrar(RegistrarConfig().with_policy("bench", min_length_m=0.0))
+    for k in range(10):
+        plain.step(k, [_seat(0.0, 0.45, k)])
+    assert len(plain.landmarks()) == 1

@@ -281,6 +281,8 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     gated.write_text(json.dumps(_winning(report, "semmap@c0.3/g0.5", "door")))
     dmin = tmp_path / "dmin.json"
     dmin.write_text(json.dumps(_winning(report, "semmap@c0.3/dmin0.5", "door")))
+    bmin = tmp_path / "bmin.json"
+    bmin.write_text(json.dumps(_winning(report, "semmap@c0.3/bmin0.8", "bench")))
     placed = tmp_path / "placed.json"
     placed.write_text(json.dumps(_winning(report, "semmap@c0.3/nodoorways", "door")))
     oracle = tmp_path / "oracle.json"
@@ -293,6 +295,7 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
         ([str(plain), str(models[0])], "no sweep"),
         ([str(gated), str(models[0])], "association gate"),
         ([str(dmin), str(models[0])], "minimum length"),
+        ([str(bmin), str(models[0])], "benches' minimum length"),
         ([str(placed), str(models[0])], "placement at doorways"),
         ([str(sweep), str(models[0]), str(tmp_path / "missing.onnx")], "missing.onnx"),
         ([str(tmp_path / "none.json"), str(models[0])], "not a readable JSON report"),
@@ -300,10 +303,12 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
         assert main(["model", "apply-sweep", *args]) == 2
         assert message in capsys.readouterr().err
     assert [m.read_bytes() for m in models] == saved
-    assert parse_variant("semmap@default") == {"conf": None, "confirm": None, "gate_m": None, "door_min_m": None,
-                                               "doorways": None, "miss_view_cos": None}  # fmt: skip
-    assert parse_variant("semmap@c0.4/5of8/g0.5/dmin0.6/nodoorways/mv-1") == {
-        "conf": 0.4, "confirm": "5/8", "gate_m": 0.5, "door_min_m": 0.6, "doorways": False, "miss_view_cos": -1.0}
+    assert parse_variant("semmap@default") == {
+        "conf": None, "confirm": None, "gate_m": None, "door_min_m": None, "bench_min_m": None, "doorways": None,
+        "miss_view_cos": None}  # fmt: skip
+    assert parse_variant("semmap@c0.4/5of8/g0.5/dmin0.6/bmin0.8/nodoorways/mv-1") == {
+        "conf": 0.4, "confirm": "5/8", "gate_m": 0.5, "door_min_m": 0.6, "bench_min_m": 0.8, "doorways": False,
+        "miss_view_cos": -1.0}
     assert parse_variant("semmap@doorways")["doorways"] is True
     with pytest.raises(Exception, match="not a semmap sweep variant"):
         parse_variant("semmap@x0.3")

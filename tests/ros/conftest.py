@@ -21,7 +21,10 @@ def _record(out: Path, noise: str, frames: int) -> Path:
 
 @pytest.fixture(scope="session")
 def ros_sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Building 1, default noise (jittered image stamps, drift, SLAM jumps, detector noise), 10 Hz frames."""
+    """Building 1, default noise (jittered image stamps, drift, SLAM jumps, detector noise), 10 Hz frames.
+
+    Its 60 frames map 3 landmarks: two bins and a bench. A second bench is seen over only 0.42 m of its 1.34 m, and
+    benches' 0.8 m minimum length keeps it tentative (it was a fourth landmark before that rule)."""
     return _record(tmp_path_factory.mktemp("rosseq") / "building-1", "default", 60)
 
 

@@ -43,7 +43,7 @@ def test_bridge_core_frames_map_to_the_engine_direct_landmarks(ros_sequence: Pat
     assert [e for f in frames for e in f.get("tf", [])] == [e for f in replayed for e in f.get("tf", [])]
     got = map_messages(hello, frames).export_state()
     assert json.dumps(got) == json.dumps(engine_direct(ros_sequence).export_state())
-    assert len(got["landmarks"]) >= 4
+    assert len(got["landmarks"]) >= 3  # see ros_sequence
 
 
 def test_query_goal_becomes_a_navigate_to_pose_goal() -> None:

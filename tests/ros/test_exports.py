@@ -25,7 +25,7 @@ def records(ros_sequence: Path, tmp_path_factory: pytest.TempPathFactory) -> lis
     bag_path = write_sequence_bag(ros_sequence, tmp_path_factory.mktemp("exp") / "bag", BagSpec(color=None))
     with RosBag(bag_path) as bag:
         out = [landmark_record(lm) for lm in replay_offline(bag, occupancy=False).landmarks]
-    assert len(out) >= 4
+    assert len(out) >= 3  # see ros_sequence
     return out
 
 

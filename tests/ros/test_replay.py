@@ -69,7 +69,7 @@ def test_bag_replay_gives_the_engine_direct_landmarks(
         result = replay_offline(bag, occupancy=False)
     s = result.summary
     assert (s.depth_images, s.frames_used, s.dropped, s.color_without_depth) == (60, 60, {}, 0)
-    assert len(reference["landmarks"]) >= 4
+    assert len(reference["landmarks"]) >= 3  # see ros_sequence
     assert s.landmarks == len(reference["landmarks"])
     # The whole registrar state (every landmark, its fused points, counters) is identical, bit for bit.
     assert json.dumps(result.registrar.export_state()) == json.dumps(reference)
