@@ -5,16 +5,18 @@
 
 writes ``<out>.onnx`` (FP32, opset 17, static 1x3xSxS) and ``<out>-int8.onnx``: static QDQ quantisation with
 unsigned 8-bit activations and per-channel signed 8-bit weights, calibrated (min-max) on letterboxed
-training images. ``--from-onnx FP32.onnx`` quantises an exported FP32 file again (no torch needed for that step).
+training images. ``--from-onnx FP32.onnx`` quantises an exported FP32 file again, at the input size in its metadata.
 
 The weights use 7 of their 8 bits (onnxruntime's ``reduce_range``) unless ``--full-range``: onnxruntime's x86
 u8s8 convolution multiplies activation/weight byte pairs and adds each pair into a signed 16-bit lane
 (``vpmaddubsw``) on CPUs without VNNI (AVX2, pre-VNNI AVX-512), which saturates when both pairs are large
 (255 x 127 x 2 > 32767). Measured on an AVX2-only AMD EPYC here: the stage-6 MS-YOLO INT8 file with full-range
 weights scored mask mAP50 0.591 against its FP32 file's 0.696 (0.696 for both on the machine that exported it).
-With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, which no kernel saturates: 0.687. Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread,
-same run) QDQ on every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around
-SiLU, Add, Concat cost what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
+With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, which no kernel saturates: 0.687.
+
+Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread, same run) QDQ on
+every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around SiLU, Add, Concat cost
+what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
 (an untrained checkpoint, training running beside it: ratios only).
 
 Both carry ultralytics' metadata (``names``, ``imgsz``, ``stride``, ``task``) plus
@@ -100,7 +102,7 @@ class _Reader:
 def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int = 200,
                 op_types: tuple[str, ...] = ("Conv",), reduce_range: bool = True) -> Path:
     """Static QDQ INT8 (uint8 activations, per-channel int8 weights), min-max calibrated on training images;
-    ``reduce_range``: weights in [-64, 63] (7 bits), which no x86 kernel saturates (see the module's notes)."""
+    ``reduce_range``: weights in [-64, 64], which no x86 kernel saturates (see the module's notes)."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -133,7 +135,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--from-onnx", metavar="FP32.onnx",
                      help="an exported FP32 file: quantise it again instead of exporting (writes OUT-int8.onnx only)")
     p.add_argument("--data", required=True, help="dataset folder (its training images calibrate INT8)")
-    p.add_argument("--imgsz", type=int, default=320)
+    p.add_argument("--imgsz", type=int, default=None, help="input size (default 320; with --from-onnx, the file's own)")
     p.add_argument("--out", required=True, help="output path without suffix: writes OUT.onnx and OUT-int8.onnx")
     p.add_argument("--calib-images", type=int, default=200)
     p.add_argument("--no-int8", action="store_true")
@@ -154,8 +156,18 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--from-onnx: {fp32} does not exist")
         if a.no_int8:
             p.error("--from-onnx only quantises: it cannot go with --no-int8")
+        import onnx
+
+        meta = {m.key: m.value for m in onnx.load(str(fp32), load_external_data=False).metadata_props}
+        if meta.get("semmap_precision", "fp32") != "fp32":
+            p.error(f"--from-onnx: {fp32} is {meta['semmap_precision']}, not an FP32 export")
+        own = int(meta["semmap_imgsz"]) if meta.get("semmap_imgsz", "").isdigit() else None
+        if a.imgsz is not None and own is not None and a.imgsz != own:
+            p.error(f"--from-onnx: {fp32} takes {own} px input, not --imgsz {a.imgsz}")
+        a.imgsz = a.imgsz or own or 320
         out.parent.mkdir(parents=True, exist_ok=True)
     else:
+        a.imgsz = a.imgsz or 320
         fp32 = export_fp32(Path(a.weights), a.imgsz, out.with_name(out.name + ".onnx"))
         print(f"FP32: {fp32} ({fp32.stat().st_size / 1e6:.1f} MB)")
     if not a.no_int8:

@@ -345,7 +345,8 @@ class OnnxDetector:
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf/... types
             raise ModelError(f"detector model {str(p)!r} is not a loadable ONNX model: {e}") from e
         self.info = self._read_info(p)
-        if saturation_risk(self.info.metadata):
+        if saturation_risk(self.info.metadata) and str(p.resolve()) not in _WARNED:
+            _WARNED.add(str(p.resolve()))  # once per file and process (an eval loads the model once per building)
             logging.getLogger("semmap.detector").warning(
                 "%s is INT8 with full 8-bit weights and this CPU has no VNNI: onnxruntime's u8s8 convolutions "
                 "saturate here and detections will be worse than the model's; quantise it again with 7-bit weights "
@@ -455,23 +456,28 @@ def resolve_model_path(spec: str) -> Path:
 
 
 _VNNI_FLAGS = {"avx512_vnni", "avx_vnni", "amx_int8"}
+_WARNED: set[str] = set()
+_CPU_VNNI: list[bool | None] = []
 
 
 def cpu_has_vnni(cpuinfo: str | None = None) -> bool | None:
     """Whether this x86 CPU has an 8-bit dot-product instruction (AVX512-VNNI, AVX-VNNI or AMX): from
     ``cpuinfo`` text (default: ``/proc/cpuinfo``). None where that cannot be told (not Linux, not x86)."""
     if cpuinfo is None:
-        if platform.system() != "Linux" or platform.machine().lower() not in ("x86_64", "amd64"):
-            return None
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
-        except OSError:
-            return None
-    for line in cpuinfo.splitlines():
-        key, sep, value = line.partition(":")
-        if sep and key.strip() == "flags":
-            return bool(_VNNI_FLAGS & set(value.split()))
-    return None
+        if not _CPU_VNNI:
+            if platform.system() != "Linux" or platform.machine().lower() not in ("x86_64", "amd64"):
+                _CPU_VNNI.append(None)
+            else:
+                try:
+                    _CPU_VNNI.append(cpu_has_vnni(Path("/proc/cpuinfo").read_text(errors="replace")))
+                except OSError:
+                    _CPU_VNNI.append(None)
+        return _CPU_VNNI[0]
+    cores = [set(v.split()) for k, sep, v in (line.partition(":") for line in cpuinfo.splitlines())
+             if sep and k.strip() == "flags"]  # fmt: skip
+    if not cores:
+        return None
+    return all(_VNNI_FLAGS & flags for flags in cores)  # every core (they normally list the same flags)
 
 
 def saturation_risk(metadata: Mapping[str, str], cpuinfo: str | None = None) -> bool:

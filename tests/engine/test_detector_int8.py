@@ -22,6 +22,11 @@ from engine.sim.world import generate_world
 WEIGHTS = Path(__file__).parents[2] / "models" / "weights"
 
 
+@pytest.fixture(scope="module")
+def frames() -> list[np.ndarray]:
+    return _frames()
+
+
 def _frames(n: int = 40, step: int = 100) -> list[np.ndarray]:
     world = generate_world(1034)
     robot = RobotConfig(width=640, height=480)
@@ -47,14 +52,55 @@ def _matched(ref: OnnxDetector, other: OnnxDetector, frames: list[np.ndarray]) -
     return total, found
 
 
+def test_every_shipped_int8_file_has_7_bit_weights() -> None:
+    files = sorted(WEIGHTS.glob("*-int8.onnx"))
+    assert len(files) == 4
+    for f in files:
+        assert OnnxDetector(f).info.metadata.get("semmap_weight_bits") == "7", f"{f.name} needs 7-bit weights"
+
+
 @pytest.mark.parametrize("name", ["msyolo-320", "yolov8n-seg-320"])
-def test_shipped_int8_finds_what_fp32_finds_on_this_cpu(name: str) -> None:
-    fp32, int8 = WEIGHTS / f"{name}.onnx", WEIGHTS / f"{name}-int8.onnx"
-    ref, q = OnnxDetector(fp32, conf=0.3), OnnxDetector(int8, conf=0.3)
-    assert q.info.metadata.get("semmap_weight_bits") == "7", "shipped INT8 files need 7-bit weights"
-    total, found = _matched(ref, q, _frames())
+def test_shipped_int8_finds_what_fp32_finds_on_this_cpu(name: str, frames: list[np.ndarray]) -> None:
+    ref, q = OnnxDetector(WEIGHTS / f"{name}.onnx", conf=0.3), OnnxDetector(WEIGHTS / f"{name}-int8.onnx", conf=0.3)
+    total, found = _matched(ref, q, frames)
     assert total >= 20, f"too few FP32 detections ({total}) to compare"
     assert found / total >= 0.9, f"INT8 matched only {found} of {total} FP32 detections (cpu_has_vnni={cpu_has_vnni()})"
+    # ... and adds little that FP32 does not find (measured: MS-YOLO 65 of 74 INT8 detections found by FP32,
+    # YOLOv8n-seg 70 of 72)
+    total, found = _matched(q, ref, frames)
+    assert found / total >= 0.8, f"FP32 found only {found} of {total} INT8 detections"
+
+
+def test_a_full_range_int8_file_is_warned_about_once_on_a_cpu_without_vnni(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    import shutil
+
+    import engine.detect.onnx_detector as od
+
+    monkeypatch.setattr(od, "_CPU_VNNI", [False])
+    monkeypatch.setattr(od, "_WARNED", set())
+    onnx = pytest.importorskip("onnx")
+    seven = tmp_path / "seven.onnx"
+    shutil.copy(WEIGHTS / "msyolo-320-int8.onnx", seven)
+    model = onnx.load(str(seven))
+    kept = [p for p in model.metadata_props if p.key != "semmap_weight_bits"]  # as files before session 9
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    full = tmp_path / "full.onnx"
+    onnx.save(model, str(full))
+    with caplog.at_level("WARNING", logger="semmap.detector"):
+        OnnxDetector(seven)
+        assert caplog.records == []
+        OnnxDetector(full)
+        OnnxDetector(full)
+    assert len(caplog.records) == 1 and "no VNNI" in caplog.records[0].getMessage()
+    monkeypatch.setattr(od, "_CPU_VNNI", [True])
+    monkeypatch.setattr(od, "_WARNED", set())
+    caplog.clear()
+    OnnxDetector(full)
+    assert caplog.records == []
+
 
 
 def test_cpu_flags_decide_the_saturation_warning() -> None:
