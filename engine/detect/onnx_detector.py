@@ -15,6 +15,7 @@ writes them, or the ``semmap_classes`` / ``semmap_imgsz`` JSON keys that ``semma
 from __future__ import annotations
 
 import ast
+import functools
 import json
 import logging
 import os
@@ -457,27 +458,29 @@ def resolve_model_path(spec: str) -> Path:
 
 _VNNI_FLAGS = {"avx512_vnni", "avx_vnni", "amx_int8"}
 _WARNED: set[str] = set()
-_CPU_VNNI: list[bool | None] = []
 
 
 def cpu_has_vnni(cpuinfo: str | None = None) -> bool | None:
     """Whether this x86 CPU has an 8-bit dot-product instruction (AVX512-VNNI, AVX-VNNI or AMX): from
     ``cpuinfo`` text (default: ``/proc/cpuinfo``). None where that cannot be told (not Linux, not x86)."""
     if cpuinfo is None:
-        if not _CPU_VNNI:
-            if platform.system() != "Linux" or platform.machine().lower() not in ("x86_64", "amd64"):
-                _CPU_VNNI.append(None)
-            else:
-                try:
-                    _CPU_VNNI.append(cpu_has_vnni(Path("/proc/cpuinfo").read_text(errors="replace")))
-                except OSError:
-                    _CPU_VNNI.append(None)
-        return _CPU_VNNI[0]
+        return _host_vnni()
     cores = [set(v.split()) for k, sep, v in (line.partition(":") for line in cpuinfo.splitlines())
              if sep and k.strip() == "flags"]  # fmt: skip
     if not cores:
         return None
     return all(_VNNI_FLAGS & flags for flags in cores)  # every core (they normally list the same flags)
+
+
+@functools.cache
+def _host_vnni() -> bool | None:
+    """:func:`cpu_has_vnni` of this machine, read once."""
+    if platform.system() != "Linux" or platform.machine().lower() not in ("x86_64", "amd64"):
+        return None
+    try:
+        return cpu_has_vnni(Path("/proc/cpuinfo").read_text(errors="replace"))
+    except OSError:
+        return None
 
 
 def saturation_risk(metadata: Mapping[str, str], cpuinfo: str | None = None) -> bool:

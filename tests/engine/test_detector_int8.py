@@ -78,7 +78,7 @@ def test_a_full_range_int8_file_is_warned_about_once_on_a_cpu_without_vnni(
 
     import engine.detect.onnx_detector as od
 
-    monkeypatch.setattr(od, "_CPU_VNNI", [False])
+    monkeypatch.setattr(od, "_host_vnni", lambda: False)
     monkeypatch.setattr(od, "_WARNED", set())
     onnx = pytest.importorskip("onnx")
     seven = tmp_path / "seven.onnx"
@@ -95,7 +95,7 @@ def test_a_full_range_int8_file_is_warned_about_once_on_a_cpu_without_vnni(
         OnnxDetector(full)
         OnnxDetector(full)
     assert len(caplog.records) == 1 and "no VNNI" in caplog.records[0].getMessage()
-    monkeypatch.setattr(od, "_CPU_VNNI", [True])
+    monkeypatch.setattr(od, "_host_vnni", lambda: True)
     monkeypatch.setattr(od, "_WARNED", set())
     caplog.clear()
     OnnxDetector(full)
