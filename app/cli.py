@@ -282,7 +282,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cfg = EvalConfig(
             seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
-            errors=args.errors, doorways=not args.no_doorways,
+            errors=args.errors, doorways=not args.no_doorways, cache=args.cache,
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
@@ -533,6 +533,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="list semmap's wrong landmarks and missed objects with their likeliest causes "
                          "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "
                          "each one with positions in the --json report under _errors")
+    ev.add_argument("--cache", metavar="DIR",
+                    help="keep each building's rendered frames and the model's detections here: the first run "
+                         "writes them, later runs of the same buildings, noise, resolution and --frames read "
+                         "them back and only map and score (a registrar change or sweep in a minute instead of "
+                         "render + detect; about 0.1 MB per frame)")
     ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)

@@ -28,6 +28,7 @@ from engine.classes import CLASSES
 from engine.detect.onnx_detector import load_detector, resolve_model_path
 from engine.detections import Detections
 from engine.errors import InputError
+from engine.eval.cache import CACHE_CONF, DetectionCache, FrameCache
 from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import error_causes, explain_errors, pool, public, score, score_by_class
 from engine.observation import Observation, extract_observations
@@ -142,6 +143,9 @@ class EvalConfig:
     doorways: bool = True
     """semmap places door landmarks at the doorways of the building's occupancy map (the world's exact grid,
     as a prior SLAM map would give it); False: where their points are."""
+    cache: str | None = None
+    """Directory for rendered frames and the model's detections (``engine.eval.cache``): written by the first
+    run of a building, read back by later ones, which then only map and score (None: render and detect)."""
 
     def __post_init__(self) -> None:
         for c in [self.conf, *(v.conf for v in self.variants)]:
@@ -176,8 +180,18 @@ def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
     noise = noise_preset(cfg.noise)
     robot = RobotConfig(width=cfg.width, height=cfg.height)
     run = make_run(world, robot, noise, seed)
-    frames = run.frames(shade=cfg.detector != "oracle", max_frames=cfg.max_frames)  # a model needs shaded colour
-    return map_and_score(world, frames, run.intrinsics, run.T_base_camera, cfg, seed)
+    if cfg.cache is None:
+        frames = run.frames(shade=cfg.detector != "oracle", max_frames=cfg.max_frames)  # a model needs shaded colour
+        return map_and_score(world, frames, run.intrinsics, run.T_base_camera, cfg, seed)
+    # Cached frames keep their colour (shading changes no depth or instance pixel), so any detector can reuse them.
+    cache = FrameCache(cfg.cache, seed, cfg.noise, cfg.width, cfg.height, cfg.max_frames)
+    meta = {
+        "world_seed": world.seed, "run_seed": seed, "noise": cfg.noise,
+        "camera_info": run.intrinsics.to_camera_info(), "T_base_camera": run.T_base_camera.tolist(),
+        "depth_encoding": "16UC1",
+    }  # fmt: skip
+    cached = cache.frames(lambda: run.frames(shade=True, max_frames=cfg.max_frames), meta)
+    return map_and_score(world, cached, run.intrinsics, run.T_base_camera, cfg, seed, cache)
 
 
 def replay_building(path: str, cfg: EvalConfig) -> dict[str, Any]:
@@ -191,9 +205,16 @@ def replay_building(path: str, cfg: EvalConfig) -> dict[str, Any]:
 
 
 def map_and_score(
-    world: World, frames: Iterable[SimFrame], K: CameraIntrinsics, T_base_camera: F64, cfg: EvalConfig, seed: int
+    world: World,
+    frames: Iterable[SimFrame],
+    K: CameraIntrinsics,
+    T_base_camera: F64,
+    cfg: EvalConfig,
+    seed: int,
+    cache: FrameCache | None = None,
 ) -> dict[str, Any]:
-    """Detect, look up the pose at each image stamp, extract observations, feed every method, score."""
+    """Detect, look up the pose at each image stamp, extract observations, feed every method, score.
+    ``cache``: the building's frame cache, where the model's detections are read from or written to."""
     t0 = time.perf_counter()
     noise = noise_preset(cfg.noise)
     classes = {o.id: o.kind for o in world.objects if o.detectable}
@@ -208,6 +229,21 @@ def map_and_score(
     if model is not None:
         model.conf = min([*confs, *model.class_conf.values()])
         model.class_conf = {}
+    detect: Callable[[SimFrame], Detections] | None = None
+    finish: Callable[[int], None] | None = None
+    if model is not None and cache is not None:
+        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det)
+        if dc.usable():
+            detect = lambda f: dc.read(f.index, f.depth_m.shape)  # noqa: E731
+        else:  # detect at the cache's threshold (or lower), so later runs with other thresholds can reuse it
+            model.conf = dc.conf = min(model.conf, CACHE_CONF)
+            write, finish = dc.writer()
+
+            def detect(f: SimFrame) -> Detections:
+                d = model(f.color)
+                write(f.index, d)
+                return d
+
     # semmap's rule: --confirm for every class, else the one the model was tuned with (semmap_confirm), if any.
     own_confirm = model.class_confirm if model is not None and cfg.confirm is None else {}
     base_registrar = uniform_config(cfg.confirm) if cfg.confirm else per_class_confirm(own_confirm)
@@ -244,7 +280,7 @@ def map_and_score(
         if model is None:
             det = oracle_detect(frame.instance_ids, classes, noise.detector, det_rng, distractors)
         else:
-            det = model(frame.color)
+            det = detect(frame) if detect is not None else model(frame.color)
         t_map = time.perf_counter()
         T = buf.lookup("map", "camera_optical", frame.stamp_ns)
         by_key: dict[Any, list[Observation]] = {}
@@ -268,6 +304,8 @@ def map_and_score(
         map_s += t_end - t_map
         n_frames += 1
         t_render = time.perf_counter()
+    if finish is not None:
+        finish(n_frames)
     gt = [g for g in world.ground_truth() if seen_frames.get(g.id, 0) >= cfg.min_gt_frames]
     out: dict[str, Any] = {
         "seed": seed,

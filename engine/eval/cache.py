@@ -1,0 +1,191 @@
+"""``semmap eval --cache DIR``: keep each building's rendered frames and each model's detections on disk.
+
+Rendering and detection are almost all of an evaluation's time (buildings 1-5 with the model: about 1,290 s
+of render + detect against 34 s of mapping for every method together). With ``--cache`` the first run writes
+what it rendered and detected; a later run of the same buildings (another registrar setting, a sweep, a
+change in ``engine/registration``) reads them back and only maps and scores.
+
+Layout, one directory per building and frame source, one per detector inside it::
+
+    DIR/v1-seed3-default-320x240-all/        a recorded sequence (``engine.sim.sequence``: meta.json, frames/)
+    DIR/v1-seed3-default-320x240-all/det-<sha256 of the model file, 16 hex>/
+        meta.json                            model path, conf, iou, max_det, frames
+        000000.npz                           class_ids, scores, xyxy, masks (np.packbits over H x W)
+
+A directory is written under a temporary name and renamed once complete, so a crash or Ctrl-C never leaves a
+partial entry that a later run would trust; a stale temporary directory is removed by the next run that
+writes the same entry. Depth is stored as 16-bit millimetres, which is what the simulated camera produces
+(``SimRun.frames`` already rounds it so), so a cached run maps exactly the frames an uncached one would.
+
+Detections are stored at the lowest score threshold a run needs, or lower (:data:`CACHE_CONF`); each run then
+applies its own thresholds. Greedy NMS keeps the same boxes above a threshold whatever lower threshold it
+started from, so this equals detecting at the run's own thresholds unless a frame has more than ``max_det``
+candidates (100 by default; the simulated frames have a handful).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.classes import CLASSES
+from engine.depth import DepthEncoding, encode_depth
+from engine.detections import Detections
+from engine.errors import InputError
+from engine.sim.run import SimFrame
+from engine.sim.sequence import FORMAT, VERSION, load_meta, replay
+
+CACHE_VERSION = 1
+CACHE_CONF = 0.1
+"""Detections are cached at this score threshold, or at a run's own if it is lower."""
+
+
+def frames_key(seed: int, noise: str, width: int, height: int, max_frames: int | None) -> str:
+    return f"v{CACHE_VERSION}-seed{seed}-{noise}-{width}x{height}-{'all' if max_frames is None else max_frames}"
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _fresh_tmp(where: Path, name: str) -> Path:
+    """``where/name.tmp-<pid>``, new and empty; earlier runs' leftovers of the same entry removed."""
+    for stale in where.glob(name + ".tmp-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = where / f"{name}.tmp-{os.getpid()}"
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def _publish(tmp: Path, final: Path) -> None:
+    """Rename a completed temporary directory into place (a concurrent writer of the same entry may have won)."""
+    try:
+        os.rename(tmp, final)
+    except OSError:
+        if not (final / "meta.json").exists():
+            raise
+        shutil.rmtree(tmp, ignore_errors=True)  # another process completed the same entry first
+
+
+class FrameCache:
+    """The frames of one building (seed, noise, resolution, frame limit) under ``root``."""
+
+    def __init__(self, root: str | Path, seed: int, noise: str, width: int, height: int, max_frames: int | None):
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise InputError(f"--cache {self.root}: not a directory")
+        self.dir = self.root / frames_key(seed, noise, width, height, max_frames)
+
+    @property
+    def complete(self) -> bool:
+        try:
+            meta = load_meta(self.dir)
+        except InputError:
+            return False
+        return bool(meta.get("complete"))
+
+    def frames(self, render: Callable[[], Iterable[SimFrame]], meta: dict[str, Any]) -> Iterator[SimFrame]:
+        """The cached frames if complete; else ``render()``'s, written to the cache as they pass."""
+        if self.complete:
+            yield from replay(self.dir)
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = _fresh_tmp(self.root, self.dir.name)
+        (tmp / "frames").mkdir()
+        n = 0
+        for frame in render():
+            k = len(frame.tf) // 2
+            np.savez_compressed(
+                tmp / "frames" / f"{frame.index:06d}.npz",
+                depth_mm=encode_depth(frame.depth_m, DepthEncoding.MM_16UC1),
+                instance_ids=frame.instance_ids.astype(np.uint16),
+                color=frame.color,
+                stamp_ns=np.int64(frame.stamp_ns),
+                true_stamp_ns=np.int64(frame.true_stamp_ns),
+                T_map_camera_true=frame.T_map_camera_true,
+                tf_stamps_ns=np.array([e.stamp_ns for e in frame.tf[0::2]], np.int64).reshape(k),
+                tf_map_odom=np.array([e.T for e in frame.tf[0::2]]).reshape(k, 4, 4),
+                tf_odom_base=np.array([e.T for e in frame.tf[1::2]]).reshape(k, 4, 4),
+            )
+            n += 1
+            yield frame
+        full = {"format": FORMAT, "version": VERSION, **meta, "frames": n, "complete": True}
+        (tmp / "meta.json").write_text(json.dumps(full, indent=2) + "\n")
+        _publish(tmp, self.dir)
+
+
+class DetectionCache:
+    """One model's detections on one building's frames (inside the building's :class:`FrameCache` directory)."""
+
+    def __init__(self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int):
+        self.sha = file_sha256(model_path)
+        self.frames = frames
+        self.dir = frames.dir / f"det-{self.sha[:16]}"
+        self.model_path, self.conf, self.iou, self.max_det = str(model_path), conf, iou, max_det
+
+    def usable(self) -> bool:
+        """Complete, from this file, at or below ``conf``, with the same NMS settings."""
+        try:
+            meta = json.loads((self.dir / "meta.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return False
+        return (
+            meta.get("sha256") == self.sha
+            and float(meta.get("conf", 2.0)) <= self.conf + 1e-9
+            and meta.get("iou") == self.iou
+            and meta.get("max_det") == self.max_det
+        )
+
+    def read(self, index: int, shape: tuple[int, int]) -> Detections:
+        f = self.dir / f"{index:06d}.npz"
+        try:
+            z = np.load(f)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{f}: unreadable cached detections ({exc}); delete {self.dir} and run again") from exc
+        n = len(z["scores"])
+        h, w = shape
+        masks = np.unpackbits(z["masks"], axis=1, count=h * w).reshape(n, h, w).astype(bool)
+        return Detections(tuple(CLASSES[i] for i in z["class_ids"]), z["scores"], z["xyxy"], masks)
+
+    def writer(self) -> tuple[Callable[[int, Detections], None], Callable[[int], None]]:
+        """(write(index, detections), finish(frames)): detections written to a temporary directory beside the
+        building's, moved into it by ``finish``, which must come after the building's frames are complete (the
+        frame source publishes them when it is exhausted)."""
+        root = self.frames.root
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = _fresh_tmp(root, f"{self.frames.dir.name}.{self.dir.name}")
+
+        def write(index: int, det: Detections) -> None:
+            n, h, w = det.masks.shape
+            np.savez_compressed(
+                tmp / f"{index:06d}.npz",
+                class_ids=np.array([CLASSES.index(c) for c in det.class_names], np.uint8),
+                scores=det.scores.astype(np.float32),
+                xyxy=det.xyxy.astype(np.float32),
+                masks=np.packbits(det.masks.reshape(n, h * w), axis=1),
+            )
+
+        def finish(frames: int) -> None:
+            meta = {
+                "sha256": self.sha, "model": self.model_path, "conf": self.conf, "iou": self.iou,
+                "max_det": self.max_det, "frames": frames,
+            }  # fmt: skip
+            (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+            if not self.frames.complete:
+                raise InputError(f"{self.frames.dir}: frames incomplete; detections not cached")
+            if self.dir.exists():  # an entry at a higher threshold, replaced by this one
+                shutil.rmtree(self.dir)
+            _publish(tmp, self.dir)
+
+        return write, finish

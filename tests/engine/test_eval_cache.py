@@ -1,0 +1,97 @@
+"""``semmap eval --cache``: a cached run scores exactly what an uncached one does, and is not trusted half-written."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from engine.detect import onnx_detector
+from engine.eval import EvalConfig, run_building
+from engine.eval.cache import DetectionCache, FrameCache
+from engine.sim import RobotConfig, generate_world, make_run, noise_preset
+from engine.sim.run import SimRun
+
+FRAMES = 60
+_TIMES = {"seconds", "render_and_detect_s", "map_s"}
+
+
+def _scores(r: dict[str, Any]) -> dict[str, Any]:
+    """A building's result without its timings."""
+    return {k: v for k, v in r.items() if k not in _TIMES}
+
+
+def _no_rendering(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*_a: Any, **_k: Any) -> Any:
+        raise AssertionError("rendered although the cache holds the frames")
+
+    monkeypatch.setattr(SimRun, "frames", refuse)
+
+
+def test_oracle_run_from_the_cache_equals_the_rendered_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = EvalConfig(seeds=(1,), methods=("semmap", "distance"), max_frames=FRAMES, workers=1)
+    plain = run_building(1, cfg)  # renders without shading, as the oracle needs no colour
+    first = run_building(1, replace(cfg, cache=str(tmp_path)))  # renders shaded, writes
+    entry = FrameCache(tmp_path, 1, "default", 320, 240, FRAMES)
+    assert entry.complete and len(list((entry.dir / "frames").glob("*.npz"))) == FRAMES
+    _no_rendering(monkeypatch)
+    second = run_building(1, replace(cfg, cache=str(tmp_path)))
+    assert _scores(plain) == _scores(first) == _scores(second)
+    assert plain["methods"]["semmap"]["overall"]["landmarks"] >= 1  # something was mapped and compared
+
+
+def test_an_interrupted_run_leaves_nothing_that_a_later_run_trusts(tmp_path: Path) -> None:
+    entry = FrameCache(tmp_path, 2, "default", 320, 240, FRAMES)
+    run = make_run(generate_world(2), RobotConfig(width=320, height=240), noise_preset("default"), 2)
+    frames = entry.frames(lambda: run.frames(shade=True, max_frames=FRAMES), {"world_seed": 2})
+    for k, _f in enumerate(frames):
+        if k == 10:
+            break  # a crash or Ctrl-C mid-building
+    frames.close()
+    assert not entry.complete and not entry.dir.exists()
+    cfg = EvalConfig(seeds=(2,), methods=("semmap",), max_frames=FRAMES, workers=1, cache=str(tmp_path))
+    run_building(2, cfg)  # writes the entry again, from the start, and clears the leftover
+    assert entry.complete and len(list((entry.dir / "frames").glob("*.npz"))) == FRAMES
+    assert [p.name for p in tmp_path.iterdir()] == [entry.dir.name]
+
+
+@pytest.mark.slow
+def test_model_detections_are_cached_once_and_reused_at_other_thresholds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The model's detections are stored at the cache's low threshold; runs at the model's own thresholds and at
+    --conf 0.3 read them back and score what uncached runs score."""
+    base = EvalConfig(seeds=(1,), methods=("semmap", "naive"), detector="model", max_frames=FRAMES, workers=1)
+    plain_own, plain_03 = run_building(1, base), run_building(1, replace(base, conf=0.3))
+    cached = replace(base, cache=str(tmp_path))
+    first = run_building(1, cached)
+    (det_dir,) = (FrameCache(tmp_path, 1, "default", 320, 240, FRAMES).dir).glob("det-*")
+    meta = json.loads((det_dir / "meta.json").read_text())
+    assert meta["conf"] == 0.1 and meta["frames"] == FRAMES
+    _no_rendering(monkeypatch)
+    monkeypatch.setattr(onnx_detector.OnnxDetector, "__call__", lambda *_a: pytest.fail("detected again"))
+    again_own = run_building(1, cached)
+    again_03 = run_building(1, replace(cached, conf=0.3))
+    assert _scores(plain_own) == _scores(first) == _scores(again_own)
+    assert _scores(plain_03) == _scores(again_03)
+    # More detections pass 0.3 than the model's own thresholds (0.45-0.65), and the cache holds both.
+    raw = [r["methods"]["naive"]["overall"]["raw_detections"] for r in (again_own, again_03)]
+    assert raw[1] > raw[0] > 0
+
+
+def test_detections_cached_at_a_higher_threshold_are_not_used_for_a_lower_one(tmp_path: Path) -> None:
+    entry = FrameCache(tmp_path, 1, "default", 320, 240, FRAMES)
+    entry.dir.mkdir(parents=True)
+    model = Path("models/weights/msyolo-320-int8.onnx")
+    dc = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100)
+    dc.dir.mkdir()
+    meta = {"sha256": dc.sha, "conf": 0.3, "iou": 0.7, "max_det": 100, "frames": FRAMES}
+    (dc.dir / "meta.json").write_text(json.dumps(meta))
+    assert dc.usable()
+    assert not DetectionCache(entry, model, conf=0.2, iou=0.7, max_det=100).usable()  # needs lower scores
+    assert not DetectionCache(entry, model, conf=0.3, iou=0.5, max_det=100).usable()  # other NMS
+    other = Path("models/weights/yolov8n-seg-320-int8.onnx")
+    assert DetectionCache(entry, other, conf=0.3, iou=0.7, max_det=100).dir != dc.dir  # keyed by the file's hash
