@@ -186,6 +186,13 @@ def _cos_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: -1.0 <= v < 1.0, "cosines in [-1, 1)")
 
 
+def _score(text: str) -> float:
+    values = _numbers(text, lambda x: 0.0 <= x <= 1.0, "a score in [0, 1]")
+    if len(values) != 1:
+        raise argparse.ArgumentTypeError(f"expected one score in [0, 1], got {text!r}")
+    return values[0]
+
+
 def _conf_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: 0.0 <= v <= 1.0, "scores in [0, 1]")
 
@@ -220,8 +227,11 @@ def _resolution(text: str) -> tuple[int, int]:
 def _conf_text(run: dict[str, Any]) -> str:
     per = run.get("class_conf") or {}
     rules = run.get("class_confirm") or {}
+    weak = run.get("weak_conf")
     return (f"{run['conf']:.2f}" + "".join(f", {c} {v:.2f}" for c, v in per.items())
-            + ("; semmap's tuned rules " + ", ".join(f"{c} {r}" for c, r in rules.items()) if rules else ""))
+            + ("; semmap's tuned rules " + ", ".join(f"{c} {r}" for c, r in rules.items()) if rules else "")
+            + (f"; weak evidence from {weak:g}" if weak is not None and weak < 1 and run["detector"] != "oracle"
+               else ""))
 
 
 def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str, float]]:
@@ -260,6 +270,7 @@ def format_causes(causes: dict[str, dict[str, dict[str, int]]]) -> str:
 def cmd_eval(args: argparse.Namespace) -> int:
     from engine.eval import EvalConfig, Variant, evaluate, format_table
     from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
+    from engine.registration.config import WEAK_CONF
 
     methods = tuple(m.strip() for m in args.method.split(",") if m.strip())
     noises = [n.strip() for n in args.noise.split(",") if n.strip()]
@@ -267,7 +278,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     full: dict[str, Any] = {}
     sweep = []
     variants = tuple(
-        Variant(conf=c, confirm=nm, gate_m=g, door_min_m=d, bench_min_m=b, doorways=dw, miss_view_cos=mv)
+        Variant(
+            conf=c, confirm=nm, gate_m=g, door_min_m=d, bench_min_m=b, doorways=dw, miss_view_cos=mv, weak_conf=wk,
+        )
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
         for g in (args.sweep_gate or (None,))
@@ -275,14 +288,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for b in (args.sweep_bench_min or (None,))
         for dw in (args.sweep_doorways or (None,))
         for mv in (args.sweep_miss_view_cos or (None,))
+        for wk in (args.sweep_weak_conf or (None,))
         if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_bench_min
-        or args.sweep_doorways or args.sweep_miss_view_cos
+        or args.sweep_doorways or args.sweep_miss_view_cos or args.sweep_weak_conf
     )
     for noise in noises:
         cfg = EvalConfig(
             seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
             errors=args.errors, doorways=not args.no_doorways, cache=args.cache,
+            weak_conf=WEAK_CONF if args.weak_conf is None else args.weak_conf,
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
@@ -526,6 +541,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "within this cosine of the mean direction it was detected from (default 0.7; -1: from "
                          "anywhere; write --sweep-miss-view-cos=-1,0.7 when a list starts with a negative "
                          "value), crossed with the others")
+    ev.add_argument("--weak-conf", type=_score, default=None, metavar="C",
+                    help="semmap is given each frame's detections from this score up to their class's threshold "
+                         "as weak evidence: a confirmed landmark one lies on is not counted as missed (default: "
+                         "engine.registration.config.WEAK_CONF, 0.2; 1: none)")
+    ev.add_argument("--sweep-weak-conf", type=_conf_list, default=None, metavar="C1,C2,...",
+                    help="also run semmap with each of these weak-evidence floors (1: none), crossed with the others")
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")

@@ -225,7 +225,7 @@ def parse_variant(name: str) -> dict[str, Any]:
     v = Variant.from_name(name)
     return {"conf": v.conf, "confirm": "{}/{}".format(*v.confirm) if v.confirm else None, "gate_m": v.gate_m,
             "door_min_m": v.door_min_m, "bench_min_m": v.bench_min_m, "doorways": v.doorways,
-            "miss_view_cos": v.miss_view_cos}  # fmt: skip
+            "miss_view_cos": v.miss_view_cos, "weak_conf": v.weak_conf}  # fmt: skip
 
 
 def cmd_apply_sweep(args: argparse.Namespace) -> int:
@@ -267,7 +267,8 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
     for cls, name in best.items():
         v = parse_variant(name)
         door_rule = v["door_min_m"] is not None or v["doorways"] is not None
-        if (v["gate_m"] is not None or v["miss_view_cos"] is not None or (cls == "door" and door_rule)
+        negative = v["miss_view_cos"] is not None or v["weak_conf"] is not None
+        if (v["gate_m"] is not None or negative or (cls == "door" and door_rule)
                 or (cls == "bench" and v["bench_min_m"] is not None)):
             raise InputError(f"the best setting for {cls} ({name}) changes the association gate, the negative "
                              "evidence, the doors' or benches' minimum length or the doors' placement at doorways, "

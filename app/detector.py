@@ -29,6 +29,11 @@ class ServerDetector:
     def __call__(self, bgr: NDArray[np.uint8]) -> Detections:
         return self.model(np.ascontiguousarray(bgr[..., ::-1]))
 
+    def split(self, bgr: NDArray[np.uint8], floor: float) -> tuple[Detections, Detections]:
+        """(detections at the model's thresholds, the weaker ones from ``floor`` up: the registrar's weak
+        evidence)."""
+        return self.model.detect_split(np.ascontiguousarray(bgr[..., ::-1]), floor)
+
 
 def load(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> ServerDetector:
     """The detector ``path`` names ("model" = the shipped MS-YOLO INT8, or an .onnx file), logged."""

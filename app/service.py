@@ -380,7 +380,7 @@ class RobotStream:
         except TransformLookupError as exc:
             return self._reject(item, "no_tf", f"no pose for the image stamp {frame.stamp_ns}: {exc}")
         try:
-            det = self._detect(frame)
+            det, weak = self._detect(frame)
         except ProtocolError as exc:
             return self._reject(item, exc.code, str(exc))
         t2 = time.perf_counter()
@@ -388,7 +388,7 @@ class RobotStream:
         K = self.hello.intrinsics
         with self.map.lock:
             try:
-                result = map_frame(self.map.registrar, det, frame.depth_m, K, T, frame.stamp_ns)
+                result = map_frame(self.map.registrar, det, frame.depth_m, K, T, frame.stamp_ns, weak=weak)
             except SemmapError as exc:
                 return self._reject(item, "bad_frame", str(exc))
             t3 = time.perf_counter()
@@ -454,9 +454,10 @@ class RobotStream:
             "events": [{"kind": e["kind"], "id": e["id"], "class": e["class"], "reason": e["reason"]} for e in events],
         }
 
-    def _detect(self, frame: Frame) -> Detections:
+    def _detect(self, frame: Frame) -> tuple[Detections, Detections | None]:
+        """(the frame's detections, the server detector's weak ones or None)."""
         if frame.detections is not None:
-            return frame.detections
+            return frame.detections, None
         detector = self.service.detector
         if detector is None:
             raise ProtocolError(
@@ -467,8 +468,10 @@ class RobotStream:
             )
         if frame.color is None:
             raise ProtocolError("no_color", "the server's detector needs frame.color (JPEG or PNG)", frame.seq)
-        dets: Detections = detector(frame.color)
-        return dets
+        floor = self.service.settings.detector_weak_conf
+        if floor >= 1:
+            return detector(frame.color), None
+        return detector.split(frame.color, floor)
 
     def _update_session(
         self, db: Session, seq: int, processed: int = 0, detections: int = 0, created: int = 0, rejected: bool = False

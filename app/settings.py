@@ -38,6 +38,16 @@ class Settings(BaseSettings):
         le=1,
         description="score threshold of the server's detector (default: the model's tuned semmap_conf, else 0.25)",
     )
+    detector_weak_conf: float = Field(
+        default=0.2,
+        ge=0,
+        le=1,
+        description="the server's detector also reports detections from this score up to their class's threshold "
+        "as weak evidence: a confirmed landmark one lies on is not counted as missed in that frame (the score of a "
+        "detector falls as a robot comes close or sees an object at an angle; 1: none; chosen with `semmap eval "
+        "--sweep-weak-conf`, engine.registration.config.WEAK_CONF). Detections sent by the robot (edge) are used "
+        "as they come",
+    )
     registrar_confirm: str | None = Field(
         default=None,
         pattern=r"^\d+/\d+$",

@@ -33,8 +33,14 @@ def map_frame(
     T_map_camera: F64,
     stamp_ns: int,
     config: ObservationConfig = ObservationConfig(),
+    weak: Detections | None = None,
 ) -> FrameResult:
-    """Extract the frame's observations and register them (with negative evidence from the depth)."""
+    """Extract the frame's observations and register them (with negative evidence from the depth).
+    ``weak``: the detector's detections below their class's threshold (``OnnxDetector.detect_split``): a
+    confirmed landmark one of them lies on is not counted as missed in this frame."""
     obs, rejections = extract_observations(detections, depth_m, intrinsics, T_map_camera, stamp_ns, config)
-    events = registrar.step(stamp_ns, obs, View(intrinsics, T_map_camera, depth_m))
+    faint: list[Observation] = []
+    if weak is not None and len(weak):
+        faint, _rej = extract_observations(weak, depth_m, intrinsics, T_map_camera, stamp_ns, config)
+    events = registrar.step(stamp_ns, obs, View(intrinsics, T_map_camera, depth_m), faint)
     return FrameResult(obs, rejections, events)

@@ -420,9 +420,21 @@ class OnnxDetector:
         return np.asarray(out0, np.float32), np.asarray(out1, np.float32)
 
     def __call__(self, image: NDArray[np.uint8]) -> Detections:
+        thr = [self.threshold(c) for c in self.class_names] if self.class_conf else self.conf
+        return self._detect(image, thr)
+
+    def detect_split(self, image: NDArray[np.uint8], floor: float) -> tuple[Detections, Detections]:
+        """(detections at the class thresholds, the others from ``floor`` up): the first is exactly what
+        ``self(image)`` returns (class-aware NMS keeps a class's higher scores whatever lower ones it is given);
+        the second is the registrar's weak evidence (``Registrar.step(weak=...)``)."""
+        det = self._detect(image, [min(self.threshold(c), floor) for c in self.class_names])
+        need = np.asarray([self.threshold(c) for c in det.class_names], dtype=np.float32)
+        strong = det.scores >= need
+        return det[np.flatnonzero(strong)], det[np.flatnonzero(~strong)]
+
+    def _detect(self, image: NDArray[np.uint8], thr: float | list[float]) -> Detections:
         x, lb = self.preprocess(image)
         out0, protos = self.run(x)
-        thr = [self.threshold(c) for c in self.class_names] if self.class_conf else self.conf
         raw = decode(out0, len(self.class_names), thr, self.iou, self.max_det)
         if len(raw.scores) == 0:
             return Detections.empty(lb.height, lb.width)

@@ -33,7 +33,7 @@ from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import error_causes, explain_errors, pool, public, score, score_by_class
 from engine.observation import Observation, extract_observations
 from engine.registration import RegistrarConfig, View
-from engine.registration.config import per_class_confirm, uniform_config
+from engine.registration.config import WEAK_CONF, per_class_confirm, uniform_config
 from engine.registration.doorways import Doorways
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
@@ -47,7 +47,8 @@ from engine.transforms import F64
 @dataclass(frozen=True)
 class Variant:
     """semmap with other settings on the same frames and detections (``--sweep-*``): threshold, confirmation
-    rule, gate, doors' and benches' minimum length, door placement at doorways, negative-evidence directions."""
+    rule, gate, doors' and benches' minimum length, door placement at doorways, negative-evidence directions and
+    weak evidence."""
 
     conf: float | None = None
     """Detections below this score are dropped before mapping (None: the run's ``conf``)."""
@@ -63,6 +64,9 @@ class Variant:
     """Doors placed at the occupancy map's doorways (None: as the run, ``EvalConfig.doorways``)."""
     miss_view_cos: float | None = None
     """``RegistrarConfig.miss_view_cos`` (None: the default)."""
+    weak_conf: float | None = None
+    """Detections from this score up to their class's threshold are semmap's weak evidence (None: the run's
+    ``weak_conf``; 1: none)."""
 
     @property
     def name(self) -> str:
@@ -74,6 +78,7 @@ class Variant:
             + ([f"bmin{self.bench_min_m:g}"] if self.bench_min_m is not None else [])
             + ([] if self.doorways is None else ["doorways" if self.doorways else "nodoorways"])
             + ([f"mv{self.miss_view_cos:g}"] if self.miss_view_cos is not None else [])
+            + ([f"w{self.weak_conf:g}"] if self.weak_conf is not None else [])
         )
         return "semmap@" + ("/".join(parts) or "default")
 
@@ -91,6 +96,8 @@ class Variant:
                     fields["confirm"] = (int(rule[1]), int(rule[2]))
                 elif part in ("doorways", "nodoorways"):
                     fields["doorways"] = part == "doorways"
+                elif part.startswith("w"):
+                    fields["weak_conf"] = float(part[1:])
                 elif part.startswith("mv"):
                     fields["miss_view_cos"] = float(part[2:])
                 elif part.startswith("dmin"):
@@ -143,12 +150,16 @@ class EvalConfig:
     doorways: bool = True
     """semmap places door landmarks at the doorways of the building's occupancy map (the world's exact grid,
     as a prior SLAM map would give it); False: where their points are."""
+    weak_conf: float | None = WEAK_CONF
+    """semmap is also given each frame's detections from this score up to their class's threshold, as weak
+    evidence: a confirmed landmark that one lies on is not counted as missed (None or 1: none; the oracle's
+    detections are all above their threshold, so it has none)."""
     cache: str | None = None
     """Directory for rendered frames and the model's detections (``engine.eval.cache``): written by the first
     run of a building, read back by later ones, which then only map and score (None: render and detect)."""
 
     def __post_init__(self) -> None:
-        for c in [self.conf, *(v.conf for v in self.variants)]:
+        for c in [self.conf, self.weak_conf, *(x for v in self.variants for x in (v.conf, v.weak_conf))]:
             if c is not None and not 0.0 <= c <= 1.0:
                 raise InputError(f"confidence thresholds must be in [0, 1], got {c}")
         uniform_config(self.confirm)  # validates N, M
@@ -226,8 +237,11 @@ def map_and_score(
     own = copy.copy(model) if model is not None and cfg.conf is None else None  # the model's thresholds
     base_conf = cfg.conf if cfg.conf is not None else (model.conf if model is not None else 0.0)
     confs = [base_conf] * len(cfg.methods) + [v.conf if v.conf is not None else base_conf for v in cfg.variants]
+    weak_confs = [cfg.weak_conf] * len(cfg.methods) + [
+        v.weak_conf if v.weak_conf is not None else cfg.weak_conf for v in cfg.variants
+    ]
     if model is not None:
-        model.conf = min([*confs, *model.class_conf.values()])
+        model.conf = min([*confs, *model.class_conf.values(), *(w for w in weak_confs if w is not None)])
         model.class_conf = {}
     detect: Callable[[SimFrame], Detections] | None = None
     finish: Callable[[int], None] | None = None
@@ -284,12 +298,20 @@ def map_and_score(
         t_map = time.perf_counter()
         T = buf.lookup("map", "camera_optical", frame.stamp_ns)
         by_key: dict[Any, list[Observation]] = {}
+        weak_by: dict[tuple[Any, float], list[Observation]] = {}
         for key in dict.fromkeys(keys):
-            if key == "own":
-                kept = own.keep(det) if own is not None else det
+            if key == "own" and own is not None:
+                need = np.asarray([own.threshold(c) for c in det.class_names], dtype=np.float32)
             else:
-                kept = det[np.flatnonzero(det.scores >= key)] if key > 0 else det
+                need = np.full(len(det), 0.0 if key == "own" else key, dtype=np.float32)
+            strong = det.scores >= need
+            kept = det if strong.all() else det[np.flatnonzero(strong)]
             by_key[key], _rej = extract_observations(kept, frame.depth_m, K, T, frame.stamp_ns)
+            for wc in {w for k, w in zip(keys, weak_confs, strict=True) if k == key and w is not None}:
+                faint = np.flatnonzero(~strong & (det.scores >= wc))
+                weak_by[key, wc] = (
+                    extract_observations(det[faint], frame.depth_m, K, T, frame.stamp_ns)[0] if len(faint) else []
+                )
             tally = raw_by_class[key]
             for name in kept.class_names:
                 tally[name] = tally.get(name, 0) + 1
@@ -297,8 +319,11 @@ def map_and_score(
                 for i in _detected_objects(kept, frame.instance_ids, classes):
                     detected[i] = detected.get(i, 0) + 1
         view = View(K, T, frame.depth_m)
-        for m, key in zip(methods, keys, strict=True):
-            m.step(frame.stamp_ns, by_key[key], view)
+        for m, key, floor in zip(methods, keys, weak_confs, strict=True):
+            if floor is not None and isinstance(m, SemmapMethod):
+                m.step(frame.stamp_ns, by_key[key], view, weak_by[key, floor])
+            else:
+                m.step(frame.stamp_ns, by_key[key], view)
         t_end = time.perf_counter()
         render_s += t_map - t_render
         map_s += t_end - t_map
@@ -391,6 +416,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "confirm": list(cfg.confirm) if cfg.confirm else None,
         "class_confirm": results[0]["class_confirm"],
         "doorways": cfg.doorways,
+        "weak_conf": cfg.weak_conf,
         "resolution": [cfg.width, cfg.height],
         "frames": sum(r["frames"] for r in results),
         "wall_s": time.perf_counter() - t0,

@@ -48,8 +48,10 @@ class SemmapMethod:
     def __init__(self, config: RegistrarConfig | None = None, doorways: Doorways | None = None) -> None:
         self.registrar = Registrar(config, doorways)
 
-    def step(self, stamp_ns: int, observations: Sequence[Observation], view: View | None) -> None:
-        self.registrar.step(stamp_ns, observations, view)
+    def step(
+        self, stamp_ns: int, observations: Sequence[Observation], view: View | None, weak: Sequence[Observation] = ()
+    ) -> None:
+        self.registrar.step(stamp_ns, observations, view, weak)
 
     def landmarks(self) -> list[MappedObject]:
         return self._mapped(self.registrar.landmarks())

@@ -115,9 +115,19 @@ class Registrar:
         raise KeyError(landmark_id)
 
     # ---------------------------------------------------------------- the frame step
-    def step(self, stamp_ns: int, observations: Sequence[Observation], view: View | None = None) -> list[LandmarkEvent]:
-        """Register one frame's observations; ``view`` enables negative evidence. Returns the events."""
-        for obs in observations:
+    def step(
+        self,
+        stamp_ns: int,
+        observations: Sequence[Observation],
+        view: View | None = None,
+        weak: Sequence[Observation] = (),
+    ) -> list[LandmarkEvent]:
+        """Register one frame's observations; ``view`` enables negative evidence. Returns the events.
+
+        ``weak``: the frame's detections below their class's threshold (but above a floor, see
+        ``semmap eval --weak-conf``). They never start, confirm or move a landmark; a confirmed landmark that
+        one of its own class lies on (within the class's gate) was seen, if faintly, so the frame is no miss."""
+        for obs in [*observations, *weak]:
             if obs.class_name not in CLASSES:
                 raise InputError(f"observation class {obs.class_name!r} unknown; known: {', '.join(CLASSES)}")
         self.frame_index += 1
@@ -178,8 +188,26 @@ class Registrar:
         self._tracks = alive
 
         if view is not None:
+            for obs in weak:
+                matched_tracks.update(id(t) for t in self._weakly_seen(obs))
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
         return events
+
+    def _weakly_seen(self, obs: Observation) -> list[Track]:
+        """Confirmed landmarks of ``obs``'s class within the class's gate of it (either centroid in the other's
+        footprint's gate, as in association)."""
+        gate = self.config.policy(obs.class_name).gate_m
+        ox, oy = float(obs.centroid[0]), float(obs.centroid[1])
+        return [
+            t
+            for t in self._tracks
+            if t.state is LandmarkState.CONFIRMED
+            and t.class_name == obs.class_name
+            and (
+                _distance_to_rect(ox, oy, t.gate_fp) <= gate
+                or _distance_to_rect(float(t.centroid[0]), float(t.centroid[1]), obs.footprint) <= gate
+            )
+        ]
 
     def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent | None:
         cfg = self.config

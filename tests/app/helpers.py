@@ -30,11 +30,14 @@ def offline_landmarks(
     detector: Callable[[Any], Detections] | None = None,
     config: RegistrarConfig | None = None,
     grid: OccupancyMap | None = None,
+    weak_conf: float | None = None,
 ) -> list[Any]:
     """The engine's result for the same messages, mapped in-process through the same decode path
     (with the frames' own detections, or ``detector`` run on their decoded BGR colour as the server does),
     by a registrar with ``config`` (None: the defaults) placing doors on ``grid`` as the server does with
-    the map's grid (``ensure_map`` uploads it as map_server files; this reads it back the same way)."""
+    the map's grid (``ensure_map`` uploads it as map_server files; this reads it back the same way).
+    ``weak_conf``: the detector (a ``ServerDetector``) also gives the registrar its weak detections from this
+    score, as the server does with ``detector_weak_conf``."""
     doorways = None
     if grid is not None:
         with tempfile.TemporaryDirectory() as tmp:
@@ -48,14 +51,18 @@ def offline_landmarks(
         for e in parse_tf_edges(msg.get("tf")):
             tf.add(e.parent, e.child, e.stamp_ns, e.T)
         f = decode_frame(msg, hello)
-        if detector is not None:
+        weak = None
+        if detector is not None and weak_conf is not None:
+            assert f.color is not None
+            det, weak = detector.split(f.color, weak_conf)  # type: ignore[attr-defined]
+        elif detector is not None:
             assert f.color is not None
             det = detector(f.color)
         else:
             assert f.detections is not None
             det = f.detections
         T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
-        map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns)
+        map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns, weak=weak)
     return reg.landmarks()
 
 

@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 
 from app.detector import load
+from app.settings import Settings
 from app.simrobot import frame_messages, recorded_source
 from engine.registration.config import per_class_confirm
 from tests.app.helpers import offline_landmarks, stream
@@ -27,8 +28,15 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
     assert all(f.get("detections") is None for f in frames)
     detect = load("model", threads=1)  # the shipped model with its tuned per-class thresholds and rules
     assert detect.class_confirm, "the shipped model carries its tuned registrar rules (semmap model set-confirm)"
+    weak_conf = Settings().detector_weak_conf  # the server's default: weak evidence from 0.2
+    assert 0 < weak_conf < 1
     expected = offline_landmarks(
-        hello, frames, detector=detect, config=per_class_confirm(detect.class_confirm), grid=src.world.occupancy()
+        hello,
+        frames,
+        detector=detect,
+        config=per_class_confirm(detect.class_confirm),
+        grid=src.world.occupancy(),
+        weak_conf=weak_conf,
     )
     assert expected, "the shipped model should confirm at least one landmark on the recorded patrol"
 

@@ -249,3 +249,22 @@ def test_tuned_confirmation_rules_from_metadata_reach_semmap_in_the_eval_harness
         assert r["class_confirm"] == {c: f"{n}/{m}" for c, (n, m) in OnnxDetector(path).class_confirm.items()}
     assert got["strict"]["semmap"] == 0 < got["loose"]["semmap"]
     assert got["strict"]["semmap@2of3"] == got["loose"]["semmap@2of3"]
+
+
+def test_detect_split_gives_the_thresholded_detections_and_the_weak_ones_apart(tmp_path: Path) -> None:
+    """Door threshold 0.85, others 0.3 (anchors, best class each: doors 0.9, 0.8 suppressed by the 0.9 one, 0.6 and
+    0.1; bench 0.7): the call's thresholds keep the 0.9 door and the 0.7 bench; from a 0.05 floor the other doors
+    are weak."""
+    base = {"names": "{0: 'door', 1: 'bench'}", "imgsz": f"[{S}, {S}]"}
+    det = OnnxDetector(_model(tmp_path / "per.onnx", {**base, "semmap_conf": '{"door": 0.85, "default": 0.3}'}))
+    image = np.zeros((32, 64, 3), np.uint8)
+    strong, weak = det.detect_split(image, 0.05)
+    plain = det(image)
+    assert strong.class_names == plain.class_names and np.array_equal(strong.scores, plain.scores)
+    assert np.array_equal(strong.masks, plain.masks)
+    assert strong.class_names == ("door", "bench")  # 0.9 door, 0.7 bench
+    np.testing.assert_allclose(weak.scores, [0.6, 0.1], rtol=1e-6)  # under door's 0.85, from 0.05 up
+    assert weak.class_names == ("door", "door")
+    np.testing.assert_allclose(det.detect_split(image, 0.3)[1].scores, [0.6], rtol=1e-6)
+    _strong, none = det.detect_split(image, 1.0)
+    assert len(none) == 0 and _strong.class_names == strong.class_names

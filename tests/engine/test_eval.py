@@ -152,6 +152,8 @@ def test_doors_are_placed_at_the_buildings_doorways() -> None:
     assert Variant.from_name("semmap@c0.5/nodoorways") == Variant(conf=0.5, doorways=False)
     assert Variant(doorways=True).name == "semmap@doorways"
     assert Variant.from_name("semmap@mv-1") == Variant(miss_view_cos=-1.0)
+    assert Variant.from_name("semmap@c0.5/w0.3") == Variant(conf=0.5, weak_conf=0.3)
+    assert Variant(weak_conf=0.3).registrar_config() is None  # weak evidence is the harness's, not the registrar's
 
 
 def test_error_listing_accounts_for_every_unmatched_landmark_and_object() -> None:

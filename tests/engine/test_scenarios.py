@@ -3,14 +3,27 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from engine import EventKind, Footprint, InputError, Registrar, RegistrarConfig, TransformBuffer, extract_observations
+from engine.observation import Observation
 from engine.synthetic import Box, camera_pose, oracle_detections, render
 from engine.transforms import transform_from_xyz_rpy
 from tests.engine.scene import K_SMALL, WALL, arc, bin_at, drive, view_frame
+
+
+def _shifted(obs: Observation, dy: float) -> Observation:
+    """``obs`` moved ``dy`` metres sideways (points, centroid and footprint)."""
+    fp = obs.footprint
+    return replace(
+        obs,
+        points_map=obs.points_map + np.float32([0.0, dy, 0.0]),
+        centroid=obs.centroid + np.array([0.0, dy, 0.0]),
+        footprint=Footprint(fp.cx, fp.cy + dy, fp.length, fp.width, fp.yaw),
+    )
 
 
 def test_two_views_of_one_bin_make_one_landmark() -> None:
@@ -177,3 +190,27 @@ def test_misses_from_a_side_it_was_never_detected_from_do_not_retire_it() -> Non
     assert regs[-1.0].landmarks() == []
     with pytest.raises(InputError, match="miss_view_cos"):
         RegistrarConfig(miss_view_cos=1.5)
+
+
+def test_a_weak_detection_on_a_landmark_is_no_miss() -> None:
+    """A bin mapped, then seen 20 frames more with its detections given only as weak evidence (below the class's
+    threshold, as a detector's score falls when the robot comes close): it stays, not once counted as missed.
+    Without them those frames retire it; weak evidence of another class, or elsewhere, does not keep it either."""
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    poses = arc(20)
+    kept, retired, other, away = (Registrar() for _ in range(4))
+    for reg in (kept, retired, other, away):
+        drive(reg, world, arc(6))
+        assert len(reg.landmarks()) == 1
+    for k, T in enumerate(poses):
+        stamp = 10**9 + k * 100_000_000
+        obs, view, _ = view_frame(world, T, stamp)
+        assert len(obs) == 1
+        kept.step(stamp, [], view, weak=obs)
+        retired.step(stamp, [], view)
+        other.step(stamp, [], view, weak=[replace(o, class_name="bench") for o in obs])
+        away.step(stamp, [], view, weak=[_shifted(o, 1.0) for o in obs])
+    assert len(kept.landmarks()) == 1 and kept.landmarks()[0].n_missed == 0
+    assert kept.landmarks()[0].n_observations == 6  # weak evidence adds no observation
+    assert retired.landmarks() == [] and other.landmarks() == [] and away.landmarks() == []
+    assert kept.tentative() == []  # nor does it start a track

@@ -305,10 +305,10 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     assert [m.read_bytes() for m in models] == saved
     assert parse_variant("semmap@default") == {
         "conf": None, "confirm": None, "gate_m": None, "door_min_m": None, "bench_min_m": None, "doorways": None,
-        "miss_view_cos": None}  # fmt: skip
-    assert parse_variant("semmap@c0.4/5of8/g0.5/dmin0.6/bmin0.8/nodoorways/mv-1") == {
+        "miss_view_cos": None, "weak_conf": None}  # fmt: skip
+    assert parse_variant("semmap@c0.4/5of8/g0.5/dmin0.6/bmin0.8/nodoorways/mv-1/w0.2") == {
         "conf": 0.4, "confirm": "5/8", "gate_m": 0.5, "door_min_m": 0.6, "bench_min_m": 0.8, "doorways": False,
-        "miss_view_cos": -1.0}
+        "miss_view_cos": -1.0, "weak_conf": 0.2}
     assert parse_variant("semmap@doorways")["doorways"] is True
     with pytest.raises(Exception, match="not a semmap sweep variant"):
         parse_variant("semmap@x0.3")
