@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from engine.registration.config import parse_confirm_rule
+from engine.registration.config import WEAK_CONF, parse_confirm_rule
 
 
 class Settings(BaseSettings):
@@ -39,7 +39,7 @@ class Settings(BaseSettings):
         description="score threshold of the server's detector (default: the model's tuned semmap_conf, else 0.25)",
     )
     detector_weak_conf: float = Field(
-        default=0.2,
+        default=WEAK_CONF,
         ge=0,
         le=1,
         description="the server's detector also reports detections from this score up to their class's threshold "

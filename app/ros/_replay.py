@@ -26,6 +26,7 @@ from engine.detections import Detections
 from engine.occupancy import GridConfig, LogOddsGrid, OccupancyMap
 from engine.pipeline import map_frame
 from engine.registration import Landmark, Registrar, RegistrarConfig
+from engine.registration.config import WEAK_CONF
 from engine.transforms import F64
 
 Detector = Callable[[NDArray[np.uint8]], Detections]
@@ -97,9 +98,11 @@ def replay_offline(
     progress: Callable[[int], None] | None = None,
     occupancy: bool = True,
     config: RegistrarConfig | None = None,
+    weak_conf: float = WEAK_CONF,
 ) -> OfflineResult:
     """Map every posed frame of ``bag`` in-process; ``occupancy`` also builds a log-odds grid; ``config``: the
-    registrar's settings (None: the defaults)."""
+    registrar's settings (None: the defaults); ``weak_conf``: a local ONNX detector's detections from this score
+    up to their class's threshold are weak evidence, as the server's (1: none)."""
     if bag.plan.detections is None and detector is None:
         raise _no_detections(bag)
     if detector is not None and bag.plan.detections is None and bag.plan.color is None:
@@ -114,14 +117,18 @@ def replay_offline(
             progress(k + 1)
         if f.T_map_camera is None:
             continue
-        det = f.detections
+        det, weak = f.detections, None
         if det is None:
             assert detector is not None
             if f.color is None:
                 extra_drops["no_color"] = extra_drops.get("no_color", 0) + 1
                 continue
-            det = detector(f.color)
-        map_frame(reg, det, f.depth_m, bag.intrinsics, f.T_map_camera, f.stamp_ns)
+            split = getattr(detector, "split", None)  # a ServerDetector; a plain callable gives no weak ones
+            if split is not None and weak_conf < 1:
+                det, weak = split(f.color, weak_conf)
+            else:
+                det = detector(f.color)
+        map_frame(reg, det, f.depth_m, bag.intrinsics, f.T_map_camera, f.stamp_ns, weak=weak)
         poses.append((f.stamp_ns, f.T_map_camera))
         if grid is not None:
             grid.integrate(f.depth_m, bag.intrinsics, f.T_map_camera)

@@ -8,7 +8,7 @@ change in ``engine/registration``) reads them back and only maps and scores.
 Layout, one directory per building and frame source, one per detector inside it::
 
     DIR/v1-seed3-default-320x240-all/        a recorded sequence (``engine.sim.sequence``: meta.json, frames/)
-    DIR/v1-seed3-default-320x240-all/det-<sha256 of the model file, 16 hex>/
+    DIR/v1-seed3-default-320x240-all/det-<sha256 of the model file without its metadata, 16 hex>/
         meta.json                            model path, conf, iou, max_det, frames
         000000.npz                           class_ids, scores, xyxy, masks (np.packbits over H x W)
 
@@ -51,11 +51,49 @@ def frames_key(seed: int, noise: str, width: int, height: int, max_frames: int |
     return f"v{CACHE_VERSION}-seed{seed}-{noise}-{width}x{height}-{'all' if max_frames is None else max_frames}"
 
 
-def file_sha256(path: str | Path) -> str:
+_ONNX_METADATA_FIELD = 14  # ModelProto.metadata_props
+
+
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        b = buf[i]
+        i += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, i
+        shift += 7
+
+
+def model_sha256(path: str | Path) -> str:
+    """SHA-256 of an ONNX file without its metadata (``metadata_props``): the same weights and graph give the
+    same key after ``semmap model apply-sweep`` or ``set-conf`` rewrite the tuned thresholds, which change no
+    detection. A file that is not a well-formed protobuf is hashed whole."""
+    buf = Path(path).read_bytes()
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
+    i = 0
+    try:
+        while i < len(buf):
+            start = i
+            tag, i = _varint(buf, i)
+            wire = tag & 7
+            if wire == 0:
+                _v, i = _varint(buf, i)
+            elif wire == 1:
+                i += 8
+            elif wire == 2:
+                n, i = _varint(buf, i)
+                i += n
+            elif wire == 5:
+                i += 4
+            else:
+                raise ValueError(wire)
+            if i > len(buf):
+                raise ValueError(i)
+            if tag >> 3 != _ONNX_METADATA_FIELD:
+                h.update(buf[start:i])
+    except (IndexError, ValueError):
+        return "file-" + hashlib.sha256(buf).hexdigest()
     return h.hexdigest()
 
 
@@ -129,7 +167,7 @@ class DetectionCache:
     """One model's detections on one building's frames (inside the building's :class:`FrameCache` directory)."""
 
     def __init__(self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int):
-        self.sha = file_sha256(model_path)
+        self.sha = model_sha256(model_path)
         self.frames = frames
         self.dir = frames.dir / f"det-{self.sha[:16]}"
         self.model_path, self.conf, self.iou, self.max_det = str(model_path), conf, iou, max_det

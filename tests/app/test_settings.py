@@ -34,6 +34,13 @@ def test_bad_registrar_or_detector_settings_are_refused(monkeypatch: pytest.Monk
     monkeypatch.setenv("SEMMAP_DETECTOR_CONF", "1.5")
     with pytest.raises(ValidationError, match="detector_conf"):
         Settings()
+    monkeypatch.delenv("SEMMAP_DETECTOR_CONF")
+    assert Settings().detector_weak_conf == 0.2  # the registrar's WEAK_CONF
+    monkeypatch.setenv("SEMMAP_DETECTOR_WEAK_CONF", "1")
+    assert Settings().detector_weak_conf == 1.0  # none
+    monkeypatch.setenv("SEMMAP_DETECTOR_WEAK_CONF", "-0.1")
+    with pytest.raises(ValidationError, match="detector_weak_conf"):
+        Settings()
 
 
 def test_detector_threading_settings_reach_onnxruntime(monkeypatch: pytest.MonkeyPatch) -> None:

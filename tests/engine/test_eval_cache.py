@@ -11,7 +11,7 @@ import pytest
 
 from engine.detect import onnx_detector
 from engine.eval import EvalConfig, run_building
-from engine.eval.cache import DetectionCache, FrameCache
+from engine.eval.cache import DetectionCache, FrameCache, model_sha256
 from engine.sim import RobotConfig, generate_world, make_run, noise_preset
 from engine.sim.run import SimRun
 
@@ -95,3 +95,22 @@ def test_detections_cached_at_a_higher_threshold_are_not_used_for_a_lower_one(tm
     assert not DetectionCache(entry, model, conf=0.3, iou=0.5, max_det=100).usable()  # other NMS
     other = Path("models/weights/yolov8n-seg-320-int8.onnx")
     assert DetectionCache(entry, other, conf=0.3, iou=0.7, max_det=100).dir != dc.dir  # keyed by the file's hash
+
+
+def test_detections_are_keyed_by_the_models_weights_not_its_tuned_metadata(tmp_path: Path) -> None:
+    """``semmap model set-conf`` / ``apply-sweep`` rewrite a file's metadata only: its cached detections stay
+    valid. A changed byte anywhere else is another model."""
+    import hashlib
+    import shutil
+
+    from app.cli import main
+
+    model = shutil.copy("models/weights/msyolo-320-int8.onnx", tmp_path / "m.onnx")
+    before, file_before = model_sha256(model), hashlib.sha256(Path(model).read_bytes()).hexdigest()
+    assert main(["model", "set-conf", str(model), "0.55"]) == 0
+    assert hashlib.sha256(Path(model).read_bytes()).hexdigest() != file_before  # the file did change
+    assert model_sha256(model) == before
+    data = bytearray(Path(model).read_bytes())
+    data[len(data) // 2] ^= 0xFF  # somewhere in the weights
+    Path(model).write_bytes(bytes(data))
+    assert model_sha256(model) != before
