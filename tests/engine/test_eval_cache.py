@@ -77,7 +77,7 @@ def test_model_detections_are_cached_once_and_reused_at_other_thresholds(
     again_03 = run_building(1, replace(cached, conf=0.3))
     assert _scores(plain_own) == _scores(first) == _scores(again_own)
     assert _scores(plain_03) == _scores(again_03)
-    # More detections pass 0.3 than the model's own thresholds (0.45-0.65), and the cache holds both.
+    # More detections pass 0.3 than the model's own thresholds (0.45-0.8), and the cache holds both.
     raw = [r["methods"]["naive"]["overall"]["raw_detections"] for r in (again_own, again_03)]
     assert raw[1] > raw[0] > 0
 
