@@ -50,7 +50,8 @@ def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detect
     tf = TransformBuffer(cache_ns=30_000_000_000)
     tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
     # the registrar settings the service subprocess will run with (its environment is this one's)
-    reg = Registrar(registrar_config(Settings(), detector.class_confirm if detector is not None else None))
+    settings = Settings()
+    reg = Registrar(registrar_config(settings, detector.class_confirm if detector is not None else None))
     packed = [pack(f) for f in frames]
     times = []
     for raw in packed:
@@ -59,9 +60,15 @@ def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detect
         for e in parse_tf_edges(msg.get("tf")):
             tf.add(e.parent, e.child, e.stamp_ns, e.T)
         f = decode_frame(msg, hello)
-        det = f.detections if f.detections is not None else detector(f.color)
+        weak = None
+        if f.detections is not None:
+            det = f.detections
+        elif settings.detector_weak_conf < 1:  # as the service's worker does
+            det, weak = detector.split(f.color, settings.detector_weak_conf)
+        else:
+            det = detector(f.color)
         T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
-        map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns)
+        map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns, weak=weak)
         times.append(time.perf_counter() - t0)
     ms = np.asarray(times) * 1000
     return {

@@ -558,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="keep each building's rendered frames and the model's detections here: the first run "
                          "writes them, later runs of the same buildings, noise, resolution and --frames read "
                          "them back and only map and score (a registrar change or sweep in a minute instead of "
-                         "render + detect; about 0.1 MB per frame)")
+                         "render + detect; about 0.13 MB per frame)")
     ev.add_argument("--json", metavar="PATH", help="write the report as JSON here")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)

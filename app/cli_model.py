@@ -295,6 +295,13 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
         if path.name != Path(str(run.get("detector"))).name:
             print(f"  note: {path} is not the sweep's detector file; its classes' settings are taken as they are")
         models.append((path, before))
+    from engine.registration.config import WEAK_CONF
+
+    weak = run.get("weak_conf")  # absent in reports from before weak evidence: none
+    if weak != WEAK_CONF:
+        print(f"  note: the sweep ran with weak evidence from {weak if weak is not None else 'nowhere (none)'}; the "
+              f"service and semmap eval use {WEAK_CONF:g} by default (SEMMAP_DETECTOR_WEAK_CONF, --weak-conf), so "
+              "these settings were tuned for other conditions")
     for path, before in models:
         conf = {c: before.class_conf.get(c, before.conf) for c in before.class_names}
         rules = {c: f"{n}/{m}" for c, (n, m) in before.class_confirm.items()}

@@ -99,7 +99,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
                 detector = load(args.detector)
                 config = per_class_confirm(detector.class_confirm)  # the rules tuned with it, as the service
-            result = replay_offline(bag, detector, progress, occupancy=not args.no_occupancy, config=config)
+            from app.settings import Settings
+
+            weak = Settings().detector_weak_conf  # SEMMAP_DETECTOR_WEAK_CONF, as the service
+            result = replay_offline(
+                bag, detector, progress, occupancy=not args.no_occupancy, config=config, weak_conf=weak
+            )
             summary = result.summary
             paths = write_offline(result, args.out, map_name, bag)
         else:

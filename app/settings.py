@@ -40,13 +40,13 @@ class Settings(BaseSettings):
     )
     detector_weak_conf: float = Field(
         default=WEAK_CONF,
-        ge=0,
+        gt=0,
         le=1,
         description="the server's detector also reports detections from this score up to their class's threshold "
-        "as weak evidence: a confirmed landmark one lies on is not counted as missed in that frame (the score of a "
-        "detector falls as a robot comes close or sees an object at an angle; 1: none; chosen with `semmap eval "
-        "--sweep-weak-conf`, engine.registration.config.WEAK_CONF). Detections sent by the robot (edge) are used "
-        "as they come",
+        "as weak evidence: a confirmed landmark of their class within its gate is not counted as missed then (a "
+        "detector's score falls as a robot comes close or sees an object at an angle; 1: none; chosen with `semmap "
+        "eval --sweep-weak-conf`, engine.registration.config.WEAK_CONF). Detections sent by the robot (edge) are "
+        "used as they come",
     )
     registrar_confirm: str | None = Field(
         default=None,

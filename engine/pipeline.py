@@ -37,7 +37,7 @@ def map_frame(
 ) -> FrameResult:
     """Extract the frame's observations and register them (with negative evidence from the depth).
     ``weak``: the detector's detections below their class's threshold (``OnnxDetector.detect_split``): a
-    confirmed landmark one of them lies on is not counted as missed in this frame."""
+    confirmed landmark of its class within the class's gate of one is not counted as missed in this frame."""
     obs, rejections = extract_observations(detections, depth_m, intrinsics, T_map_camera, stamp_ns, config)
     faint: list[Observation] = []
     if weak is not None and len(weak):

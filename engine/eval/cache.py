@@ -1,7 +1,7 @@
 """``semmap eval --cache DIR``: keep each building's rendered frames and each model's detections on disk.
 
-Rendering and detection are almost all of an evaluation's time (buildings 1-5 with the model: about 1,290 s
-of render + detect against 34 s of mapping for every method together). With ``--cache`` the first run writes
+Rendering and detection are almost all of an evaluation's time (buildings 1-5 with the model, 2 workers: 726 s
+of render + detect against 25 s of mapping for every method together). With ``--cache`` the first run writes
 what it rendered and detected; a later run of the same buildings (another registrar setting, a sweep, a
 change in ``engine/registration``) reads them back and only maps and scores.
 
@@ -29,6 +29,7 @@ import hashlib
 import json
 import os
 import shutil
+import zipfile
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,8 @@ def frames_key(seed: int, noise: str, width: int, height: int, max_frames: int |
 
 
 _ONNX_METADATA_FIELD = 14  # ModelProto.metadata_props
+_TUNING_KEYS = frozenset({"semmap_conf", "semmap_conf_note", "semmap_confirm", "semmap_confirm_note"})
+"""Metadata that changes no detection (``semmap model set-conf`` / ``set-confirm`` / ``apply-sweep``)."""
 
 
 def _varint(buf: bytes, i: int) -> tuple[int, int]:
@@ -65,65 +68,121 @@ def _varint(buf: bytes, i: int) -> tuple[int, int]:
         shift += 7
 
 
+def _fields(buf: bytes) -> Iterator[tuple[int, int, int, int]]:
+    """(field number, start, payload start, end) of each top-level protobuf field; ValueError when malformed."""
+    i = 0
+    while i < len(buf):
+        start = i
+        tag, i = _varint(buf, i)
+        wire, body = tag & 7, i
+        if wire == 0:
+            _v, i = _varint(buf, i)
+        elif wire == 1:
+            i += 8
+        elif wire == 2:
+            n, body = _varint(buf, i)
+            i = body + n
+        elif wire == 5:
+            i += 4
+        else:
+            raise ValueError(f"wire type {wire}")
+        if i > len(buf):
+            raise ValueError("truncated")
+        yield tag >> 3, start, body, i
+
+
 def model_sha256(path: str | Path) -> str:
-    """SHA-256 of an ONNX file without its metadata (``metadata_props``): the same weights and graph give the
-    same key after ``semmap model apply-sweep`` or ``set-conf`` rewrite the tuned thresholds, which change no
-    detection. A file that is not a well-formed protobuf is hashed whole."""
+    """SHA-256 of an ONNX file without its tuning metadata (:data:`_TUNING_KEYS`): the same weights, graph and
+    class names give the same key after ``semmap model apply-sweep`` or ``set-conf`` rewrite the thresholds, which
+    change no detection. A file that is not a well-formed protobuf is hashed whole."""
     buf = Path(path).read_bytes()
     h = hashlib.sha256()
-    i = 0
     try:
-        while i < len(buf):
-            start = i
-            tag, i = _varint(buf, i)
-            wire = tag & 7
-            if wire == 0:
-                _v, i = _varint(buf, i)
-            elif wire == 1:
-                i += 8
-            elif wire == 2:
-                n, i = _varint(buf, i)
-                i += n
-            elif wire == 5:
-                i += 4
-            else:
-                raise ValueError(wire)
-            if i > len(buf):
-                raise ValueError(i)
-            if tag >> 3 != _ONNX_METADATA_FIELD:
-                h.update(buf[start:i])
+        for field_no, start, body, end in _fields(buf):
+            if field_no == _ONNX_METADATA_FIELD:
+                entry = buf[body:end]  # StringStringEntryProto: 1 key, 2 value
+                keys = [entry[b:e] for f, _s, b, e in _fields(entry) if f == 1]
+                if keys and keys[0].decode("utf-8", "replace") in _TUNING_KEYS:
+                    continue
+            h.update(buf[start:end])
     except (IndexError, ValueError):
         return "file-" + hashlib.sha256(buf).hexdigest()
     return h.hexdigest()
 
 
+def runtime_id() -> dict[str, Any]:
+    """What besides the model decides its INT8 output: onnxruntime's version and the CPU's 8-bit kernels."""
+    import platform
+
+    import onnxruntime as ort
+
+    from engine.detect.onnx_detector import cpu_has_vnni
+
+    return {"onnxruntime": ort.__version__, "machine": platform.machine(), "vnni": cpu_has_vnni()}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _fresh_tmp(where: Path, name: str) -> Path:
-    """``where/name.tmp-<pid>``, new and empty; earlier runs' leftovers of the same entry removed."""
+    """``where/name.tmp-<pid>``, new and empty; leftovers of the same entry by processes no longer running removed
+    (another live writer's are left alone: the first to finish publishes)."""
     for stale in where.glob(name + ".tmp-*"):
+        pid = stale.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and int(pid) != os.getpid() and _alive(int(pid)):
+            continue
         shutil.rmtree(stale, ignore_errors=True)
     tmp = where / f"{name}.tmp-{os.getpid()}"
     tmp.mkdir(parents=True)
     return tmp
 
 
-def _publish(tmp: Path, final: Path) -> None:
-    """Rename a completed temporary directory into place (a concurrent writer of the same entry may have won)."""
+def _remove(entry: Path) -> None:
+    """Delete a cache entry, its meta.json first, so that an interrupted delete leaves nothing that looks valid."""
+    (entry / "meta.json").unlink(missing_ok=True)
+    shutil.rmtree(entry, ignore_errors=True)
+
+
+def _publish(tmp: Path, final: Path, valid: Callable[[], bool]) -> None:
+    """Rename a completed temporary directory into place. An invalid entry there (stale, torn) is replaced; a valid
+    one means a concurrent writer of the same entry finished first, and this copy is dropped."""
+    if final.exists() and not valid():
+        _remove(final)
     try:
         os.rename(tmp, final)
     except OSError:
-        if not (final / "meta.json").exists():
+        if not valid():
             raise
-        shutil.rmtree(tmp, ignore_errors=True)  # another process completed the same entry first
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 class FrameCache:
-    """The frames of one building (seed, noise, resolution, frame limit) under ``root``."""
+    """The frames of one building (seed, noise, resolution, frame limit) under ``root``. ``fingerprint`` names
+    what they were rendered from (world, patrol, noise settings: ``harness.run_building`` hashes them); an entry
+    with another one is stale and rendered again."""
 
-    def __init__(self, root: str | Path, seed: int, noise: str, width: int, height: int, max_frames: int | None):
+    def __init__(
+        self,
+        root: str | Path,
+        seed: int,
+        noise: str,
+        width: int,
+        height: int,
+        max_frames: int | None,
+        fingerprint: str = "",
+    ):
         self.root = Path(root)
         if self.root.exists() and not self.root.is_dir():
             raise InputError(f"--cache {self.root}: not a directory")
         self.dir = self.root / frames_key(seed, noise, width, height, max_frames)
+        self.fingerprint = fingerprint
 
     @property
     def complete(self) -> bool:
@@ -131,7 +190,7 @@ class FrameCache:
             meta = load_meta(self.dir)
         except InputError:
             return False
-        return bool(meta.get("complete"))
+        return bool(meta.get("complete")) and meta.get("fingerprint", "") == self.fingerprint
 
     def frames(self, render: Callable[[], Iterable[SimFrame]], meta: dict[str, Any]) -> Iterator[SimFrame]:
         """The cached frames if complete; else ``render()``'s, written to the cache as they pass."""
@@ -158,9 +217,12 @@ class FrameCache:
             )
             n += 1
             yield frame
-        full = {"format": FORMAT, "version": VERSION, **meta, "frames": n, "complete": True}
+        full = {
+            "format": FORMAT, "version": VERSION, **meta, "frames": n, "complete": True,
+            "fingerprint": self.fingerprint,
+        }  # fmt: skip
         (tmp / "meta.json").write_text(json.dumps(full, indent=2) + "\n")
-        _publish(tmp, self.dir)
+        _publish(tmp, self.dir, lambda: self.complete)
 
 
 class DetectionCache:
@@ -168,6 +230,7 @@ class DetectionCache:
 
     def __init__(self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int):
         self.sha = model_sha256(model_path)
+        self.runtime = runtime_id()
         self.frames = frames
         self.dir = frames.dir / f"det-{self.sha[:16]}"
         self.model_path, self.conf, self.iou, self.max_det = str(model_path), conf, iou, max_det
@@ -180,6 +243,7 @@ class DetectionCache:
             return False
         return (
             meta.get("sha256") == self.sha
+            and meta.get("runtime") == self.runtime
             and float(meta.get("conf", 2.0)) <= self.conf + 1e-9
             and meta.get("iou") == self.iou
             and meta.get("max_det") == self.max_det
@@ -189,7 +253,7 @@ class DetectionCache:
         f = self.dir / f"{index:06d}.npz"
         try:
             z = np.load(f)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
             raise InputError(f"{f}: unreadable cached detections ({exc}); delete {self.dir} and run again") from exc
         n = len(z["scores"])
         h, w = shape
@@ -217,13 +281,11 @@ class DetectionCache:
         def finish(frames: int) -> None:
             meta = {
                 "sha256": self.sha, "model": self.model_path, "conf": self.conf, "iou": self.iou,
-                "max_det": self.max_det, "frames": frames,
+                "max_det": self.max_det, "frames": frames, "runtime": self.runtime,
             }  # fmt: skip
             (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
             if not self.frames.complete:
                 raise InputError(f"{self.frames.dir}: frames incomplete; detections not cached")
-            if self.dir.exists():  # an entry at a higher threshold, replaced by this one
-                shutil.rmtree(self.dir)
-            _publish(tmp, self.dir)
+            _publish(tmp, self.dir, self.usable)  # an entry at a higher threshold or from another runtime: replaced
 
         return write, finish

@@ -11,6 +11,7 @@ detected in at least ``min_gt_frames`` frames: an object the patrol never sees c
 from __future__ import annotations
 
 import copy
+import hashlib
 import os
 import re
 import resource
@@ -37,7 +38,7 @@ from engine.registration.config import WEAK_CONF, per_class_confirm, uniform_con
 from engine.registration.doorways import Doorways
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
-from engine.sim.run import SimFrame, make_run
+from engine.sim.run import SimFrame, SimRun, make_run
 from engine.sim.sequence import load_meta, replay
 from engine.sim.world import World, generate_world
 from engine.tf import TransformBuffer
@@ -152,8 +153,8 @@ class EvalConfig:
     as a prior SLAM map would give it); False: where their points are."""
     weak_conf: float | None = WEAK_CONF
     """semmap is also given each frame's detections from this score up to their class's threshold, as weak
-    evidence: a confirmed landmark that one lies on is not counted as missed (None or 1: none; the oracle's
-    detections are all above their threshold, so it has none)."""
+    evidence: a confirmed landmark of its class within the class's gate of one is not counted as missed (None or 1:
+    none; the oracle gets none, as the service gets none with a robot's own detections)."""
     cache: str | None = None
     """Directory for rendered frames and the model's detections (``engine.eval.cache``): written by the first
     run of a building, read back by later ones, which then only map and score (None: render and detect)."""
@@ -195,7 +196,7 @@ def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
         frames = run.frames(shade=cfg.detector != "oracle", max_frames=cfg.max_frames)  # a model needs shaded colour
         return map_and_score(world, frames, run.intrinsics, run.T_base_camera, cfg, seed)
     # Cached frames keep their colour (shading changes no depth or instance pixel), so any detector can reuse them.
-    cache = FrameCache(cfg.cache, seed, cfg.noise, cfg.width, cfg.height, cfg.max_frames)
+    cache = FrameCache(cfg.cache, seed, cfg.noise, cfg.width, cfg.height, cfg.max_frames, _fingerprint(world, run))
     meta = {
         "world_seed": world.seed, "run_seed": seed, "noise": cfg.noise,
         "camera_info": run.intrinsics.to_camera_info(), "T_base_camera": run.T_base_camera.tolist(),
@@ -203,6 +204,28 @@ def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
     }  # fmt: skip
     cached = cache.frames(lambda: run.frames(shade=True, max_frames=cfg.max_frames), meta)
     return map_and_score(world, cached, run.intrinsics, run.T_base_camera, cfg, seed, cache)
+
+
+def frame_cache(seed: int, cfg: EvalConfig) -> FrameCache:
+    """The ``--cache`` entry ``run_building(seed, cfg)`` reads or writes (generates the world and plans the patrol,
+    a second or so, to fingerprint them)."""
+    if cfg.cache is None:
+        raise InputError("frame_cache needs EvalConfig.cache")
+    world = generate_world(seed)
+    run = make_run(world, RobotConfig(width=cfg.width, height=cfg.height), noise_preset(cfg.noise), seed)
+    return FrameCache(cfg.cache, seed, cfg.noise, cfg.width, cfg.height, cfg.max_frames, _fingerprint(world, run))
+
+
+def _fingerprint(world: World, run: SimRun) -> str:
+    """What a building's frames are rendered from: its objects, the patrol, the robot and the noise settings (a
+    change to the simulator that alters any of them makes a cached building stale)."""
+    h = hashlib.sha256()
+    h.update(repr([o.ground_truth() for o in world.objects]).encode())
+    h.update(repr((run.robot, run.noise, run.seed, run.intrinsics)).encode())
+    h.update(np.ascontiguousarray(run.stamps_ns).tobytes())
+    h.update(np.ascontiguousarray(run.poses).tobytes())
+    h.update(np.ascontiguousarray(run.T_base_camera).tobytes())
+    return h.hexdigest()[:32]
 
 
 def replay_building(path: str, cfg: EvalConfig) -> dict[str, Any]:
@@ -237,9 +260,13 @@ def map_and_score(
     own = copy.copy(model) if model is not None and cfg.conf is None else None  # the model's thresholds
     base_conf = cfg.conf if cfg.conf is not None else (model.conf if model is not None else 0.0)
     confs = [base_conf] * len(cfg.methods) + [v.conf if v.conf is not None else base_conf for v in cfg.variants]
-    weak_confs = [cfg.weak_conf] * len(cfg.methods) + [
-        v.weak_conf if v.weak_conf is not None else cfg.weak_conf for v in cfg.variants
-    ]
+    # Weak evidence comes from a model's scores; the oracle's are a noise model's, and a robot's own (edge)
+    # detections reach the service without weak ones either.
+    weak_confs: list[float | None] = [None] * len(confs)
+    if model is not None:
+        weak_confs = [cfg.weak_conf] * len(cfg.methods) + [
+            v.weak_conf if v.weak_conf is not None else cfg.weak_conf for v in cfg.variants
+        ]
     if model is not None:
         model.conf = min([*confs, *model.class_conf.values(), *(w for w in weak_confs if w is not None)])
         model.class_conf = {}

@@ -78,11 +78,12 @@ _MIN_LENGTH = {"bench": 0.8}
 
 WEAK_CONF = 0.2
 """Detections from this score up to their class's threshold are the registrar's weak evidence: a confirmed
-landmark that one lies on is not counted as missed (``Registrar.step(weak=...)``). A detector's score for an
-object falls as the robot comes close or sees it at an angle; below the class's threshold (chosen for new
-landmarks' precision) it is still no sign that the object is gone. Chosen on simulated buildings 6-15 with the
-7-bit INT8 MS-YOLO (F1 0.946 -> 0.956 on 6-10 and 0.947 -> 0.970 on 11-15; 0.1 and 0.25-0.4 as good or up to
-0.004 worse, 0.5 worse), never on the reported buildings 1-5."""
+landmark of its class within the class's gate of one is not counted as missed (``Registrar.step(weak=...)``).
+A detector's score for an object falls as the robot comes close or sees it at an angle; below the class's
+threshold (chosen for new landmarks' precision) it is still no sign that the object is gone. Chosen on simulated
+buildings 6-15 with the 7-bit INT8 MS-YOLO (F1 0.946 -> 0.956 on 6-10 and 0.947 -> 0.970 on 11-15; 0.1 and
+0.25-0.4 as good or up to 0.004 worse, 0.5 worse), never on the reported buildings 1-5 (whose error listing,
+objects "mapped, then retired", prompted it)."""
 
 DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
     {
@@ -145,7 +146,6 @@ class RegistrarConfig:
             raise InputError("need retire_logodds < 0 < max_logodds")
         if not -1 <= self.miss_view_cos < 1:
             raise InputError(f"miss_view_cos must be in [-1, 1), got {self.miss_view_cos}")
-
 
     def policy(self, class_name: str) -> ClassPolicy:
         return self.policies[class_name]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -108,7 +109,7 @@ def replay(path: str | Path) -> Iterator[SimFrame]:
         f = root / "frames" / f"{i:06d}.npz"
         try:
             z = np.load(f)
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, zipfile.BadZipFile) as exc:
             raise InputError(f"{f}: unreadable frame ({exc})") from exc
         edges: list[TFEdge] = []
         for s, a, b in zip(z["tf_stamps_ns"], z["tf_map_odom"], z["tf_odom_base"], strict=True):

@@ -38,7 +38,7 @@ def test_bad_registrar_or_detector_settings_are_refused(monkeypatch: pytest.Monk
     assert Settings().detector_weak_conf == 0.2  # the registrar's WEAK_CONF
     monkeypatch.setenv("SEMMAP_DETECTOR_WEAK_CONF", "1")
     assert Settings().detector_weak_conf == 1.0  # none
-    monkeypatch.setenv("SEMMAP_DETECTOR_WEAK_CONF", "-0.1")
+    monkeypatch.setenv("SEMMAP_DETECTOR_WEAK_CONF", "0")  # every candidate through NMS: refused
     with pytest.raises(ValidationError, match="detector_weak_conf"):
         Settings()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -10,8 +11,10 @@ from typing import Any
 import pytest
 
 from engine.detect import onnx_detector
-from engine.eval import EvalConfig, run_building
-from engine.eval.cache import DetectionCache, FrameCache, model_sha256
+from engine.errors import InputError
+from engine.eval import EvalConfig, Variant, run_building
+from engine.eval.cache import DetectionCache, FrameCache, _fresh_tmp, model_sha256
+from engine.eval.harness import frame_cache
 from engine.sim import RobotConfig, generate_world, make_run, noise_preset
 from engine.sim.run import SimRun
 
@@ -35,16 +38,42 @@ def test_oracle_run_from_the_cache_equals_the_rendered_run(tmp_path: Path, monke
     cfg = EvalConfig(seeds=(1,), methods=("semmap", "distance"), max_frames=FRAMES, workers=1)
     plain = run_building(1, cfg)  # renders without shading, as the oracle needs no colour
     first = run_building(1, replace(cfg, cache=str(tmp_path)))  # renders shaded, writes
-    entry = FrameCache(tmp_path, 1, "default", 320, 240, FRAMES)
+    entry = frame_cache(1, replace(cfg, cache=str(tmp_path)))
     assert entry.complete and len(list((entry.dir / "frames").glob("*.npz"))) == FRAMES
     _no_rendering(monkeypatch)
     second = run_building(1, replace(cfg, cache=str(tmp_path)))
     assert _scores(plain) == _scores(first) == _scores(second)
     assert plain["methods"]["semmap"]["overall"]["landmarks"] >= 1  # something was mapped and compared
+    # The oracle gets no weak evidence, even where a threshold leaves detections below it.
+    strict = replace(cfg, cache=str(tmp_path), conf=0.9)
+    assert _scores(run_building(1, strict)) == _scores(run_building(1, replace(strict, weak_conf=1.0)))
+
+
+def test_a_stale_or_torn_entry_is_rendered_again_and_replaced(tmp_path: Path) -> None:
+    cfg = EvalConfig(seeds=(3,), methods=("semmap",), max_frames=20, workers=1, cache=str(tmp_path))
+    first = run_building(3, cfg)
+    (entry,) = tmp_path.iterdir()
+    meta = json.loads((entry / "meta.json").read_text())
+    good = meta["fingerprint"]
+    meta["fingerprint"] = "rendered by an older simulator"
+    (entry / "meta.json").write_text(json.dumps(meta))
+    assert _scores(run_building(3, cfg)) == _scores(first)
+    assert json.loads((entry / "meta.json").read_text())["fingerprint"] == good  # replaced, not kept
+    (entry / "frames" / "000005.npz").write_bytes(b"torn")  # a frame damaged after the entry was published
+    with pytest.raises(InputError, match=r"000005\.npz: unreadable frame"):
+        run_building(3, cfg)
+    # Another process's temporary directory for the same entry is left alone while it runs.
+    live = tmp_path / f"{entry.name}.tmp-{os.getppid()}"
+    live.mkdir()
+    dead = tmp_path / f"{entry.name}.tmp-999999999"
+    dead.mkdir()
+    _fresh_tmp(tmp_path, entry.name)
+    assert live.exists() and not dead.exists()
 
 
 def test_an_interrupted_run_leaves_nothing_that_a_later_run_trusts(tmp_path: Path) -> None:
-    entry = FrameCache(tmp_path, 2, "default", 320, 240, FRAMES)
+    cfg = EvalConfig(seeds=(2,), methods=("semmap",), max_frames=FRAMES, workers=1, cache=str(tmp_path))
+    entry = frame_cache(2, cfg)
     run = make_run(generate_world(2), RobotConfig(width=320, height=240), noise_preset("default"), 2)
     frames = entry.frames(lambda: run.frames(shade=True, max_frames=FRAMES), {"world_seed": 2})
     for k, _f in enumerate(frames):
@@ -52,7 +81,6 @@ def test_an_interrupted_run_leaves_nothing_that_a_later_run_trusts(tmp_path: Pat
             break  # a crash or Ctrl-C mid-building
     frames.close()
     assert not entry.complete and not entry.dir.exists()
-    cfg = EvalConfig(seeds=(2,), methods=("semmap",), max_frames=FRAMES, workers=1, cache=str(tmp_path))
     run_building(2, cfg)  # writes the entry again, from the start, and clears the leftover
     assert entry.complete and len(list((entry.dir / "frames").glob("*.npz"))) == FRAMES
     assert [p.name for p in tmp_path.iterdir()] == [entry.dir.name]
@@ -68,7 +96,7 @@ def test_model_detections_are_cached_once_and_reused_at_other_thresholds(
     plain_own, plain_03 = run_building(1, base), run_building(1, replace(base, conf=0.3))
     cached = replace(base, cache=str(tmp_path))
     first = run_building(1, cached)
-    (det_dir,) = (FrameCache(tmp_path, 1, "default", 320, 240, FRAMES).dir).glob("det-*")
+    (det_dir,) = frame_cache(1, cached).dir.glob("det-*")
     meta = json.loads((det_dir / "meta.json").read_text())
     assert meta["conf"] == 0.1 and meta["frames"] == FRAMES
     _no_rendering(monkeypatch)
@@ -77,6 +105,11 @@ def test_model_detections_are_cached_once_and_reused_at_other_thresholds(
     again_03 = run_building(1, replace(cached, conf=0.3))
     assert _scores(plain_own) == _scores(first) == _scores(again_own)
     assert _scores(plain_03) == _scores(again_03)
+    # A weak-evidence variant runs as the same setting given to the whole run.
+    swept = run_building(1, replace(cached, variants=(Variant(weak_conf=1.0), Variant(weak_conf=0.2))))
+    without = run_building(1, replace(cached, weak_conf=1.0))
+    assert swept["methods"]["semmap@w1"] == without["methods"]["semmap"]
+    assert swept["methods"]["semmap@w0.2"] == swept["methods"]["semmap"]  # the default floor is 0.2
     # More detections pass 0.3 than the model's own thresholds (0.45-0.8), and the cache holds both.
     raw = [r["methods"]["naive"]["overall"]["raw_detections"] for r in (again_own, again_03)]
     assert raw[1] > raw[0] > 0
@@ -88,11 +121,13 @@ def test_detections_cached_at_a_higher_threshold_are_not_used_for_a_lower_one(tm
     model = Path("models/weights/msyolo-320-int8.onnx")
     dc = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100)
     dc.dir.mkdir()
-    meta = {"sha256": dc.sha, "conf": 0.3, "iou": 0.7, "max_det": 100, "frames": FRAMES}
+    meta = {"sha256": dc.sha, "conf": 0.3, "iou": 0.7, "max_det": 100, "frames": FRAMES, "runtime": dc.runtime}
     (dc.dir / "meta.json").write_text(json.dumps(meta))
     assert dc.usable()
     assert not DetectionCache(entry, model, conf=0.2, iou=0.7, max_det=100).usable()  # needs lower scores
     assert not DetectionCache(entry, model, conf=0.3, iou=0.5, max_det=100).usable()  # other NMS
+    (dc.dir / "meta.json").write_text(json.dumps({**meta, "runtime": {**dc.runtime, "onnxruntime": "0.1"}}))
+    assert not dc.usable()  # detected by another onnxruntime (or CPU kind): INT8 output may differ
     other = Path("models/weights/yolov8n-seg-320-int8.onnx")
     assert DetectionCache(entry, other, conf=0.3, iou=0.7, max_det=100).dir != dc.dir  # keyed by the file's hash
 
