@@ -187,10 +187,13 @@ def _cos_list(text: str) -> tuple[float, ...]:
 
 
 def _score(text: str) -> float:
-    values = _numbers(text, lambda x: 0.0 <= x <= 1.0, "a score in [0, 1]")
-    if len(values) != 1:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 1.0:
         raise argparse.ArgumentTypeError(f"expected one score in [0, 1], got {text!r}")
-    return values[0]
+    return value
 
 
 def _conf_list(text: str) -> tuple[float, ...]:

@@ -163,6 +163,18 @@ def _publish(tmp: Path, final: Path, valid: Callable[[], bool]) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def ensure_cache_dir(root: str | Path) -> Path:
+    """``root``, created if missing; InputError when it is a file or cannot be created."""
+    path = Path(root)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"--cache {path}: not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"--cache {path}: cannot create it ({exc.strerror})") from exc
+    return path
+
+
 class FrameCache:
     """The frames of one building (seed, noise, resolution, frame limit) under ``root``. ``fingerprint`` names
     what they were rendered from (world, patrol, noise settings: ``harness.run_building`` hashes them); an entry
@@ -178,9 +190,7 @@ class FrameCache:
         max_frames: int | None,
         fingerprint: str = "",
     ):
-        self.root = Path(root)
-        if self.root.exists() and not self.root.is_dir():
-            raise InputError(f"--cache {self.root}: not a directory")
+        self.root = ensure_cache_dir(root)
         self.dir = self.root / frames_key(seed, noise, width, height, max_frames)
         self.fingerprint = fingerprint
 

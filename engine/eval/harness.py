@@ -29,7 +29,7 @@ from engine.classes import CLASSES
 from engine.detect.onnx_detector import load_detector, resolve_model_path
 from engine.detections import Detections
 from engine.errors import InputError
-from engine.eval.cache import CACHE_CONF, DetectionCache, FrameCache
+from engine.eval.cache import CACHE_CONF, DetectionCache, FrameCache, ensure_cache_dir
 from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import error_causes, explain_errors, pool, public, score, score_by_class
 from engine.observation import Observation, extract_observations
@@ -179,6 +179,8 @@ class EvalConfig:
         noise_preset(self.noise)
         if self.detector != "oracle":
             resolve_model_path(self.detector)  # "model" or PATH.onnx; ModelError when it is not there
+        if self.cache is not None:
+            ensure_cache_dir(self.cache)
         if not self.seeds or any(s < 0 for s in self.seeds):
             raise InputError(f"seeds must be non-negative integers, got {list(self.seeds)}")
 

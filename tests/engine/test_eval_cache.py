@@ -149,3 +149,11 @@ def test_detections_are_keyed_by_the_models_weights_not_its_tuned_metadata(tmp_p
     data[len(data) // 2] ^= 0xFF  # somewhere in the weights
     Path(model).write_bytes(bytes(data))
     assert model_sha256(model) != before
+
+
+def test_a_cache_path_that_is_a_file_is_refused_before_any_work(tmp_path: Path) -> None:
+    (tmp_path / "f").write_text("not a directory")
+    with pytest.raises(InputError, match="not a directory"):
+        EvalConfig(seeds=(1,), cache=str(tmp_path / "f"))
+    EvalConfig(seeds=(1,), cache=str(tmp_path / "new" / "cache"))
+    assert (tmp_path / "new" / "cache").is_dir()
