@@ -54,6 +54,15 @@ def _distance_to_rect(px: float, py: float, fp: Footprint) -> float:
     return math.hypot(max(along, 0.0), max(across, 0.0))
 
 
+def _gate_distance(obs: Observation, track: Track) -> float:
+    """How far an observation is from a track for association: its centroid from the track's gate footprint, or
+    the track's centroid from its footprint, whichever is nearer."""
+    return min(
+        _distance_to_rect(float(obs.centroid[0]), float(obs.centroid[1]), track.gate_fp),
+        _distance_to_rect(float(track.centroid[0]), float(track.centroid[1]), obs.footprint),
+    )
+
+
 def _close(a: Footprint, b: Footprint, tol_m: float = 0.05) -> bool:
     """The same footprint for a doorway lookup: centre, length and width within ``tol_m``, yaw within 3 degrees."""
     dyaw = abs(a.yaw - b.yaw) % math.pi
@@ -197,16 +206,10 @@ class Registrar:
         """Confirmed landmarks of ``obs``'s class within the class's gate of it (either centroid in the other's
         footprint's gate, as in association)."""
         gate = self.config.policy(obs.class_name).gate_m
-        ox, oy = float(obs.centroid[0]), float(obs.centroid[1])
         return [
             t
             for t in self._tracks
-            if t.state is LandmarkState.CONFIRMED
-            and t.class_name == obs.class_name
-            and (
-                _distance_to_rect(ox, oy, t.gate_fp) <= gate
-                or _distance_to_rect(float(t.centroid[0]), float(t.centroid[1]), obs.footprint) <= gate
-            )
+            if t.state is LandmarkState.CONFIRMED and t.class_name == obs.class_name and _gate_distance(obs, t) <= gate
         ]
 
     def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent | None:
@@ -297,10 +300,7 @@ class Registrar:
                 j = int(jj)
                 track = tracks[j]
                 fp = track.gate_fp
-                d = min(
-                    _distance_to_rect(ox, oy, fp),
-                    _distance_to_rect(float(track.centroid[0]), float(track.centroid[1]), obs.footprint),
-                )
+                d = _gate_distance(obs, track)
                 if d > pol.gate_m:
                     continue
                 # The union's long side is at most centre distance + both half-diagonals; only
