@@ -369,10 +369,14 @@ class OnnxDetector:
     def threshold(self, class_name: str) -> float:
         return self.class_conf.get(class_name, self.conf)
 
+    def passes(self, det: Detections) -> NDArray[np.bool_]:
+        """(n,) which detections pass their class's threshold (float32 on both sides, as in decode)."""
+        need = np.asarray([self.threshold(c) for c in det.class_names], dtype=np.float32)
+        return np.asarray(det.scores >= need, dtype=bool)
+
     def keep(self, det: Detections) -> Detections:
         """The detections that pass their class's threshold (the detector's own filter, for cached output)."""
-        need = np.asarray([self.threshold(c) for c in det.class_names], dtype=np.float32)
-        ok = np.flatnonzero(det.scores >= need)  # float32 on both sides, as in decode
+        ok = np.flatnonzero(self.passes(det))
         return det if len(ok) == len(det) else det[ok]
 
     def _read_info(self, p: Path) -> ModelInfo:
@@ -428,8 +432,7 @@ class OnnxDetector:
         ``self(image)`` returns (class-aware NMS keeps a class's higher scores whatever lower ones it is given);
         the second is the registrar's weak evidence (``Registrar.step(weak=...)``)."""
         det = self._detect(image, [min(self.threshold(c), floor) for c in self.class_names])
-        need = np.asarray([self.threshold(c) for c in det.class_names], dtype=np.float32)
-        strong = det.scores >= need
+        strong = self.passes(det)
         return det[np.flatnonzero(strong)], det[np.flatnonzero(~strong)]
 
     def _detect(self, image: NDArray[np.uint8], thr: float | list[float]) -> Detections:

@@ -269,7 +269,6 @@ def map_and_score(
         weak_confs = [cfg.weak_conf] * len(cfg.methods) + [
             v.weak_conf if v.weak_conf is not None else cfg.weak_conf for v in cfg.variants
         ]
-    if model is not None:
         model.conf = min([*confs, *model.class_conf.values(), *(w for w in weak_confs if w is not None)])
         model.class_conf = {}
     detect: Callable[[SimFrame], Detections] | None = None
@@ -330,10 +329,9 @@ def map_and_score(
         weak_by: dict[tuple[Any, float], list[Observation]] = {}
         for key in dict.fromkeys(keys):
             if key == "own" and own is not None:
-                need = np.asarray([own.threshold(c) for c in det.class_names], dtype=np.float32)
+                strong = own.passes(det)  # the model's per-class thresholds, as the service applies them
             else:
-                need = np.full(len(det), 0.0 if key == "own" else key, dtype=np.float32)
-            strong = det.scores >= need
+                strong = det.scores >= np.float32(0.0 if key == "own" else key)
             kept = det if strong.all() else det[np.flatnonzero(strong)]
             by_key[key], _rej = extract_observations(kept, frame.depth_m, K, T, frame.stamp_ns)
             for wc in {w for k, w in zip(keys, weak_confs, strict=True) if k == key and w is not None}:
