@@ -37,11 +37,10 @@ from typing import Any
 import numpy as np
 
 from engine.classes import CLASSES
-from engine.depth import DepthEncoding, encode_depth
 from engine.detections import Detections
 from engine.errors import InputError
 from engine.sim.run import SimFrame
-from engine.sim.sequence import FORMAT, VERSION, load_meta, replay
+from engine.sim.sequence import frame_arrays, load_meta, replay
 
 CACHE_VERSION = 1
 CACHE_CONF = 0.1
@@ -203,34 +202,19 @@ class FrameCache:
         return bool(meta.get("complete")) and meta.get("fingerprint", "") == self.fingerprint
 
     def frames(self, render: Callable[[], Iterable[SimFrame]], meta: dict[str, Any]) -> Iterator[SimFrame]:
-        """The cached frames if complete; else ``render()``'s, written to the cache as they pass."""
+        """The cached frames if complete; else ``render()``'s, written to the cache as they pass. ``meta``: the
+        run's ``sequence_meta``."""
         if self.complete:
             yield from replay(self.dir)
             return
-        self.root.mkdir(parents=True, exist_ok=True)
         tmp = _fresh_tmp(self.root, self.dir.name)
         (tmp / "frames").mkdir()
         n = 0
         for frame in render():
-            k = len(frame.tf) // 2
-            np.savez_compressed(
-                tmp / "frames" / f"{frame.index:06d}.npz",
-                depth_mm=encode_depth(frame.depth_m, DepthEncoding.MM_16UC1),
-                instance_ids=frame.instance_ids.astype(np.uint16),
-                color=frame.color,
-                stamp_ns=np.int64(frame.stamp_ns),
-                true_stamp_ns=np.int64(frame.true_stamp_ns),
-                T_map_camera_true=frame.T_map_camera_true,
-                tf_stamps_ns=np.array([e.stamp_ns for e in frame.tf[0::2]], np.int64).reshape(k),
-                tf_map_odom=np.array([e.T for e in frame.tf[0::2]]).reshape(k, 4, 4),
-                tf_odom_base=np.array([e.T for e in frame.tf[1::2]]).reshape(k, 4, 4),
-            )
+            np.savez_compressed(tmp / "frames" / f"{frame.index:06d}.npz", **frame_arrays(frame))
             n += 1
             yield frame
-        full = {
-            "format": FORMAT, "version": VERSION, **meta, "frames": n, "complete": True,
-            "fingerprint": self.fingerprint,
-        }  # fmt: skip
+        full = {**meta, "frames": n, "complete": True, "fingerprint": self.fingerprint}
         (tmp / "meta.json").write_text(json.dumps(full, indent=2) + "\n")
         _publish(tmp, self.dir, lambda: self.complete)
 

@@ -39,7 +39,7 @@ from engine.registration.doorways import Doorways
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
 from engine.sim.run import SimFrame, SimRun, make_run
-from engine.sim.sequence import load_meta, replay
+from engine.sim.sequence import load_meta, replay, sequence_meta
 from engine.sim.world import World, generate_world
 from engine.tf import TransformBuffer
 from engine.transforms import F64
@@ -199,12 +199,7 @@ def run_building(seed: int, cfg: EvalConfig) -> dict[str, Any]:
         return map_and_score(world, frames, run.intrinsics, run.T_base_camera, cfg, seed)
     # Cached frames keep their colour (shading changes no depth or instance pixel), so any detector can reuse them.
     cache = FrameCache(cfg.cache, seed, cfg.noise, cfg.width, cfg.height, cfg.max_frames, _fingerprint(world, run))
-    meta = {
-        "world_seed": world.seed, "run_seed": seed, "noise": cfg.noise,
-        "camera_info": run.intrinsics.to_camera_info(), "T_base_camera": run.T_base_camera.tolist(),
-        "depth_encoding": "16UC1",
-    }  # fmt: skip
-    cached = cache.frames(lambda: run.frames(shade=True, max_frames=cfg.max_frames), meta)
+    cached = cache.frames(lambda: run.frames(shade=True, max_frames=cfg.max_frames), sequence_meta(run, cfg.noise))
     return map_and_score(world, cached, run.intrinsics, run.T_base_camera, cfg, seed, cache)
 
 

@@ -36,6 +36,38 @@ def _write_meta(out: Path, meta: dict[str, Any]) -> None:
     os.replace(tmp, out / "meta.json")
 
 
+def sequence_meta(run: SimRun, noise_name: str) -> dict[str, Any]:
+    """The ``meta.json`` fields that describe a run (without the frame counts)."""
+    return {
+        "format": FORMAT,
+        "version": VERSION,
+        "world_seed": run.world.seed,
+        "run_seed": run.seed,
+        "noise": noise_name,
+        "camera_info": run.intrinsics.to_camera_info(),
+        "T_base_camera": run.T_base_camera.tolist(),
+        "depth_encoding": DepthEncoding.MM_16UC1.value,
+    }
+
+
+def frame_arrays(frame: SimFrame, color: bool = True) -> dict[str, Any]:
+    """One frame as the arrays of its ``frames/NNNNNN.npz`` file."""
+    k = len(frame.tf) // 2
+    arrays = {
+        "depth_mm": encode_depth(frame.depth_m, DepthEncoding.MM_16UC1),
+        "instance_ids": frame.instance_ids.astype(np.uint16),
+        "stamp_ns": np.int64(frame.stamp_ns),
+        "true_stamp_ns": np.int64(frame.true_stamp_ns),
+        "T_map_camera_true": frame.T_map_camera_true,
+        "tf_stamps_ns": np.array([e.stamp_ns for e in frame.tf[0::2]], np.int64).reshape(k),
+        "tf_map_odom": np.array([e.T for e in frame.tf[0::2]]).reshape(k, 4, 4),
+        "tf_odom_base": np.array([e.T for e in frame.tf[1::2]]).reshape(k, 4, 4),
+    }
+    if color:
+        arrays["color"] = frame.color
+    return arrays
+
+
 def record(
     run: SimRun,
     out_dir: str | Path,
@@ -50,35 +82,11 @@ def record(
         raise InputError(f"{out} already holds a recorded sequence; choose another --out")
     (out / "frames").mkdir(parents=True, exist_ok=True)
     total = run.n_frames if max_frames is None else min(run.n_frames, max_frames)
-    meta: dict[str, Any] = {
-        "format": FORMAT,
-        "version": VERSION,
-        "world_seed": run.world.seed,
-        "run_seed": run.seed,
-        "noise": noise_name,
-        "camera_info": run.intrinsics.to_camera_info(),
-        "T_base_camera": run.T_base_camera.tolist(),
-        "frames": 0,
-        "frames_planned": total,
-        "depth_encoding": DepthEncoding.MM_16UC1.value,
-    }
+    meta: dict[str, Any] = {**sequence_meta(run, noise_name), "frames": 0, "frames_planned": total}
     _write_meta(out, meta)
     for frame in run.frames(shade=color, max_frames=total):
-        k = len(frame.tf) // 2
-        arrays = {
-            "depth_mm": encode_depth(frame.depth_m, DepthEncoding.MM_16UC1),
-            "instance_ids": frame.instance_ids.astype(np.uint16),
-            "stamp_ns": np.int64(frame.stamp_ns),
-            "true_stamp_ns": np.int64(frame.true_stamp_ns),
-            "T_map_camera_true": frame.T_map_camera_true,
-            "tf_stamps_ns": np.array([e.stamp_ns for e in frame.tf[0::2]], np.int64).reshape(k),
-            "tf_map_odom": np.array([e.T for e in frame.tf[0::2]]).reshape(k, 4, 4),
-            "tf_odom_base": np.array([e.T for e in frame.tf[1::2]]).reshape(k, 4, 4),
-        }
-        if color:
-            arrays["color"] = frame.color
         tmp = out / "frames" / f"{frame.index:06d}.tmp.npz"
-        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
+        np.savez_compressed(tmp, **frame_arrays(frame, color))
         os.replace(tmp, out / "frames" / f"{frame.index:06d}.npz")
         meta["frames"] = frame.index + 1
         if frame.index % 50 == 0 or frame.index + 1 == total:
