@@ -63,10 +63,8 @@ def _engine_only(hello_msg: dict[str, Any], frames: list[dict[str, Any]], detect
         weak = None
         if f.detections is not None:
             det = f.detections
-        elif settings.detector_weak_conf < 1:  # as the service's worker does
+        else:  # as the service's worker does
             det, weak = detector.split(f.color, settings.detector_weak_conf)
-        else:
-            det = detector(f.color)
         T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
         map_frame(reg, det, f.depth_m, hello.intrinsics, T, f.stamp_ns, weak=weak)
         times.append(time.perf_counter() - t0)

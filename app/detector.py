@@ -29,9 +29,11 @@ class ServerDetector:
     def __call__(self, bgr: NDArray[np.uint8]) -> Detections:
         return self.model(np.ascontiguousarray(bgr[..., ::-1]))
 
-    def split(self, bgr: NDArray[np.uint8], floor: float) -> tuple[Detections, Detections]:
+    def split(self, bgr: NDArray[np.uint8], floor: float) -> tuple[Detections, Detections | None]:
         """(detections at the model's thresholds, the weaker ones from ``floor`` up: the registrar's weak
-        evidence)."""
+        evidence; None when ``floor`` is 1 or more, i.e. none asked for)."""
+        if floor >= 1:
+            return self(bgr), None
         return self.model.detect_split(np.ascontiguousarray(bgr[..., ::-1]), floor)
 
 

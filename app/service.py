@@ -468,10 +468,7 @@ class RobotStream:
             )
         if frame.color is None:
             raise ProtocolError("no_color", "the server's detector needs frame.color (JPEG or PNG)", frame.seq)
-        floor = self.service.settings.detector_weak_conf
-        if floor >= 1:
-            return detector(frame.color), None
-        return detector.split(frame.color, floor)
+        return detector.split(frame.color, self.service.settings.detector_weak_conf)
 
     def _update_session(
         self, db: Session, seq: int, processed: int = 0, detections: int = 0, created: int = 0, rejected: bool = False

@@ -124,10 +124,7 @@ def replay_offline(
                 extra_drops["no_color"] = extra_drops.get("no_color", 0) + 1
                 continue
             split = getattr(detector, "split", None)  # a ServerDetector; a plain callable gives no weak ones
-            if split is not None and weak_conf < 1:
-                det, weak = split(f.color, weak_conf)
-            else:
-                det = detector(f.color)
+            det, weak = split(f.color, weak_conf) if split is not None else (detector(f.color), None)
         map_frame(reg, det, f.depth_m, bag.intrinsics, f.T_map_camera, f.stamp_ns, weak=weak)
         poses.append((f.stamp_ns, f.T_map_camera))
         if grid is not None:

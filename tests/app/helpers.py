@@ -52,12 +52,9 @@ def offline_landmarks(
             tf.add(e.parent, e.child, e.stamp_ns, e.T)
         f = decode_frame(msg, hello)
         weak = None
-        if detector is not None and weak_conf is not None:
+        if detector is not None:
             assert f.color is not None
-            det, weak = detector.split(f.color, weak_conf)  # type: ignore[attr-defined]
-        elif detector is not None:
-            assert f.color is not None
-            det = detector(f.color)
+            det, weak = detector.split(f.color, 1.0 if weak_conf is None else weak_conf)  # type: ignore[attr-defined]
         else:
             assert f.detections is not None
             det = f.detections
