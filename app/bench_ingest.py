@@ -160,7 +160,9 @@ def cmd_bench_ingest(args: argparse.Namespace) -> int:
         env: dict[str, str] = {}
         detector = None
         if path == "model":
-            model = Path(args.model)
+            from engine.detect.onnx_detector import default_model
+
+            model = default_model() if args.model == "model" else Path(args.model)
             if not model.is_file():
                 print(f"model path: skipped, no model at {model} (train and export one: semmap model --help)")
                 report["paths"]["model"] = {"skipped": f"no model at {model}"}
@@ -215,7 +217,7 @@ def add_bench_ingest(bench_sub: Any) -> None:
     bi.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
     bi.add_argument("--detector", choices=["oracle", "model", "both"], default="both")
     bi.add_argument(
-        "--model", default=str(ROOT / "models" / "weights" / "msyolo-320-int8.onnx"), help="ONNX model (shipped INT8)"
+        "--model", default="model", help="ONNX model (default: the shipped MS-YOLO, INT8 or FP32 by the CPU's VNNI)"
     )
     bi.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the model (default 1)")
     bi.add_argument("--spin", action="store_true", help="let the model's onnxruntime threads busy-wait")

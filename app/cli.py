@@ -511,7 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--detector",
         default="oracle",
-        help="oracle (ground-truth masks + detector noise), model (the shipped MS-YOLO INT8) or PATH.onnx",
+        help="oracle (ground-truth masks + detector noise), model (the shipped MS-YOLO: INT8, or FP32 on a CPU "
+        "without VNNI) or PATH.onnx",
     )
     ev.add_argument("--method", default="semmap,paper,naive,distance", help="comma list of semmap,paper,naive,distance")
     ev.add_argument("--noise", default="default", help="preset(s): none, default, harsh (comma list = sweep)")

@@ -38,7 +38,7 @@ class ServerDetector:
 
 
 def load(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> ServerDetector:
-    """The detector ``path`` names ("model" = the shipped MS-YOLO INT8, or an .onnx file), logged."""
+    """The detector ``path`` names ("model" = the shipped MS-YOLO for this CPU, or an .onnx file), logged."""
     from engine.detect.onnx_detector import load_detector
 
     model = load_detector(path, threads=threads, conf=conf, spin=spin)

@@ -450,18 +450,29 @@ class OnnxDetector:
         )
 
 
-# The shipped model, relative to a source checkout (``models/weights/``); SEMMAP_DETECTOR_MODEL overrides it.
+# The shipped models, relative to a source checkout (``models/weights/``); SEMMAP_DETECTOR_MODEL overrides them.
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "weights" / "msyolo-320-int8.onnx"
+DEFAULT_MODEL_FP32 = DEFAULT_MODEL.with_name("msyolo-320.onnx")
+
+
+def default_model(cpuinfo: str | None = None) -> Path:
+    """The shipped MS-YOLO this CPU runs fastest: INT8 where it has VNNI (measured: 12.1 ms against FP32's
+    16.7), FP32 on an x86 CPU without it, where onnxruntime's INT8 convolutions are slower than FP32 (measured on
+    an AVX2 CPU: 38.7 against 32.9 ms with 2 threads, 65.1 against 57.8 with 1). INT8 where that cannot be told
+    (not x86 Linux). Both files carry the same tuned thresholds and rules. ``cpuinfo``: ``/proc/cpuinfo`` text
+    (default: this machine's)."""
+    return DEFAULT_MODEL_FP32 if cpu_has_vnni(cpuinfo) is False else DEFAULT_MODEL
 
 
 def resolve_model_path(spec: str) -> Path:
-    """``"model"`` -> the shipped MS-YOLO INT8 (or ``$SEMMAP_DETECTOR_MODEL``); otherwise ``spec`` as a path.
+    """``"model"`` -> ``$SEMMAP_DETECTOR_MODEL``, else the shipped MS-YOLO for this CPU (:func:`default_model`);
+    otherwise ``spec`` as a path.
 
     Raises :class:`engine.errors.InputError` for a spec that names no .onnx file and
     :class:`engine.errors.ModelError` when the file is not there.
     """
     if spec == "model":
-        p = Path(os.environ.get("SEMMAP_DETECTOR_MODEL") or DEFAULT_MODEL)
+        p = Path(os.environ.get("SEMMAP_DETECTOR_MODEL") or default_model())
     else:
         p = Path(spec)
         if p.suffix != ".onnx":

@@ -12,6 +12,7 @@ import pytest
 from app.detector import load
 from app.settings import Settings
 from app.simrobot import frame_messages, recorded_source
+from engine.detect.onnx_detector import default_model
 from engine.registration.config import per_class_confirm
 from tests.app.helpers import offline_landmarks, stream
 
@@ -51,6 +52,7 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
         assert got["footprint"]["cy"] == pytest.approx(want.footprint.cy, abs=1e-6)
         assert got["n_observations"] == want.n_observations
     door_conf = detect.model.threshold("door")  # the shipped file's tuned thresholds and rules reach the server
-    assert "msyolo-320-int8.onnx" in server.log() and f"door {door_conf:g}" in server.log()
+    shipped = default_model().name  # INT8, or FP32 on a CPU without VNNI
+    assert shipped in server.log() and f"door {door_conf:g}" in server.log()
     (cls, (n, m)), *_ = detect.class_confirm.items()
     assert f"tuned confirmation rules, {cls} {n}/{m}" in server.log()

@@ -112,3 +112,25 @@ def test_cpu_flags_decide_the_saturation_warning() -> None:
     assert saturation_risk(full, avx2) and not saturation_risk(full, vnni)
     assert not saturation_risk({**full, "semmap_weight_bits": "7"}, avx2)
     assert not saturation_risk({"semmap_precision": "fp32"}, avx2)
+
+
+def test_cpu_flags_pick_the_shipped_precision(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`--detector model` / SEMMAP_DETECTOR=model run INT8 where the CPU has VNNI (or cannot be told) and FP32 on
+    an x86 CPU without it, where INT8 is slower; both files carry the same tuned thresholds and rules."""
+    from engine.detect import onnx_detector as od
+
+    avx2 = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n"
+    vnni = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 avx512f avx512_vnni\n"
+    assert od.default_model(avx2) == WEIGHTS / "msyolo-320.onnx"
+    assert od.default_model(vnni) == WEIGHTS / "msyolo-320-int8.onnx"
+    assert od.default_model("processor\t: 0\nFeatures\t: fp asimd\n") == WEIGHTS / "msyolo-320-int8.onnx"
+    monkeypatch.delenv("SEMMAP_DETECTOR_MODEL", raising=False)
+    for host, name in ((False, "msyolo-320.onnx"), (True, "msyolo-320-int8.onnx"), (None, "msyolo-320-int8.onnx")):
+        monkeypatch.setattr(od, "_host_vnni", lambda host=host: host)
+        assert od.resolve_model_path("model") == WEIGHTS / name
+    monkeypatch.setenv("SEMMAP_DETECTOR_MODEL", str(WEIGHTS / "yolov8n-seg-320.onnx"))  # the override still wins
+    assert od.resolve_model_path("model") == WEIGHTS / "yolov8n-seg-320.onnx"
+    fp32, int8 = (OnnxDetector(WEIGHTS / n) for n in ("msyolo-320.onnx", "msyolo-320-int8.onnx"))
+    assert fp32.class_conf and fp32.class_conf == int8.class_conf
+    assert fp32.class_confirm and fp32.class_confirm == int8.class_confirm
+    assert fp32.class_names == int8.class_names and fp32.input_size == int8.input_size
