@@ -186,6 +186,16 @@ def _cos_list(text: str) -> tuple[float, ...]:
     return _numbers(text, lambda v: -1.0 <= v < 1.0, "cosines in [-1, 1)")
 
 
+def _policy_change(text: str) -> list[tuple[str, str, float]]:
+    from engine.errors import InputError
+    from engine.eval.harness import parse_policy_change
+
+    try:
+        return parse_policy_change(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _score(text: str) -> float:
     try:
         value = float(text)
@@ -280,9 +290,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     w, h = args.resolution
     full: dict[str, Any] = {}
     sweep = []
+    # Each --sweep-policy is one more dimension, crossed with the others.
+    policies: list[tuple[tuple[str, str, float], ...]] = [()]
+    for values in args.sweep_policy or []:
+        policies = [(*p, v) for p in policies for v in values]
     variants = tuple(
         Variant(
             conf=c, confirm=nm, gate_m=g, door_min_m=d, bench_min_m=b, doorways=dw, miss_view_cos=mv, weak_conf=wk,
+            policy=pol,
         )
         for c in (args.sweep_conf or (None,))
         for nm in (args.sweep_confirm or (None,))
@@ -292,8 +307,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         for dw in (args.sweep_doorways or (None,))
         for mv in (args.sweep_miss_view_cos or (None,))
         for wk in (args.sweep_weak_conf or (None,))
+        for pol in policies
         if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_bench_min
-        or args.sweep_doorways or args.sweep_miss_view_cos or args.sweep_weak_conf
+        or args.sweep_doorways or args.sweep_miss_view_cos or args.sweep_weak_conf or args.sweep_policy
     )
     for noise in noises:
         cfg = EvalConfig(
@@ -551,6 +567,12 @@ def build_parser() -> argparse.ArgumentParser:
                          "engine.registration.config.WEAK_CONF, 0.2; 1: none)")
     ev.add_argument("--sweep-weak-conf", type=_conf_list, default=None, metavar="C1,C2,...",
                     help="also run semmap with each of these weak-evidence floors (1: none), crossed with the others")
+    ev.add_argument("--sweep-policy", type=_policy_change, action="append", default=None,
+                    metavar="CLASS.FIELD=V1,V2,...",
+                    help="also run semmap with one class's registrar policy field at each of these values, e.g. "
+                         "rubbish_bin.max_length_m=0.6,0.9 or rubbish_bin.gate_m=0.2,0.3 (fields: gate_m, "
+                         "max_length_m, depth_prior_m, min_length_m; repeat the option to cross several), crossed "
+                         "with the others")
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")

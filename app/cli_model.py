@@ -225,7 +225,7 @@ def parse_variant(name: str) -> dict[str, Any]:
     v = Variant.from_name(name)
     return {"conf": v.conf, "confirm": "{}/{}".format(*v.confirm) if v.confirm else None, "gate_m": v.gate_m,
             "door_min_m": v.door_min_m, "bench_min_m": v.bench_min_m, "doorways": v.doorways,
-            "miss_view_cos": v.miss_view_cos, "weak_conf": v.weak_conf}  # fmt: skip
+            "miss_view_cos": v.miss_view_cos, "weak_conf": v.weak_conf, "policy": v.policy}  # fmt: skip
 
 
 def cmd_apply_sweep(args: argparse.Namespace) -> int:
@@ -269,10 +269,11 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
         door_rule = v["door_min_m"] is not None or v["doorways"] is not None
         negative = v["miss_view_cos"] is not None or v["weak_conf"] is not None
         if (v["gate_m"] is not None or negative or (cls == "door" and door_rule)
-                or (cls == "bench" and v["bench_min_m"] is not None)):
+                or (cls == "bench" and v["bench_min_m"] is not None) or any(c == cls for c, _f, _v in v["policy"])):
             raise InputError(f"the best setting for {cls} ({name}) changes the association gate, the negative "
-                             "evidence, the doors' or benches' minimum length or the doors' placement at doorways, "
-                             "which a model file cannot store; sweep --sweep-conf and --sweep-confirm only")
+                             "evidence, the doors' or benches' minimum length, the doors' placement at doorways or "
+                             "another registrar policy field, which a model file cannot store; sweep --sweep-conf "
+                             "and --sweep-confirm only")
         chosen[cls] = {
             "conf": v["conf"] if v["conf"] is not None else run_conf.get(cls, float(run.get("conf", 0.25))),
             "confirm": v["confirm"] if v["confirm"] is not None else run_rules.get(cls),

@@ -68,6 +68,8 @@ class Variant:
     weak_conf: float | None = None
     """Detections from this score up to their class's threshold are semmap's weak evidence (None: the run's
     ``weak_conf``; 1: none)."""
+    policy: tuple[tuple[str, str, float], ...] = ()
+    """(class, :class:`ClassPolicy` field, value) changes, e.g. ``(("rubbish_bin", "max_length_m", 0.6),)``."""
 
     @property
     def name(self) -> str:
@@ -80,6 +82,7 @@ class Variant:
             + ([] if self.doorways is None else ["doorways" if self.doorways else "nodoorways"])
             + ([f"mv{self.miss_view_cos:g}"] if self.miss_view_cos is not None else [])
             + ([f"w{self.weak_conf:g}"] if self.weak_conf is not None else [])
+            + [f"{c}.{f}={v:g}" for c, f, v in self.policy]
         )
         return "semmap@" + ("/".join(parts) or "default")
 
@@ -93,7 +96,10 @@ class Variant:
                 raise ValueError(name)
             for part in rest.split("/"):
                 rule = re.fullmatch(r"(\d+)of(\d+)", part)
-                if rule:
+                change = re.fullmatch(r"([a-z_]+)\.([a-z_]+)=(.+)", part)
+                if change:
+                    fields["policy"] = (*fields.get("policy", ()), parse_policy_change(part)[0])
+                elif rule:
                     fields["confirm"] = (int(rule[1]), int(rule[2]))
                 elif part in ("doorways", "nodoorways"):
                     fields["doorways"] = part == "doorways"
@@ -124,7 +130,37 @@ class Variant:
             cfg = (cfg or RegistrarConfig()).with_policy("bench", min_length_m=self.bench_min_m)
         if self.miss_view_cos is not None:
             cfg = replace(cfg or RegistrarConfig(), miss_view_cos=self.miss_view_cos)
+        for class_name, name, value in self.policy:
+            cfg = (cfg or RegistrarConfig()).with_policy(class_name, **{name: value})
         return cfg
+
+
+POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m")
+"""The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
+
+
+def parse_policy_change(text: str) -> list[tuple[str, str, float]]:
+    """``"rubbish_bin.max_length_m=0.6,0.9"`` -> one (class, field, value) per value; InputError for an unknown
+    class or field, a value that is no number, or one the policy refuses (e.g. a gate of 0)."""
+    head, sep, values = text.partition("=")
+    class_name, dot, name = head.strip().partition(".")
+    if not sep or not dot:
+        raise InputError(f"expected CLASS.FIELD=V1,V2,... such as rubbish_bin.max_length_m=0.6,0.9, got {text!r}")
+    if class_name not in CLASSES:
+        raise InputError(f"unknown class {class_name!r} in {text!r}; known classes: {', '.join(CLASSES)}")
+    if name not in POLICY_FIELDS:
+        raise InputError(f"unknown policy field {name!r} in {text!r}; one of {', '.join(POLICY_FIELDS)}")
+    out = []
+    for v in values.split(","):
+        try:
+            value = float(v)
+        except ValueError:
+            raise InputError(f"{v.strip()!r} in {text!r} is not a number") from None
+        RegistrarConfig().with_policy(class_name, **{name: value})  # InputError for a value the policy refuses
+        out.append((class_name, name, value))
+    if not out:
+        raise InputError(f"no values in {text!r}")
+    return out
 
 
 @dataclass(frozen=True)

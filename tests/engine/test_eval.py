@@ -16,7 +16,9 @@ from engine.eval import (
     run_building,
     score,
 )
+from engine.eval.harness import parse_policy_change
 from engine.eval.metrics import error_causes, explain_errors, oversegmented
+from engine.registration import RegistrarConfig
 from engine.sim.world import GroundTruthObject
 
 
@@ -154,6 +156,31 @@ def test_doors_are_placed_at_the_buildings_doorways() -> None:
     assert Variant.from_name("semmap@mv-1") == Variant(miss_view_cos=-1.0)
     assert Variant.from_name("semmap@c0.5/w0.3") == Variant(conf=0.5, weak_conf=0.3)
     assert Variant(weak_conf=0.3).registrar_config() is None  # weak evidence is the harness's, not the registrar's
+
+
+def test_policy_variants_name_parse_and_change_one_class() -> None:
+    v = Variant(conf=0.5, policy=(("rubbish_bin", "max_length_m", 0.6), ("rubbish_bin", "gate_m", 0.2)))
+    assert v.name == "semmap@c0.5/rubbish_bin.max_length_m=0.6/rubbish_bin.gate_m=0.2"
+    assert Variant.from_name(v.name) == v
+    cfg = v.registrar_config()
+    assert cfg is not None
+    assert (cfg.policy("rubbish_bin").max_length_m, cfg.policy("rubbish_bin").gate_m) == (0.6, 0.2)
+    assert cfg.policy("door") == RegistrarConfig().policy("door")  # other classes keep theirs
+    assert parse_policy_change("bench.min_length_m=0,0.8") == [
+        ("bench", "min_length_m", 0.0),
+        ("bench", "min_length_m", 0.8),
+    ]
+    for bad, message in [
+        ("sofa.gate_m=1", "unknown class 'sofa'"),
+        ("bench.confirm_hits=2", "unknown policy field"),
+        ("bench.gate_m=wide", "not a number"),
+        ("bench.gate_m=0", "must be positive"),
+        ("bench=1", "expected CLASS.FIELD="),
+    ]:
+        with pytest.raises(InputError, match=message):
+            parse_policy_change(bad)
+    with pytest.raises(InputError, match="not a semmap sweep variant"):
+        Variant.from_name("semmap@sofa.gate_m=1")
 
 
 def test_error_listing_accounts_for_every_unmatched_landmark_and_object() -> None:

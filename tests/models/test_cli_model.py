@@ -285,6 +285,8 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     bmin.write_text(json.dumps(_winning(report, "semmap@c0.3/bmin0.8", "bench")))
     placed = tmp_path / "placed.json"
     placed.write_text(json.dumps(_winning(report, "semmap@c0.3/nodoorways", "door")))
+    policy = tmp_path / "policy.json"
+    policy.write_text(json.dumps(_winning(report, "semmap@c0.3/door.max_length_m=2", "door")))
     oracle = tmp_path / "oracle.json"
     oracle.write_text(json.dumps({**report, "_run": {**report["_run"], "detector": "oracle"}}))
     presets = tmp_path / "presets.json"
@@ -297,6 +299,7 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
         ([str(dmin), str(models[0])], "minimum length"),
         ([str(bmin), str(models[0])], "benches' minimum length"),
         ([str(placed), str(models[0])], "placement at doorways"),
+        ([str(policy), str(models[0])], "registrar policy field"),
         ([str(sweep), str(models[0]), str(tmp_path / "missing.onnx")], "missing.onnx"),
         ([str(tmp_path / "none.json"), str(models[0])], "not a readable JSON report"),
     ]:
@@ -305,10 +308,10 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     assert [m.read_bytes() for m in models] == saved
     assert parse_variant("semmap@default") == {
         "conf": None, "confirm": None, "gate_m": None, "door_min_m": None, "bench_min_m": None, "doorways": None,
-        "miss_view_cos": None, "weak_conf": None}  # fmt: skip
+        "miss_view_cos": None, "weak_conf": None, "policy": ()}  # fmt: skip
     assert parse_variant("semmap@c0.4/5of8/g0.5/dmin0.6/bmin0.8/nodoorways/mv-1/w0.2") == {
         "conf": 0.4, "confirm": "5/8", "gate_m": 0.5, "door_min_m": 0.6, "bench_min_m": 0.8, "doorways": False,
-        "miss_view_cos": -1.0, "weak_conf": 0.2}
+        "miss_view_cos": -1.0, "weak_conf": 0.2, "policy": ()}
     assert parse_variant("semmap@doorways")["doorways"] is True
     with pytest.raises(Exception, match="not a semmap sweep variant"):
         parse_variant("semmap@x0.3")
