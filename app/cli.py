@@ -570,9 +570,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--sweep-policy", type=_policy_change, action="append", default=None,
                     metavar="CLASS.FIELD=V1,V2,...",
                     help="also run semmap with one class's registrar policy field at each of these values, e.g. "
-                         "rubbish_bin.max_length_m=0.6,0.9 or rubbish_bin.gate_m=0.2,0.3 (fields: gate_m, "
-                         "max_length_m, depth_prior_m, min_length_m; repeat the option to cross several), crossed "
-                         "with the others")
+                         "rubbish_bin.max_length_m=0.6,0.9 or all.confirm_total=0,8 (all: every class; fields: "
+                         "gate_m, max_length_m, depth_prior_m, min_length_m, confirm_total; repeat the option to "
+                         "cross several), crossed with the others")
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")

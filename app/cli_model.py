@@ -269,7 +269,8 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
         door_rule = v["door_min_m"] is not None or v["doorways"] is not None
         negative = v["miss_view_cos"] is not None or v["weak_conf"] is not None
         if (v["gate_m"] is not None or negative or (cls == "door" and door_rule)
-                or (cls == "bench" and v["bench_min_m"] is not None) or any(c == cls for c, _f, _v in v["policy"])):
+                or (cls == "bench" and v["bench_min_m"] is not None)
+                or any(c in (cls, "all") for c, _f, _v in v["policy"])):
             raise InputError(f"the best setting for {cls} ({name}) changes the association gate, the negative "
                              "evidence, the doors' or benches' minimum length, the doors' placement at doorways or "
                              "another registrar policy field, which a model file cannot store; sweep --sweep-conf "

@@ -131,32 +131,37 @@ class Variant:
         if self.miss_view_cos is not None:
             cfg = replace(cfg or RegistrarConfig(), miss_view_cos=self.miss_view_cos)
         for class_name, name, value in self.policy:
-            cfg = (cfg or RegistrarConfig()).with_policy(class_name, **{name: value})
+            base = cfg or RegistrarConfig()
+            changes = {name: value}
+            cfg = base.with_all_policies(**changes) if class_name == "all" else base.with_policy(class_name, **changes)
         return cfg
 
 
-POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m")
+POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total")
 """The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
 
 
 def parse_policy_change(text: str) -> list[tuple[str, str, float]]:
-    """``"rubbish_bin.max_length_m=0.6,0.9"`` -> one (class, field, value) per value; InputError for an unknown
-    class or field, a value that is no number, or one the policy refuses (e.g. a gate of 0)."""
+    """``"rubbish_bin.max_length_m=0.6,0.9"`` -> one (class, field, value) per value (class ``all``: every class, each
+    mapped on its own, so one sweep tunes all); InputError for an unknown class or field, a value that is no number,
+    or one the policy refuses (e.g. a gate of 0)."""
     head, sep, values = text.partition("=")
     class_name, dot, name = head.strip().partition(".")
     if not sep or not dot:
         raise InputError(f"expected CLASS.FIELD=V1,V2,... such as rubbish_bin.max_length_m=0.6,0.9, got {text!r}")
-    if class_name not in CLASSES:
-        raise InputError(f"unknown class {class_name!r} in {text!r}; known classes: {', '.join(CLASSES)}")
+    if class_name not in (*CLASSES, "all"):
+        raise InputError(f"unknown class {class_name!r} in {text!r}; known classes: {', '.join(CLASSES)} (or all)")
     if name not in POLICY_FIELDS:
         raise InputError(f"unknown policy field {name!r} in {text!r}; one of {', '.join(POLICY_FIELDS)}")
     out = []
     for v in values.split(","):
         try:
-            value = float(v)
+            value: float = int(v) if name == "confirm_total" else float(v)
         except ValueError:
-            raise InputError(f"{v.strip()!r} in {text!r} is not a number") from None
-        RegistrarConfig().with_policy(class_name, **{name: value})  # InputError for a value the policy refuses
+            kind = "a whole number" if name == "confirm_total" else "a number"
+            raise InputError(f"{v.strip()!r} in {text!r} is not {kind}") from None
+        base, changes = RegistrarConfig(), {name: value}  # InputError for a value the policy refuses:
+        base.with_all_policies(**changes) if class_name == "all" else base.with_policy(class_name, **changes)
         out.append((class_name, name, value))
     if not out:
         raise InputError(f"no values in {text!r}")

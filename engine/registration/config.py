@@ -30,10 +30,17 @@ class ClassPolicy:
     """A tentative track is confirmed only once the full extent of its points is at least this long
     (0: no condition). A door seen only as one jamb lies half a doorway from the door's centre; with
     this it waits, still tentative, for the rest of the doorway instead of becoming a misplaced landmark."""
+    confirm_total: int = 0
+    """Sparse confirmation (0: off): a tentative track is also confirmed once matched in this many frames in all,
+    and a weak detection (``Registrar.step(weak=...)``) lying on it keeps it from expiring (its M frames count from
+    the last strong or weak sighting). An object a detector scores near its class's threshold is detected in
+    scattered frames, rarely N of M in a row, while weak detections show it is still there."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.confirm_hits <= self.confirm_window):
             raise InputError(f"need 1 <= confirm_hits <= confirm_window, got {self.confirm_hits}/{self.confirm_window}")
+        if not 0 <= self.confirm_total <= 64:
+            raise InputError(f"confirm_total must be 0 (off) to 64, got {self.confirm_total}")
         if self.gate_m <= 0 or self.max_length_m <= 0:
             raise InputError(f"gate_m and max_length_m must be positive, got {self.gate_m}, {self.max_length_m}")
         if not 0 <= self.min_length_m < self.max_length_m:

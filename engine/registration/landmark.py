@@ -139,8 +139,8 @@ class Track:
         "landmark_id",
         "last_hit_frame",
         "last_seen_ns",
+        "last_weak_frame",
         "logodds",
-
         "min_width",
         "n_missed",
         "n_observations",
@@ -161,6 +161,8 @@ class Track:
         self.state = LandmarkState.TENTATIVE
         self.hits: deque[int] = deque(maxlen=64)
         self.last_hit_frame = frame_index
+        self.last_weak_frame = -1
+        """The last frame a weak detection lay on this tentative track (``ClassPolicy.confirm_total``)."""
         self.keys: NDArray[np.int64] = np.zeros(0, np.int64)
         self.sums: NDArray[np.float64] = np.zeros((0, 3))
         self.counts: NDArray[np.float64] = np.zeros(0)

@@ -161,8 +161,8 @@ class Registrar:
                 pol = cfg.policy(track.class_name)
                 if (
                     track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits
-                    and track.gate_fp.length >= pol.min_length_m
-                ):
+                    or 0 < pol.confirm_total <= track.n_observations
+                ) and track.gate_fp.length >= pol.min_length_m:
                     event = self._confirm(track, stamp_ns, frame)
                     if event is not None:
                         events.append(event)
@@ -184,11 +184,15 @@ class Registrar:
                 if event is not None:
                     events.append(event)
 
+        for obs in weak:  # sparse confirmation: a weakly seen tentative track lives on
+            if cfg.policy(obs.class_name).confirm_total:
+                for t in self._weakly_seen(obs, LandmarkState.TENTATIVE):
+                    t.last_weak_frame = frame
         alive: list[Track] = []
         for track in self._tracks:
             if track.state is LandmarkState.TENTATIVE:
                 window = cfg.policy(track.class_name).confirm_window
-                if frame - track.last_hit_frame >= window:
+                if frame - max(track.last_hit_frame, track.last_weak_frame) >= window:
                     self.stats["tracks_expired"] += 1
                     continue
             elif track.state is LandmarkState.RETIRED:
@@ -202,14 +206,14 @@ class Registrar:
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
         return events
 
-    def _weakly_seen(self, obs: Observation) -> list[Track]:
-        """Confirmed landmarks of ``obs``'s class within the class's gate of it (either centroid in the other's
-        footprint's gate, as in association)."""
+    def _weakly_seen(self, obs: Observation, state: LandmarkState = LandmarkState.CONFIRMED) -> list[Track]:
+        """Tracks in ``state`` (default: confirmed landmarks) of ``obs``'s class within the class's gate of it
+        (either centroid in the other's footprint's gate, as in association)."""
         gate = self.config.policy(obs.class_name).gate_m
         return [
             t
             for t in self._tracks
-            if t.state is LandmarkState.CONFIRMED and t.class_name == obs.class_name and _gate_distance(obs, t) <= gate
+            if t.state is state and t.class_name == obs.class_name and _gate_distance(obs, t) <= gate
         ]
 
     def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent | None:

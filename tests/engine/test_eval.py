@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from engine import Footprint, InputError, observation_from_points
+from engine.classes import CLASSES
 from engine.eval import (
     DistanceMethod,
     EvalConfig,
@@ -166,6 +167,8 @@ def test_policy_variants_name_parse_and_change_one_class() -> None:
     assert cfg is not None
     assert (cfg.policy("rubbish_bin").max_length_m, cfg.policy("rubbish_bin").gate_m) == (0.6, 0.2)
     assert cfg.policy("door") == RegistrarConfig().policy("door")  # other classes keep theirs
+    every = Variant.from_name("semmap@all.confirm_total=8").registrar_config()
+    assert every is not None and {every.policy(c).confirm_total for c in CLASSES} == {8}
     assert parse_policy_change("bench.min_length_m=0,0.8") == [
         ("bench", "min_length_m", 0.0),
         ("bench", "min_length_m", 0.8),
@@ -174,6 +177,8 @@ def test_policy_variants_name_parse_and_change_one_class() -> None:
         ("sofa.gate_m=1", "unknown class 'sofa'"),
         ("bench.confirm_hits=2", "unknown policy field"),
         ("bench.gate_m=wide", "not a number"),
+        ("all.confirm_total=2.5", "not a whole number"),
+        ("all.confirm_total=65", "confirm_total must be"),
         ("bench.gate_m=0", "must be positive"),
         ("bench=1", "expected CLASS.FIELD="),
     ]:

@@ -214,3 +214,28 @@ def test_a_weak_detection_on_a_landmark_is_no_miss() -> None:
     assert kept.landmarks()[0].n_observations == 6  # weak evidence adds no observation
     assert retired.landmarks() == [] and other.landmarks() == [] and away.landmarks() == []
     assert kept.tentative() == []  # nor does it start a track
+
+
+def test_sparse_confirmation_maps_a_bin_detected_in_scattered_frames() -> None:
+    """A bin detected strongly in every sixth frame only, weakly in the others: never 3 of 5, so the default rule
+    never maps it. With confirm_total 4 and the weak detections it is mapped on its fourth strong detection; without
+    the weak ones its track expires between detections and it is not; a weak detection of another class is no help."""
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    sparse = RegistrarConfig().with_policy("rubbish_bin", confirm_total=4)
+    plain, fed, starved, other = Registrar(), Registrar(sparse), Registrar(sparse), Registrar(sparse)
+    for k, T in enumerate(arc(24)):
+        stamp = k * 100_000_000
+        obs, view, _ = view_frame(world, T, stamp)
+        assert len(obs) == 1
+        strong, weak = (obs, []) if k % 6 == 0 else ([], obs)
+        plain.step(stamp, strong, view, weak=weak)
+        fed.step(stamp, strong, view, weak=weak)
+        starved.step(stamp, strong, view)
+        other.step(stamp, strong, view, weak=[replace(o, class_name="bench") for o in weak])
+        if k == 17:  # three strong detections so far
+            assert fed.landmarks() == [] and len(fed.tentative()) == 1
+    assert plain.landmarks() == [] and starved.landmarks() == [] and other.landmarks() == []
+    (lm,) = fed.landmarks()
+    assert lm.n_observations == 4 and math.dist(lm.position[:2], (3.0, 0.0)) < 0.1
+    with pytest.raises(InputError, match="confirm_total"):
+        RegistrarConfig().with_policy("rubbish_bin", confirm_total=65)
