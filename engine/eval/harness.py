@@ -69,7 +69,9 @@ class Variant:
     """Detections from this score up to their class's threshold are semmap's weak evidence (None: the run's
     ``weak_conf``; 1: none)."""
     policy: tuple[tuple[str, str, float], ...] = ()
-    """(class, :class:`ClassPolicy` field, value) changes, e.g. ``(("rubbish_bin", "max_length_m", 0.6),)``."""
+    """(class, :class:`ClassPolicy` field, value) changes, e.g. ``(("rubbish_bin", "max_length_m", 0.6),)``; class
+    ``all``: every class; class ``""``: a :class:`RegistrarConfig` field, e.g.
+    ``("", "class_conflict_overlap", 0.5)``."""
 
     @property
     def name(self) -> str:
@@ -82,7 +84,7 @@ class Variant:
             + ([] if self.doorways is None else ["doorways" if self.doorways else "nodoorways"])
             + ([f"mv{self.miss_view_cos:g}"] if self.miss_view_cos is not None else [])
             + ([f"w{self.weak_conf:g}"] if self.weak_conf is not None else [])
-            + [f"{c}.{f}={v:g}" for c, f, v in self.policy]
+            + [f"{c}.{f}={v:g}" if c else f"{f}={v:g}" for c, f, v in self.policy]
         )
         return "semmap@" + ("/".join(parts) or "default")
 
@@ -96,7 +98,7 @@ class Variant:
                 raise ValueError(name)
             for part in rest.split("/"):
                 rule = re.fullmatch(r"(\d+)of(\d+)", part)
-                change = re.fullmatch(r"([a-z_]+)\.([a-z_]+)=(.+)", part)
+                change = re.fullmatch(r"([a-z_]+\.)?([a-z_]+)=(.+)", part)
                 if change:
                     fields["policy"] = (*fields.get("policy", ()), parse_policy_change(part)[0])
                 elif rule:
@@ -131,14 +133,25 @@ class Variant:
         if self.miss_view_cos is not None:
             cfg = replace(cfg or RegistrarConfig(), miss_view_cos=self.miss_view_cos)
         for class_name, name, value in self.policy:
-            base = cfg or RegistrarConfig()
-            changes = {name: value}
-            cfg = base.with_all_policies(**changes) if class_name == "all" else base.with_policy(class_name, **changes)
+            cfg = _changed(cfg or RegistrarConfig(), class_name, name, value)
         return cfg
 
 
 POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total")
 """The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
+REGISTRAR_FIELDS = (
+    "class_conflict_overlap", "class_conflict_ratio", "merge_overlap", "miss_logodds", "retire_logodds",
+    "min_visible_fraction",
+)  # fmt: skip
+"""The :class:`RegistrarConfig` fields ``--sweep-policy FIELD=...`` (no class) may change."""
+
+
+def _changed(cfg: RegistrarConfig, class_name: str, name: str, value: float) -> RegistrarConfig:
+    if not class_name:
+        return replace(cfg, **{name: value})  # type: ignore[arg-type]
+    if class_name == "all":
+        return cfg.with_all_policies(**{name: value})
+    return cfg.with_policy(class_name, **{name: value})
 
 
 def parse_policy_change(text: str) -> list[tuple[str, str, float]]:
@@ -146,12 +159,16 @@ def parse_policy_change(text: str) -> list[tuple[str, str, float]]:
     mapped on its own, so one sweep tunes all); InputError for an unknown class or field, a value that is no number,
     or one the policy refuses (e.g. a gate of 0)."""
     head, sep, values = text.partition("=")
-    class_name, dot, name = head.strip().partition(".")
-    if not sep or not dot:
-        raise InputError(f"expected CLASS.FIELD=V1,V2,... such as rubbish_bin.max_length_m=0.6,0.9, got {text!r}")
-    if class_name not in (*CLASSES, "all"):
+    class_name, dot, name = head.strip().rpartition(".")
+    if not sep or not name:
+        raise InputError(f"expected [CLASS.]FIELD=V1,V2,... such as rubbish_bin.max_length_m=0.6,0.9, got {text!r}")
+    if not dot:
+        if name not in REGISTRAR_FIELDS:
+            raise InputError(f"unknown registrar field {name!r} in {text!r}; one of {', '.join(REGISTRAR_FIELDS)} "
+                             f"(or CLASS.FIELD with a field of {', '.join(POLICY_FIELDS)})")  # fmt: skip
+    elif class_name not in (*CLASSES, "all"):
         raise InputError(f"unknown class {class_name!r} in {text!r}; known classes: {', '.join(CLASSES)} (or all)")
-    if name not in POLICY_FIELDS:
+    elif name not in POLICY_FIELDS:
         raise InputError(f"unknown policy field {name!r} in {text!r}; one of {', '.join(POLICY_FIELDS)}")
     out = []
     for v in values.split(","):
@@ -160,8 +177,7 @@ def parse_policy_change(text: str) -> list[tuple[str, str, float]]:
         except ValueError:
             kind = "a whole number" if name == "confirm_total" else "a number"
             raise InputError(f"{v.strip()!r} in {text!r} is not {kind}") from None
-        base, changes = RegistrarConfig(), {name: value}  # InputError for a value the policy refuses:
-        base.with_all_policies(**changes) if class_name == "all" else base.with_policy(class_name, **changes)
+        _changed(RegistrarConfig(), class_name, name, value)  # InputError for a value the policy refuses
         out.append((class_name, name, value))
     if not out:
         raise InputError(f"no values in {text!r}")

@@ -146,6 +146,13 @@ class RegistrarConfig:
     merge_overlap: float = 0.5
     """A track about to be confirmed whose footprint lies this much (intersection over the smaller)
     inside a landmark of its class joins that landmark instead of becoming a duplicate."""
+    class_conflict_overlap: float = 0.0
+    """One object, two classes (0: off): a detector that calls one object by two names now and then makes two
+    landmarks in one place. When a landmark is seen, a landmark of another class whose footprint lies at least
+    this much (intersection over the smaller) inside its own, whose height range overlaps its own by at least half
+    the shorter one's, and which has at most 1/``class_conflict_ratio`` of its observations is retired."""
+    class_conflict_ratio: float = 2.0
+    """How many times the other class's observations the stronger landmark needs (``class_conflict_overlap``)."""
 
     def __post_init__(self) -> None:
         missing = [c for c in CLASSES if c not in self.policies]
@@ -157,6 +164,9 @@ class RegistrarConfig:
             raise InputError("need retire_logodds < 0 < max_logodds")
         if not -1 <= self.miss_view_cos < 1:
             raise InputError(f"miss_view_cos must be in [-1, 1), got {self.miss_view_cos}")
+        if not 0 <= self.class_conflict_overlap <= 1 or self.class_conflict_ratio < 1:
+            raise InputError(f"need 0 <= class_conflict_overlap <= 1 and class_conflict_ratio >= 1, got "
+                             f"{self.class_conflict_overlap}, {self.class_conflict_ratio}")  # fmt: skip
 
     def policy(self, class_name: str) -> ClassPolicy:
         return self.policies[class_name]

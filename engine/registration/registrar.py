@@ -100,6 +100,7 @@ class Registrar:
             "observations": 0,
             "tracks_started": 0,
             "tracks_expired": 0,
+            "class_conflicts": 0,
             "merged": 0,
             "suppressed": 0,
         }
@@ -184,6 +185,11 @@ class Registrar:
                 if event is not None:
                     events.append(event)
 
+        if cfg.class_conflict_overlap > 0:
+            seen = [self._tracks[j] for _i, j in pairs]
+            seen += self._tracks[len(self._tracks) - (len(observations) - len(matched_obs)) :]  # started this frame
+            events += self._class_conflicts(seen, stamp_ns, frame)
+
         for obs in weak:  # sparse confirmation: a weakly seen tentative track lives on
             if cfg.policy(obs.class_name).confirm_total:
                 for t in self._weakly_seen(obs, LandmarkState.TENTATIVE):
@@ -204,6 +210,38 @@ class Registrar:
             for obs in weak:
                 matched_tracks.update(id(t) for t in self._weakly_seen(obs))
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
+        return events
+
+    def _class_conflicts(self, seen: Sequence[Track], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
+        """Retire the landmarks of another class that the confirmed landmarks in ``seen`` show to be the same
+        object under a name the detector gave it less often (``RegistrarConfig.class_conflict_overlap``)."""
+        cfg = self.config
+        events: list[LandmarkEvent] = []
+        for track in seen:
+            if track.state is not LandmarkState.CONFIRMED:
+                continue
+            fp = track.footprint
+            for other in list(self._tracks):
+                if (
+                    other.state is not LandmarkState.CONFIRMED
+                    or other.class_name == track.class_name
+                    or other.pinned
+                    or other.n_observations * cfg.class_conflict_ratio > track.n_observations
+                ):
+                    continue
+                ofp = other.footprint
+                if math.hypot(fp.cx - ofp.cx, fp.cy - ofp.cy) > (fp.length + ofp.length) / 2:
+                    continue
+                shorter = min(track.z_max - track.z_min, other.z_max - other.z_min)
+                common = min(track.z_max, other.z_max) - max(track.z_min, other.z_min)
+                if common < 0.5 * shorter or fp.io_min(ofp) < cfg.class_conflict_overlap:
+                    continue
+                other.state = LandmarkState.RETIRED
+                self._tracks.remove(other)
+                self._retired.append(other)
+                self.stats["class_conflicts"] += 1
+                snap = self._snapshot(other)
+                events.append(LandmarkEvent(EventKind.RETIRED, snap, stamp_ns, frame, "class_conflict"))
         return events
 
     def _weakly_seen(self, obs: Observation, state: LandmarkState = LandmarkState.CONFIRMED) -> list[Track]:

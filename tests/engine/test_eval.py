@@ -167,6 +167,10 @@ def test_policy_variants_name_parse_and_change_one_class() -> None:
     assert cfg is not None
     assert (cfg.policy("rubbish_bin").max_length_m, cfg.policy("rubbish_bin").gate_m) == (0.6, 0.2)
     assert cfg.policy("door") == RegistrarConfig().policy("door")  # other classes keep theirs
+    whole = Variant.from_name("semmap@class_conflict_overlap=0.5/all.confirm_total=8")
+    assert whole.policy == (("", "class_conflict_overlap", 0.5), ("all", "confirm_total", 8))
+    assert whole.name == "semmap@class_conflict_overlap=0.5/all.confirm_total=8"
+    assert (whole.registrar_config() or RegistrarConfig()).class_conflict_overlap == 0.5
     every = Variant.from_name("semmap@all.confirm_total=8").registrar_config()
     assert every is not None and {every.policy(c).confirm_total for c in CLASSES} == {8}
     assert parse_policy_change("bench.min_length_m=0,0.8") == [
@@ -180,7 +184,9 @@ def test_policy_variants_name_parse_and_change_one_class() -> None:
         ("all.confirm_total=2.5", "not a whole number"),
         ("all.confirm_total=65", "confirm_total must be"),
         ("bench.gate_m=0", "must be positive"),
-        ("bench=1", "expected CLASS.FIELD="),
+        ("bench=1", "unknown registrar field 'bench'"),
+        ("=1", "such as rubbish_bin"),
+        ("class_conflict_ratio=0.5", "class_conflict_ratio >= 1"),
     ]:
         with pytest.raises(InputError, match=message):
             parse_policy_change(bad)

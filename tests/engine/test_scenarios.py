@@ -239,3 +239,38 @@ def test_sparse_confirmation_maps_a_bin_detected_in_scattered_frames() -> None:
     assert lm.n_observations == 4 and math.dist(lm.position[:2], (3.0, 0.0)) < 0.1
     with pytest.raises(InputError, match="confirm_total"):
         RegistrarConfig().with_policy("rubbish_bin", confirm_total=65)
+
+
+def test_one_object_under_two_names_keeps_the_name_it_is_given_most() -> None:
+    """A bin seen 12 frames as a bin, then 4 frames the detector calls it a fire extinguisher (a landmark of its
+    own), then as a bin again: with class_conflict_overlap the extinguisher landmark is retired when the bin is seen
+    again; without it both stay. An extinguisher 1 m away, or one seen as often as the bin, is another object."""
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    rule = replace(RegistrarConfig(), class_conflict_overlap=0.5)
+    on, off, away, even = Registrar(rule), Registrar(), Registrar(rule), Registrar(rule)
+    for reg in (on, off, away):
+        drive(reg, world, arc(12))
+    drive(even, world, arc(4))
+    events: dict[int, list] = {id(r): [] for r in (on, off, away, even)}
+    for k, T in enumerate(arc(4, x0=0.3)):
+        stamp = 2 * 10**9 + k * 100_000_000
+        obs, view, _ = view_frame(world, T, stamp)
+        ext = [replace(o, class_name="fire_extinguisher") for o in obs]
+        for reg in (on, off, even):
+            reg.step(stamp, ext, view)
+        away.step(stamp, [_shifted(o, 1.0) for o in ext], view)
+    for reg in (on, off, away, even):
+        assert sorted(lm.class_name for lm in reg.landmarks()) == ["fire_extinguisher", "rubbish_bin"]
+    for k, T in enumerate(arc(3, x0=0.5)):
+        stamp = 3 * 10**9 + k * 100_000_000
+        obs, view, _ = view_frame(world, T, stamp)
+        for reg in (on, off, away, even):
+            events[id(reg)] += reg.step(stamp, obs, view)
+    assert [lm.class_name for lm in on.landmarks()] == ["rubbish_bin"]
+    (gone,) = [e for e in events[id(on)] if e.kind is EventKind.RETIRED]
+    assert gone.reason == "class_conflict" and gone.landmark.class_name == "fire_extinguisher"
+    assert on.stats["class_conflicts"] == 1
+    for reg in (off, away, even):
+        assert sorted(lm.class_name for lm in reg.landmarks()) == ["fire_extinguisher", "rubbish_bin"]
+    with pytest.raises(InputError, match="class_conflict"):
+        replace(RegistrarConfig(), class_conflict_ratio=0.5)
