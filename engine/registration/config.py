@@ -147,11 +147,15 @@ class RegistrarConfig:
     """A track about to be confirmed whose footprint lies this much (intersection over the smaller)
     inside a landmark of its class joins that landmark instead of becoming a duplicate."""
     class_conflict_overlap: float = 0.0
-    """One object, two classes (0: off): a detector that calls one object by two names now and then makes two
-    landmarks in one place. When a landmark is seen, a landmark of another class whose footprint lies at least
-    this much (intersection over the smaller) inside its own, whose height range overlaps its own by at least half
-    the shorter one's, and which has at most 1/``class_conflict_ratio`` of its observations is retired."""
-    class_conflict_ratio: float = 2.0
+    """One object, two classes (0: off, the default): a detector that calls one object by two names now and then
+    makes two landmarks in one place. When a landmark is seen, a landmark of another class whose footprint lies at
+    least this much (intersection over the smaller) inside its own, whose height range overlaps its own by at least
+    half the shorter one's, and which has at most 1/``class_conflict_ratio`` of its observations is retired.
+    Measured on simulated buildings 6-15 (7-bit INT8 MS-YOLO, session 11): F1 0.972 -> 0.973 (one false bin fewer)
+    at overlap 0.7-0.9 with ratio 3; ratios 1-2 also retired true objects (0.968-0.971), 4-6 changed nothing; on 1-5
+    0.8 / 3 changed nothing. Off by default: one object is thin evidence, and real buildings put different objects
+    in one place (an extinguisher inside a hose cabinet), which the simulator does not."""
+    class_conflict_ratio: float = 3.0
     """How many times the other class's observations the stronger landmark needs (``class_conflict_overlap``)."""
 
     def __post_init__(self) -> None:

@@ -246,7 +246,8 @@ def test_one_object_under_two_names_keeps_the_name_it_is_given_most() -> None:
     own), then as a bin again: with class_conflict_overlap the extinguisher landmark is retired when the bin is seen
     again; without it both stay. An extinguisher 1 m away, or one seen as often as the bin, is another object."""
     world = [WALL, bin_at(3.0, 0.0, 1)]
-    rule = replace(RegistrarConfig(), class_conflict_overlap=0.5)
+    assert RegistrarConfig().class_conflict_overlap == 0  # off by default
+    rule = replace(RegistrarConfig(), class_conflict_overlap=0.8)
     on, off, away, even = Registrar(rule), Registrar(), Registrar(rule), Registrar(rule)
     for reg in (on, off, away):
         drive(reg, world, arc(12))
