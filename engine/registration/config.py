@@ -81,11 +81,12 @@ _GATE = {"door": 1.2}
 # (the simulator's are 1.2-2.0 m long); a chair taken for a bench is 0.4-0.6 m. Chosen on simulated buildings
 # 6-10 (7-bit INT8 MS-YOLO: F1 0.952 -> 0.956 at 0.8 and 1.0 m, one chair fewer, no bench lost; 0.6 m changed
 # nothing), never on the reported buildings 1-5, whose error listing (chairs taken for benches) prompted it.
-# A door is a doorway's width: a track's points spanning less than 0.65 m (here: the full extent, not the robust fit)
-# wait for the rest of it. Chosen on buildings 6-15 (7-bit INT8 MS-YOLO with weak evidence and the session-10
-# thresholds: door F1 0.966 -> 0.974, two landmarks fewer, none of them true; 0.4-0.6 m changed nothing, 0.7-1.0 m
-# also lost one true door: 0.970), never on 1-5. Session 7 (before doors were placed at doorways) found no gain.
-_MIN_LENGTH = {"bench": 0.8, "door": 0.65}
+# A door is a doorway's width: a door track whose points span less than 0.7 m waits for the rest of it, unless the
+# occupancy map shows a doorway at least that wide where it lies (a door seen as one jamb is as wide as its doorway;
+# a bin taken for a door is not). Chosen on buildings 6-15 (7-bit INT8 MS-YOLO with weak evidence and the session-10
+# thresholds: door F1 0.966 -> 0.974 at 0.65-0.8 m, the two door landmarks on bins gone, no true door lost; 0.5 m
+# changed nothing, 1.0 m lost a true door), never on 1-5. Session 7 (before doorways) found no gain at 0.4-0.8 m.
+_MIN_LENGTH = {"bench": 0.8, "door": 0.7}
 
 WEAK_CONF = 0.2
 """Detections from this score up to their class's threshold are the registrar's weak evidence: a confirmed

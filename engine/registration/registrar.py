@@ -163,7 +163,7 @@ class Registrar:
                 if (
                     track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits
                     or 0 < pol.confirm_total <= track.n_observations
-                ) and track.gate_fp.length >= pol.min_length_m:
+                ) and self._long_enough(track, pol.min_length_m):
                     event = self._confirm(track, stamp_ns, frame)
                     if event is not None:
                         events.append(event)
@@ -180,7 +180,7 @@ class Registrar:
             matched_tracks.add(id(track))
             self._tracks.append(track)
             pol = cfg.policy(track.class_name)
-            if pol.confirm_hits <= 1 and track.gate_fp.length >= pol.min_length_m:
+            if pol.confirm_hits <= 1 and self._long_enough(track, pol.min_length_m):
                 event = self._confirm(track, stamp_ns, frame)
                 if event is not None:
                     events.append(event)
@@ -211,6 +211,15 @@ class Registrar:
                 matched_tracks.update(id(t) for t in self._weakly_seen(obs))
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
         return events
+
+    def _long_enough(self, track: Track, min_length_m: float) -> bool:
+        """``ClassPolicy.min_length_m``: the track's points span that far, or (a door) the doorway of the occupancy
+        map it lies at does: a door seen as one jamb is as wide as its doorway, a door-like thing off any doorway
+        (a bin taken for a door) is only as wide as its points."""
+        if track.gate_fp.length >= min_length_m:
+            return True
+        place = self._doorway(track)
+        return place is not None and place.length >= min_length_m
 
     def _class_conflicts(self, seen: Sequence[Track], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
         """Retire the landmarks of another class that the confirmed landmarks in ``seen`` show to be the same

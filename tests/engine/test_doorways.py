@@ -88,17 +88,22 @@ def _jamb(x: float, stamp: int):  # type: ignore[no-untyped-def]
 
 
 def test_the_registrar_places_doors_at_the_doorway_and_joins_its_two_jambs(doorways: Doorways) -> None:
-    # A door gate too small to join the jambs: without the map each becomes a landmark half a doorway off.
+    # A door gate too small to join the jambs: without the map and with no minimum length each becomes a landmark
+    # half a doorway off; with the default minimum (0.7 m) neither is confirmed; at the doorway both are one door.
     cfg = RegistrarConfig().with_policy("door", gate_m=0.3)
-    plain, placed = Registrar(cfg), Registrar(cfg, doorways)
+    plain, waiting = Registrar(cfg.with_policy("door", min_length_m=0.0)), Registrar(cfg)
+    placed = Registrar(cfg, doorways)
     created = []
     for k in range(6):
         plain.step(k, [_jamb(2.95, k)])
+        waiting.step(k, [_jamb(2.95, k)])
         created += [e for e in placed.step(k, [_jamb(2.95, k)]) if e.kind.value == "created"]
     for k in range(6, 12):
         plain.step(k, [_jamb(4.05, k)])
+        waiting.step(k, [_jamb(4.05, k)])
         placed.step(k, [_jamb(4.05, k)])
     assert np.allclose(sorted(lm.footprint.cx for lm in plain.landmarks()), [2.95, 4.05], atol=0.03)
+    assert waiting.landmarks() == []
     (door,) = placed.landmarks()
     assert _near(door.footprint, 3.5, 0.0) and door.centroid[:2] == (door.footprint.cx, door.footprint.cy)
     assert len(created) == 1 and _near(created[0].landmark.footprint, 3.5, 0.0)  # the event carries it too

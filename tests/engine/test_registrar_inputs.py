@@ -67,8 +67,9 @@ def _jamb(x: float, stamp: int):  # type: ignore[no-untyped-def]
 
 
 def test_a_door_with_a_minimum_length_waits_for_the_rest_of_its_doorway() -> None:
-    plain = Registrar()
-    waiting = Registrar(RegistrarConfig().with_policy("door", min_length_m=0.6))
+    assert RegistrarConfig().policy("door").min_length_m == 0.7  # the default since session 11
+    plain = Registrar(RegistrarConfig().with_policy("door", min_length_m=0.0))
+    waiting = Registrar()
     for r in (plain, waiting):
         for k in range(6):  # only the west jamb is in view: a misplaced landmark, or a track that waits
             r.step(k, [_jamb(0.0, k)])
