@@ -150,8 +150,10 @@ class Registrar:
         pairs = self._associate(observations)
         matched_tracks: set[int] = set()
         matched_obs: set[int] = set()
+        seen: list[Track] = []  # the tracks an observation matched or started this frame
         for i, j in pairs:
             track, obs = self._tracks[j], observations[i]
+            seen.append(track)
             matched_tracks.add(id(track))
             matched_obs.add(i)
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
@@ -178,6 +180,7 @@ class Registrar:
             track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
             track.add_observation(obs, cfg.voxel_m, cfg.max_points)
             matched_tracks.add(id(track))
+            seen.append(track)
             self._tracks.append(track)
             pol = cfg.policy(track.class_name)
             if pol.confirm_hits <= 1 and self._long_enough(track, pol.min_length_m):
@@ -186,8 +189,6 @@ class Registrar:
                     events.append(event)
 
         if cfg.class_conflict_overlap > 0:
-            seen = [self._tracks[j] for _i, j in pairs]
-            seen += self._tracks[len(self._tracks) - (len(observations) - len(matched_obs)) :]  # started this frame
             events += self._class_conflicts(seen, stamp_ns, frame)
 
         for obs in weak:  # sparse confirmation: a weakly seen tentative track lives on
