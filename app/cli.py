@@ -317,6 +317,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
             errors=args.errors, doorways=not args.no_doorways, cache=args.cache,
             weak_conf=WEAK_CONF if args.weak_conf is None else args.weak_conf,
+            exclusive_masks=not args.overlapping_masks,
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
@@ -578,6 +579,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")
+    ev.add_argument("--overlapping-masks", action="store_true",
+                    help="the model's masks of one class may share pixels, as ultralytics' do (default: each pixel "
+                         "goes to the detection with the highest mask logit there, so two objects side by side "
+                         "are not each seen with part of the other)")
     ev.add_argument("--errors", action="store_true",
                     help="list semmap's wrong landmarks and missed objects with their likeliest causes "
                          "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "

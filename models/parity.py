@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
 
     model, image = args
     bgr = cv2.imread(image)
-    det = OnnxDetector(model, threads=2, conf=0.25, iou=0.7)
+    det = OnnxDetector(model, threads=2, conf=0.25, iou=0.7, exclusive_masks=False)  # ultralytics lets masks overlap
     r = YOLO(model, task="segment").predict(bgr, imgsz=det.input_size, conf=0.25, iou=0.7, verbose=False,
                                             retina_masks=True)[0]
     ub, uc, us = r.boxes.xyxy.numpy(), r.boxes.cls.numpy().astype(int), r.boxes.conf.numpy()

@@ -104,7 +104,12 @@ def nms_class_aware(xyxy: F32, scores: F32, class_ids: NDArray[np.intp], iou: fl
 
 
 def masks_from_prototypes(
-    coefficients: F32, prototypes: F32, xyxy_input: F32, lb: Letterbox, input_size: int
+    coefficients: F32,
+    prototypes: F32,
+    xyxy_input: F32,
+    lb: Letterbox,
+    input_size: int,
+    class_ids: NDArray[np.intp] | None = None,
 ) -> NDArray[np.bool_]:
     """Instance masks at the original image's resolution.
 
@@ -112,6 +117,11 @@ def masks_from_prototypes(
     grid; each is cut to the un-padded image area, resized (bilinear) to (height, width), thresholded at
     logit 0 (probability 0.5) and cropped to its box (``xyxy_input`` (n, 4), model-input pixels), as
     ultralytics does. Returns bool (n, height, width).
+
+    ``class_ids`` (n,): masks of one class become exclusive, each pixel kept only by the detection whose box holds
+    it with the highest logit (the lower index on a tie). Two objects side by side are each seen in a mask of its
+    own plus one that spans both; without this, every mask also holds a fifth to a half of the neighbour, and the
+    points of both become one landmark.
     """
     n = len(coefficients)
     out = np.zeros((n, lb.height, lb.width), dtype=bool)
@@ -129,12 +139,14 @@ def masks_from_prototypes(
     sx, sy = (x1 - x0) / lb.width, (y1 - y0) / lb.height
     M = np.array([[sx, 0, x0 + 0.5 * sx - 0.5], [0, sy, y0 + 0.5 * sy - 0.5]], dtype=np.float64)
     boxes = _boxes_to_image(xyxy_input, lb)
+    rois: list[tuple[int, int, int, int, F32] | None] = []
     for i in range(n):
         bx0, by0, bx1, by1 = boxes[i]
         c0, r0 = int(np.floor(bx0)), int(np.floor(by0))
         c1, r1 = int(np.ceil(bx1)), int(np.ceil(by1))
         c0, r0, c1, r1 = max(c0, 0), max(r0, 0), min(c1, lb.width), min(r1, lb.height)
         if c1 <= c0 or r1 <= r0:
+            rois.append(None)
             continue
         Mi = M.copy()
         Mi[:, 2] += Mi[:, :2] @ np.array([c0, r0], dtype=np.float64)
@@ -147,7 +159,34 @@ def masks_from_prototypes(
         rows = np.arange(r0, r1) + 0.5
         inside = ((rows >= by0) & (rows < by1))[:, None] & ((cols >= bx0) & (cols < bx1))[None, :]
         out[i, r0:r1, c0:c1] = (roi > 0) & inside
+        # outside the box a logit never wins a pixel
+        rois.append((c0, r0, c1, r1, np.where(inside, roi, -np.inf).astype(np.float32)))
+    if class_ids is not None:
+        _exclusive(out, rois, np.asarray(class_ids))
     return out
+
+
+def _exclusive(masks: NDArray[np.bool_], rois: Sequence[tuple[int, int, int, int, F32] | None],
+               class_ids: NDArray[np.intp]) -> None:
+    """In place: where two same-class boxes overlap, a pixel stays only in the mask with the higher logit there
+    (the lower index on a tie). Judged on the logits before any pixel is taken away, so order does not matter."""
+    keep = masks.copy()
+    for i, a in enumerate(rois):
+        if a is None:
+            continue
+        for j in range(i + 1, len(rois)):
+            b = rois[j]
+            if b is None or class_ids[j] != class_ids[i]:
+                continue
+            c0, r0 = max(a[0], b[0]), max(a[1], b[1])
+            c1, r1 = min(a[2], b[2]), min(a[3], b[3])
+            if c1 <= c0 or r1 <= r0:
+                continue
+            la = a[4][r0 - a[1]:r1 - a[1], c0 - a[0]:c1 - a[0]]
+            lb_ = b[4][r0 - b[1]:r1 - b[1], c0 - b[0]:c1 - b[0]]
+            keep[i, r0:r1, c0:c1] &= la >= lb_
+            keep[j, r0:r1, c0:c1] &= lb_ > la
+    masks &= keep
 
 
 def _boxes_to_image(xyxy_input: F32, lb: Letterbox) -> F32:
@@ -168,6 +207,12 @@ class RawDetections:
     scores: F32  # (n,)
     class_ids: NDArray[np.intp]  # (n,)
     coefficients: F32  # (n, nm)
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    def __getitem__(self, index: NDArray[np.intp] | NDArray[np.bool_]) -> RawDetections:
+        return RawDetections(self.xyxy[index], self.scores[index], self.class_ids[index], self.coefficients[index])
 
 
 def decode(
@@ -248,6 +293,8 @@ def _metadata_imgsz(meta: Mapping[str, str], input_shape: Sequence[Any]) -> int:
 
 
 DEFAULT_CONF = 0.25
+EXCLUSIVE_MIN_SCORE = 0.25
+"""Detections from this score up share their class's pixels out (``OnnxDetector(exclusive_masks=True)``)."""
 """Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
 
 
@@ -303,7 +350,8 @@ class OnnxDetector:
     15.3 ms for MS-YOLO INT8 at 320 on 2 cores, and no CPU burnt between frames; ``conf`` is
     the minimum class score (None: the model's tuned ``semmap_conf`` metadata, else 0.25), ``iou`` the
     same-class NMS overlap, ``max_det`` the most instances kept; ``rules=False`` ignores the model's tuned
-    registrar rules (``semmap_confirm``, see ``class_confirm``).
+    registrar rules (``semmap_confirm``, see ``class_confirm``); ``exclusive_masks=False`` lets masks of one
+    class overlap, as ultralytics' do (see :func:`masks_from_prototypes`).
     Raises :class:`engine.errors.ModelError` for a missing, corrupt or wrongly shaped model.
     """
 
@@ -316,12 +364,15 @@ class OnnxDetector:
         max_det: int = 100,
         spin: bool = False,
         rules: bool = True,
+        exclusive_masks: bool = True,
     ) -> None:
         if threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
         if (conf is not None and not 0.0 <= conf <= 1.0) or not 0.0 <= iou <= 1.0:
             raise InputError(f"conf and iou must be in [0, 1], got conf={conf}, iou={iou}")
         self.iou, self.max_det = iou, max_det
+        self.exclusive_masks = exclusive_masks
+        """Same-class masks share no pixel (see :func:`masks_from_prototypes`); False: ultralytics' masks."""
         p = Path(path)
         if not p.is_file():
             raise ModelError(f"detector model: expected an .onnx file, {str(p)!r} does not exist")
@@ -438,10 +489,28 @@ class OnnxDetector:
     def _detect(self, image: NDArray[np.uint8], thr: float | list[float]) -> Detections:
         x, lb = self.preprocess(image)
         out0, protos = self.run(x)
-        raw = decode(out0, len(self.class_names), thr, self.iou, self.max_det)
-        if len(raw.scores) == 0:
+        nc = len(self.class_names)
+        need = np.broadcast_to(np.asarray(thr, dtype=np.float32), (nc,))
+        # Exclusive masks are shared out among every detection from EXCLUSIVE_MIN_SCORE up, whatever this call's
+        # thresholds: a mask is then the same in every call (the service's, an eval's cached at a lower score).
+        floor = np.minimum(need, np.float32(EXCLUSIVE_MIN_SCORE)) if self.exclusive_masks else need
+        raw = decode(out0, nc, floor, self.iou, self.max_det)
+        wanted = raw.scores >= need[raw.class_ids]
+        if self.exclusive_masks and not wanted.all():
+            # those below the thresholds only matter where a wanted one of their class overlaps them
+            overlap = box_iou_batch(raw.xyxy, raw.xyxy[wanted]) > 0
+            same = raw.class_ids[:, None] == raw.class_ids[wanted][None, :]
+            raw = raw[wanted | (overlap & same).any(axis=1)]
+            wanted = raw.scores >= need[raw.class_ids]
+        if not wanted.any():
             return Detections.empty(lb.height, lb.width)
-        masks = masks_from_prototypes(raw.coefficients, protos[0], raw.xyxy, lb, self.input_size)
+        compete = None
+        if self.exclusive_masks:  # a detection below the floor competes with none (an id no other has)
+            compete = np.where(raw.scores >= np.float32(EXCLUSIVE_MIN_SCORE), raw.class_ids, -1 - np.arange(len(raw)))
+        masks = masks_from_prototypes(raw.coefficients, protos[0], raw.xyxy, lb, self.input_size, compete)
+        if not wanted.all():
+            keep = np.flatnonzero(wanted)
+            raw, masks = raw[keep], masks[keep]
         return Detections(
             tuple(self.class_names[i] for i in raw.class_ids),
             np.clip(raw.scores, 0.0, 1.0).astype(np.float32),
@@ -520,6 +589,10 @@ def saturation_risk(metadata: Mapping[str, str], cpuinfo: str | None = None) -> 
     return cpu_has_vnni(cpuinfo) is False
 
 
-def load_detector(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> OnnxDetector:
+def load_detector(
+    path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False, exclusive_masks: bool = True
+) -> OnnxDetector:
     """The detector the service and ``semmap eval --detector model|PATH.onnx`` run."""
-    return OnnxDetector(resolve_model_path(str(path)), threads=threads, conf=conf, spin=spin)
+    return OnnxDetector(
+        resolve_model_path(str(path)), threads=threads, conf=conf, spin=spin, exclusive_masks=exclusive_masks
+    )

@@ -222,11 +222,15 @@ class FrameCache:
 class DetectionCache:
     """One model's detections on one building's frames (inside the building's :class:`FrameCache` directory)."""
 
-    def __init__(self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int):
+    def __init__(
+        self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int,
+        exclusive_masks: bool = True,
+    ):
         self.sha = model_sha256(model_path)
         self.runtime = runtime_id()
         self.frames = frames
-        self.dir = frames.dir / f"det-{self.sha[:16]}"
+        self.exclusive_masks = exclusive_masks
+        self.dir = frames.dir / f"det-{self.sha[:16]}{'-excl' if exclusive_masks else ''}"
         self.model_path, self.conf, self.iou, self.max_det = str(model_path), conf, iou, max_det
 
     def usable(self) -> bool:
@@ -241,6 +245,7 @@ class DetectionCache:
             and float(meta.get("conf", 2.0)) <= self.conf + 1e-9
             and meta.get("iou") == self.iou
             and meta.get("max_det") == self.max_det
+            and bool(meta.get("exclusive_masks", False)) == self.exclusive_masks
         )
 
     def read(self, index: int, shape: tuple[int, int]) -> Detections:
@@ -276,6 +281,7 @@ class DetectionCache:
             meta = {
                 "sha256": self.sha, "model": self.model_path, "conf": self.conf, "iou": self.iou,
                 "max_det": self.max_det, "frames": frames, "runtime": self.runtime,
+                "exclusive_masks": self.exclusive_masks,
             }  # fmt: skip
             (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
             if not self.frames.complete:

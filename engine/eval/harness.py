@@ -215,6 +215,9 @@ class EvalConfig:
     cache: str | None = None
     """Directory for rendered frames and the model's detections (``engine.eval.cache``): written by the first
     run of a building, read back by later ones, which then only map and score (None: render and detect)."""
+    exclusive_masks: bool = True
+    """The model's masks of one class share no pixel (``OnnxDetector(exclusive_masks=...)``); False: they overlap,
+    as ultralytics' do (``--overlapping-masks``)."""
 
     def __post_init__(self) -> None:
         for c in [self.conf, self.weak_conf, *(x for v in self.variants for x in (v.conf, v.weak_conf))]:
@@ -310,7 +313,9 @@ def map_and_score(
     det_rng = np.random.default_rng([seed, 2])
     # Every method sees detections at or above its own threshold; the detector runs at the lowest one.
     # The base methods keep the model's own (possibly per-class) thresholds unless --conf replaces them.
-    model = None if cfg.detector == "oracle" else load_detector(cfg.detector, threads=1)
+    model = None
+    if cfg.detector != "oracle":
+        model = load_detector(cfg.detector, threads=1, exclusive_masks=cfg.exclusive_masks)
     own = copy.copy(model) if model is not None and cfg.conf is None else None  # the model's thresholds
     base_conf = cfg.conf if cfg.conf is not None else (model.conf if model is not None else 0.0)
     confs = [base_conf] * len(cfg.methods) + [v.conf if v.conf is not None else base_conf for v in cfg.variants]
@@ -326,7 +331,7 @@ def map_and_score(
     detect: Callable[[SimFrame], Detections] | None = None
     finish: Callable[[int], None] | None = None
     if model is not None and cache is not None:
-        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det)
+        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det, model.exclusive_masks)
         if dc.usable():
             detect = lambda f: dc.read(f.index, f.depth_m.shape)  # noqa: E731
         else:  # detect at the cache's threshold (or lower), so later runs with other thresholds can reuse it

@@ -44,8 +44,17 @@ def _prototypes() -> np.ndarray:
     return p
 
 
-def _model(path: Path, metadata: dict[str, str] | None = None, outputs: int = 2) -> Path:
-    """An ONNX graph with the YOLOv8-seg interface whose outputs are the constants above (+ 0 * mean(input))."""
+def _model(
+    path: Path,
+    metadata: dict[str, str] | None = None,
+    outputs: int = 2,
+    head: np.ndarray | None = None,
+    protos: np.ndarray | None = None,
+) -> Path:
+    """An ONNX graph with the YOLOv8-seg interface whose outputs are constants (+ 0 * mean(input)): by default
+    the ones above."""
+    head = _head_output() if head is None else head
+    protos = _prototypes() if protos is None else protos
     zero = helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])
     nodes = [
         helper.make_node("ReduceMean", ["images"], ["mean"], keepdims=0),
@@ -54,8 +63,8 @@ def _model(path: Path, metadata: dict[str, str] | None = None, outputs: int = 2)
         helper.make_node("Add", ["protos", "nothing"], ["output1"]),
     ]
     outs = [
-        helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 8, 5]),
-        helper.make_tensor_value_info("output1", TensorProto.FLOAT, [1, 2, S // 4, S // 4]),
+        helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(head.shape)),
+        helper.make_tensor_value_info("output1", TensorProto.FLOAT, list(protos.shape)),
     ][:outputs]
     graph = helper.make_graph(
         nodes,
@@ -64,8 +73,8 @@ def _model(path: Path, metadata: dict[str, str] | None = None, outputs: int = 2)
         outs,
         initializer=[
             zero,
-            numpy_helper.from_array(_head_output(), "head"),
-            numpy_helper.from_array(_prototypes(), "protos"),
+            numpy_helper.from_array(head.astype(np.float32), "head"),
+            numpy_helper.from_array(protos.astype(np.float32), "protos"),
         ],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
@@ -105,6 +114,75 @@ def test_mask_is_the_prototype_cut_to_its_box() -> None:
     want1[4:12, 5:13] = True  # prototype 1 is positive everywhere: the whole box
     np.testing.assert_array_equal(masks[0], want0)
     np.testing.assert_array_equal(masks[1], want1)
+
+
+def _ramps() -> np.ndarray:
+    """(2, 8, 8): prototype 0 falls from left to right (4 - column), prototype 1 rises (column - 2); both are
+    positive on columns 3, their logits equal at column 3."""
+    col = np.arange(S // 4, dtype=np.float32)[None, :].repeat(S // 4, 0)
+    return np.stack([4 - col, col - 2])
+
+
+def test_same_class_masks_share_no_pixel_each_goes_to_the_higher_logit() -> None:
+    lb = Letterbox(scale=1.0, pad_x=0, pad_y=0, width=S, height=S)
+    coef = np.eye(2, dtype=np.float32)
+    boxes = np.array([[0, 0, S, S], [0, 0, S, S]], np.float32)
+    both = masks_from_prototypes(coef, _ramps(), boxes, lb, S)
+    shared = both[0] & both[1]
+    assert shared.sum() > 0  # ultralytics' masks overlap on the middle columns
+    one = masks_from_prototypes(coef, _ramps(), boxes, lb, S, class_ids=np.array([0, 0]))
+    assert not (one[0] & one[1]).any()
+    np.testing.assert_array_equal(one[0] | one[1], both[0] | both[1])  # no pixel is lost, only given to one
+    # the logits on the frame's pixel centres: column x samples the prototype at (x + 0.5) / 4 - 0.5
+    x = (np.arange(S) + 0.5) / 4 - 0.5
+    first_wins = np.broadcast_to((4 - x) >= (x - 2), (S, S))
+    np.testing.assert_array_equal(one[0][shared], first_wins[shared])
+    np.testing.assert_array_equal(one[1][shared], ~first_wins[shared])
+    assert one[0][shared].any() and one[1][shared].any()
+    # other classes keep their overlap (a door and a bench may stand where one another's boxes are)
+    two = masks_from_prototypes(coef, _ramps(), boxes, lb, S, class_ids=np.array([0, 1]))
+    np.testing.assert_array_equal(two, both)
+
+
+def test_a_pixel_outside_a_box_is_never_lost_to_it() -> None:
+    lb = Letterbox(scale=1.0, pad_x=0, pad_y=0, width=S, height=S)
+    coef = np.array([[1, 0], [0, 1]], np.float32)
+    # detection 1 (prototype 1: +1 everywhere, higher than detection 0's ramp on the right) is boxed to the
+    # bottom half; detection 0 keeps its top half whole
+    boxes = np.array([[0, 0, S, S], [0, 16, S, S]], np.float32)
+    protos = np.stack([_ramps()[0] + 2, np.full((S // 4, S // 4), 3, np.float32)])
+    both = masks_from_prototypes(coef, protos, boxes, lb, S)
+    one = masks_from_prototypes(coef, protos, boxes, lb, S, class_ids=np.array([1, 1]))
+    np.testing.assert_array_equal(one[0][:16], both[0][:16])
+    assert both[0][16:].sum() > one[0][16:].sum() > 0  # below, detection 1 takes where its logit is higher
+    assert not (one[0] & one[1]).any()
+
+
+def test_exclusive_masks_do_not_depend_on_the_callers_threshold(tmp_path: Path) -> None:
+    # three doors over one another's boxes (IoU 0.6 at most: NMS keeps all): 0.9 on the falling ramp, 0.3 on
+    # the rising one, 0.2 (below EXCLUSIVE_MIN_SCORE) on the rising one too
+    anchors = [
+        [16, 16, 32, 32, 0.9, 0.0, 1, 0],
+        [22, 16, 20, 32, 0.3, 0.0, 0, 1],
+        [26, 16, 12, 32, 0.2, 0.0, 0, 1],
+    ]
+    head = np.asarray(anchors, np.float32).T[None]
+    path = _model(tmp_path / "ramps.onnx", head=head, protos=_ramps()[None])
+    frame = np.zeros((S, S, 3), np.uint8)
+    alone = OnnxDetector(path, conf=0.5)(frame)
+    assert alone.class_names == ("door",)
+    all3 = OnnxDetector(path, conf=0.1)(frame)
+    assert all3.scores.tolist() == pytest.approx([0.9, 0.3, 0.2])
+    # the 0.9 door's mask is the same whether the 0.3 door was asked for or not: it lost the right-hand
+    # columns to it either way
+    np.testing.assert_array_equal(alone.masks[0], all3.masks[0])
+    raw = OnnxDetector(path, conf=0.5, exclusive_masks=False)(frame)
+    assert raw.masks[0].sum() > alone.masks[0].sum() > 0
+    assert not (all3.masks[0] & all3.masks[1]).any()
+    # the 0.2 door takes nothing and keeps its own mask whole
+    raw3 = OnnxDetector(path, conf=0.1, exclusive_masks=False)(frame)
+    np.testing.assert_array_equal(all3.masks[2], raw3.masks[2])
+    assert (all3.masks[2] & all3.masks[1]).any()
 
 
 def test_letterbox_matches_ultralytics_arithmetic() -> None:

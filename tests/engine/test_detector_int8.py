@@ -61,7 +61,9 @@ def test_every_shipped_int8_file_has_7_bit_weights() -> None:
 
 @pytest.mark.parametrize("name", ["msyolo-320", "yolov8n-seg-320"])
 def test_shipped_int8_finds_what_fp32_finds_on_this_cpu(name: str, frames: list[np.ndarray]) -> None:
-    ref, q = OnnxDetector(WEIGHTS / f"{name}.onnx", conf=0.3), OnnxDetector(WEIGHTS / f"{name}-int8.onnx", conf=0.3)
+    # the network's own masks (exclusive ones share pixels out by small logit differences, a post-process this
+    # test is not about)
+    ref, q = (OnnxDetector(WEIGHTS / f"{name}{s}.onnx", conf=0.3, exclusive_masks=False) for s in ("", "-int8"))
     total, found = _matched(ref, q, frames)
     assert total >= 20, f"too few FP32 detections ({total}) to compare"
     assert found / total >= 0.9, f"INT8 matched only {found} of {total} FP32 detections (cpu_has_vnni={cpu_has_vnni()})"

@@ -121,9 +121,15 @@ def test_detections_cached_at_a_higher_threshold_are_not_used_for_a_lower_one(tm
     model = Path("models/weights/msyolo-320-int8.onnx")
     dc = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100)
     dc.dir.mkdir()
-    meta = {"sha256": dc.sha, "conf": 0.3, "iou": 0.7, "max_det": 100, "frames": FRAMES, "runtime": dc.runtime}
+    meta = {"sha256": dc.sha, "conf": 0.3, "iou": 0.7, "max_det": 100, "frames": FRAMES, "runtime": dc.runtime,
+            "exclusive_masks": True}  # fmt: skip
     (dc.dir / "meta.json").write_text(json.dumps(meta))
     assert dc.usable()
+    (dc.dir / "meta.json").write_text(json.dumps({**meta, "exclusive_masks": False}))
+    assert not dc.usable()  # overlapping masks are other detections
+    overlapping = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100, exclusive_masks=False)
+    assert overlapping.dir != dc.dir  # and live beside them
+    (dc.dir / "meta.json").write_text(json.dumps(meta))
     assert not DetectionCache(entry, model, conf=0.2, iou=0.7, max_det=100).usable()  # needs lower scores
     assert not DetectionCache(entry, model, conf=0.3, iou=0.5, max_det=100).usable()  # other NMS
     (dc.dir / "meta.json").write_text(json.dumps({**meta, "runtime": {**dc.runtime, "onnxruntime": "0.1"}}))
