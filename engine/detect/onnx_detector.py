@@ -295,6 +295,11 @@ def _metadata_imgsz(meta: Mapping[str, str], input_shape: Sequence[Any]) -> int:
 DEFAULT_CONF = 0.25
 EXCLUSIVE_MIN_SCORE = 0.25
 """Detections from this score up share their class's pixels out (``OnnxDetector(exclusive_masks=True)``)."""
+EXCLUSIVE_CLASSES = ("rubbish_bin", "fire_extinguisher", "fire_hydrant", "evacuation_box")
+"""The classes whose masks are exclusive: compact objects, which stand side by side. Doors and benches are long and
+detected in pieces (a jamb, half a bench) beside a detection of the whole: shared out, the whole would lose its
+middle to the pieces. Measured on simulated buildings 6-15 (session 12): exclusive masks for every class lost two
+benches there."""
 """Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
 
 
@@ -372,7 +377,8 @@ class OnnxDetector:
             raise InputError(f"conf and iou must be in [0, 1], got conf={conf}, iou={iou}")
         self.iou, self.max_det = iou, max_det
         self.exclusive_masks = exclusive_masks
-        """Same-class masks share no pixel (see :func:`masks_from_prototypes`); False: ultralytics' masks."""
+        """Same-class masks of the ``EXCLUSIVE_CLASSES`` share no pixel (see :func:`masks_from_prototypes`); False:
+        ultralytics' masks."""
         p = Path(path)
         if not p.is_file():
             raise ModelError(f"detector model: expected an .onnx file, {str(p)!r} does not exist")
@@ -404,6 +410,11 @@ class OnnxDetector:
                 "saturate here and detections will be worse than the model's; quantise it again with 7-bit weights "
                 "(semmap model export --from-onnx FP32.onnx --data DATASET --out OUT)", p)
         self.input_name = self.session.get_inputs()[0].name
+        self.exclusive_classes: tuple[str, ...] = (
+            tuple(c for c in self.class_names if c in EXCLUSIVE_CLASSES) if exclusive_masks else ()
+        )
+        """The model's classes whose masks are exclusive (none when ``exclusive_masks`` is False)."""
+        self._exclusive_ids = np.array([c in self.exclusive_classes for c in self.class_names], dtype=bool)
         self.conf: float = DEFAULT_CONF if conf is None else conf
         """Score threshold of classes without their own in ``class_conf``."""
         self.class_conf: dict[str, float] = {}
@@ -493,10 +504,11 @@ class OnnxDetector:
         need = np.broadcast_to(np.asarray(thr, dtype=np.float32), (nc,))
         # Exclusive masks are shared out among every detection from EXCLUSIVE_MIN_SCORE up, whatever this call's
         # thresholds: a mask is then the same in every call (the service's, an eval's cached at a lower score).
-        floor = np.minimum(need, np.float32(EXCLUSIVE_MIN_SCORE)) if self.exclusive_masks else need
+        exclusive = self._exclusive_ids
+        floor = np.where(exclusive, np.minimum(need, np.float32(EXCLUSIVE_MIN_SCORE)), need)
         raw = decode(out0, nc, floor, self.iou, self.max_det)
         wanted = raw.scores >= need[raw.class_ids]
-        if self.exclusive_masks and not wanted.all():
+        if not wanted.all():
             # those below the thresholds only matter where a wanted one of their class overlaps them
             overlap = box_iou_batch(raw.xyxy, raw.xyxy[wanted]) > 0
             same = raw.class_ids[:, None] == raw.class_ids[wanted][None, :]
@@ -505,8 +517,9 @@ class OnnxDetector:
         if not wanted.any():
             return Detections.empty(lb.height, lb.width)
         compete = None
-        if self.exclusive_masks:  # a detection below the floor competes with none (an id no other has)
-            compete = np.where(raw.scores >= np.float32(EXCLUSIVE_MIN_SCORE), raw.class_ids, -1 - np.arange(len(raw)))
+        if exclusive.any():  # a detection below the floor, or of another class, competes with none (an id of its own)
+            ok = exclusive[raw.class_ids] & (raw.scores >= np.float32(EXCLUSIVE_MIN_SCORE))
+            compete = np.where(ok, raw.class_ids, -1 - np.arange(len(raw)))
         masks = masks_from_prototypes(raw.coefficients, protos[0], raw.xyxy, lb, self.input_size, compete)
         if not wanted.all():
             keep = np.flatnonzero(wanted)

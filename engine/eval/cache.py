@@ -30,7 +30,7 @@ import json
 import os
 import shutil
 import zipfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -224,13 +224,15 @@ class DetectionCache:
 
     def __init__(
         self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int,
-        exclusive_masks: bool = True,
+        exclusive: Sequence[str] = (),
     ):
+        """``exclusive``: the classes whose masks the detector made exclusive (``OnnxDetector.exclusive_classes``)."""
         self.sha = model_sha256(model_path)
         self.runtime = runtime_id()
         self.frames = frames
-        self.exclusive_masks = exclusive_masks
-        self.dir = frames.dir / f"det-{self.sha[:16]}{'-excl' if exclusive_masks else ''}"
+        self.exclusive = sorted(exclusive)
+        tag = hashlib.sha256(",".join(self.exclusive).encode()).hexdigest()[:8] if self.exclusive else ""
+        self.dir = frames.dir / f"det-{self.sha[:16]}{'-excl' + tag if tag else ''}"
         self.model_path, self.conf, self.iou, self.max_det = str(model_path), conf, iou, max_det
 
     def usable(self) -> bool:
@@ -245,7 +247,7 @@ class DetectionCache:
             and float(meta.get("conf", 2.0)) <= self.conf + 1e-9
             and meta.get("iou") == self.iou
             and meta.get("max_det") == self.max_det
-            and bool(meta.get("exclusive_masks", False)) == self.exclusive_masks
+            and sorted(meta.get("exclusive_masks", [])) == self.exclusive
         )
 
     def read(self, index: int, shape: tuple[int, int]) -> Detections:
@@ -281,7 +283,7 @@ class DetectionCache:
             meta = {
                 "sha256": self.sha, "model": self.model_path, "conf": self.conf, "iou": self.iou,
                 "max_det": self.max_det, "frames": frames, "runtime": self.runtime,
-                "exclusive_masks": self.exclusive_masks,
+                "exclusive_masks": self.exclusive,
             }  # fmt: skip
             (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
             if not self.frames.complete:

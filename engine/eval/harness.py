@@ -137,7 +137,7 @@ class Variant:
         return cfg
 
 
-POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total")
+POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total", "apart_m")
 """The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
 REGISTRAR_FIELDS = (
     "class_conflict_overlap", "class_conflict_ratio", "merge_overlap", "miss_logodds", "retire_logodds",
@@ -216,8 +216,8 @@ class EvalConfig:
     """Directory for rendered frames and the model's detections (``engine.eval.cache``): written by the first
     run of a building, read back by later ones, which then only map and score (None: render and detect)."""
     exclusive_masks: bool = True
-    """The model's masks of one class share no pixel (``OnnxDetector(exclusive_masks=...)``); False: they overlap,
-    as ultralytics' do (``--overlapping-masks``)."""
+    """The model's masks of one class (of its ``EXCLUSIVE_CLASSES``) share no pixel (``OnnxDetector(exclusive_masks=
+    ...)``); False: they overlap, as ultralytics' do (``--overlapping-masks``)."""
 
     def __post_init__(self) -> None:
         for c in [self.conf, self.weak_conf, *(x for v in self.variants for x in (v.conf, v.weak_conf))]:
@@ -331,7 +331,7 @@ def map_and_score(
     detect: Callable[[SimFrame], Detections] | None = None
     finish: Callable[[int], None] | None = None
     if model is not None and cache is not None:
-        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det, model.exclusive_masks)
+        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det, model.exclusive_classes)
         if dc.usable():
             detect = lambda f: dc.read(f.index, f.depth_m.shape)  # noqa: E731
         else:  # detect at the cache's threshold (or lower), so later runs with other thresholds can reuse it

@@ -35,6 +35,12 @@ class ClassPolicy:
     and a weak detection (``Registrar.step(weak=...)``) lying on it keeps it from expiring (its M frames count from
     the last strong or weak sighting). An object a detector scores near its class's threshold is detected in
     scattered frames, rarely N of M in a row, while weak detections show it is still there."""
+    apart_m: float = 0.0
+    """Two objects side by side (0: off): two tracks matched in the same frame to observations whose centroids lie
+    at least this far apart, in ``APART_FRAMES`` frames or more, are two objects, and a track confirmed later is not
+    merged into the other as its duplicate. A detector's early masks of two bins side by side span both, so the
+    first landmark's footprint covers both, and every track of the second bin would otherwise join it. Shorter than
+    the class's objects: one object detected twice in a frame gives two observations closer than that."""
 
     def __post_init__(self) -> None:
         if not (1 <= self.confirm_hits <= self.confirm_window):
@@ -43,6 +49,8 @@ class ClassPolicy:
             raise InputError(f"confirm_total must be 0 (off) to 64, got {self.confirm_total}")
         if self.gate_m <= 0 or self.max_length_m <= 0:
             raise InputError(f"gate_m and max_length_m must be positive, got {self.gate_m}, {self.max_length_m}")
+        if not 0 <= self.apart_m < self.max_length_m:
+            raise InputError(f"need 0 <= apart_m < max_length_m, got {self.apart_m}, {self.max_length_m}")
         if not 0 <= self.min_length_m < self.max_length_m:
             raise InputError(f"need 0 <= min_length_m < max_length_m, got {self.min_length_m}, {self.max_length_m}")
 
@@ -88,6 +96,16 @@ _GATE = {"door": 1.2}
 # changed nothing, 1.0 m lost a true door), never on 1-5. Session 7 (before doorways) found no gain at 0.4-0.8 m.
 _MIN_LENGTH = {"bench": 0.8, "door": 0.7}
 
+# Two objects side by side (``ClassPolicy.apart_m``, default 0: off). Bins stand in pairs; the detector's early masks
+# of a pair span both (tracing building 6: every mask held a fifth to a half of the neighbour), the first landmark
+# covers both, and the second bin's tracks joined it as duplicates. Chosen on simulated buildings 6-15 with the
+# detector's exclusive masks (session 12: bin F1 0.903 -> 0.921 at 0.2-0.35 m, nothing else changed; 6-19: 0.886 ->
+# 0.899 at 0.25-0.3 m), never on 1-5. Extinguishers stand in pairs too, but 0.2-0.25 m changed nothing on 6-19.
+_APART = {"rubbish_bin": 0.3}
+
+APART_FRAMES = 2
+"""Frames in which two tracks must be seen apart (``ClassPolicy.apart_m``) before they are two objects."""
+
 WEAK_CONF = 0.2
 """Detections from this score up to their class's threshold are the registrar's weak evidence: a confirmed
 landmark of its class within the class's gate of one is not counted as missed (``Registrar.step(weak=...)``).
@@ -104,6 +122,7 @@ DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
             depth_prior_m=_DEPTH_PRIOR[name],
             gate_m=_GATE.get(name, 0.30),
             min_length_m=_MIN_LENGTH.get(name, 0.0),
+            apart_m=_APART.get(name, 0.0),
         )
         for name in CLASSES
     }

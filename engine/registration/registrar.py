@@ -28,7 +28,7 @@ from engine.classes import CLASSES
 from engine.errors import InputError
 from engine.footprint import MIN_SIDE_FOR_OVERLAP_M, Footprint
 from engine.observation import Observation, voxel_keys
-from engine.registration.config import RegistrarConfig
+from engine.registration.config import APART_FRAMES, RegistrarConfig
 from engine.registration.doorways import Doorways
 from engine.registration.landmark import EventKind, Landmark, LandmarkEvent, LandmarkState, Track
 from engine.transforms import F64, as_transform, invert_transform
@@ -92,6 +92,8 @@ class Registrar:
         self._tracks: list[Track] = []
         self._retired: list[Track] = []
         self._deleted: list[Track] = []
+        self._apart: dict[tuple[int, int], int] = {}
+        """(lower track id, higher): frames in which the two were matched to observations ``apart_m`` apart."""
         self._next_track_id = 1
         self._next_landmark_id = 1
         self.frame_index = 0
@@ -148,6 +150,9 @@ class Registrar:
         cfg = self.config
 
         pairs = self._associate(observations)
+        apart = any(cfg.policy(o.class_name).apart_m > 0 for o in observations)
+        if apart:  # before any is confirmed: this frame's sightings count already
+            self._note_apart([(self._tracks[j], observations[i]) for i, j in pairs])
         matched_tracks: set[int] = set()
         matched_obs: set[int] = set()
         seen: list[Track] = []  # the tracks an observation matched or started this frame
@@ -170,10 +175,12 @@ class Registrar:
                     if event is not None:
                         events.append(event)
 
+        started: list[tuple[Track, Observation]] = []
         for i, obs in enumerate(observations):
             if i in matched_obs:
                 continue
             track = Track(self._next_track_id, obs.class_name, frame, obs.stamp_ns)
+            started.append((track, obs))
             track.min_width = cfg.policy(obs.class_name).depth_prior_m
             self._next_track_id += 1
             self.stats["tracks_started"] += 1
@@ -187,6 +194,9 @@ class Registrar:
                 event = self._confirm(track, stamp_ns, frame)
                 if event is not None:
                     events.append(event)
+
+        if apart and started:  # the new tracks' pairs (a new track confirmed at once was checked without them)
+            self._note_apart([(self._tracks[j], observations[i]) for i, j in pairs] + started, len(pairs))
 
         if cfg.class_conflict_overlap > 0:
             events += self._class_conflicts(seen, stamp_ns, frame)
@@ -212,6 +222,29 @@ class Registrar:
                 matched_tracks.update(id(t) for t in self._weakly_seen(obs))
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
         return events
+
+    def _note_apart(self, sightings: Sequence[tuple[Track, Observation]], first_new: int = 0) -> None:
+        """Count the pairs of tracks matched in this frame to observations of their class at least the class's
+        ``apart_m`` apart (``sightings[first_new:]``: only pairs with one of those; the others were counted)."""
+        for b in range(max(first_new, 1), len(sightings)):
+            tb, ob = sightings[b]
+            far = self.config.policy(tb.class_name).apart_m
+            if far <= 0:
+                continue
+            for a in range(b):
+                ta, oa = sightings[a]
+                if ta.class_name != tb.class_name or ta is tb:
+                    continue
+                if math.hypot(float(oa.centroid[0] - ob.centroid[0]), float(oa.centroid[1] - ob.centroid[1])) >= far:
+                    key = (min(ta.track_id, tb.track_id), max(ta.track_id, tb.track_id))
+                    self._apart[key] = self._apart.get(key, 0) + 1
+        if len(self._apart) > 4096:  # forget pairs with a track that is gone
+            live = {t.track_id for t in self._tracks}
+            self._apart = {k: v for k, v in self._apart.items() if k[0] in live and k[1] in live}
+
+    def _seen_apart(self, a: Track, b: Track) -> bool:
+        key = (min(a.track_id, b.track_id), max(a.track_id, b.track_id))
+        return self._apart.get(key, 0) >= APART_FRAMES
 
     def _long_enough(self, track: Track, min_length_m: float) -> bool:
         """``ClassPolicy.min_length_m``: the track's points span that far, or (a door) the doorway of the occupancy
@@ -273,6 +306,13 @@ class Registrar:
             return None
         host = self._duplicate_of(track, self._tracks)
         if host is not None:
+            if self._apart:  # what was seen apart from the track was seen apart from the host it joins
+                for (x, y), n in list(self._apart.items()):
+                    if track.track_id in (x, y):
+                        other = y if x == track.track_id else x
+                        if other != host.track_id:
+                            key = (min(other, host.track_id), max(other, host.track_id))
+                            self._apart[key] = self._apart.get(key, 0) + n
             host.add_points(track.points(), float(track.counts.mean()), cfg.voxel_m, cfg.max_points)
             host.n_observations += track.n_observations
             host.score_sum += track.score_sum
@@ -325,7 +365,7 @@ class Registrar:
         for other in among:
             if other.state not in (LandmarkState.CONFIRMED, LandmarkState.DELETED):
                 continue
-            if other.class_name != track.class_name:
+            if other.class_name != track.class_name or (placed and self._seen_apart(track, other)):
                 continue
             overlap = mine.io_min(fp(other))
             if overlap >= best_overlap:

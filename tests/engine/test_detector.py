@@ -159,7 +159,7 @@ def test_a_pixel_outside_a_box_is_never_lost_to_it() -> None:
 
 
 def test_exclusive_masks_do_not_depend_on_the_callers_threshold(tmp_path: Path) -> None:
-    # three doors over one another's boxes (IoU 0.6 at most: NMS keeps all): 0.9 on the falling ramp, 0.3 on
+    # three bins over one another's boxes (IoU 0.6 at most: NMS keeps all): 0.9 on the falling ramp, 0.3 on
     # the rising one, 0.2 (below EXCLUSIVE_MIN_SCORE) on the rising one too
     anchors = [
         [16, 16, 32, 32, 0.9, 0.0, 1, 0],
@@ -167,22 +167,34 @@ def test_exclusive_masks_do_not_depend_on_the_callers_threshold(tmp_path: Path) 
         [26, 16, 12, 32, 0.2, 0.0, 0, 1],
     ]
     head = np.asarray(anchors, np.float32).T[None]
-    path = _model(tmp_path / "ramps.onnx", head=head, protos=_ramps()[None])
+    names = {"names": "{0: 'rubbish_bin', 1: 'bench'}", "imgsz": f"[{S}, {S}]"}  # bins: compact, exclusive
+    path = _model(tmp_path / "ramps.onnx", names, head=head, protos=_ramps()[None])
     frame = np.zeros((S, S, 3), np.uint8)
     alone = OnnxDetector(path, conf=0.5)(frame)
-    assert alone.class_names == ("door",)
+    assert alone.class_names == ("rubbish_bin",)
     all3 = OnnxDetector(path, conf=0.1)(frame)
     assert all3.scores.tolist() == pytest.approx([0.9, 0.3, 0.2])
-    # the 0.9 door's mask is the same whether the 0.3 door was asked for or not: it lost the right-hand
+    # the 0.9 bin's mask is the same whether the 0.3 bin was asked for or not: it lost the right-hand
     # columns to it either way
     np.testing.assert_array_equal(alone.masks[0], all3.masks[0])
     raw = OnnxDetector(path, conf=0.5, exclusive_masks=False)(frame)
     assert raw.masks[0].sum() > alone.masks[0].sum() > 0
     assert not (all3.masks[0] & all3.masks[1]).any()
-    # the 0.2 door takes nothing and keeps its own mask whole
+    # the 0.2 bin takes nothing and keeps its own mask whole
     raw3 = OnnxDetector(path, conf=0.1, exclusive_masks=False)(frame)
     np.testing.assert_array_equal(all3.masks[2], raw3.masks[2])
     assert (all3.masks[2] & all3.masks[1]).any()
+
+
+def test_doors_and_benches_keep_overlapping_masks(tmp_path: Path) -> None:
+    """Long objects are detected in pieces beside the whole: only the compact classes share pixels out."""
+    anchors = [[16, 16, 32, 32, 0.9, 0.0, 1, 0], [22, 16, 20, 32, 0.8, 0.0, 0, 1]]
+    head = np.asarray(anchors, np.float32).T[None]
+    path = _model(tmp_path / "doors.onnx", head=head, protos=_ramps()[None])  # door, bench
+    det = OnnxDetector(path, conf=0.25)
+    assert det.exclusive_classes == ()
+    out = det(np.zeros((S, S, 3), np.uint8))
+    assert out.class_names == ("door", "door") and (out.masks[0] & out.masks[1]).any()
 
 
 def test_letterbox_matches_ultralytics_arithmetic() -> None:

@@ -119,23 +119,24 @@ def test_detections_cached_at_a_higher_threshold_are_not_used_for_a_lower_one(tm
     entry = FrameCache(tmp_path, 1, "default", 320, 240, FRAMES)
     entry.dir.mkdir(parents=True)
     model = Path("models/weights/msyolo-320-int8.onnx")
-    dc = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100)
+    dc = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100, exclusive=("rubbish_bin", "bench"))
     dc.dir.mkdir()
     meta = {"sha256": dc.sha, "conf": 0.3, "iou": 0.7, "max_det": 100, "frames": FRAMES, "runtime": dc.runtime,
-            "exclusive_masks": True}  # fmt: skip
+            "exclusive_masks": ["bench", "rubbish_bin"]}  # fmt: skip
     (dc.dir / "meta.json").write_text(json.dumps(meta))
     assert dc.usable()
-    (dc.dir / "meta.json").write_text(json.dumps({**meta, "exclusive_masks": False}))
-    assert not dc.usable()  # overlapping masks are other detections
-    overlapping = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100, exclusive_masks=False)
+    (dc.dir / "meta.json").write_text(json.dumps({**meta, "exclusive_masks": ["rubbish_bin"]}))
+    assert not dc.usable()  # masks exclusive for other classes are other detections
+    overlapping = DetectionCache(entry, model, conf=0.3, iou=0.7, max_det=100)
     assert overlapping.dir != dc.dir  # and live beside them
     (dc.dir / "meta.json").write_text(json.dumps(meta))
-    assert not DetectionCache(entry, model, conf=0.2, iou=0.7, max_det=100).usable()  # needs lower scores
-    assert not DetectionCache(entry, model, conf=0.3, iou=0.5, max_det=100).usable()  # other NMS
+    excl = ("bench", "rubbish_bin")
+    assert not DetectionCache(entry, model, conf=0.2, iou=0.7, max_det=100, exclusive=excl).usable()  # lower scores
+    assert not DetectionCache(entry, model, conf=0.3, iou=0.5, max_det=100, exclusive=excl).usable()  # other NMS
     (dc.dir / "meta.json").write_text(json.dumps({**meta, "runtime": {**dc.runtime, "onnxruntime": "0.1"}}))
     assert not dc.usable()  # detected by another onnxruntime (or CPU kind): INT8 output may differ
     other = Path("models/weights/yolov8n-seg-320-int8.onnx")
-    assert DetectionCache(entry, other, conf=0.3, iou=0.7, max_det=100).dir != dc.dir  # keyed by the file's hash
+    assert DetectionCache(entry, other, conf=0.3, iou=0.7, max_det=100, exclusive=excl).dir != dc.dir  # the file's hash
 
 
 def test_detections_are_keyed_by_the_models_weights_not_its_tuned_metadata(tmp_path: Path) -> None:

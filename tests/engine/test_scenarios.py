@@ -275,3 +275,40 @@ def test_one_object_under_two_names_keeps_the_name_it_is_given_most() -> None:
         assert sorted(lm.class_name for lm in reg.landmarks()) == ["fire_extinguisher", "rubbish_bin"]
     with pytest.raises(InputError, match="class_conflict"):
         replace(RegistrarConfig(), class_conflict_ratio=0.5)
+
+
+def _bin_points(x: float, y: float, rng: np.random.Generator, n: int = 300, half: float = 0.17) -> np.ndarray:
+    return np.column_stack([rng.uniform(-half, half, n) + x, rng.uniform(-half, half, n) + y, rng.uniform(0, 0.7, n)])
+
+
+def test_bins_side_by_side_seen_as_one_first_become_two_once_seen_apart() -> None:
+    """A detector's first masks of two bins 0.45 m apart span both: the first landmark covers both bins. Later
+    frames show each bin in a mask of its own. Without ``apart_m`` every track of the second bin joins the first
+    landmark as its duplicate; with it, a track seen apart from the landmark's sightings in two frames becomes the
+    second landmark. One bin detected twice in a frame (two halves 0.12 m apart) stays one landmark either way."""
+    from engine import observation_from_points
+
+    rng = np.random.default_rng(7)
+    apart = RegistrarConfig().with_policy("rubbish_bin", apart_m=0.3)
+    assert RegistrarConfig().policy("rubbish_bin").apart_m == 0.3  # the default for bins
+    off = Registrar(RegistrarConfig().with_policy("rubbish_bin", apart_m=0))
+    on, halves = Registrar(apart), Registrar(apart)
+    stamp = 0
+    for _ in range(4):  # one mask over both bins
+        stamp += 100_000_000
+        both = np.vstack([_bin_points(3.0, 0.0, rng), _bin_points(3.45, 0.0, rng)])
+        for reg in (off, on):
+            reg.step(stamp, [observation_from_points("rubbish_bin", both, stamp)], None)
+    assert len(off.landmarks()) == len(on.landmarks()) == 1
+    for _ in range(8):  # a mask per bin
+        stamp += 100_000_000
+        obs = [observation_from_points("rubbish_bin", _bin_points(x, 0.0, rng), stamp) for x in (3.0, 3.45)]
+        for reg in (off, on):
+            reg.step(stamp, obs, None)
+        left, right = _bin_points(2.94, 0.0, rng, half=0.1), _bin_points(3.06, 0.0, rng, half=0.1)
+        halves.step(stamp, [observation_from_points("rubbish_bin", p, stamp) for p in (left, right)], None)
+    assert len(off.landmarks()) == 1 and off.stats["merged"] >= 1
+    xs = sorted(lm.position[0] for lm in on.landmarks())
+    # one landmark for each bin; the first keeps the points of both and lies between them, nearer its own
+    assert len(xs) == 2 and abs(xs[0] - 3.0) < 0.1 and abs(xs[1] - 3.45) < 0.25
+    assert len(halves.landmarks()) == 1
