@@ -572,10 +572,10 @@ def build_parser() -> argparse.ArgumentParser:
                     metavar="CLASS.FIELD=V1,V2,...",
                     help="also run semmap with one class's registrar policy field at each of these values, e.g. "
                          "rubbish_bin.max_length_m=0.6,0.9 or all.confirm_total=0,8 (all: every class; fields: "
-                         "gate_m, max_length_m, depth_prior_m, min_length_m, confirm_total), or FIELD=V1,V2,... for "
-                         "a registrar field (class_conflict_overlap, class_conflict_ratio, merge_overlap, "
-                         "miss_logodds, retire_logodds, min_visible_fraction); repeat the option to cross several, "
-                         "crossed with the others")
+                         "gate_m, max_length_m, depth_prior_m, min_length_m, confirm_total, apart_m), or "
+                         "FIELD=V1,V2,... for a registrar field (class_conflict_overlap, class_conflict_ratio, "
+                         "merge_overlap, miss_logodds, retire_logodds, min_visible_fraction); repeat the option to "
+                         "cross several, crossed with the others")
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")
