@@ -106,9 +106,9 @@ def _label_dir(images_dir: Path) -> Path:
 
 
 def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float = 0.01,
-                     iou: float = 0.5) -> dict[str, Any]:
+                     iou: float = 0.5, exclusive_masks: bool = True) -> dict[str, Any]:
     """Mask AP at ``iou`` per class and size range (half-open: ``lo <= area < hi`` pixels), from semmap's
-    detector on ``split``'s labelled images."""
+    detector on ``split``'s labelled images (``exclusive_masks``: as the detector's option)."""
     import cv2
     import numpy as np
     import yaml
@@ -132,7 +132,7 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
         raise SystemExit(f"semmap: error: data.yaml's {split!r} must be one folder, got {cfg.get(split)!r}")
     images_dir = root / cfg[split]
     labels_dir = _label_dir(images_dir)
-    det = OnnxDetector(weights, conf=conf, threads=2)
+    det = OnnxDetector(weights, conf=conf, threads=2, exclusive_masks=exclusive_masks)
     det.class_conf = {}
     if list(det.class_names) != names:
         raise SystemExit(f"semmap: error: the model's classes {list(det.class_names)} are not data.yaml's {names}")

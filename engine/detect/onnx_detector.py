@@ -295,11 +295,12 @@ def _metadata_imgsz(meta: Mapping[str, str], input_shape: Sequence[Any]) -> int:
 DEFAULT_CONF = 0.25
 EXCLUSIVE_MIN_SCORE = 0.25
 """Detections from this score up share their class's pixels out (``OnnxDetector(exclusive_masks=True)``)."""
-EXCLUSIVE_CLASSES = ("rubbish_bin", "fire_extinguisher", "fire_hydrant", "evacuation_box")
-"""The classes whose masks are exclusive: compact objects, which stand side by side. Doors and benches are long and
+EXCLUSIVE_CLASSES = ("rubbish_bin",)
+"""The classes whose masks are exclusive: bins, which stand side by side in pairs. Doors and benches are long and
 detected in pieces (a jamb, half a bench) beside a detection of the whole: shared out, the whole would lose its
-middle to the pieces. Measured on simulated buildings 6-15 (session 12): exclusive masks for every class lost two
-benches there."""
+middle to the pieces (session 12, simulated buildings 6-15: exclusive masks for every class lost two benches). For
+extinguishers, hydrants and evacuation boxes it changed no landmark on 6-15 but cost mask AP50 on the validation
+frames (FP32: 0.675 -> 0.624, 0.723 -> 0.644, 0.671 -> 0.668; bins 0.640 either way)."""
 """Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
 
 

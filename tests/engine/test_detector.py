@@ -187,7 +187,7 @@ def test_exclusive_masks_do_not_depend_on_the_callers_threshold(tmp_path: Path) 
 
 
 def test_doors_and_benches_keep_overlapping_masks(tmp_path: Path) -> None:
-    """Long objects are detected in pieces beside the whole: only the compact classes share pixels out."""
+    """Long objects are detected in pieces beside the whole: only bins share their pixels out."""
     anchors = [[16, 16, 32, 32, 0.9, 0.0, 1, 0], [22, 16, 20, 32, 0.8, 0.0, 0, 1]]
     head = np.asarray(anchors, np.float32).T[None]
     path = _model(tmp_path / "doors.onnx", head=head, protos=_ramps()[None])  # door, bench
