@@ -141,7 +141,7 @@ POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m", "con
 """The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
 REGISTRAR_FIELDS = (
     "class_conflict_overlap", "class_conflict_ratio", "merge_overlap", "miss_logodds", "retire_logodds",
-    "min_visible_fraction",
+    "min_visible_fraction", "door_leaf_gap_m",
 )  # fmt: skip
 """The :class:`RegistrarConfig` fields ``--sweep-policy FIELD=...`` (no class) may change."""
 

@@ -175,6 +175,15 @@ class RegistrarConfig:
     at overlap 0.7-0.9 with ratio 3; ratios 1-2 also retired true objects (0.968-0.971), 4-6 changed nothing; on 1-5
     0.8 / 3 changed nothing. Off by default: one object is thin evidence, and real buildings put different objects
     in one place (an extinguisher inside a hose cabinet), which the simulator does not."""
+    door_leaf_gap_m: float = 0.3
+    """An open door's leaf (0: off): a door track at no doorway of the map, within this distance of a door landmark
+    placed at a doorway, is that door's leaf swung open beside it (a panel a detector calls a door). It is never
+    confirmed, and a door landmark that turns out to be one (mapped before its door) is retired. Needs the map's
+    doorways (``Registrar(doorways=...)``). Where it came from: door landmarks 0.9 m long, their centres 0.93-0.95 m
+    from a true door's, just beyond a doorway's reach (buildings 12 and 1). Chosen on simulated buildings 6-19
+    (session 12): F1 0.963 -> 0.967 at 0.15-0.5 m (4 false doors fewer, no true door lost; 0.05: 0.966), never on
+    1-5. Limit: a real door at no doorway of the map (closed while it was mapped) within this of an open one is
+    taken for its leaf."""
     class_conflict_ratio: float = 3.0
     """How many times the other class's observations the stronger landmark needs (``class_conflict_overlap``)."""
 
@@ -188,6 +197,8 @@ class RegistrarConfig:
             raise InputError("need retire_logodds < 0 < max_logodds")
         if not -1 <= self.miss_view_cos < 1:
             raise InputError(f"miss_view_cos must be in [-1, 1), got {self.miss_view_cos}")
+        if not 0 <= self.door_leaf_gap_m <= 2:
+            raise InputError(f"door_leaf_gap_m must be in [0, 2] m, got {self.door_leaf_gap_m}")
         if not 0 <= self.class_conflict_overlap <= 1 or self.class_conflict_ratio < 1:
             raise InputError(f"need 0 <= class_conflict_overlap <= 1 and class_conflict_ratio >= 1, got "
                              f"{self.class_conflict_overlap}, {self.class_conflict_ratio}")  # fmt: skip

@@ -74,6 +74,17 @@ def _close(a: Footprint, b: Footprint, tol_m: float = 0.05) -> bool:
     )
 
 
+def _rect_gap(a: Footprint, b: Footprint) -> float:
+    """The shortest distance between two footprints (0 where they overlap): between convex polygons it is reached
+    at a corner of one of them."""
+    if a.io_min(b) > 0:
+        return 0.0
+    return min(
+        min(_distance_to_rect(float(x), float(y), b) for x, y in a.corners()),
+        min(_distance_to_rect(float(x), float(y), a) for x, y in b.corners()),
+    )
+
+
 def _union_length(a: Footprint, b: Footprint) -> float:
     pts = np.concatenate((a._corners, b._corners)).astype(np.float32)
     (_, _), (w, h), _ = cv2.minAreaRect(pts)
@@ -103,6 +114,7 @@ class Registrar:
             "tracks_started": 0,
             "tracks_expired": 0,
             "class_conflicts": 0,
+            "door_leaves": 0,
             "merged": 0,
             "suppressed": 0,
         }
@@ -200,6 +212,8 @@ class Registrar:
 
         if cfg.class_conflict_overlap > 0:
             events += self._class_conflicts(seen, stamp_ns, frame)
+        if cfg.door_leaf_gap_m > 0 and self.doorways is not None:
+            events += self._door_leaves(seen, stamp_ns, frame)
 
         for obs in weak:  # sparse confirmation: a weakly seen tentative track lives on
             if cfg.policy(obs.class_name).confirm_total:
@@ -287,6 +301,39 @@ class Registrar:
                 events.append(LandmarkEvent(EventKind.RETIRED, snap, stamp_ns, frame, "class_conflict"))
         return events
 
+    def _placed_doors(self) -> list[Footprint]:
+        """The doorways that confirmed door landmarks are placed at."""
+        if self.config.door_leaf_gap_m <= 0 or self.doorways is None:
+            return []
+        doors = (t for t in self._tracks if t.state is LandmarkState.CONFIRMED and t.class_name == "door")
+        return [place for t in doors if (place := self._doorway(t)) is not None]
+
+    def _leaf_of_placed_door(self, track: Track, placed: Sequence[Footprint]) -> bool:
+        """``RegistrarConfig.door_leaf_gap_m``: ``track`` is a door at no doorway within that distance of a door
+        placed at one (``placed``: their doorways)."""
+        if not placed or track.class_name != "door" or track.pinned or self._doorway(track) is not None:
+            return False
+        return any(_rect_gap(track.footprint, place) <= self.config.door_leaf_gap_m for place in placed)
+
+    def _door_leaves(self, seen: Sequence[Track], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
+        """Retire the door landmarks that turn out to be the leaf of a door placed at a doorway (mapped before that
+        door was), when either is seen (``RegistrarConfig.door_leaf_gap_m``)."""
+        if not any(t.class_name == "door" and t.state is LandmarkState.CONFIRMED for t in seen):
+            return []
+        placed = self._placed_doors()
+        leaves = [
+            t for t in self._tracks
+            if t.state is LandmarkState.CONFIRMED and self._leaf_of_placed_door(t, placed)
+        ]  # fmt: skip
+        events: list[LandmarkEvent] = []
+        for leaf in leaves:
+            leaf.state = LandmarkState.RETIRED
+            self._tracks.remove(leaf)
+            self._retired.append(leaf)
+            self.stats["door_leaves"] += 1
+            events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(leaf), stamp_ns, frame, "door_leaf"))
+        return events
+
     def _weakly_seen(self, obs: Observation, state: LandmarkState = LandmarkState.CONFIRMED) -> list[Track]:
         """Tracks in ``state`` (default: confirmed landmarks) of ``obs``'s class within the class's gate of it
         (either centroid in the other's footprint's gate, as in association)."""
@@ -303,6 +350,11 @@ class Registrar:
             # An operator deleted this object: its re-detections never reach the map again.
             track.state = LandmarkState.RETIRED
             self.stats["suppressed"] += 1
+            return None
+        if self._leaf_of_placed_door(track, self._placed_doors()):
+            # An open door's leaf beside a door already mapped at its doorway: never a landmark of its own.
+            track.state = LandmarkState.RETIRED
+            self.stats["door_leaves"] += 1
             return None
         host = self._duplicate_of(track, self._tracks)
         if host is not None:

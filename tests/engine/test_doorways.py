@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -145,3 +146,53 @@ def test_placement_follows_the_operators_label(doorways: Doorways) -> None:
     assert not _near(reg.landmarks()[0].footprint, 3.5, 0.0)
     reg.relabel(1, "door")
     assert _near(reg.landmarks()[0].footprint, 3.5, 0.0)
+
+
+def _panel(x0: float, x1: float, stamp: int):  # type: ignore[no-untyped-def]
+    """Something door-like on the wall y = 0 from x0 to x1, 2 m high (an open door's leaf beside its doorway)."""
+    rng = np.random.default_rng(100 + stamp)
+    pts = np.column_stack([rng.uniform(x0, x1, 400), rng.uniform(-0.09, 0.09, 400), rng.uniform(0, 2, 400)])
+    return observation_from_points("door", pts, stamp)
+
+
+def test_a_door_at_no_doorway_beside_a_placed_door_is_its_leaf(doorways: Doorways) -> None:
+    """A panel on the wall 0.4 m short of the doorway (beyond the door's 0.3 m gate from the jamb), whose centre lies
+    too far from it to be placed there: with door_leaf_gap_m 0.5 it is taken for the leaf of the door at that
+    doorway, whichever was confirmed first; without the rule it stays. A panel 1.5 m from the doorway is another
+    door either way."""
+    assert doorways.doorway(_panel(1.7, 2.6, 0).footprint) is None
+    assert RegistrarConfig().door_leaf_gap_m == 0.3  # on by default
+    cfg = replace(RegistrarConfig().with_policy("door", gate_m=0.3), door_leaf_gap_m=0.0)
+    rule = replace(cfg, door_leaf_gap_m=0.5)
+    off, leaf_last, leaf_first, far = (Registrar(c, doorways) for c in (cfg, rule, rule, rule))
+    retired: dict[int, list] = {id(r): [] for r in (off, leaf_last, leaf_first, far)}
+
+    created: dict[int, list] = {id(r): [] for r in (off, leaf_last, leaf_first, far)}
+
+    def feed(reg: Registrar, k: int, obs: list) -> None:  # type: ignore[type-arg]
+        events = reg.step(k, obs)
+        retired[id(reg)] += [e for e in events if e.kind.value == "retired"]
+        created[id(reg)] += [e for e in events if e.kind.value == "created"]
+
+    for k in range(6):  # the door: its west jamb, placed at the doorway
+        for reg in (off, leaf_last, far):
+            feed(reg, k, [_jamb(2.95, k)])
+        feed(leaf_first, k, [_panel(1.7, 2.6, k)])
+    for k in range(6, 12):
+        for reg in (off, leaf_last):
+            feed(reg, k, [_jamb(2.95, k), _panel(1.7, 2.6, k)])
+        feed(far, k, [_jamb(2.95, k), _panel(0.6, 1.5, k)])
+        feed(leaf_first, k, [_jamb(2.95, k)])
+    assert len(off.landmarks()) == 2 and retired[id(off)] == []
+    for reg in (leaf_last, leaf_first):
+        (door,) = reg.landmarks()
+        assert _near(door.footprint, 3.5, 0.0)
+        assert reg.stats["door_leaves"] >= 1
+    # seen after its door: never mapped, no event at all
+    assert retired[id(leaf_last)] == [] and len(created[id(leaf_last)]) == 1
+    # mapped before its door: retired once, when the door is
+    (gone,) = retired[id(leaf_first)]
+    assert gone.reason == "door_leaf" and abs(gone.landmark.footprint.cx - 2.15) < 0.05
+    assert len(far.landmarks()) == 2 and far.stats["door_leaves"] == 0
+    with pytest.raises(InputError, match="door_leaf_gap_m"):
+        replace(cfg, door_leaf_gap_m=-1.0)
