@@ -172,7 +172,7 @@ def _exclusive(masks: NDArray[np.bool_], rois: Sequence[tuple[int, int, int, int
     (the lower index on a tie). Judged on the logits before any pixel is taken away, so order does not matter."""
     keep = masks.copy()
     for i, a in enumerate(rois):
-        if a is None:
+        if a is None or class_ids[i] < 0:  # a negative id competes with none
             continue
         for j in range(i + 1, len(rois)):
             b = rois[j]
@@ -293,6 +293,7 @@ def _metadata_imgsz(meta: Mapping[str, str], input_shape: Sequence[Any]) -> int:
 
 
 DEFAULT_CONF = 0.25
+"""Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
 EXCLUSIVE_MIN_SCORE = 0.25
 """Detections from this score up share their class's pixels out (``OnnxDetector(exclusive_masks=True)``)."""
 EXCLUSIVE_CLASSES = ("rubbish_bin",)
@@ -301,7 +302,6 @@ detected in pieces (a jamb, half a bench) beside a detection of the whole: share
 middle to the pieces (session 12, simulated buildings 6-15: exclusive masks for every class lost two benches). For
 extinguishers, hydrants and evacuation boxes it changed no landmark on 6-15 but cost mask AP50 on the validation
 frames (FP32: 0.675 -> 0.624, 0.723 -> 0.644, 0.671 -> 0.668; bins 0.640 either way)."""
-"""Score threshold of a model without a tuned ``semmap_conf`` in its metadata (ultralytics' default)."""
 
 
 def _tuned_thresholds(text: str, class_names: Sequence[str], p: Path) -> tuple[float, dict[str, float]]:

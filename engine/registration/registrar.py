@@ -351,7 +351,7 @@ class Registrar:
             track.state = LandmarkState.RETIRED
             self.stats["suppressed"] += 1
             return None
-        if self._leaf_of_placed_door(track, self._placed_doors()):
+        if track.class_name == "door" and self._leaf_of_placed_door(track, self._placed_doors()):
             # An open door's leaf beside a door already mapped at its doorway: never a landmark of its own.
             track.state = LandmarkState.RETIRED
             self.stats["door_leaves"] += 1
