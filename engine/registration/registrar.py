@@ -163,8 +163,9 @@ class Registrar:
 
         pairs = self._associate(observations)
         apart = any(cfg.policy(o.class_name).apart_m > 0 for o in observations)
+        sightings = [(self._tracks[j], observations[i]) for i, j in pairs] if apart else []
         if apart:  # before any is confirmed: this frame's sightings count already
-            self._note_apart([(self._tracks[j], observations[i]) for i, j in pairs])
+            self._note_apart(sightings)
         matched_tracks: set[int] = set()
         matched_obs: set[int] = set()
         seen: list[Track] = []  # the tracks an observation matched or started this frame
@@ -208,7 +209,7 @@ class Registrar:
                     events.append(event)
 
         if apart and started:  # the new tracks' pairs (a new track confirmed at once was checked without them)
-            self._note_apart([(self._tracks[j], observations[i]) for i, j in pairs] + started, len(pairs))
+            self._note_apart(sightings + started, len(sightings))
 
         if cfg.class_conflict_overlap > 0:
             events += self._class_conflicts(seen, stamp_ns, frame)
