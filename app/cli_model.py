@@ -84,7 +84,7 @@ def argv_from_namespace(parser: argparse.ArgumentParser, args: argparse.Namespac
         elif isinstance(act, argparse._StoreTrueAction):
             if value:
                 out.append(flag)
-        elif value is not None:
+        elif value is not None and value != []:  # an empty list is the default of an nargs="+" option: leave it out
             out.append(flag)
             out.extend(map(str, value if isinstance(value, list) else [value]))
     return out

@@ -19,6 +19,15 @@ every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs 
 what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
 (an untrained checkpoint, training running beside it: ratios only).
 
+The box decoder (the head's DFL: a softmax over 16 bins and a fixed 1x1 convolution with weights 0..15) stays in
+FP32 by default (``DFL`` below; ``--int8-exclude`` with other patterns replaces it, ``--int8-exclude none``
+quantises it too): quantised, its weights 0..15 on a 7-bit grid become 0, 0.95, 1.90, 3.10, ... and its output
+is rounded to 1/17 of a bin, which moves box edges by up to ~2 px at stride 32. Measured on stage 7 (one run,
+ultralytics' validator on out/dataset2's 300 val frames): mask mAP50 FP32 0.714, INT8 with the DFL quantised
+0.699, with the DFL in FP32 0.712; also keeping the head's last 1x1 convolutions and the mask prototypes in FP32
+gave 0.710, percentile calibration 0.725 (semmap's evaluator: 0.715 against min-max's 0.716, so min-max stays);
+onnxruntime's entropy calibration gave the same ranges as min-max, so it is not offered.
+
 Both carry ultralytics' metadata (``names``, ``imgsz``, ``stride``, ``task``) plus
 ``semmap_classes`` / ``semmap_imgsz`` / ``semmap_precision`` that :class:`engine.detect.OnnxDetector` reads.
 """
@@ -99,10 +108,34 @@ class _Reader:
         self._it = self._gen()
 
 
+DFL = "/model.[0-9]+/dfl/"  # the Segment head's box decoder, in MS-YOLO (model.17) and YOLOv8n-seg (model.22)
+
+
+def excluded_nodes(model_path: Path, patterns: tuple[str, ...]) -> list[str]:
+    """Names of the graph's nodes that match any of the regular expressions (``re.search``); an error names a
+    pattern that matches nothing, so a typo cannot silently quantise everything."""
+    import re
+
+    import onnx
+
+    names = [n.name for n in onnx.load(str(model_path), load_external_data=False).graph.node]
+    out: list[str] = []
+    for pat in patterns:
+        rx = re.compile(pat)
+        hit = [n for n in names if rx.search(n)]
+        if not hit:
+            raise ValueError(f"--int8-exclude {pat!r} matches no node of {model_path}")
+        out += [n for n in hit if n not in out]
+    return out
+
+
 def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int = 200,
-                op_types: tuple[str, ...] = ("Conv",), reduce_range: bool = True) -> Path:
-    """Static QDQ INT8 (uint8 activations, per-channel int8 weights), min-max calibrated on training images;
-    ``reduce_range``: weights in [-64, 64], which no x86 kernel saturates (see the module's notes)."""
+                op_types: tuple[str, ...] = ("Conv",), reduce_range: bool = True,
+                exclude: tuple[str, ...] = (DFL,), calibrate: str = "minmax") -> Path:
+    """Static QDQ INT8 (uint8 activations, per-channel int8 weights), calibrated on training images;
+    ``reduce_range``: weights in [-64, 64], which no x86 kernel saturates (see the module's notes);
+    ``exclude``: regular expressions for node names kept in FP32 (default: the DFL box decoder, the module's
+    notes; a pattern that matches nothing is a ValueError); ``calibrate``: minmax or percentile."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -112,20 +145,24 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
         quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
         input_name = ort.InferenceSession(str(pre), providers=["CPUExecutionProvider"]).get_inputs()[0].name
         reader = _Reader(calibration_images(data_dir, n_calib), imgsz, input_name)
+        keep = excluded_nodes(pre, exclude) if exclude else []
+        method = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}[calibrate]
         quantize_static(
             str(pre), str(out), reader,
             quant_format=QuantFormat.QDQ,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             per_channel=True,
-            calibrate_method=CalibrationMethod.MinMax,
+            calibrate_method=method,
             op_types_to_quantize=list(op_types),
+            nodes_to_exclude=keep,
             reduce_range=reduce_range,
             extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
         )
     _set_metadata(out, {"semmap_precision": "int8-qdq", "semmap_calibration_images": str(n_calib),
                         "semmap_quantized_ops": json.dumps(list(op_types)),
-                        "semmap_weight_bits": "7" if reduce_range else "8"})
+                        "semmap_weight_bits": "7" if reduce_range else "8",
+                        "semmap_fp32_nodes": json.dumps(keep), "semmap_calibration": calibrate})
     return out
 
 
@@ -141,8 +178,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-int8", action="store_true")
     p.add_argument("--int8-ops", nargs="+", default=["Conv"], metavar="OP",
                    help="ONNX op types to quantise (default: Conv; e.g. Conv MatMul)")
+    p.add_argument("--int8-exclude", nargs="+", default=[], metavar="REGEX",
+                   help="keep the nodes whose names match (re.search) in FP32; default: the DFL box decoder "
+                        f"({DFL}); 'none' quantises every --int8-ops node")
+    p.add_argument("--calibrate", choices=["minmax", "percentile"], default="minmax",
+                   help="activation range calibration (default: minmax)")
     p.add_argument("--full-range", action="store_true",
                    help="8-bit weights instead of 7: accurate only on CPUs with VNNI (the module's notes)")
+
+
+def _exclusions(given: list[str]) -> tuple[str, ...]:
+    if not given:
+        return (DFL,)
+    return () if given == ["none"] else tuple(given)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,8 +219,12 @@ def main(argv: list[str] | None = None) -> int:
         fp32 = export_fp32(Path(a.weights), a.imgsz, out.with_name(out.name + ".onnx"))
         print(f"FP32: {fp32} ({fp32.stat().st_size / 1e6:.1f} MB)")
     if not a.no_int8:
-        q = export_int8(fp32, Path(a.data), a.imgsz, out.with_name(out.name + "-int8.onnx"), a.calib_images,
-                        tuple(a.int8_ops), reduce_range=not a.full_range)
+        try:
+            q = export_int8(fp32, Path(a.data), a.imgsz, out.with_name(out.name + "-int8.onnx"), a.calib_images,
+                            tuple(a.int8_ops), reduce_range=not a.full_range,
+                            exclude=_exclusions(a.int8_exclude), calibrate=a.calibrate)
+        except ValueError as e:
+            p.error(str(e))
         print(f"INT8 QDQ: {q} ({q.stat().st_size / 1e6:.1f} MB)")
     return 0
 

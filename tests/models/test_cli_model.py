@@ -27,6 +27,16 @@ def test_arguments_are_handed_to_the_training_env_as_typed() -> None:
     assert p.parse_args(argv_from_namespace(p, p.parse_args(argv))) == p.parse_args(argv)
 
 
+def test_an_empty_list_option_is_left_out_of_the_handed_over_arguments() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--int8-exclude", nargs="+", default=[])
+    p.add_argument("--calibrate", default="minmax")
+    for argv in (["--calibrate", "entropy"], ["--int8-exclude", "/dfl/", "/proto/"]):
+        handed = argv_from_namespace(p, p.parse_args(argv))
+        assert p.parse_args(handed) == p.parse_args(argv)
+    assert "--int8-exclude" not in argv_from_namespace(p, p.parse_args([]))
+
+
 def test_torch_commands_without_a_training_env_say_how_to_make_one(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
