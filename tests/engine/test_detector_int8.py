@@ -59,6 +59,19 @@ def test_every_shipped_int8_file_has_7_bit_weights() -> None:
         assert OnnxDetector(f).info.metadata.get("semmap_weight_bits") == "7", f"{f.name} needs 7-bit weights"
 
 
+def test_every_shipped_int8_file_decodes_boxes_in_fp32() -> None:
+    # quantised, the DFL's fixed 0..15 weights land on a 7-bit grid (1 -> 0.95, 3 -> 3.10) and stage 7's mask
+    # mAP50 fell 1.5 points instead of 0.2 (models/export.py)
+    onnx = pytest.importorskip("onnx")
+    for f in sorted(WEIGHTS.glob("*-int8.onnx")):
+        g = onnx.load(str(f)).graph
+        dq_out = {n.output[0] for n in g.node if n.op_type == "DequantizeLinear"}
+        dfl = [n for n in g.node if n.op_type == "Conv" and "/dfl/" in n.name]
+        assert len(dfl) == 1, f"{f.name}: no DFL convolution found"
+        assert not set(dfl[0].input) & dq_out, f"{f.name}: the DFL convolution is quantised"
+        assert sum(n.op_type == "Conv" and n.input[1] in dq_out for n in g.node) > 50, f"{f.name}: barely quantised"
+
+
 @pytest.mark.parametrize("name", ["msyolo-320", "yolov8n-seg-320"])
 def test_shipped_int8_finds_what_fp32_finds_on_this_cpu(name: str, frames: list[np.ndarray]) -> None:
     # the network's own masks (exclusive ones share pixels out by small logit differences, a post-process this
