@@ -28,6 +28,9 @@ ultralytics' validator on out/dataset2's 300 val frames): mask mAP50 FP32 0.714,
 gave 0.710, percentile calibration 0.725 (semmap's evaluator: 0.715 against min-max's 0.716, so min-max stays);
 onnxruntime's entropy calibration gave the same ranges as min-max, so it is not offered.
 
+The DFL's softmax is also rewritten to run over the last axis (:func:`last_axis_dfl`, same arithmetic, outputs
+identical on the shipped files): as exported it ran over axis 1 and took 7.5 % of MS-YOLO INT8's time at 320.
+
 Both carry ultralytics' metadata (``names``, ``imgsz``, ``stride``, ``task``) plus
 ``semmap_classes`` / ``semmap_imgsz`` / ``semmap_precision`` that :class:`engine.detect.OnnxDetector` reads.
 """
@@ -58,6 +61,71 @@ def _set_metadata(path: Path, extra: dict[str, str]) -> None:
     onnx.save(model, str(path))
 
 
+def last_axis_dfl(model: Any) -> bool:
+    """Rewrite the head's DFL in place so that its softmax runs over the last axis; True if it was rewritten.
+
+    ultralytics exports ``Reshape(1,4,16,A) -> Transpose(0,2,1,3) -> Softmax(axis=1) -> Conv(16->1, weights
+    0..15)``; onnxruntime's softmax over a non-last axis transposes internally and cost 7.5 % of MS-YOLO's INT8
+    time at 320 (one thread, profiled). This writes ``Transpose(0,1,3,2) -> Softmax(axis=-1) -> MatMul(16x1)``,
+    the same arithmetic (outputs identical on the shipped files). A graph without that pattern is left alone."""
+    from onnx import helper, numpy_helper
+
+    g = model.graph
+    nodes = list(g.node)
+    soft = [n for n in nodes if n.op_type == "Softmax" and "/dfl/" in n.name
+            and any(a.name == "axis" and a.i == 1 for a in n.attribute)]
+    if len(soft) != 1:
+        return False
+    sm = soft[0]
+    tr = next((n for n in nodes if sm.input[0] in n.output), None)
+    conv = [n for n in nodes if sm.output[0] in n.input]
+    if tr is None or tr.op_type != "Transpose" or len(conv) != 1 or conv[0].op_type != "Conv":
+        return False
+    if [list(a.ints) for a in tr.attribute if a.name == "perm"] != [[0, 2, 1, 3]]:
+        return False
+    inits = {i.name: i for i in g.initializer}
+    if conv[0].input[1] not in inits or len(conv[0].input) > 2:
+        return False
+    w = numpy_helper.to_array(inits[conv[0].input[1]])
+    if w.ndim != 4 or w.shape[0] != 1 or w.shape[2:] != (1, 1):
+        return False
+    base = sm.name.rsplit("/", 1)[0]
+    wname = f"{conv[0].input[1]}.matmul"
+    g.initializer.append(numpy_helper.from_array(np.ascontiguousarray(w.reshape(1, -1).T), wname))
+    new = [
+        helper.make_node("Transpose", [tr.input[0]], [f"{base}/TransposeLast_output_0"], name=f"{base}/TransposeLast",
+                         perm=[0, 1, 3, 2]),
+        helper.make_node("Softmax", [f"{base}/TransposeLast_output_0"], [f"{base}/SoftmaxLast_output_0"],
+                         name=f"{base}/SoftmaxLast", axis=-1),
+        helper.make_node("MatMul", [f"{base}/SoftmaxLast_output_0", wname], [conv[0].output[0]],
+                         name=f"{base}/conv/MatMul"),
+    ]
+    at = nodes.index(tr)
+    old_outputs = {tr.output[0], sm.output[0], conv[0].output[0]}
+    for n in (tr, sm, conv[0]):
+        g.node.remove(n)
+    for k, n in enumerate(new):
+        g.node.insert(at + k, n)
+    if conv[0].input[1] not in {x for n in g.node for x in n.input}:
+        g.initializer.remove(inits[conv[0].input[1]])
+    for vi in [v for v in g.value_info if v.name in old_outputs]:
+        g.value_info.remove(vi)  # shapes changed (the MatMul's output is 1x4xAx1); the Reshape after it is as before
+    return True
+
+
+def rewrite_dfl_file(path: Path) -> bool:
+    """:func:`last_axis_dfl` on an ONNX file, saved in place (metadata ``semmap_dfl: last-axis``)."""
+    import onnx
+
+    model = onnx.load(str(path))
+    if not last_axis_dfl(model):
+        return False
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    _set_metadata(path, {"semmap_dfl": "last-axis"})
+    return True
+
+
 def export_fp32(weights: Path, imgsz: int, out: Path) -> Path:
     """ultralytics' ONNX export (opset 17, static shape, no simplifier), renamed to ``out``."""
     from ultralytics import YOLO
@@ -72,6 +140,7 @@ def export_fp32(weights: Path, imgsz: int, out: Path) -> Path:
     names = model.names
     classes = [str(names[k]) for k in sorted(names)]
     _set_metadata(out, {"semmap_classes": json.dumps(classes), "semmap_imgsz": str(imgsz), "semmap_precision": "fp32"})
+    rewrite_dfl_file(out)
     return out
 
 
@@ -141,8 +210,11 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "fp32.onnx"
+        shutil.copy(fp32, src)
+        rewrite_dfl_file(src)  # an FP32 file exported before the rewrite existed still gives the faster INT8 graph
         pre = Path(tmp) / "pre.onnx"
-        quant_pre_process(str(fp32), str(pre), skip_symbolic_shape=True)
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
         input_name = ort.InferenceSession(str(pre), providers=["CPUExecutionProvider"]).get_inputs()[0].name
         reader = _Reader(calibration_images(data_dir, n_calib), imgsz, input_name)
         keep = excluded_nodes(pre, exclude) if exclude else []

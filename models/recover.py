@@ -62,13 +62,14 @@ def checkpoint_from_onnx(arch: str, onnx_path: Path, data_yaml: Path, out: Path,
     import torch
     from onnx import numpy_helper
 
-    from models.export import export_fp32
+    from models.export import export_fp32, last_axis_dfl
     from models.msyolo import build
 
     data_dir = data_yaml.parent if data_yaml.is_file() else data_yaml
     data_yaml = data_dir / "data.yaml"
     classes = _classes(data_yaml)
     trained = onnx.load(str(onnx_path))
+    last_axis_dfl(trained)  # files exported before the DFL rewrite: compare like with like (export_fp32 rewrites)
     meta = {p.key: p.value for p in trained.metadata_props}
     imgsz = int(meta.get("semmap_imgsz", "320"))
     if meta.get("semmap_precision", "fp32") != "fp32":

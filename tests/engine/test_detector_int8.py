@@ -66,10 +66,20 @@ def test_every_shipped_int8_file_decodes_boxes_in_fp32() -> None:
     for f in sorted(WEIGHTS.glob("*-int8.onnx")):
         g = onnx.load(str(f)).graph
         dq_out = {n.output[0] for n in g.node if n.op_type == "DequantizeLinear"}
-        dfl = [n for n in g.node if n.op_type == "Conv" and "/dfl/" in n.name]
+        dfl = [n for n in g.node if n.op_type in ("Conv", "MatMul") and "/dfl/" in n.name]
         assert len(dfl) == 1, f"{f.name}: no DFL convolution found"
         assert not set(dfl[0].input) & dq_out, f"{f.name}: the DFL convolution is quantised"
         assert sum(n.op_type == "Conv" and n.input[1] in dq_out for n in g.node) > 50, f"{f.name}: barely quantised"
+
+
+def test_every_shipped_file_runs_the_dfl_softmax_over_the_last_axis() -> None:
+    # models.export.last_axis_dfl: the exported softmax over axis 1 cost 7.5 % of MS-YOLO INT8's time at 320
+    onnx = pytest.importorskip("onnx")
+    for f in sorted(WEIGHTS.glob("*.onnx")):
+        m = onnx.load(str(f))
+        soft = [n for n in m.graph.node if n.op_type == "Softmax" and "/dfl/" in n.name]
+        assert [[a.i for a in n.attribute if a.name == "axis"] for n in soft] == [[-1]], f.name
+        assert {p.key: p.value for p in m.metadata_props}.get("semmap_dfl") == "last-axis", f.name
 
 
 @pytest.mark.parametrize("name", ["msyolo-320", "yolov8n-seg-320"])

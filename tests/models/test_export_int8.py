@@ -72,3 +72,45 @@ def test_an_exclusion_that_matches_nothing_is_an_error(tmp_path: Path) -> None:
     assert excluded_nodes(fp32, ("/model.0/", "Relu")) == ["/model.0/conv/Conv", "/model.0/act/Relu"]
     with pytest.raises(ValueError, match="matches no node"):
         excluded_nodes(fp32, ("/model.99/",))
+
+
+def _dfl_head(path: Path, anchors: int = 50) -> Path:
+    """ultralytics' DFL as it exports: (1, 64, A) -> (1, 4, 16, A) -> transpose -> softmax(axis 1) -> 1x1 conv."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = numpy_helper.from_array(np.arange(16, dtype=np.float32).reshape(1, 16, 1, 1), "model.17.dfl.conv.weight")
+    s1 = numpy_helper.from_array(np.array([1, 4, 16, anchors], dtype=np.int64), "s1")
+    s2 = numpy_helper.from_array(np.array([1, 4, anchors], dtype=np.int64), "s2")
+    nodes = [
+        helper.make_node("Reshape", ["x", "s1"], ["r"], name="/model.17/dfl/Reshape"),
+        helper.make_node("Transpose", ["r"], ["t"], name="/model.17/dfl/Transpose", perm=[0, 2, 1, 3]),
+        helper.make_node("Softmax", ["t"], ["sm"], name="/model.17/dfl/Softmax", axis=1),
+        helper.make_node("Conv", ["sm", "model.17.dfl.conv.weight"], ["c"], name="/model.17/dfl/conv/Conv"),
+        helper.make_node("Reshape", ["c", "s2"], ["y"], name="/model.17/dfl/Reshape_1"),
+    ]
+    graph = helper.make_graph(
+        nodes, "dfl", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 64, anchors])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4, anchors])], [w, s1, s2])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    return path
+
+
+def test_the_dfl_rewrite_computes_the_same_boxes_with_a_last_axis_softmax(tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    from models.export import rewrite_dfl_file
+
+    path = _dfl_head(tmp_path / "dfl.onnx")
+    x = np.random.default_rng(2).normal(scale=3.0, size=(1, 64, 50)).astype(np.float32)
+    before = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    assert rewrite_dfl_file(path)
+    g = onnx.load(str(path)).graph
+    assert [(n.op_type, [a.i for a in n.attribute if a.name == "axis"]) for n in g.node if n.op_type == "Softmax"] \
+        == [("Softmax", [-1])]
+    assert not any(n.op_type == "Conv" for n in g.node)
+    after = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    assert after.shape == before.shape == (1, 4, 50)
+    np.testing.assert_allclose(after, before, rtol=1e-5, atol=1e-5)
+    assert before.min() >= 0.0 and before.max() <= 15.0 and before.std() > 0.5  # a real distance, not zeros
+    assert not rewrite_dfl_file(path)  # idempotent: nothing left to rewrite
+    assert {p.key: p.value for p in onnx.load(str(path)).metadata_props}["semmap_dfl"] == "last-axis"
