@@ -14,10 +14,14 @@ u8s8 convolution multiplies activation/weight byte pairs and adds each pair into
 weights scored mask mAP50 0.591 against its FP32 file's 0.696 (0.696 for both on the machine that exported it).
 With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, which no kernel saturates: 0.687.
 
-Only convolutions are quantised by default: measured here on MS-YOLO at 320 (one thread, same run) QDQ on
-every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around SiLU, Add, Concat cost
-what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
-(an untrained checkpoint, training running beside it: ratios only).
+Convolutions and ReLU6 (``Clip``) are quantised by default: measured here on MS-YOLO at 320 (one thread, same
+run) QDQ on every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the Q/DQ pairs around SiLU, Add,
+Concat cost what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
+(an untrained checkpoint, training running beside it: ratios only). Adding ``Clip`` lets onnxruntime's quantiser
+drop each backbone ReLU6 into the range of its convolution's uint8 output (one Q/DQ pair fewer per convolution),
+and the stem (3 input channels) stays FP32. Session 14, stage 7, 2 threads, one run with training paused
+(``semmap model bench``, network median): convolutions only 16.1 ms, + Clip 14.0, + FP32 stem 13.3; mask mAP50
+(ultralytics / semmap's evaluator) 0.712 / 0.716, 0.724 / 0.721, 0.718 / 0.720; FP32 0.714 / 0.721.
 
 The box decoder (the head's DFL: a softmax over 16 bins and a fixed 1x1 convolution with weights 0..15) stays in
 FP32 by default (``DFL`` below; ``--int8-exclude`` with other patterns replaces it, ``--int8-exclude none``
@@ -198,13 +202,26 @@ def excluded_nodes(model_path: Path, patterns: tuple[str, ...]) -> list[str]:
     return out
 
 
+def input_convs(model_path: Path) -> list[str]:
+    """The convolutions that read the graph's input image (the stem)."""
+    import onnx
+
+    g = onnx.load(str(model_path), load_external_data=False).graph
+    inputs = {i.name for i in g.input}
+    return [n.name for n in g.node if n.op_type == "Conv" and n.input and n.input[0] in inputs]
+
+
+INT8_OPS = ("Conv", "Clip")
+
+
 def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int = 200,
-                op_types: tuple[str, ...] = ("Conv",), reduce_range: bool = True,
-                exclude: tuple[str, ...] = (DFL,), calibrate: str = "minmax") -> Path:
+                op_types: tuple[str, ...] = INT8_OPS, reduce_range: bool = True,
+                exclude: tuple[str, ...] = (DFL,), calibrate: str = "minmax", fp32_stem: bool = True) -> Path:
     """Static QDQ INT8 (uint8 activations, per-channel int8 weights), calibrated on training images;
     ``reduce_range``: weights in [-64, 64], which no x86 kernel saturates (see the module's notes);
     ``exclude``: regular expressions for node names kept in FP32 (default: the DFL box decoder, the module's
-    notes; a pattern that matches nothing is a ValueError); ``calibrate``: minmax or percentile."""
+    notes; a pattern that matches nothing is a ValueError); ``calibrate``: minmax or percentile; ``fp32_stem``:
+    the convolutions on the input image stay FP32 (3 input channels: int8 gains nothing there, see the notes)."""
     import onnxruntime as ort
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -218,6 +235,7 @@ def export_int8(fp32: Path, data_dir: Path, imgsz: int, out: Path, n_calib: int 
         input_name = ort.InferenceSession(str(pre), providers=["CPUExecutionProvider"]).get_inputs()[0].name
         reader = _Reader(calibration_images(data_dir, n_calib), imgsz, input_name)
         keep = excluded_nodes(pre, exclude) if exclude else []
+        keep += [n for n in (input_convs(pre) if fp32_stem else []) if n not in keep]
         method = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}[calibrate]
         quantize_static(
             str(pre), str(out), reader,
@@ -248,8 +266,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output path without suffix: writes OUT.onnx and OUT-int8.onnx")
     p.add_argument("--calib-images", type=int, default=200)
     p.add_argument("--no-int8", action="store_true")
-    p.add_argument("--int8-ops", nargs="+", default=["Conv"], metavar="OP",
-                   help="ONNX op types to quantise (default: Conv; e.g. Conv MatMul)")
+    p.add_argument("--int8-ops", nargs="+", default=list(INT8_OPS), metavar="OP",
+                   help="ONNX op types to quantise (default: Conv Clip, so ReLU6 folds into the convolution; "
+                        "e.g. Conv Clip MatMul)")
+    p.add_argument("--int8-stem", action="store_true",
+                   help="quantise the convolutions on the input image too (default: FP32, the module's notes)")
     p.add_argument("--int8-exclude", nargs="+", default=[], metavar="REGEX",
                    help="keep the nodes whose names match (re.search) in FP32; default: the DFL box decoder "
                         f"({DFL}); 'none' quantises every --int8-ops node")
@@ -294,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             q = export_int8(fp32, Path(a.data), a.imgsz, out.with_name(out.name + "-int8.onnx"), a.calib_images,
                             tuple(a.int8_ops), reduce_range=not a.full_range,
-                            exclude=_exclusions(a.int8_exclude), calibrate=a.calibrate)
+                            exclude=_exclusions(a.int8_exclude), calibrate=a.calibrate,
+                            fp32_stem=not a.int8_stem)
         except ValueError as e:
             p.error(str(e))
         print(f"INT8 QDQ: {q} ({q.stat().st_size / 1e6:.1f} MB)")

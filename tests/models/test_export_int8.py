@@ -53,12 +53,58 @@ def _quantised_convs(path: Path) -> set[str]:
 
 def test_excluded_convs_stay_fp32_and_the_rest_are_quantised(tmp_path: Path) -> None:
     fp32, data = _two_convs(tmp_path / "m.onnx"), _dataset(tmp_path / "ds")
-    every = export_int8(fp32, data, S, tmp_path / "all-int8.onnx", n_calib=4, exclude=())
+    every = export_int8(fp32, data, S, tmp_path / "all-int8.onnx", n_calib=4, exclude=(), fp32_stem=False)
     assert _quantised_convs(every) == {"/model.0/conv/Conv", "/model.17/dfl/conv/Conv"}
-    kept = export_int8(fp32, data, S, tmp_path / "kept-int8.onnx", n_calib=4, calibrate="percentile")  # DFL default
+    kept = export_int8(fp32, data, S, tmp_path / "kept-int8.onnx", n_calib=4, calibrate="percentile",
+                       fp32_stem=False)  # the DFL is kept by default
     assert _quantised_convs(kept) == {"/model.0/conv/Conv"}
     meta = {p.key: p.value for p in onnx.load(str(kept)).metadata_props}
     assert meta["semmap_fp32_nodes"] == '["/model.17/dfl/conv/Conv"]' and meta["semmap_calibration"] == "percentile"
+    default = export_int8(fp32, data, S, tmp_path / "default-int8.onnx", n_calib=4)  # + the stem, in FP32
+    assert _quantised_convs(default) == set()
+    meta = {p.key: p.value for p in onnx.load(str(default)).metadata_props}
+    assert meta["semmap_fp32_nodes"] == '["/model.17/dfl/conv/Conv", "/model.0/conv/Conv"]'
+
+
+def test_clip_after_a_quantised_conv_folds_into_its_output_range(tmp_path: Path) -> None:
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(3)
+    w1 = numpy_helper.from_array(rng.normal(size=(8, 3, 3, 3)).astype(np.float32), "w1")
+    w2 = numpy_helper.from_array(rng.normal(size=(8, 8, 1, 1)).astype(np.float32), "w2")
+    w3 = numpy_helper.from_array(rng.normal(size=(4, 8, 1, 1)).astype(np.float32), "w3")
+    lo, hi = (numpy_helper.from_array(np.array(v, dtype=np.float32), n) for v, n in ((0.0, "lo"), (6.0, "hi")))
+    nodes = [
+        helper.make_node("Conv", ["images", "w1"], ["a"], name="/model.0/conv/Conv", pads=[1, 1, 1, 1]),
+        helper.make_node("Conv", ["a", "w2"], ["b"], name="/model.1/conv/Conv"),
+        helper.make_node("Clip", ["b", "lo", "hi"], ["c"], name="/model.1/act/Clip"),
+        helper.make_node("Conv", ["c", "w3"], ["out"], name="/model.2/conv/Conv"),
+    ]
+    graph = helper.make_graph(
+        nodes, "relu6", [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, S, S])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, [1, 4, S, S])], [w1, w2, w3, lo, hi])
+    fp32 = tmp_path / "m.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(fp32))
+    data = _dataset(tmp_path / "ds")
+    conv_only = export_int8(fp32, data, S, tmp_path / "conv-int8.onnx", n_calib=4, op_types=("Conv",), exclude=())
+    with_clip = export_int8(fp32, data, S, tmp_path / "clip-int8.onnx", n_calib=4, exclude=())
+    count = {f.name: sum(n.op_type == "QuantizeLinear" for n in onnx.load(str(f)).graph.node)
+             for f in (conv_only, with_clip)}
+    assert count[with_clip.name] < count[conv_only.name]  # one Q/DQ pair fewer: the Clip's range is the conv's
+    assert not any(n.op_type == "Clip" for n in onnx.load(str(with_clip)).graph.node)
+    x = cv2.imread(str(next((data / "images" / "train").glob("*.jpg"))))
+    x = cv2.resize(x, (S, S)).transpose(2, 0, 1)[None].astype(np.float32) / 255
+    ref, a, b = (ort.InferenceSession(str(f), providers=["CPUExecutionProvider"]).run(None, {"images": x})[0]
+                 for f in (fp32, conv_only, with_clip))
+    scale = float(np.abs(ref).max())
+    assert np.abs(b - ref).max() < 0.05 * scale and np.abs(a - ref).max() < 0.05 * scale  # same network, quantised
+
+
+def test_the_stem_is_the_convolution_on_the_input(tmp_path: Path) -> None:
+    from models.export import input_convs
+
+    assert input_convs(_two_convs(tmp_path / "m.onnx")) == ["/model.0/conv/Conv"]
 
 
 def test_the_cli_keeps_the_dfl_unless_told_otherwise() -> None:
