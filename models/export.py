@@ -57,12 +57,18 @@ def _set_metadata(path: Path, extra: dict[str, str]) -> None:
     import onnx
 
     model = onnx.load(str(path))
+    _put_metadata(model, extra)
+    onnx.save(model, str(path))
+
+
+def _put_metadata(model: Any, extra: dict[str, str]) -> None:
+    import onnx
+
     props = {p.key: p.value for p in model.metadata_props}
     props.update(extra)
     del model.metadata_props[:]
     for k, v in props.items():
         model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-    onnx.save(model, str(path))
 
 
 def last_axis_dfl(model: Any) -> bool:
@@ -124,9 +130,9 @@ def rewrite_dfl_file(path: Path) -> bool:
     model = onnx.load(str(path))
     if not last_axis_dfl(model):
         return False
+    _put_metadata(model, {"semmap_dfl": "last-axis"})
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
-    _set_metadata(path, {"semmap_dfl": "last-axis"})
     return True
 
 
