@@ -13,10 +13,11 @@
 # four .onnx files there once the numbers say so. Needs .venv (make setup) and .venv-train (see the model card)
 # and DATA from `semmap sim dataset` (default out/dataset2). Env: WORKERS (default 2), SKIP_640=1, TUNE_FROM=SWEEP.json
 # (store that earlier sweep's choices instead of sweeping again: quicker, but tuned on another model's scores),
+# SWEEP_CONF (the thresholds swept, default 0.3,0.4,0.45,...,0.85,0.9),
 # CACHE (default out/evalcache, `semmap eval --cache`: rendered frames shared by every candidate, each model's
 # detections kept; about 0.13 MB per frame).
 set -euo pipefail
-[[ $# -ge 2 ]] || { sed -n 2,17p "$0"; exit 2; }
+[[ $# -ge 2 ]] || { sed -n 2,18p "$0"; exit 2; }
 WEIGHTS=$1
 OUT=$2
 DATA=${3:-out/dataset2}
@@ -48,7 +49,7 @@ else
     log "sweep on buildings 6-15"
     $SEMMAP eval --seeds 6,7,8,9,10,11,12,13,14,15 --detector "$OUT/msyolo-320-int8.onnx" --method semmap \
         --workers "$WORKERS" --cache "$CACHE" --quiet \
-        --sweep-conf 0.3,0.4,0.45,0.5,0.55,0.6,0.65,0.7,0.75,0.8 --sweep-confirm 3/5,5/8 \
+        --sweep-conf ${SWEEP_CONF:-0.3,0.4,0.45,0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.85,0.9} --sweep-confirm 3/5,5/8 \
         --json "$OUT/sweep-seeds6-15.json" > "$OUT/sweep-seeds6-15.txt" 2>&1
     sed -n '/best variant per class/,/^$/p' "$OUT/sweep-seeds6-15.txt"
     $SEMMAP model apply-sweep "$OUT/sweep-seeds6-15.json" "${files[@]}"
