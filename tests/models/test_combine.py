@@ -1,4 +1,4 @@
-"""`models/combine.sh`: the wide training sets (several `semmap sim dataset` folders in one) as the recipe builds them."""
+"""`models/combine.sh`: several `semmap sim dataset` folders in one, as the recipe builds the wide sets."""
 
 from __future__ import annotations
 
