@@ -136,8 +136,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     frame = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     cases = [BenchCase(n, p) for n, p in pairs]
     baselines = {}
-    for n, _ in pairs:  # the default names: yolov8n-seg-320-fp32 is the ratio's baseline at 320
-        m = re.fullmatch(r"yolov8n-seg-(\d+)-fp32", n)
+    for n, _ in pairs:  # yolov8n-seg-320-fp32 (the default name) or -320 (a shipped file's stem): 320's baseline
+        m = re.fullmatch(r"yolov8n-seg-(\d+)(?:-fp32)?", n)
         if m:
             baselines[int(m[1])] = n
     if not 0 <= args.period_ms <= 10_000:
@@ -454,7 +454,8 @@ def add_model_commands(sub: Any) -> None:
         nargs="*",
         default=None,
         metavar="NAME=PATH",
-        help="ONNX files to time (default: every msyolo/yolov8n-seg file in models/weights)",
+        help="ONNX files to time, as NAME=PATH or PATH (named by its stem; default: every msyolo/yolov8n-seg "
+        "file in models/weights). A NAME yolov8n-seg-SIZE or yolov8n-seg-SIZE-fp32 is the ratios' baseline at SIZE",
     )
     b.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     b.add_argument("--rounds", type=int, default=50)
