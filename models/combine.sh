@@ -6,11 +6,12 @@
 #
 # OUT/images/{train,val} and OUT/labels/{train,val} link to every file of BASE's and each EXTRA's training split
 # and to BASE's validation split; OUT/data.yaml is BASE's with its path set to OUT. File names carry the building
-# seed (b<seed>_<frame>), so the sets must come from disjoint seeds (`--first-seed`); a clash is an error.
-# Stage 8 and 9's data (the model card's "Recipe"):
+# seed (b<seed>_<frame>), so the sets must come from disjoint seeds (`--first-seed`); a clash is an error, and an
+# error leaves no OUT behind. Stage 8's and stage 9's data (the model card's "Recipe"):
 #   bash models/combine.sh out/dataset-wide2 out/dataset2 out/dataset-extra out/dataset-extra2
+#   bash models/combine.sh out/dataset-wide3 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3
 set -euo pipefail
-[[ $# -ge 2 ]] || { sed -n 2,11p "$0"; exit 2; }
+[[ $# -ge 2 ]] || { sed -n 2,12p "$0"; exit 2; }
 OUT=$1
 BASE=$2
 shift 2
@@ -19,6 +20,8 @@ for d in "$BASE" "$@"; do
         || { echo "combine: $d is not a semmap sim dataset (no data.yaml, images/train, labels/train)" >&2; exit 2; }
 done
 [[ ! -e $OUT ]] || { echo "combine: $OUT exists; remove it first" >&2; exit 2; }
+complete=0
+trap '[[ $complete == 1 ]] || rm -rf "$OUT"' EXIT
 mkdir -p "$OUT"/images/{train,val} "$OUT"/labels/{train,val}
 link_all() {  # link_all SRC_DIR DST_DIR
     local src dst f
@@ -38,4 +41,5 @@ link_all "$BASE/images/val" "$OUT/images/val"
 link_all "$BASE/labels/val" "$OUT/labels/val"
 sed "s|^path:.*|path: $(realpath "$OUT")|" "$BASE/data.yaml" > "$OUT/data.yaml"
 grep -q "^path: " "$OUT/data.yaml" || { echo "combine: $BASE/data.yaml has no path: line" >&2; exit 1; }
+complete=1
 echo "combine: $OUT: $(ls "$OUT/images/train" | wc -l) training and $(ls "$OUT/images/val" | wc -l) validation images"

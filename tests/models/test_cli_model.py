@@ -128,8 +128,8 @@ def test_bench_times_the_shipped_model_in_each_mode_and_refuses_a_bad_period(
     # any other name is just a name: timed, with no ratio (this one used to crash the name parsing)
     other = ["--models", f"yolov8n-seg-fp32={weights / 'yolov8n-seg-320.onnx'}"]
     assert main(["model", "bench", *other, "--rounds", "2", "--json", str(tmp_path / "o.json")]) == 0
-    assert json.loads((tmp_path / "o.json").read_text())["models"]["yolov8n-seg-fp32"]["median_ms"] > 0
-    assert "ratio_to_baseline" not in json.loads((tmp_path / "o.json").read_text())["models"]["yolov8n-seg-fp32"]
+    named = json.loads((tmp_path / "o.json").read_text())["models"]["yolov8n-seg-fp32"]
+    assert named["median_ms"] > 0 and "ratio_to_baseline" not in named
     # a shipped file given by path is named by its stem, and yolov8n-seg-320 is 320's baseline
     bare = ["--models", str(weights / "yolov8n-seg-320.onnx"), f"ms={weights / 'msyolo-320-int8.onnx'}"]
     assert main(["model", "bench", *bare, "--rounds", "2", "--json", str(tmp_path / "b.json")]) == 0

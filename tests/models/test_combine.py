@@ -47,6 +47,8 @@ def test_combine_refuses_overlapping_seeds_an_existing_output_and_a_non_dataset(
     again = _dataset(tmp_path / "again", 1000, train=2, val=1)
     r = _run(tmp_path / "wide", base, again)
     assert r.returncode == 1 and "b1000_000000.jpg is in two datasets" in r.stderr
+    assert not (tmp_path / "wide").exists()  # no half-linked set left to train on
+    assert _run(tmp_path / "wide", base).returncode == 0
     r = _run(tmp_path / "wide", base)
     assert r.returncode == 2 and "exists" in r.stderr
     r = _run(tmp_path / "other", base, tmp_path)
