@@ -7,11 +7,13 @@
 # OUT/images/{train,val} and OUT/labels/{train,val} link to every file of BASE's and each EXTRA's training split
 # and to BASE's validation split; OUT/data.yaml is BASE's with its path set to OUT. File names carry the building
 # seed (b<seed>_<frame>), so the sets must come from disjoint seeds (`--first-seed`); a clash is an error, and an
-# error leaves no OUT behind. Stage 8's and stage 9's data (the model card's "Recipe"):
+# error leaves no OUT behind. Stage 8's, 9's and 10's data (the model card's "Recipe"):
 #   bash models/combine.sh out/dataset-wide2 out/dataset2 out/dataset-extra out/dataset-extra2
 #   bash models/combine.sh out/dataset-wide3 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3
+#   bash models/combine.sh out/dataset-wide4 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3 \
+#       out/dataset-extra4
 set -euo pipefail
-[[ $# -ge 2 ]] || { sed -n 2,12p "$0"; exit 2; }
+[[ $# -ge 2 ]] || { sed -n 2,14p "$0"; exit 2; }
 OUT=$1
 BASE=$2
 shift 2
