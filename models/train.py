@@ -133,6 +133,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cache decoded images (ram: fastest on a small CPU machine)")
     p.add_argument("--init", default=None,
                    help="start from these weights: a .pt checkpoint, or a semmap .onnx (via models.recover)")
+    p.add_argument("--warmup-epochs", type=float, default=None,
+                   help="learning-rate warm-up, in epochs (ultralytics keeps the last epoch out of it); default 1 "
+                        "with --init, else ultralytics' 3. Shorten it for a run of only one or two epochs")
+
+
+def warmup_overrides(init: bool, warmup_epochs: float | None) -> dict[str, float]:
+    """The trainer's warm-up settings: from trained weights (``init``) a short warm-up from zero for every group
+    (ultralytics' bias warm-up, lr 0.1, is for random weights), 1 epoch unless ``warmup_epochs`` says otherwise;
+    from scratch ultralytics' own (3 epochs) unless ``warmup_epochs`` is given."""
+    if warmup_epochs is not None and warmup_epochs < 0:
+        raise SystemExit("semmap: error: --warmup-epochs must be 0 or more")
+    out: dict[str, float] = {}
+    if init:
+        out["warmup_epochs"] = 1.0 if warmup_epochs is None else warmup_epochs
+        out["warmup_bias_lr"] = 0.0
+    elif warmup_epochs is not None:
+        out["warmup_epochs"] = warmup_epochs
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,9 +201,7 @@ def main(argv: list[str] | None = None) -> int:
 
             init = checkpoint_from_onnx(a.arch, init, data_yaml, Path(a.project) / f"{name}-init.pt")
         overrides["pretrained"] = str(init.resolve())
-        # Short warm-up from zero for every group: ultralytics' bias warm-up (lr 0.1) is for random weights.
-        overrides["warmup_epochs"] = 1.0
-        overrides["warmup_bias_lr"] = 0.0
+    overrides.update(warmup_overrides(a.init is not None, a.warmup_epochs))
     # ultralytics resets torch to NUM_THREADS = cpu_count - 1 when it selects the CPU (1 thread on 2 cores).
     import ultralytics.utils.torch_utils as torch_utils
 

@@ -350,3 +350,18 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     det = OnnxDetector(models[0])
     assert (det.threshold("door"), det.class_confirm["door"]) == (0.35, (5, 8))
     assert (det.threshold("bench"), det.class_confirm["bench"]) == (0.5, (4, 6))
+
+
+def test_warmup_is_short_from_trained_weights_and_can_be_set_either_way() -> None:
+    from models.train import add_arguments, warmup_overrides
+
+    assert warmup_overrides(init=True, warmup_epochs=None) == {"warmup_epochs": 1.0, "warmup_bias_lr": 0.0}
+    assert warmup_overrides(init=True, warmup_epochs=0.2) == {"warmup_epochs": 0.2, "warmup_bias_lr": 0.0}
+    assert warmup_overrides(init=False, warmup_epochs=None) == {}  # ultralytics' own 3 epochs, bias lr 0.1
+    assert warmup_overrides(init=False, warmup_epochs=0.5) == {"warmup_epochs": 0.5}
+    with pytest.raises(SystemExit, match="--warmup-epochs must be 0 or more"):
+        warmup_overrides(init=True, warmup_epochs=-1.0)
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert p.parse_args(["--data", "d", "--warmup-epochs", "0.2"]).warmup_epochs == 0.2
+    assert p.parse_args(["--data", "d"]).warmup_epochs is None
