@@ -7,6 +7,7 @@ import json
 import math
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -247,21 +248,44 @@ def _conf_text(run: dict[str, Any]) -> str:
                else ""))
 
 
-def best_per_class(report: dict[str, Any], variants: Any) -> dict[str, tuple[str, float]]:
+SELECT_RULES = ("peak", "smooth")
+
+
+def best_per_class(report: dict[str, Any], variants: Any, select: str = "peak") -> dict[str, tuple[str, float]]:
     """For each class, the sweep variant with the highest F1 (ties: higher precision, then the higher threshold,
-    which keeps fewer stray detections, then the earlier one)."""
+    which keeps fewer stray detections, then the earlier one).
+
+    ``select="smooth"`` first scores each variant by the mean F1 of itself and its neighbours on the threshold
+    grid (the variants that differ from it only in threshold: the next lower and the next higher one, where they
+    exist), then breaks ties as above. A threshold inside a plateau of high F1 then beats one at its edge, and a
+    lone spike (one more landmark at one threshold) beats nothing: on few tuning buildings the highest threshold
+    that still maps every object tends to miss some on others."""
+    if select not in SELECT_RULES:
+        raise ValueError(f"select must be one of {SELECT_RULES}, not {select!r}")
     run = report.get("_run", {})
     own = (run.get("class_conf") or {}, float(run.get("conf") or 0.0))  # what a variant without a threshold ran at
     out: dict[str, tuple[str, float]] = {}
     for cls in CLASSES:
         rows = [
-            (v.name, v.conf if v.conf is not None else own[0].get(cls, own[1]), report[v.name]["per_class"].get(cls))
+            (v, v.conf if v.conf is not None else own[0].get(cls, own[1]), report[v.name]["per_class"].get(cls))
             for v in variants
         ]
-        scored = [(n, c, r) for n, c, r in rows if r and r["gt_objects"]]
-        if scored:
-            n, _c, r = max(scored, key=lambda ncr: (ncr[2]["f1"], ncr[2]["precision"], ncr[1]))
-            out[cls] = (n, r["f1"])
+        scored = [(v, c, r) for v, c, r in rows if r and r["gt_objects"]]
+        if not scored:
+            continue
+        smooth = {v.name: r["f1"] for v, _c, r in scored}
+        if select == "smooth":
+            lines: dict[Any, list[tuple[float, float]]] = {}
+            for v, c, r in scored:
+                lines.setdefault(replace(v, conf=None), []).append((c, r["f1"]))
+            for v, c, _r in scored:
+                line = sorted(lines[replace(v, conf=None)])
+                i = line.index(next(p for p in line if p[0] == c))
+                window = line[max(i - 1, 0) : i + 2]
+                smooth[v.name] = sum(f for _c, f in window) / len(window)
+        v, _c, r = max(scored, key=lambda vcr: (round(smooth[vcr[0].name], 9), vcr[2]["f1"], vcr[2]["precision"],
+                                                 vcr[1]))  # fmt: skip
+        out[cls] = (v.name, r["f1"])
     return out
 
 

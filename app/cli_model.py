@@ -249,7 +249,7 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
     from engine.eval import Variant
 
     variants = [Variant.from_name(k) for k in report if k.startswith("semmap@")]
-    best = {c: n for c, (n, _f1) in best_per_class(report, variants).items()} if variants else {}
+    best = {c: n for c, (n, _f1) in best_per_class(report, variants, args.select).items()} if variants else {}
     if not best:
         raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "
                          "--json FILE` with one --noise preset")
@@ -280,10 +280,11 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
             "confirm": v["confirm"] if v["confirm"] is not None else run_rules.get(cls),
         }
     note = args.note or (
-        f"per class, best F1 of `semmap eval` sweep {Path(args.sweep).name} on buildings "
+        f"per class, best {'F1' if args.select == 'peak' else 'F1 averaged with the neighbouring thresholds'} of "
+        f"`semmap eval` sweep {Path(args.sweep).name} on buildings "
         f"{','.join(str(s) for s in run.get('seeds', []))} (detector {run.get('detector')})"
     )
-    print(f"{args.sweep}: buildings {run.get('seeds')}, detector {run.get('detector')}; per class:")
+    print(f"{args.sweep}: buildings {run.get('seeds')}, detector {run.get('detector')}; per class ({args.select}):")
     for cls, name in best.items():
         f1 = report.get(name, {}).get("per_class", {}).get(cls, {}).get("f1")
         print(f"  {cls:<18} {name:<22} F1 {f1:.3f}" if f1 is not None else f"  {cls:<18} {name}")
@@ -514,6 +515,12 @@ def add_model_commands(sub: Any) -> None:
     ap.add_argument("sweep", help="the sweep's JSON report")
     ap.add_argument("models", nargs="+", help="ONNX model files (rewritten in place), e.g. all four sizes/precisions")
     ap.add_argument("--note", default=None, help="how it was chosen (default: the sweep's buildings and detector)")
+    ap.add_argument(
+        "--select", choices=("peak", "smooth"), default="peak",
+        help="peak (default): each class's highest F1; smooth: the highest F1 averaged with the next lower and "
+        "higher threshold of the same rule, so a threshold inside a plateau of high F1 wins over one at its edge "
+        "(then ties as peak)",
+    )  # fmt: skip
     ap.set_defaults(func=cmd_apply_sweep)
 
     d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations; pack a copy")

@@ -5,25 +5,31 @@
 #
 # 1. export at 320 and 640, FP32 and INT8 (OUTDIR/msyolo-{320,640}{,-int8}.onnx);
 # 2. mask/box mAP on DATA's validation split (unseen buildings), FP32 and INT8, with --by-size;
-# 3. tune: a threshold x rule sweep on buildings 6-15 (never reported on), each class's best stored in all
-#    four files with `semmap model apply-sweep`;
-# 4. report: landmark F1 on buildings 1-5 with the tuned INT8 file (what `--detector model` would give).
+# 3. tune: a threshold x rule sweep on buildings TUNE_SEEDS (never reported on), each class's best stored in all
+#    four files with `semmap model apply-sweep --select RULE`;
+# 4. report: landmark F1 on each set of REPORT_SEEDS with the tuned INT8 file (what `--detector model` would give).
 #
 # Every step writes its JSON and text under OUTDIR; nothing under models/weights changes. Ship by copying the
 # four .onnx files there once the numbers say so. Needs .venv (make setup) and .venv-train (see the model card)
 # and DATA from `semmap sim dataset` (default out/dataset2). Env: WORKERS (default 2), SKIP_640=1, TUNE_FROM=SWEEP.json
 # (store that earlier sweep's choices instead of sweeping again: quicker, but tuned on another model's scores),
-# SWEEP_CONF (the thresholds swept, default 0.3,0.4,0.45,...,0.85,0.9),
-# CACHE (default out/evalcache, `semmap eval --cache`: rendered frames shared by every candidate, each model's
-# detections kept; about 0.13 MB per frame).
+# SWEEP_CONF (the thresholds swept, default 0.3,0.4,0.45,...,0.9,0.95; until session 17 the grid ended at 0.9),
+# TUNE_SEEDS (default 6,...,15), REPORT_SEEDS (sets separated by spaces, default "1,2,3,4,5"; e.g.
+# "1,2,3,4,5 16,17,18,19,20"), SELECT (apply-sweep's rules, default peak; "peak smooth" reports each rule and leaves
+# the last one stored), CACHE (default out/evalcache, `semmap eval --cache`: rendered frames shared by every
+# candidate, each model's detections kept; about 0.13 MB per frame).
 set -euo pipefail
-[[ $# -ge 2 ]] || { sed -n 2,18p "$0"; exit 2; }
+[[ $# -ge 2 ]] || { sed -n 2,21p "$0"; exit 2; }
 WEIGHTS=$1
 OUT=$2
 DATA=${3:-out/dataset2}
 WORKERS=${WORKERS:-2}
 SEMMAP=${SEMMAP:-.venv/bin/semmap}
 CACHE=${CACHE:-out/evalcache}
+TUNE_SEEDS=${TUNE_SEEDS:-6,7,8,9,10,11,12,13,14,15}
+REPORT_SEEDS=${REPORT_SEEDS:-1,2,3,4,5}
+SELECT=${SELECT:-peak}
+span() { local a=${1%%,*} b=${1##*,}; echo "$a-$b"; }  # 6,7,...,15 -> 6-15 (file names)
 [[ -f $WEIGHTS ]] || { echo "candidate: no checkpoint $WEIGHTS" >&2; exit 2; }
 [[ -f $DATA/data.yaml ]] || { echo "candidate: no dataset at $DATA (semmap sim dataset --out $DATA ...)" >&2; exit 2; }
 mkdir -p "$OUT"
@@ -43,21 +49,27 @@ $SEMMAP model eval --weights "$OUT/msyolo-320.onnx" "$OUT/msyolo-320-int8.onnx" 
     --json "$OUT/eval-320.json" 2>&1 | tee "$OUT/eval-320.txt" | tail -8
 
 if [[ -n ${TUNE_FROM:-} ]]; then
-    log "thresholds and rules from $TUNE_FROM"
-    $SEMMAP model apply-sweep "$TUNE_FROM" "${files[@]}"
+    SWEEP=$TUNE_FROM
+    log "thresholds and rules from $SWEEP"
 else
-    log "sweep on buildings 6-15"
-    $SEMMAP eval --seeds 6,7,8,9,10,11,12,13,14,15 --detector "$OUT/msyolo-320-int8.onnx" --method semmap \
+    SWEEP="$OUT/sweep-seeds$(span "$TUNE_SEEDS").json"
+    log "sweep on buildings $TUNE_SEEDS"
+    $SEMMAP eval --seeds "$TUNE_SEEDS" --detector "$OUT/msyolo-320-int8.onnx" --method semmap \
         --workers "$WORKERS" --cache "$CACHE" --quiet \
-        --sweep-conf ${SWEEP_CONF:-0.3,0.4,0.45,0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.85,0.9} --sweep-confirm 3/5,5/8 \
-        --json "$OUT/sweep-seeds6-15.json" > "$OUT/sweep-seeds6-15.txt" 2>&1
-    sed -n '/best variant per class/,/^$/p' "$OUT/sweep-seeds6-15.txt"
-    $SEMMAP model apply-sweep "$OUT/sweep-seeds6-15.json" "${files[@]}"
+        --sweep-conf ${SWEEP_CONF:-0.3,0.4,0.45,0.5,0.55,0.6,0.65,0.7,0.75,0.8,0.85,0.9,0.95} --sweep-confirm 3/5,5/8 \
+        --json "$SWEEP" > "${SWEEP%.json}.txt" 2>&1
 fi
 
-log "landmarks on buildings 1-5"
-$SEMMAP eval --seeds 1,2,3,4,5 --detector "$OUT/msyolo-320-int8.onnx" --workers "$WORKERS" --quiet --errors \
-    --cache "$CACHE" \
-    --json "$OUT/eval-landmarks-seeds1-5.json" > "$OUT/eval-landmarks-seeds1-5.txt" 2>&1
-grep -A 7 "^semmap    all" "$OUT/eval-landmarks-seeds1-5.txt"
+for rule in $SELECT; do
+    suffix=""
+    [[ $SELECT == "$rule" ]] || suffix="-$rule"  # several rules: one report per rule
+    $SEMMAP model apply-sweep "$SWEEP" --select "$rule" "${files[@]}" | tee "$OUT/apply-sweep-$rule.txt" | sed -n 1,8p
+    for seeds in $REPORT_SEEDS; do
+        name="eval-landmarks-seeds$(span "$seeds")$suffix"
+        log "landmarks on buildings $seeds ($rule)"
+        $SEMMAP eval --seeds "$seeds" --detector "$OUT/msyolo-320-int8.onnx" --workers "$WORKERS" --quiet --errors \
+            --cache "$CACHE" --json "$OUT/$name.json" > "$OUT/$name.txt" 2>&1
+        grep -A 7 "^semmap    all" "$OUT/$name.txt"
+    done
+done
 log "done: $OUT"

@@ -158,3 +158,31 @@ def test_best_per_class_reproduces_the_shipped_settings_from_their_sweep() -> No
         "fire_extinguisher": "semmap@c0.55/3of5", "fire_hydrant": "semmap@c0.65/3of5",
         "evacuation_box": "semmap@c0.6/3of5",
     }  # fmt: skip
+
+
+def _sweep_report(lines: dict[tuple[int, int], dict[float, float]]) -> dict:  # type: ignore[type-arg]
+    """A sweep report whose door scores F1 ``lines[rule][conf]`` (precision 1) and whose other classes are absent."""
+    report: dict = {"_run": {"detector": "m.onnx", "conf": 0.25, "seeds": [6]}}  # type: ignore[type-arg]
+    for (n, m), f1s in lines.items():
+        for c, f1 in f1s.items():
+            report[f"semmap@c{c:g}/{n}of{m}"] = {"per_class": {"door": {"f1": f1, "precision": 1.0, "gt_objects": 9}}}
+    return report
+
+
+def test_smooth_selection_prefers_the_inside_of_a_plateau_to_its_edge() -> None:
+    from app.cli import best_per_class
+    from engine.eval import Variant
+
+    line = {0.5: 0.95, 0.6: 0.95, 0.7: 0.95, 0.8: 1.0, 0.9: 0.6}
+    report = _sweep_report({(3, 5): line})
+    variants = [Variant(conf=c, confirm=(3, 5)) for c in line]
+    assert best_per_class(report, variants) == {"door": ("semmap@c0.8/3of5", 1.0)}  # the peak, next to a cliff
+    # smooth: 0.7 scores (0.95 + 0.95 + 1.0) / 3, 0.8 only (0.95 + 1.0 + 0.6) / 3
+    assert best_per_class(report, variants, "smooth") == {"door": ("semmap@c0.7/3of5", 0.95)}
+    # neighbours are taken along one rule's thresholds, never across rules
+    other = {0.5: 0.0, 0.6: 0.0, 0.7: 0.0, 0.8: 0.97, 0.9: 0.0}
+    both = _sweep_report({(3, 5): line, (5, 8): other})
+    variants += [Variant(conf=c, confirm=(5, 8)) for c in other]
+    assert best_per_class(both, variants, "smooth") == {"door": ("semmap@c0.7/3of5", 0.95)}
+    with pytest.raises(ValueError, match="select"):
+        best_per_class(report, variants, "median")

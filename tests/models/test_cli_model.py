@@ -365,3 +365,30 @@ def test_warmup_is_short_from_trained_weights_and_can_be_set_either_way() -> Non
     add_arguments(p)
     assert p.parse_args(["--data", "d", "--warmup-epochs", "0.2"]).warmup_epochs == 0.2
     assert p.parse_args(["--data", "d"]).warmup_epochs is None
+
+
+def test_apply_sweep_select_smooth_stores_the_plateaus_inside(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+    import shutil
+
+    from engine.detect.onnx_detector import OnnxDetector
+    from engine.registration.config import WEAK_CONF
+
+    model = tmp_path / "m.onnx"
+    shutil.copy(Path(__file__).parents[2] / "models" / "weights" / "msyolo-320-int8.onnx", model)
+    report: dict = {"_run": {"detector": str(model), "conf": 0.25, "seeds": [6, 7], "weak_conf": WEAK_CONF}}  # type: ignore[type-arg]
+    for c, f1 in {0.5: 0.95, 0.6: 0.95, 0.7: 0.95, 0.8: 1.0, 0.9: 0.6}.items():
+        report[f"semmap@c{c:g}/3of5"] = {"per_class": {"door": {"f1": f1, "precision": 1.0, "gt_objects": 9}}}
+    sweep = tmp_path / "sweep.json"
+    sweep.write_text(json.dumps(report))
+    assert main(["model", "apply-sweep", str(sweep), str(model)]) == 0
+    assert OnnxDetector(model).threshold("door") == 0.8
+    assert main(["model", "apply-sweep", str(sweep), str(model), "--select", "smooth"]) == 0
+    det = OnnxDetector(model)
+    assert det.threshold("door") == 0.7 and det.class_confirm["door"] == (3, 5)
+    assert "neighbouring thresholds" in det.info.metadata["semmap_conf_note"]
+    assert "(smooth)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["model", "apply-sweep", str(sweep), str(model), "--select", "median"])
