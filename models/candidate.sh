@@ -29,7 +29,15 @@ CACHE=${CACHE:-out/evalcache}
 TUNE_SEEDS=${TUNE_SEEDS:-6,7,8,9,10,11,12,13,14,15}
 REPORT_SEEDS=${REPORT_SEEDS:-1,2,3,4,5}
 SELECT=${SELECT:-peak}
-span() { local a=${1%%,*} b=${1##*,}; echo "$a-$b"; }  # 6,7,...,15 -> 6-15 (file names)
+span() {  # 6,7,...,15,21,...,30 -> 6-15+21-30 (file names)
+    local out="" a="" b="" s
+    for s in ${1//,/ } ""; do
+        if [[ -n $b && $s == $((b + 1)) ]]; then b=$s; continue; fi
+        [[ -z $a ]] || out+="${out:++}$a$([[ $a == "$b" ]] || echo "-$b")"
+        a=$s b=$s
+    done
+    echo "$out"
+}
 [[ -f $WEIGHTS ]] || { echo "candidate: no checkpoint $WEIGHTS" >&2; exit 2; }
 [[ -f $DATA/data.yaml ]] || { echo "candidate: no dataset at $DATA (semmap sim dataset --out $DATA ...)" >&2; exit 2; }
 mkdir -p "$OUT"
