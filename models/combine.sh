@@ -12,8 +12,10 @@
 #   bash models/combine.sh out/dataset-wide3 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3
 #   bash models/combine.sh out/dataset-wide4 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3 \
 #       out/dataset-extra4
+# and stage 12's (half of its buildings new: extra5 and extra6 are --first-seed 6000 and 7000):
+#   bash models/combine.sh out/dataset-s12 out/dataset2 out/dataset-extra4 out/dataset-extra5 out/dataset-extra6
 set -euo pipefail
-[[ $# -ge 2 ]] || { sed -n 2,14p "$0"; exit 2; }
+[[ $# -ge 2 ]] || { sed -n 2,16p "$0"; exit 2; }
 OUT=$1
 BASE=$2
 shift 2
