@@ -280,7 +280,7 @@ def best_per_class(report: dict[str, Any], variants: Any, select: str = "peak") 
                 lines.setdefault(replace(v, conf=None), []).append((c, r["f1"]))
             for v, c, _r in scored:
                 line = sorted(lines[replace(v, conf=None)])
-                i = line.index(next(p for p in line if p[0] == c))
+                i = [lc for lc, _f in line].index(c)
                 window = line[max(i - 1, 0) : i + 2]
                 smooth[v.name] = sum(f for _c, f in window) / len(window)
         v, _c, r = max(scored, key=lambda vcr: (round(smooth[vcr[0].name], 9), vcr[2]["f1"], vcr[2]["precision"],
