@@ -134,7 +134,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if bgr is None:
         raise InputError(f"--frame: expected a readable image, got {str(frame_path)!r}")
     frame = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    from engine.detect.slicing import Slicing
+
     cases = [BenchCase(n, p) for n, p in pairs]
+    for spec in args.slices:
+        sl = Slicing.parse(spec)
+        if sl is not None:
+            cases += [BenchCase(f"{n}+{sl.spec}", p, sl) for n, p in pairs]
     baselines = {}
     for n, _ in pairs:  # yolov8n-seg-320-fp32 (the default name) or -320 (a shipped file's stem): 320's baseline
         m = re.fullmatch(r"yolov8n-seg-(\d+)(?:-fp32)?", n)
@@ -157,11 +163,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     )
     vnni = {True: "has", False: "has no", None: "may or may not have"}[res["cpu_vnni"]]
     print(f"this CPU {vnni} VNNI (8-bit dot products): without it INT8 may be no faster than FP32 (model card)")
-    print(f"{'model':<24} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
+    print(f"{'model':<28} {'size':>4} {'median ms':>10} {'p95 ms':>8} {'e2e ms':>8} {'ratio':>6} {'dets':>5}")
     for n, r in res["models"].items():
         ratio = f"{r['ratio_to_baseline']:.2f}" if "ratio_to_baseline" in r else "-"
         print(
-            f"{n:<24} {r['imgsz']:>4} {r['median_ms']:10.2f} {r['p95_ms']:8.2f} {r['e2e_median_ms']:8.2f} "
+            f"{n:<28} {r['imgsz']:>4} {r['median_ms']:10.2f} {r['p95_ms']:8.2f} {r['e2e_median_ms']:8.2f} "
             f"{ratio:>6} {r['detections_on_frame']:>5}"
         )
     if args.json_path:
@@ -466,6 +472,9 @@ def add_model_commands(sub: Any) -> None:
                    help="time a paced stream: idle between calls to fill this period (33 = 30 Hz; default 0: "
                         "back to back)")
     b.add_argument("--frame", default=None, help="RGB image to run the detector on (default: a shipped val frame)")
+    b.add_argument("--slices", nargs="+", default=[], metavar="GRIDxTILE",
+                   help="also time each model run sliced (e.g. 2x0.6: the frame whole and in 2x2 tiles, 5 passes; "
+                        "named NAME+2x0.6; its whole-detector time holds every pass)")
     b.add_argument(
         "--json",
         dest="json_path",

@@ -13,6 +13,7 @@ from engine.detections import Detections
 
 if TYPE_CHECKING:
     from engine.detect.onnx_detector import OnnxDetector
+    from engine.detect.slicing import Slicing
 
 
 class ServerDetector:
@@ -37,16 +38,19 @@ class ServerDetector:
         return self.model.detect_split(np.ascontiguousarray(bgr[..., ::-1]), floor)
 
 
-def load(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False) -> ServerDetector:
+def load(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False,
+         slicing: Slicing | None = None) -> ServerDetector:
     """The detector ``path`` names ("model" = the shipped MS-YOLO for this CPU, or an .onnx file), logged."""
     from engine.detect.onnx_detector import load_detector
 
-    model = load_detector(path, threads=threads, conf=conf, spin=spin)
+    model = load_detector(path, threads=threads, conf=conf, spin=spin, slicing=slicing)
     per = "".join(f", {c} {v:g}" for c, v in model.class_conf.items())
     rules = "".join(f", {c} {n}/{m}" for c, (n, m) in model.class_confirm.items())
     logging.getLogger("semmap.detector").info(
-        "server-side detector %s: %d classes at %d px, %d thread(s)%s, score threshold %g%s%s",
-        model.info.path, len(model.class_names), model.input_size, threads, " spinning" if spin else "",
+        "server-side detector %s: %d classes at %d px%s, %d thread(s)%s, score threshold %g%s%s",
+        model.info.path, len(model.class_names), model.input_size,
+        f", sliced {slicing.spec} ({slicing.passes} passes per frame)" if slicing else "", threads,
+        " spinning" if spin else "",
         model.conf, per, f"; tuned confirmation rules{rules}" if rules else "",
     )
     return ServerDetector(model)

@@ -637,5 +637,7 @@ def load_detector(settings: Settings) -> ServerDetector | None:
     if settings.detector in ("", "edge"):
         return None
     from app.detector import load
+    from engine.detect.slicing import Slicing
 
-    return load(settings.detector, settings.detector_threads, settings.detector_conf, settings.detector_spin)
+    return load(settings.detector, settings.detector_threads, settings.detector_conf, settings.detector_spin,
+                Slicing.parse(settings.detector_slices))

@@ -32,6 +32,12 @@ class Settings(BaseSettings):
         "is done; with detector_threads 2: MS-YOLO INT8 about 1.4x faster per frame, but during detection the "
         "spinning thread holds the core that mapping would use)",
     )
+    detector_slices: str = Field(
+        default="off",
+        description="'off', or GRIDxTILE such as '2x0.6': the server's detector also runs on GRIDxGRID overlapping "
+        "tiles of TILE of the frame's side, for small and distant objects (engine.detect.slicing; 1 + GRID^2 "
+        "passes per frame: measured about 5x the detection time at 2x0.6, see the model card)",
+    )
     detector_conf: float | None = Field(
         default=None,
         ge=0,
@@ -80,6 +86,14 @@ class Settings(BaseSettings):
     def _confirm_n_of_m(cls, v: str | None) -> str | None:
         if v is not None:
             parse_confirm_rule(v)  # ValueError: pydantic reports it against the field
+        return v
+
+    @field_validator("detector_slices")
+    @classmethod
+    def _slices(cls, v: str) -> str:
+        from engine.detect.slicing import Slicing
+
+        Slicing.parse(v)  # InputError is a ValueError: pydantic reports it against the field
         return v
 
     def sqlite_path(self) -> Path | None:

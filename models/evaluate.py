@@ -10,15 +10,21 @@ validates. Several weights are evaluated on the same images and printed side by 
 of the label's area in the dataset's image; in a range, ground truth of other sizes and detections matched to
 it are ignored, 101-point interpolation). It runs the ONNX file through semmap's own detector
 (``engine.detect.OnnxDetector``: the service's letterbox, decode, NMS and masks at conf 0.01), so it also
-checks that the deployed path scores what ultralytics' validator does.
+checks that the deployed path scores what ultralytics' validator does. ``--slices 2x0.6`` scores the same detector
+run sliced too (``engine.detect.slicing``: the frame whole and in tiles, for small objects), side by side;
+``--by-size-only`` skips ultralytics' validator.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from engine.detect.slicing import Slicing
 
 
 def evaluate(weights: Path, data: Path, imgsz: int, split: str = "val") -> dict[str, Any]:
@@ -106,9 +112,9 @@ def _label_dir(images_dir: Path) -> Path:
 
 
 def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float = 0.01,
-                     iou: float = 0.5, exclusive_masks: bool = True) -> dict[str, Any]:
+                     iou: float = 0.5, exclusive_masks: bool = True, slicing: Slicing | None = None) -> dict[str, Any]:
     """Mask AP at ``iou`` per class and size range (half-open: ``lo <= area < hi`` pixels), from semmap's
-    detector on ``split``'s labelled images (``exclusive_masks``: as the detector's option)."""
+    detector on ``split``'s labelled images (``exclusive_masks`` and ``slicing``: as the detector's options)."""
     import cv2
     import numpy as np
     import yaml
@@ -132,7 +138,7 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
         raise SystemExit(f"semmap: error: data.yaml's {split!r} must be one folder, got {cfg.get(split)!r}")
     images_dir = root / cfg[split]
     labels_dir = _label_dir(images_dir)
-    det = OnnxDetector(weights, conf=conf, threads=2, exclusive_masks=exclusive_masks)
+    det = OnnxDetector(weights, conf=conf, threads=2, exclusive_masks=exclusive_masks, slicing=slicing)
     det.class_conf = {}
     if list(det.class_names) != names:
         raise SystemExit(f"semmap: error: the model's classes {list(det.class_names)} are not data.yaml's {names}")
@@ -141,6 +147,7 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
         raise SystemExit(f"semmap: error: no .jpg images under {images_dir}")
     if not any(labels_dir.glob("*.txt")):
         raise SystemExit(f"semmap: error: no label files under {labels_dir}")
+    t0 = time.perf_counter()
     rec: dict[tuple[str, str], list[tuple[float, int]]] = {}  # (class, range) -> [(score, TP?)]
     n_gt: dict[tuple[str, str], int] = {}
     n_instances = 0
@@ -173,7 +180,9 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
                 rec.setdefault((c, rname), []).extend(rows)
                 n_gt[(c, rname)] = n_gt.get((c, rname), 0) + n
     result: dict[str, Any] = {"weights": str(weights), "split": split, "images": len(images),
-                              "instances": n_instances, "conf": conf, "iou": iou, "mask_ap50": {}}
+                              "instances": n_instances, "conf": conf, "iou": iou,
+                              "slicing": None if slicing is None else slicing.spec,
+                              "seconds": round(time.perf_counter() - t0, 1), "mask_ap50": {}}
     for rname in SIZE_RANGES:
         per = {}
         for c in names:
@@ -191,7 +200,7 @@ def _size_table(results: list[dict[str, Any]]) -> str:
              f"large > 96^2 px in the dataset's images)",
              f"{'weights':<34} {'class':<18} " + " ".join(f"{r:>13}" for r in SIZE_RANGES)]
     for r in results:
-        name = Path(r["weights"]).name
+        name = Path(r["weights"]).name + (f" sliced {r['slicing']}" if r.get("slicing") else "")
         for c in ["all", *r["mask_ap50"]["all"]["per_class"]]:
             cells = []
             for k in SIZE_RANGES:
@@ -226,6 +235,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="val")
     p.add_argument("--by-size", action="store_true",
                    help="also mask AP50 per object size (small/medium/large), from semmap's own detector (.onnx)")
+    p.add_argument("--slices", nargs="+", default=[], metavar="GRIDxTILE",
+                   help="with --by-size: also score the detector run sliced, once per setting (e.g. 2x0.6: the frame "
+                        "whole and in 2x2 tiles of 0.6 of its side; see engine.detect.slicing)")
+    p.add_argument("--by-size-only", action="store_true",
+                   help="only semmap's by-size scores (--by-size), without ultralytics' validator")
     p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
                    help="JSON: printed after the table, or written to PATH")
 
@@ -238,21 +252,34 @@ def main(argv: list[str] | None = None) -> int:
     data_yaml = data / "data.yaml" if data.is_dir() else data
     if not data_yaml.is_file():
         raise SystemExit(f"semmap: error: no data.yaml at {data_yaml}")
+    from engine.detect.slicing import Slicing
+    from engine.errors import InputError
+
+    a.by_size = a.by_size or a.by_size_only or bool(a.slices)
+    try:
+        slicings = [Slicing.parse(s) for s in a.slices]
+    except InputError as e:
+        raise SystemExit(f"semmap: error: --slices: {e}") from None
     if a.by_size and any(Path(w).suffix != ".onnx" for w in a.weights):
         raise SystemExit("semmap: error: --by-size needs .onnx weights (it runs semmap's own detector)")
-    results = []
     for w in a.weights:
-        wp = Path(w)
-        if not wp.is_file():
+        if not Path(w).is_file():
             raise SystemExit(f"semmap: error: weights {w!r} do not exist")
-        results.append(evaluate(wp, data_yaml, a.imgsz, a.split))
-    print(_table(results))
+    results: list[dict[str, Any]] = []
+    if not a.by_size_only:
+        results = [evaluate(Path(w), data_yaml, a.imgsz, a.split) for w in a.weights]
+        print(_table(results))
     if a.by_size:
-        sized = [evaluate_by_size(Path(w), data_yaml, a.split) for w in a.weights]
+        runs = [None, *[s for s in slicings if s is not None]]
+        sized = [[evaluate_by_size(Path(w), data_yaml, a.split, slicing=s) for s in runs] for w in a.weights]
         print()
-        print(_size_table(sized))
-        for r, z in zip(results, sized, strict=True):
-            r["mask_ap50_by_size"] = z
+        print(_size_table([z for zs in sized for z in zs]))
+        if a.by_size_only:
+            results = [{"weights": w} for w in a.weights]
+        for r, zs in zip(results, sized, strict=True):
+            r["mask_ap50_by_size"] = zs[0]
+            if len(zs) > 1:
+                r["mask_ap50_by_size_sliced"] = zs[1:]
     payload = json.dumps(results if len(results) > 1 else results[0], indent=2) + "\n"
     if a.json_path == "-":
         print(payload, end="")

@@ -26,14 +26,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from engine.detect.onnx_detector import OnnxDetector, cpu_has_vnni
+from engine.detect.slicing import Slicing
 
 
 @dataclass(frozen=True)
 class BenchCase:
-    """One model file under a name (``msyolo-int8-320``) to time."""
+    """One model file under a name (``msyolo-int8-320``) to time; ``slicing``: the detector runs sliced (its
+    whole-detector time then holds every pass; the network time stays one pass)."""
 
     name: str
     path: Path
+    slicing: Slicing | None = None
 
 
 def bench_models(
@@ -56,7 +59,7 @@ def bench_models(
     """
     if period_ms < 0:
         raise ValueError(f"period_ms must be >= 0, got {period_ms}")
-    dets = {c.name: OnnxDetector(c.path, threads=threads, spin=spin) for c in cases}
+    dets = {c.name: OnnxDetector(c.path, threads=threads, spin=spin, slicing=c.slicing) for c in cases}
     inputs = {n: d.preprocess(frame)[0] for n, d in dets.items()}
     net: dict[str, list[float]] = {n: [] for n in dets}
     e2e: dict[str, list[float]] = {n: [] for n in dets}
@@ -87,6 +90,7 @@ def bench_models(
             "p95_ms": float(np.percentile(net[c.name], 95)),
             "e2e_median_ms": float(np.median(e2e[c.name])),
             "detections_on_frame": len(d(frame)),
+            "slicing": None if c.slicing is None else c.slicing.spec,
         }
     base = dict(baselines or {})
     for r in out.values():

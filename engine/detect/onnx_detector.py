@@ -23,7 +23,7 @@ import platform
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -33,6 +33,9 @@ from engine.classes import canonical_class
 from engine.detections import Detections
 from engine.errors import InputError, ModelError
 from engine.registration.config import parse_confirm_rule
+
+if TYPE_CHECKING:
+    from engine.detect.slicing import Slicing
 
 F32 = NDArray[np.float32]
 
@@ -371,12 +374,15 @@ class OnnxDetector:
         spin: bool = False,
         rules: bool = True,
         exclusive_masks: bool = True,
+        slicing: Slicing | None = None,
     ) -> None:
         if threads < 1:
             raise InputError(f"threads must be >= 1, got {threads}")
         if (conf is not None and not 0.0 <= conf <= 1.0) or not 0.0 <= iou <= 1.0:
             raise InputError(f"conf and iou must be in [0, 1], got conf={conf}, iou={iou}")
         self.iou, self.max_det = iou, max_det
+        self.slicing = slicing
+        """Also detect in tiles of the frame (:mod:`engine.detect.slicing`): ``slicing.passes`` runs per frame."""
         self.exclusive_masks = exclusive_masks
         """Same-class masks of the ``EXCLUSIVE_CLASSES`` share no pixel (see :func:`masks_from_prototypes`); False:
         ultralytics' masks."""
@@ -499,6 +505,14 @@ class OnnxDetector:
         return det[np.flatnonzero(strong)], det[np.flatnonzero(~strong)]
 
     def _detect(self, image: NDArray[np.uint8], thr: float | list[float]) -> Detections:
+        full = self._detect_once(image, thr)
+        if self.slicing is None:
+            return full
+        tiles = [((x, y, w, h), self._detect_once(np.ascontiguousarray(image[y:y + h, x:x + w]), thr))
+                 for x, y, w, h in self.slicing.windows(*image.shape[:2])]
+        return self.slicing.merge(full, tiles, self.max_det)
+
+    def _detect_once(self, image: NDArray[np.uint8], thr: float | list[float]) -> Detections:
         x, lb = self.preprocess(image)
         out0, protos = self.run(x)
         nc = len(self.class_names)
@@ -604,9 +618,11 @@ def saturation_risk(metadata: Mapping[str, str], cpuinfo: str | None = None) -> 
 
 
 def load_detector(
-    path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False, exclusive_masks: bool = True
+    path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False, exclusive_masks: bool = True,
+    slicing: Slicing | None = None,
 ) -> OnnxDetector:
     """The detector the service and ``semmap eval --detector model|PATH.onnx`` run."""
     return OnnxDetector(
-        resolve_model_path(str(path)), threads=threads, conf=conf, spin=spin, exclusive_masks=exclusive_masks
+        resolve_model_path(str(path)), threads=threads, conf=conf, spin=spin, exclusive_masks=exclusive_masks,
+        slicing=slicing,
     )

@@ -62,6 +62,22 @@ def test_detector_threading_settings_reach_onnxruntime(monkeypatch: pytest.Monke
         Settings()
 
 
+def test_detector_slices_reach_the_server_detector_and_a_bad_spec_is_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.service import load_detector
+
+    monkeypatch.setenv("SEMMAP_DETECTOR", "model")
+    assert Settings().detector_slices == "off"
+    detect = load_detector(Settings())
+    assert detect is not None and detect.model.slicing is None
+    monkeypatch.setenv("SEMMAP_DETECTOR_SLICES", "3x0.5")
+    detect = load_detector(Settings())
+    assert detect is not None and detect.model.slicing is not None
+    assert (detect.model.slicing.grid, detect.model.slicing.tile, detect.model.slicing.passes) == (3, 0.5, 10)
+    monkeypatch.setenv("SEMMAP_DETECTOR_SLICES", "3 by 0.5")
+    with pytest.raises(ValidationError, match="detector_slices"):
+        Settings()
+
+
 def test_one_blas_thread_unless_the_user_sets_it() -> None:
     import os
     import subprocess

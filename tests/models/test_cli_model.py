@@ -138,6 +138,26 @@ def test_bench_times_the_shipped_model_in_each_mode_and_refuses_a_bad_period(
     assert got["ms"]["ratio_to_baseline"] == got["ms"]["median_ms"] / got["yolov8n-seg-320"]["median_ms"]
 
 
+def test_bench_slices_times_each_model_sliced_beside_it_and_refuses_a_bad_spec(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    weights = Path(__file__).parents[2] / "models" / "weights"
+    models = ["--models", f"ms={weights / 'msyolo-320-int8.onnx'}"]
+    out = tmp_path / "s.json"
+    assert main(["model", "bench", *models, "--slices", "2x0.6", "--rounds", "3", "--json", str(out)]) == 0
+    got = json.loads(out.read_text())["models"]
+    assert list(got) == ["ms", "ms+2x0.6"]
+    one, sliced = got["ms"], got["ms+2x0.6"]
+    assert (one["slicing"], sliced["slicing"]) == (None, "2x0.6")
+    # five detector passes per frame: the whole detector takes longer than one pass's network and whole call
+    assert sliced["e2e_median_ms"] > 2 * one["e2e_median_ms"]
+    assert sliced["detections_on_frame"] >= one["detections_on_frame"]
+    assert main(["model", "bench", *models, "--slices", "2by0.6"]) == 2
+    assert "GRIDxTILE" in capsys.readouterr().err
+
+
 def test_set_confirm_stores_rules_that_the_detector_reads_and_can_remove_them(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -87,3 +87,16 @@ def test_by_size_refuses_a_checkpoint_and_a_dataset_without_labels(tiny_dataset:
     shutil.rmtree(bare / "labels" / "val")
     with pytest.raises(SystemExit, match="no label files"):
         evaluate_by_size(resolve_model_path("model"), bare / "data.yaml")
+
+
+def test_by_size_scores_the_detector_run_sliced_too(tiny_dataset: Path) -> None:
+    from engine.detect.slicing import Slicing
+
+    model = resolve_model_path("model")
+    one = evaluate_by_size(model, tiny_dataset / "data.yaml")
+    sliced = evaluate_by_size(model, tiny_dataset / "data.yaml", slicing=Slicing())
+    assert (one["slicing"], sliced["slicing"]) == (None, "2x0.6")
+    assert sliced["instances"] == one["instances"]
+    assert sliced["mask_ap50"]["all"]["mAP50"] is not None and sliced["mask_ap50"]["all"]["mAP50"] > 0.2
+    # the tiles only add small objects and hand small ones a finer mask: a large object's score is the whole frame's
+    assert sliced["mask_ap50"] != one["mask_ap50"]
