@@ -196,11 +196,15 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
 
 
 def _size_table(results: list[dict[str, Any]]) -> str:
+    def label(r: dict[str, Any]) -> str:
+        return Path(r["weights"]).name + (f" sliced {r['slicing']}" if r.get("slicing") else "")
+
+    width = max([34, *(len(label(r)) + 1 for r in results)])
     lines = [f"mask AP50 by object size (semmap's detector, conf {results[0]['conf']}; small < 32^2 px, "
              f"large > 96^2 px in the dataset's images)",
-             f"{'weights':<34} {'class':<18} " + " ".join(f"{r:>13}" for r in SIZE_RANGES)]
+             f"{'weights':<{width}} {'class':<18} " + " ".join(f"{r:>13}" for r in SIZE_RANGES)]
     for r in results:
-        name = Path(r["weights"]).name + (f" sliced {r['slicing']}" if r.get("slicing") else "")
+        name = label(r)
         for c in ["all", *r["mask_ap50"]["all"]["per_class"]]:
             cells = []
             for k in SIZE_RANGES:
@@ -208,7 +212,7 @@ def _size_table(results: list[dict[str, Any]]) -> str:
                 ap = part["mAP50"] if c == "all" else part["per_class"][c]["ap50"]
                 n = part["instances"] if c == "all" else part["per_class"][c]["instances"]
                 cells.append(f"{'-' if ap is None else f'{ap:.3f}':>6} ({n:>4})")
-            lines.append(f"{name if c == 'all' else '':<34} {c:<18} " + " ".join(cells))
+            lines.append(f"{name if c == 'all' else '':<{width}} {c:<18} " + " ".join(cells))
     return "\n".join(lines)
 
 

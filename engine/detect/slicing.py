@@ -17,8 +17,9 @@ A small whole-frame detection that overlaps a kept tile detection of its class (
 to it: the tile's mask is the finer one, and it takes the higher of the two scores. Then same-class NMS at ``iou``
 removes the copies that overlapping tiles found of one object, best score first.
 
-Measured on the 300 validation frames of ``out/dataset2`` (unseen buildings), semmap's mask AP50 (the model
-card's "Measured", session 19): the slicing settings were chosen on another 301 frames (buildings 9001-9007).
+Measured on the 300 validation frames of ``out/dataset2`` (unseen buildings) with the shipped MS-YOLO, semmap's mask
+AP50 0.790 -> 0.834 (FP32), small objects 0.358 -> 0.532, at 5.5x the time per frame (the model card's "Measured",
+session 19; the defaults were chosen on 301 frames of other buildings with ``python -m models.sweep_slicing``).
 """
 
 from __future__ import annotations
