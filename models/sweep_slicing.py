@@ -35,6 +35,15 @@ def parse_setting(text: str) -> Any:
     return base if m.group(2) is None else Slicing(grid=base.grid, tile=base.tile, max_side=float(m.group(2)))
 
 
+def _line(r: dict[str, Any]) -> str:
+    """all / small / medium / large mask AP50 ('-' for a size with no objects)."""
+    def ap(k: str) -> str:
+        v = r["mask_ap50"][k]["mAP50"]
+        return "-" if v is None else f"{v:.4f}"
+
+    return f"all {ap('all')}  small {ap('small')}  medium {ap('medium')}  large {ap('large')}"
+
+
 def main(argv: list[str] | None = None) -> int:
     from engine.errors import InputError
     from models.evaluate import evaluate_by_size
@@ -60,15 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         r["setting"] = label
         r["max_side"] = None if sl is None else sl.max_side
         rows.append(r)
-        m = r["mask_ap50"]
-        print(f"{label:<12} all {m['all']['mAP50']:.4f}  small {m['small']['mAP50']:.4f}  "
-              f"medium {m['medium']['mAP50']:.4f}  large {m['large']['mAP50']:.4f}  ({r['seconds']:.0f} s)",
-              file=sys.stderr, flush=True)
+        print(f"{label:<12} {_line(r)}  ({r['seconds']:.0f} s)", file=sys.stderr, flush=True)
     print(f"mask AP50 on {rows[0]['images']} images of {data_yaml} ({a.split}), best first")
-    for r in sorted(rows, key=lambda r: -r["mask_ap50"]["all"]["mAP50"]):
-        m = r["mask_ap50"]
-        print(f"{r['setting']:<12} {m['all']['mAP50']:.4f}  small {m['small']['mAP50']:.4f}  "
-              f"medium {m['medium']['mAP50']:.4f}  large {m['large']['mAP50']:.4f}")
+    for r in sorted(rows, key=lambda r: -(r["mask_ap50"]["all"]["mAP50"] or 0.0)):
+        print(f"{r['setting']:<12} {_line(r)}")
     if a.json_path:
         Path(a.json_path).write_text(json.dumps({"weights": a.weights, "data": str(data_yaml), "runs": rows},
                                                 indent=2) + "\n")

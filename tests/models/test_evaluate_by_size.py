@@ -100,3 +100,20 @@ def test_by_size_scores_the_detector_run_sliced_too(tiny_dataset: Path) -> None:
     assert sliced["mask_ap50"]["all"]["mAP50"] is not None and sliced["mask_ap50"]["all"]["mAP50"] > 0.2
     # the tiles only add small objects and hand small ones a finer mask: a large object's score is the whole frame's
     assert sliced["mask_ap50"] != one["mask_ap50"]
+
+
+def test_sweep_slicing_scores_each_setting_and_refuses_a_bad_one(tiny_dataset: Path, tmp_path: Path) -> None:
+    import json
+
+    from models.sweep_slicing import main, parse_setting
+
+    assert parse_setting("2x0.6/128").max_side == 128.0 and parse_setting("3x0.5").grid == 3
+    out = tmp_path / "s.json"
+    assert main(["--weights", str(resolve_model_path("model")), "--data", str(tiny_dataset),
+                 "--settings", "2x0.6/160", "--json", str(out)]) == 0
+    runs = json.loads(out.read_text())["runs"]
+    assert [(r["setting"], r["slicing"], r["max_side"]) for r in runs] == [("off", None, None),
+                                                                          ("2x0.6/160", "2x0.6", 160.0)]
+    assert all(r["mask_ap50"]["all"]["mAP50"] > 0.2 for r in runs)
+    with pytest.raises(SystemExit, match="GRIDxTILE"):
+        main(["--weights", "m.onnx", "--data", str(tiny_dataset), "--settings", "2x0.6/big"])
