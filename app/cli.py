@@ -305,6 +305,7 @@ def format_causes(causes: dict[str, dict[str, dict[str, int]]]) -> str:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from engine.detect.slicing import Slicing
     from engine.eval import EvalConfig, Variant, evaluate, format_table
     from engine.io import compare_with_paper, load_paper_markers, load_paper_rectangles, register_markers
     from engine.registration.config import WEAK_CONF
@@ -341,14 +342,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
             errors=args.errors, doorways=not args.no_doorways, cache=args.cache,
             weak_conf=WEAK_CONF if args.weak_conf is None else args.weak_conf,
-            exclusive_masks=not args.overlapping_masks,
+            exclusive_masks=not args.overlapping_masks, slicing=Slicing.parse(args.slices),
         )  # fmt: skip
         progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
         report = evaluate(cfg, progress)
         run = report["_run"]
         print(
-            f"\nnoise {noise!r}, detector {cfg.detector} (conf {_conf_text(run)}), seeds {list(cfg.seeds)}, {w}x{h}: "
+            f"\nnoise {noise!r}, detector {cfg.detector}"
+            f"{f' sliced {cfg.slicing.spec}' if cfg.slicing else ''} (conf {_conf_text(run)}), "
+            f"seeds {list(cfg.seeds)}, {w}x{h}: "
             f"{run['frames']} frames, "
             f"wall {run['wall_s']:.0f} s on {cfg.workers} worker(s); render+detect {run['render_and_detect_s']:.0f} s, "
             f"mapping (all methods) {run['map_s']:.0f} s "
@@ -603,6 +606,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-doorways", action="store_true",
                     help="semmap places door landmarks where their points are, not at the doorway the "
                          "building's occupancy map shows (default: at the doorway)")
+    ev.add_argument("--slices", default="off", metavar="GRIDxTILE",
+                    help="the model also runs on GRIDxGRID overlapping tiles of TILE of each frame's side (e.g. 2x0.6, "
+                         "1 + GRID^2 passes per frame; engine.detect.slicing), as SEMMAP_DETECTOR_SLICES does in the "
+                         "service; default off")
     ev.add_argument("--overlapping-masks", action="store_true",
                     help="the model's masks of one class may share pixels, as ultralytics' do (default: each pixel "
                          "goes to the detection with the highest mask logit there, so two objects side by side "

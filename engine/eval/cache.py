@@ -224,15 +224,18 @@ class DetectionCache:
 
     def __init__(
         self, frames: FrameCache, model_path: str | Path, conf: float, iou: float, max_det: int,
-        exclusive: Sequence[str] = (),
+        exclusive: Sequence[str] = (), slicing: str | None = None,
     ):
-        """``exclusive``: the classes whose masks the detector made exclusive (``OnnxDetector.exclusive_classes``)."""
+        """``exclusive``: the classes whose masks the detector made exclusive (``OnnxDetector.exclusive_classes``);
+        ``slicing``: the detector's ``Slicing`` (its ``repr``, every field), None when it ran on whole frames only."""
         self.sha = model_sha256(model_path)
         self.runtime = runtime_id()
         self.frames = frames
         self.exclusive = sorted(exclusive)
+        self.slicing = slicing
         tag = hashlib.sha256(",".join(self.exclusive).encode()).hexdigest()[:8] if self.exclusive else ""
-        self.dir = frames.dir / f"det-{self.sha[:16]}{'-excl' + tag if tag else ''}"
+        stag = hashlib.sha256(slicing.encode()).hexdigest()[:8] if slicing else ""
+        self.dir = frames.dir / f"det-{self.sha[:16]}{'-excl' + tag if tag else ''}{'-sliced' + stag if stag else ''}"
         self.model_path, self.conf, self.iou, self.max_det = str(model_path), conf, iou, max_det
 
     def usable(self) -> bool:
@@ -248,6 +251,7 @@ class DetectionCache:
             and meta.get("iou") == self.iou
             and meta.get("max_det") == self.max_det
             and sorted(meta.get("exclusive_masks", [])) == self.exclusive
+            and meta.get("slicing") == self.slicing
         )
 
     def read(self, index: int, shape: tuple[int, int]) -> Detections:
@@ -283,7 +287,7 @@ class DetectionCache:
             meta = {
                 "sha256": self.sha, "model": self.model_path, "conf": self.conf, "iou": self.iou,
                 "max_det": self.max_det, "frames": frames, "runtime": self.runtime,
-                "exclusive_masks": self.exclusive,
+                "exclusive_masks": self.exclusive, "slicing": self.slicing,
             }  # fmt: skip
             (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
             if not self.frames.complete:

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
 from engine.detect.onnx_detector import load_detector, resolve_model_path
+from engine.detect.slicing import Slicing
 from engine.detections import Detections
 from engine.errors import InputError
 from engine.eval.cache import CACHE_CONF, DetectionCache, FrameCache, ensure_cache_dir
@@ -218,6 +219,8 @@ class EvalConfig:
     exclusive_masks: bool = True
     """The model's masks of one class (of its ``EXCLUSIVE_CLASSES``) share no pixel (``OnnxDetector(exclusive_masks=
     ...)``); False: they overlap, as ultralytics' do (``--overlapping-masks``)."""
+    slicing: Slicing | None = None
+    """The model also runs on tiles of each frame (``engine.detect.slicing``, ``--slices``); None: whole frames only."""
 
     def __post_init__(self) -> None:
         for c in [self.conf, self.weak_conf, *(x for v in self.variants for x in (v.conf, v.weak_conf))]:
@@ -239,6 +242,8 @@ class EvalConfig:
         noise_preset(self.noise)
         if self.detector != "oracle":
             resolve_model_path(self.detector)  # "model" or PATH.onnx; ModelError when it is not there
+        if self.slicing is not None and self.detector == "oracle":
+            raise InputError("slicing needs a model detector (--detector model or PATH.onnx), not the oracle")
         if self.cache is not None:
             ensure_cache_dir(self.cache)
         if not self.seeds or any(s < 0 for s in self.seeds):
@@ -315,7 +320,7 @@ def map_and_score(
     # The base methods keep the model's own (possibly per-class) thresholds unless --conf replaces them.
     model = None
     if cfg.detector != "oracle":
-        model = load_detector(cfg.detector, threads=1, exclusive_masks=cfg.exclusive_masks)
+        model = load_detector(cfg.detector, threads=1, exclusive_masks=cfg.exclusive_masks, slicing=cfg.slicing)
     own = copy.copy(model) if model is not None and cfg.conf is None else None  # the model's thresholds
     base_conf = cfg.conf if cfg.conf is not None else (model.conf if model is not None else 0.0)
     confs = [base_conf] * len(cfg.methods) + [v.conf if v.conf is not None else base_conf for v in cfg.variants]
@@ -331,7 +336,8 @@ def map_and_score(
     detect: Callable[[SimFrame], Detections] | None = None
     finish: Callable[[int], None] | None = None
     if model is not None and cache is not None:
-        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det, model.exclusive_classes)
+        dc = DetectionCache(cache, model.info.path, model.conf, model.iou, model.max_det, model.exclusive_classes,
+                            None if model.slicing is None else repr(model.slicing))
         if dc.usable():
             detect = lambda f: dc.read(f.index, f.depth_m.shape)  # noqa: E731
         else:  # detect at the cache's threshold (or lower), so later runs with other thresholds can reuse it
@@ -502,6 +508,7 @@ def evaluate(cfg: EvalConfig, progress: Callable[[int, int], None] | None = None
         "doorways": cfg.doorways,
         "weak_conf": cfg.weak_conf,
         "resolution": [cfg.width, cfg.height],
+        "slicing": None if cfg.slicing is None else cfg.slicing.spec,
         "frames": sum(r["frames"] for r in results),
         "wall_s": time.perf_counter() - t0,
         "render_and_detect_s": sum(r["render_and_detect_s"] for r in results),

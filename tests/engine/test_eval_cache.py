@@ -164,3 +164,39 @@ def test_a_cache_path_that_is_a_file_is_refused_before_any_work(tmp_path: Path) 
         EvalConfig(seeds=(1,), cache=str(tmp_path / "f"))
     EvalConfig(seeds=(1,), cache=str(tmp_path / "new" / "cache"))
     assert (tmp_path / "new" / "cache").is_dir()
+
+
+def test_sliced_detections_are_cached_apart_from_whole_frame_ones(tmp_path: Path) -> None:
+    """A run with ``--slices`` detects differently: its detections live in their own entry, keyed by every slicing
+    field, and a whole-frame run never reads them (nor the other way round)."""
+    from engine.detect.slicing import Slicing
+
+    entry = FrameCache(tmp_path, 1, "default", 320, 240, FRAMES)
+    entry.dir.mkdir(parents=True)
+    model = Path("models/weights/msyolo-320-int8.onnx")
+    whole = DetectionCache(entry, model, conf=0.1, iou=0.7, max_det=100)
+    sliced = DetectionCache(entry, model, conf=0.1, iou=0.7, max_det=100, slicing=repr(Slicing()))
+    other = DetectionCache(entry, model, conf=0.1, iou=0.7, max_det=100, slicing=repr(Slicing(max_side=96)))
+    assert len({whole.dir, sliced.dir, other.dir}) == 3
+    sliced.dir.mkdir()
+    meta = {"sha256": sliced.sha, "conf": 0.1, "iou": 0.7, "max_det": 100, "frames": FRAMES,
+            "runtime": sliced.runtime, "exclusive_masks": [], "slicing": repr(Slicing())}  # fmt: skip
+    (sliced.dir / "meta.json").write_text(json.dumps(meta))
+    assert sliced.usable()
+    (sliced.dir / "meta.json").write_text(json.dumps({**meta, "slicing": None}))
+    assert not sliced.usable()
+
+
+def test_eval_runs_the_model_sliced_and_refuses_slicing_the_oracle(tmp_path: Path) -> None:
+    from engine.detect.slicing import Slicing
+
+    base = EvalConfig(seeds=(1,), methods=("naive",), detector="model", max_frames=20, workers=1,
+                      cache=str(tmp_path))  # fmt: skip
+    whole = run_building(1, base)
+    sliced = run_building(1, replace(base, slicing=Slicing()))
+    dets = sorted(p.name for p in frame_cache(1, base).dir.glob("det-*"))
+    assert len(dets) == 2 and any("-sliced" in d for d in dets)
+    raw = [r["methods"]["naive"]["overall"]["raw_detections"] for r in (whole, sliced)]
+    assert raw[0] > 0 and raw[1] != raw[0]  # the tiles find what the whole frame does not, or drop copies
+    with pytest.raises(InputError, match="slicing needs a model"):
+        EvalConfig(seeds=(1,), detector="oracle", slicing=Slicing())
