@@ -98,6 +98,8 @@ def _no_models_folder(args: argparse.Namespace) -> int:
 
 def _torch_command(args: argparse.Namespace) -> int:
     argv = argv_from_namespace(args.cmd_parser, args)
+    if args.model_command == "eval" and getattr(args, "by_size_only", False):
+        return int(_models_module("evaluate").main(argv))  # semmap's own detector only: no torch, runs here
     return _run_in_train_env(TORCH_COMMANDS[args.model_command], argv)
 
 

@@ -243,7 +243,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --by-size: also score the detector run sliced, once per setting (e.g. 2x0.6: the frame "
                         "whole and in 2x2 tiles of 0.6 of its side; see engine.detect.slicing)")
     p.add_argument("--by-size-only", action="store_true",
-                   help="only semmap's by-size scores (--by-size), without ultralytics' validator")
+                   help="only semmap's by-size scores (--by-size), without ultralytics' validator: runs in the runtime "
+                        "environment, no torch needed")
     p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
                    help="JSON: printed after the table, or written to PATH")
 

@@ -117,3 +117,22 @@ def test_sweep_slicing_scores_each_setting_and_refuses_a_bad_one(tiny_dataset: P
     assert all(r["mask_ap50"]["all"]["mAP50"] > 0.2 for r in runs)
     with pytest.raises(SystemExit, match="GRIDxTILE"):
         main(["--weights", "m.onnx", "--data", str(tiny_dataset), "--settings", "2x0.6/big"])
+
+
+def test_model_eval_by_size_only_runs_without_the_training_environment(
+    tiny_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import json
+
+    from app.cli import main
+
+    monkeypatch.setenv("SEMMAP_TRAIN_PYTHON", str(tmp_path / "no-such-python"))
+    out = tmp_path / "e.json"
+    model = str(resolve_model_path("model"))
+    assert main(["model", "eval", "--weights", model, "--data", str(tiny_dataset), "--by-size-only",
+                 "--slices", "2x0.6", "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    assert got["weights"] == model and got["mask_ap50_by_size"]["slicing"] is None
+    assert [z["slicing"] for z in got["mask_ap50_by_size_sliced"]] == ["2x0.6"]
+    # without --by-size-only it still needs the training environment, and says so
+    assert main(["model", "eval", "--weights", model, "--data", str(tiny_dataset)]) == 2
