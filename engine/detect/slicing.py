@@ -85,8 +85,8 @@ class Slicing:
     def windows(self, height: int, width: int) -> list[Window]:
         """The tiles of a ``height`` x ``width`` frame, row by row, evenly spread from edge to edge."""
         tw, th = max(1, round(width * self.tile)), max(1, round(height * self.tile))
-        xs = np.linspace(0, width - tw, self.grid).round().astype(int) if self.grid > 1 else np.array([0])
-        ys = np.linspace(0, height - th, self.grid).round().astype(int) if self.grid > 1 else np.array([0])
+        xs = np.linspace(0, width - tw, self.grid).round().astype(int)
+        ys = np.linspace(0, height - th, self.grid).round().astype(int)
         return [(int(x), int(y), tw, th) for y in ys for x in xs]
 
     def kept_in_tile(self, xyxy: NDArray[np.float32], window: Window, height: int, width: int) -> NDArray[np.bool_]:
@@ -101,8 +101,11 @@ class Slicing:
             ok &= xyxy[:, 2] < tw - self.margin
         if y + th < height:
             ok &= xyxy[:, 3] < th - self.margin
-        ok &= np.maximum(xyxy[:, 2] - xyxy[:, 0], xyxy[:, 3] - xyxy[:, 1]) < self.max_side
-        return ok
+        return ok & self.small(xyxy)
+
+    def small(self, xyxy: NDArray[np.float32]) -> NDArray[np.bool_]:
+        """(n,) which boxes are shorter than ``max_side`` on their longer side: the tiles' business."""
+        return np.asarray(np.maximum(xyxy[:, 2] - xyxy[:, 0], xyxy[:, 3] - xyxy[:, 1]) < self.max_side)
 
     def merge(self, full: Detections, tiles: Sequence[tuple[Window, Detections]], max_det: int = 100) -> Detections:
         """One frame's detections from the whole-frame pass and the tiles' (see the module's text), best first."""
@@ -131,8 +134,7 @@ class Slicing:
         alive = np.ones(len(names), dtype=bool)
         if nf and len(names) > nf:  # small whole-frame detections give way to the tiles' finer view of them
             iou = box_iou_batch(box[:nf], box[nf:])
-            small = np.maximum(box[:nf, 2] - box[:nf, 0], box[:nf, 3] - box[:nf, 1]) < self.max_side
-            hit = (iou > self.iou) & (cid[:nf, None] == cid[None, nf:]) & small[:, None]
+            hit = (iou > self.iou) & (cid[:nf, None] == cid[None, nf:]) & self.small(box[:nf])[:, None]
             for i in np.flatnonzero(hit.any(axis=1)):
                 j = nf + int(np.argmax(np.where(hit[i], iou[i], -1.0)))
                 score[j] = max(score[j], score[i])
