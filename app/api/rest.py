@@ -426,7 +426,7 @@ def get_landmark(landmark_id: Id, db: Session = Depends(_db), p: Principal = REA
             "kind": h.kind,
             "actor": h.actor,
             "session_id": h.session_id,
-            "detail": h.detail,
+            "detail": h.detail if isinstance(h.detail, dict) else {"value": h.detail},
         }
         for h in row.history
     ]
@@ -479,9 +479,9 @@ async def patch_landmark(
 
             with svc.sessions.begin() as db:
                 row = _landmark(db, landmark_id)
-                row.history.append(
-                    HistoryRow(kind="notes", actor=actor[:120], detail={"before": row.notes, "after": body.notes})
-                )
+                # ``before`` / ``after`` are maps in every history row (an engine row's hold the footprint).
+                detail = {"before": {"notes": row.notes}, "after": {"notes": body.notes}}
+                row.history.append(HistoryRow(kind="notes", actor=actor[:120], detail=detail))
                 row.notes = body.notes
         with svc.sessions() as db:
             return get_landmark(landmark_id, db, p)

@@ -188,13 +188,34 @@ def _rounded(d: dict[str, Any]) -> dict[str, Any]:
     return {k: round(v, 4) if isinstance(v, float) else v for k, v in d.items()}
 
 
+_FOOTPRINT_KEYS = ("cx", "cy", "length", "width")
+
+
+def last_footprint(row: LandmarkRow) -> tuple[HistoryRow, dict[str, Any]] | None:
+    """The newest history row that recorded the landmark's footprint, with that footprint.
+
+    Not every row does: operator notes keep their text, and a database may hold rows whose ``detail``
+    (or its ``after``) is not a map at all; those are skipped, never read as a footprint.
+    """
+    for h in reversed(row.history):
+        detail = h.detail
+        after = detail.get("after") if isinstance(detail, dict) else None
+        if isinstance(after, dict) and all(
+            isinstance(after.get(k), int | float) and not isinstance(after.get(k), bool) for k in _FOOTPRINT_KEYS
+        ):
+            return h, after
+    return None
+
+
 def _significant(row: LandmarkRow, before: dict[str, Any], after: dict[str, Any], stamp_ns: int) -> bool:
-    last = row.history[-1] if row.history else None
-    if last is None or before["class"] != after["class"] or before["state"] != after["state"]:
+    if before["class"] != after["class"] or before["state"] != after["state"]:
         return True
-    ref = last.detail.get("after", before)
-    moved = math.hypot(after["cx"] - ref.get("cx", 0.0), after["cy"] - ref.get("cy", 0.0))
-    grown = max(abs(after["length"] - ref.get("length", 0.0)), abs(after["width"] - ref.get("width", 0.0)))
+    found = last_footprint(row)
+    if found is None:
+        return True
+    last, ref = found
+    moved = math.hypot(after["cx"] - ref["cx"], after["cy"] - ref["cy"])
+    grown = max(abs(after["length"] - ref["length"]), abs(after["width"] - ref["width"]))
     return moved >= HISTORY_MOVE_M or grown >= HISTORY_MOVE_M or stamp_ns - last.stamp_ns >= HISTORY_EVERY_NS
 
 

@@ -79,3 +79,53 @@ def test_corrections_persist_and_hold(db_url: str, server_factory: Any, sequence
     assert len(parts) == 2 and all(p["class_name"] == merged["class_name"] for p in parts)
     live = {lm["id"] for lm in rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")}
     assert a["id"] not in live and {p["id"] for p in parts} <= live
+
+
+def test_notes_never_break_later_updates_of_the_landmark(db_url: str, server_factory: Any, sequence_dir: Path) -> None:
+    """A note is history, not geometry: later frames still update the landmark, also when its history
+    holds rows whose ``after`` is the note's text or whose detail is not a map (databases in use have them)."""
+    from sqlalchemy import select
+
+    from app.db.core import make_engine, session_factory
+    from app.db.models import HistoryRow, LandmarkRow
+
+    server = server_factory(db_url).start()
+    src, hello, frames = messages(sequence_dir)
+    name = src.map_name
+
+    def observations() -> dict[int, int]:
+        return {lm["id"]: lm["n_observations"] for lm in rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")}
+
+    stream(server.ws, src, hello, frames[:20])  # three landmarks, all in view until about frame 30
+    seen = observations()
+    assert seen, "the first frames mapped nothing"
+    for lid in seen:
+        out = rest(server.http, "PATCH", f"/api/v1/landmarks/{lid}", body={"notes": f"checked {lid}"})
+        assert out["notes"] == f"checked {lid}" and out["history"][-1]["kind"] == "notes"
+    stats = stream(server.ws, src, hello, frames[20:30])
+    assert stats.rejected == 0 and not stats.errors, stats.errors[:3]
+    now = observations()
+    assert any(now[lid] > n for lid, n in seen.items()), "no noted landmark was updated by later frames"
+    lms = rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")
+    assert all(lm["notes"] == f"checked {lm['id']}" for lm in lms if lm["id"] in seen)
+
+    # History rows whose ``after`` is a string, or whose ``detail`` is not a map at all.
+    engine = make_engine(db_url)
+    try:
+        with session_factory(engine).begin() as db:
+            for i, row in enumerate(db.scalars(select(LandmarkRow).where(LandmarkRow.id.in_(list(now))))):
+                detail: Any = {"before": None, "after": "legacy note"} if i % 2 == 0 else "legacy"
+                db.add(HistoryRow(landmark_id=row.id, kind="notes", actor="operator:x", detail=detail))
+    finally:
+        engine.dispose()
+    stats = stream(server.ws, src, hello, frames[30:45])
+    assert stats.rejected == 0 and not stats.errors, stats.errors[:3]
+    later = observations()
+    assert any(later[lid] > n for lid, n in now.items()), "no landmark was updated after the legacy rows"
+    for lid in later:
+        history = rest(server.http, "GET", f"/api/v1/landmarks/{lid}")["history"]
+        assert {"value": "legacy"} in [h["detail"] for h in history] or {"before": None, "after": "legacy note"} in [
+            h["detail"] for h in history
+        ]
+    server.stop()
+    assert "reloading the engine" not in server.log() and "could not save landmarks" not in server.log()
