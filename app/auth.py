@@ -4,14 +4,21 @@ correct), ``admin`` (everything, including maps, robots and keys).
 Keys are random strings shown once; only their SHA-256 is stored. A request carries one as
 ``Authorization: Bearer KEY``, ``X-API-Key: KEY`` or, where headers cannot be set (browser
 websockets), ``?api_key=KEY``. With no keys in the database and the service bound to loopback, every
-request is treated as admin: local development mode, announced in the start-up log.
+request is treated as admin: local development mode, announced in the log.
+
+Once a database has held a key (active or revoked), revoking the last one does not bring local
+development mode back: the service refuses every request until an operator creates a key with
+``semmap keys create`` on the database, or starts the service with ``SEMMAP_ALLOW_DEV_MODE=1``
+(``semmap serve --allow-dev-mode``). Every change of mode is logged as a warning.
 """
 
 from __future__ import annotations
 
 import hashlib
 import ipaddress
+import logging
 import secrets
+import threading
 import time
 from dataclasses import dataclass
 
@@ -21,6 +28,11 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db.models import ApiKeyRow, utcnow
 
 ROLES = ("robot", "operator", "admin")
+
+log = logging.getLogger("semmap.auth")
+
+DEVELOPMENT, KEYS, LOCKED = "development", "keys", "locked"
+"""Authentication modes: every request is admin; a key is needed; no active key (every request refused)."""
 
 
 @dataclass(frozen=True)
@@ -67,32 +79,90 @@ def create_key(
 
 
 class Keys:
-    """Looks keys up (cached briefly: key checks are on every request)."""
+    """Looks keys up (cached briefly: key checks are on every request) and decides the authentication mode."""
 
-    def __init__(self, sessions: sessionmaker[Session], host: str) -> None:
+    def __init__(self, sessions: sessionmaker[Session], host: str, allow_dev_mode: bool = False) -> None:
         self.sessions = sessions
+        self.host = host
         self.loopback = is_loopback(host)
+        self.allow_dev_mode = allow_dev_mode
+        self._lock = threading.Lock()
         self._count_at = -1e9
         self._count = 0
+        self._existed = False
+        """Whether the database has held a key (it never becomes False again in this process)."""
+        self._mode: str | None = None
         self._cache: dict[str, tuple[float, Principal | None]] = {}
 
-    def count(self) -> int:
-        now = time.monotonic()
-        if now - self._count_at > 2.0:
+    def _refresh(self, force: bool = False) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if not force and now - self._count_at <= 2.0:
+                return
             with self.sessions() as db:
-                self._count = int(
-                    db.scalar(select(func.count()).select_from(ApiKeyRow).where(ApiKeyRow.revoked_at.is_(None))) or 0
-                )
+                active = db.scalar(select(func.count()).select_from(ApiKeyRow).where(ApiKeyRow.revoked_at.is_(None)))
+                total = db.scalar(select(func.count()).select_from(ApiKeyRow))
+            self._count = int(active or 0)
+            self._existed = self._existed or int(total or 0) > 0
             self._count_at = now
+            self._note_mode()
+
+    def _note_mode(self) -> None:
+        mode = self._decide()
+        if mode == self._mode:
+            return
+        was, self._mode = self._mode, mode
+        change = f"authentication mode {was} -> {mode}" if was else f"authentication mode {mode}"
+        if mode == DEVELOPMENT:
+            why = (
+                "API keys existed but none is active, and SEMMAP_ALLOW_DEV_MODE is set"
+                if self._existed
+                else "no API keys configured"
+            )
+            log.warning(
+                "%s: LOCAL DEVELOPMENT MODE: %s; every request on %s is treated as admin. Create keys with "
+                "`semmap keys create` before exposing this service.",
+                change,
+                why,
+                self.host,
+            )
+        elif mode == LOCKED:
+            log.warning(
+                "%s: no active API key: every request is refused until one is created with `semmap keys create "
+                "--role admin --name NAME` on this database%s",
+                change,
+                " (or the service is restarted with SEMMAP_ALLOW_DEV_MODE=1)" if self.loopback else "",
+            )
+        else:
+            log.warning("%s: %d active API key(s); every request needs one", change, self._count)
+
+    def _decide(self) -> str:
+        if self._count > 0:
+            return KEYS
+        if self.loopback and (not self._existed or self.allow_dev_mode):
+            return DEVELOPMENT
+        return LOCKED
+
+    def count(self) -> int:
+        """Active (not revoked) keys."""
+        self._refresh()
         return self._count
 
     @property
+    def mode(self) -> str:
+        """DEVELOPMENT, KEYS or LOCKED."""
+        self._refresh()
+        with self._lock:
+            return self._decide()
+
+    @property
     def dev_mode(self) -> bool:
-        return self.loopback and self.count() == 0
+        return self.mode == DEVELOPMENT
 
     def invalidate(self) -> None:
-        self._count_at = -1e9
+        """Keys changed: forget cached lookups and re-read the keys now (logging a change of mode)."""
         self._cache.clear()
+        self._refresh(force=True)
 
     def principal(self, key: str | None) -> Principal | None:
         """The key's principal; None for a missing, unknown or revoked key (DEV in development mode)."""

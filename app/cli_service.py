@@ -27,6 +27,7 @@ def _settings(args: argparse.Namespace) -> Any:
             "port": getattr(args, "port", None),
             "database_url": getattr(args, "database_url", None),
             "detector": getattr(args, "detector", None),
+            "allow_dev_mode": getattr(args, "allow_dev_mode", None) or None,
         }.items()
         if v is not None
     }
@@ -334,11 +335,18 @@ def add_service_commands(sub: Any) -> None:
         "serve",
         help="run the service (REST, robot websocket, metrics) on the configured database",
         description="Run semmap's service. Settings come from SEMMAP_* environment variables (see app/settings.py); "
-        "the flags override them. On 127.0.0.1 with no API keys it runs in local development mode.",
+        "the flags override them. On 127.0.0.1 with no API keys it runs in local development mode; once keys "
+        "have existed, revoking the last one does not bring that mode back (see --allow-dev-mode).",
     )
     _server_args(sv)
     sv.add_argument(
         "--detector", default=None, help="'edge' (robots send detections), 'model' (shipped MS-YOLO) or an .onnx"
+    )
+    sv.add_argument(
+        "--allow-dev-mode",
+        action="store_true",
+        help="on 127.0.0.1, run in local development mode when every API key has been revoked "
+        "(SEMMAP_ALLOW_DEV_MODE; without it such a service refuses every request until `semmap keys create`)",
     )
     sv.set_defaults(func=cmd_serve)
 

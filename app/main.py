@@ -41,17 +41,12 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         svc = service or await asyncio.to_thread(Service, settings)
-        if svc.keys.count() == 0:
-            if not is_loopback(settings.host):
-                svc.close()
-                raise StartupError(
-                    f"refusing to serve on {settings.host} without API keys: create one with "
-                    "`semmap keys create --role admin --name NAME` (same SEMMAP_DATABASE_URL), or bind to 127.0.0.1"
-                )
-            log.warning(
-                "LOCAL DEVELOPMENT MODE: no API keys configured; every request on %s is treated as admin. "
-                "Create keys with `semmap keys create` before exposing this service.",
-                settings.host,
+        # Reading the keys logs the authentication mode.
+        if svc.keys.count() == 0 and not is_loopback(settings.host):
+            svc.close()
+            raise StartupError(
+                f"refusing to serve on {settings.host} without API keys: create one with "
+                "`semmap keys create --role admin --name NAME` (same SEMMAP_DATABASE_URL), or bind to 127.0.0.1"
             )
         svc.bus.bind(asyncio.get_running_loop())
         await asyncio.to_thread(svc.start_viewer)

@@ -507,7 +507,7 @@ class Service:
         self.streams: dict[str, RobotStream] = {}
         self.last_stats: dict[str, dict[str, Any]] = {}
         self.started_at = time.time()
-        self.keys = Keys(self.sessions, settings.host)
+        self.keys = Keys(self.sessions, settings.host, settings.allow_dev_mode)
         self.viewer: Any = None
         from app.query import MapQueries
 

@@ -79,6 +79,13 @@ class Settings(BaseSettings):
         description="where the 3D view listens (default: the service's host if that is loopback, else 127.0.0.1, "
         "since viser has no authentication)",
     )
+    allow_dev_mode: bool = Field(
+        default=False,
+        description="on loopback, fall back to local development mode (every request admin) when no API key is "
+        "active although keys existed (all revoked); without it such a service refuses every request until "
+        "`semmap keys create` makes a key. A database that never held a key runs in development mode on loopback "
+        "either way",
+    )
     log_level: str = "info"
 
     @field_validator("registrar_confirm")

@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import Depends, Request
 from pydantic import BaseModel, Field
 
-from app.auth import Principal
+from app.auth import LOCKED, Principal
 from app.service import Service
 
 
@@ -245,6 +245,13 @@ def principal(request: Request) -> Principal:
     key = api_key_of(request.headers, request.query_params)
     p: Principal | None = keys.principal(key)
     if p is None:
+        if keys.mode == LOCKED:
+            raise ApiError(
+                401,
+                "unauthorized",
+                "no API key is active on this service (every key was revoked): create one with "
+                "`semmap keys create --role admin --name NAME` on its database",
+            )
         if key:
             raise ApiError(401, "unauthorized", "this API key is unknown or revoked")
         raise ApiError(401, "unauthorized", "send an API key: 'Authorization: Bearer KEY' or 'X-API-Key: KEY'")

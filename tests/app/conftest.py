@@ -73,8 +73,10 @@ def free_port() -> int:
 class Server:
     """``semmap serve`` in a subprocess on 127.0.0.1 (so a test can SIGKILL it and start it again)."""
 
-    def __init__(self, db_url: str, log_path: Path, **env: str) -> None:
+    def __init__(self, db_url: str, log_path: Path, *args: str, **env: str) -> None:
         self.db_url = db_url
+        self.args = args
+        """Further ``semmap serve`` flags."""
         self.port = free_port()
         self.log_path = log_path
         self.env = {**os.environ, "SEMMAP_DATABASE_URL": db_url, "SEMMAP_VIEWER": "0", **env}
@@ -91,7 +93,7 @@ class Server:
     def start(self, timeout: float = 60.0) -> Server:
         log = self.log_path.open("ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port)],
+            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port), *self.args],
             cwd=ROOT,
             env=self.env,
             stdout=log,
@@ -130,8 +132,8 @@ class Server:
 def server_factory(tmp_path: Path) -> Iterator[object]:
     servers: list[Server] = []
 
-    def make(db_url: str, **env: str) -> Server:
-        s = Server(db_url, tmp_path / f"server-{len(servers)}.log", **env)
+    def make(db_url: str, *args: str, **env: str) -> Server:
+        s = Server(db_url, tmp_path / f"server-{len(servers)}.log", *args, **env)
         servers.append(s)
         return s
 
