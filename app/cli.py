@@ -228,6 +228,24 @@ def _int_list(text: str) -> tuple[int, ...]:
     return values
 
 
+def _counts(text: str, lo: int, hi: int) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or any(not lo <= v <= hi for v in values):
+        raise argparse.ArgumentTypeError(f"expected integers from {lo} to {hi}, got {text!r}")
+    return values
+
+
+def _robot_counts(text: str) -> tuple[int, ...]:
+    return _counts(text, 1, 64)
+
+
+def _frame_steps(text: str) -> tuple[int, ...]:
+    return _counts(text, 1, 100)
+
+
 def _resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -336,22 +354,32 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.sweep_conf or args.sweep_confirm or args.sweep_gate or args.sweep_door_min or args.sweep_bench_min
         or args.sweep_doorways or args.sweep_miss_view_cos or args.sweep_weak_conf or args.sweep_policy
     )
-    for noise in noises:
+    # One run per noise preset x robot count x frame step; a run is named by what differs from the defaults.
+    runs = [(n, k, e) for n in noises for k in args.robots for e in args.every]
+    for noise, robots, every in runs:
         cfg = EvalConfig(
             seeds=args.seeds, methods=methods, noise=noise, detector=args.detector, width=w, height=h,
             max_frames=args.frames, workers=args.workers, conf=args.conf, confirm=args.confirm, variants=variants,
             errors=args.errors, doorways=not args.no_doorways, cache=args.cache,
             weak_conf=WEAK_CONF if args.weak_conf is None else args.weak_conf,
             exclusive_masks=not args.overlapping_masks, slicing=Slicing.parse(args.slices),
+            robots=robots, every=every,
         )  # fmt: skip
-        progress = Progress(f"eval [{noise}] buildings", len(cfg.seeds), enabled=not args.quiet)
+        noise_key = noise
+        if len(args.robots) > 1 or robots != 1:
+            noise_key += f"/robots={robots}"
+        if len(args.every) > 1 or every != 1:
+            noise_key += f"/every={every}"
+        progress = Progress(f"eval [{noise_key}] buildings", len(cfg.seeds), enabled=not args.quiet)
         progress(0)
         report = evaluate(cfg, progress)
         run = report["_run"]
         print(
             f"\nnoise {noise!r}, detector {cfg.detector}"
             f"{f' sliced {cfg.slicing.spec}' if cfg.slicing else ''} (conf {_conf_text(run)}), "
-            f"seeds {list(cfg.seeds)}, {w}x{h}: "
+            f"seeds {list(cfg.seeds)}, {w}x{h}"
+            f"{f', {robots} robots at once' if robots > 1 else ''}"
+            f"{f', every {every}th frame ({10 / every:g} Hz)' if every > 1 else ''}: "
             f"{run['frames']} frames, "
             f"wall {run['wall_s']:.0f} s on {cfg.workers} worker(s); render+detect {run['render_and_detect_s']:.0f} s, "
             f"mapping (all methods) {run['map_s']:.0f} s "
@@ -375,13 +403,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 report["_sweep_best_per_class"] = {c: n for c, (n, _f) in best.items()}
         if "_errors" in report:
             print(format_causes(report["_errors"]["causes"]))
-        full[noise] = report
-        sweep.append((noise, {m: report[m]["overall"]["f1"] for m in methods}))
+        full[noise_key] = report
+        sweep.append((noise_key, {m: report[m]["overall"]["f1"] for m in methods}))
     if len(sweep) > 1:
-        print("F1 by noise preset:")
-        print(f"{'noise':<10}" + "".join(f"{m:>10}" for m in methods))
-        for noise, f1s in sweep:
-            print(f"{noise:<10}" + "".join(f"{f1s[m]:>10.3f}" for m in methods))
+        width = max(10, *(len(k) + 2 for k, _ in sweep))
+        print("F1 by run:")
+        print(f"{'run':<{width}}" + "".join(f"{m:>10}" for m in methods))
+        for key, f1s in sweep:
+            print(f"{key:<{width}}" + "".join(f"{f1s[m]:>10.3f}" for m in methods))
     paper_dir = DEFAULT_FIXTURES / "paper-map1"
     if (paper_dir / "semantic_markers.yaml").exists():
         reg, stats = register_markers(load_paper_markers(paper_dir / "semantic_markers.yaml"))
@@ -393,8 +422,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
         full["paper_map"] = {"stats": stats, "comparison": rows}
     # One preset: its report at the top level (plus the paper map); a sweep: one key per preset.
-    if len(noises) == 1:
-        payload = {**full[noises[0]], **({"paper_map": full["paper_map"]} if "paper_map" in full else {})}
+    if len(runs) == 1:
+        payload = {**full[sweep[0][0]], **({"paper_map": full["paper_map"]} if "paper_map" in full else {})}
     else:
         payload = full
     _write_json(args.json, payload)
@@ -562,6 +591,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--noise", default="default", help="preset(s): none, default, harsh (comma list = sweep)")
     ev.add_argument("--resolution", type=_resolution, default=(320, 240), help="render size (default 320x240)")
     ev.add_argument("--frames", type=int, default=None, help="at most this many frames per building")
+    ev.add_argument("--robots", type=_robot_counts, default=(1,), metavar="K[,K...]",
+                    help="K robots map each building at once: the patrol is cut into K stretches driven together, "
+                    "their frames interleaved by stamp into one map (default 1; a list runs each, e.g. 1,2,4)")
+    ev.add_argument("--every", type=_frame_steps, default=(1,), metavar="K[,K...]",
+                    help="keep every K-th frame: the 10 Hz camera at 10/K Hz (default 1; a list runs each, "
+                    "e.g. 1,2,5 for 10, 5 and 2 Hz)")
     ev.add_argument("--workers", type=int, default=2, help="buildings mapped in parallel (default 2)")
     ev.add_argument("--conf", type=float, default=None,
                     help="detector confidence threshold for every class (default: the model's tuned "

@@ -388,7 +388,9 @@ class RobotStream:
         K = self.hello.intrinsics
         with self.map.lock:
             try:
-                result = map_frame(self.map.registrar, det, frame.depth_m, K, T, frame.stamp_ns, weak=weak)
+                result = map_frame(
+                    self.map.registrar, det, frame.depth_m, K, T, frame.stamp_ns, weak=weak, source=self.robot_id
+                )
             except SemmapError as exc:
                 return self._reject(item, "bad_frame", str(exc))
             t3 = time.perf_counter()

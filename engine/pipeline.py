@@ -34,13 +34,15 @@ def map_frame(
     stamp_ns: int,
     config: ObservationConfig = ObservationConfig(),
     weak: Detections | None = None,
+    source: str = "",
 ) -> FrameResult:
     """Extract the frame's observations and register them (with negative evidence from the depth).
     ``weak``: the detector's detections below their class's threshold (``OnnxDetector.detect_split``): a
-    confirmed landmark of its class within the class's gate of one is not counted as missed in this frame."""
+    confirmed landmark of its class within the class's gate of one is not counted as missed in this frame.
+    ``source``: the robot (camera) that took the frame, when several map one registrar (``Registrar.step``)."""
     obs, rejections = extract_observations(detections, depth_m, intrinsics, T_map_camera, stamp_ns, config)
     faint: list[Observation] = []
     if weak is not None and len(weak):
         faint, _rej = extract_observations(weak, depth_m, intrinsics, T_map_camera, stamp_ns, config)
-    events = registrar.step(stamp_ns, obs, View(intrinsics, T_map_camera, depth_m), faint)
+    events = registrar.step(stamp_ns, obs, View(intrinsics, T_map_camera, depth_m), faint, source)
     return FrameResult(obs, rejections, events)

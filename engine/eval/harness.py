@@ -12,11 +12,13 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import heapq
+import itertools
 import os
 import re
 import resource
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
@@ -39,7 +41,7 @@ from engine.registration.config import WEAK_CONF, per_class_confirm, uniform_con
 from engine.registration.doorways import Doorways
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.robot import RobotConfig
-from engine.sim.run import SimFrame, SimRun, make_run
+from engine.sim.run import SimFrame, SimRun, TFEdge, make_run
 from engine.sim.sequence import load_meta, replay, sequence_meta
 from engine.sim.world import World, generate_world
 from engine.tf import TransformBuffer
@@ -221,8 +223,18 @@ class EvalConfig:
     ...)``); False: they overlap, as ultralytics' do (``--overlapping-masks``)."""
     slicing: Slicing | None = None
     """The model also runs on tiles of each frame (``engine.detect.slicing``, ``--slices``); None: whole frames only."""
+    robots: int = 1
+    """Robots mapping the building at once (``--robots``): the patrol is cut into this many stretches of equal
+    length, one robot drives each, all starting together, and their frames reach one registrar interleaved by
+    stamp, each robot with its own TF tree."""
+    every: int = 1
+    """Keep every k-th frame of the patrol (``--every``): the patrol's 10 Hz camera becomes 10/k Hz."""
 
     def __post_init__(self) -> None:
+        if not 1 <= self.robots <= 64:
+            raise InputError(f"robots must be 1 to 64, got {self.robots}")
+        if not 1 <= self.every <= 100:
+            raise InputError(f"every must be 1 to 100 (keep every k-th frame), got {self.every}")
         for c in [self.conf, self.weak_conf, *(x for v in self.variants for x in (v.conf, v.weak_conf))]:
             if c is not None and not 0.0 <= c <= 1.0:
                 raise InputError(f"confidence thresholds must be in [0, 1], got {c}")
@@ -363,8 +375,7 @@ def map_and_score(
         for v, want in zip(cfg.variants, wants, strict=True)
     ]
     names = cfg.method_names()
-    buf = TransformBuffer(cache_ns=30_000_000_000)
-    buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
+    buffers: dict[str, TransformBuffer] = {}
     seen_frames: dict[int, int] = {}
     min_px = max(int(noise.detector.min_pixels * (K.width * K.height) / (640 * 480)), 20)
     # What each method is fed: "own" = the model's thresholds, a number = every class at that score.
@@ -375,7 +386,11 @@ def map_and_score(
     render_s = map_s = 0.0
     n_frames = 0
     t_render = time.perf_counter()  # time spent inside the frame source (rendering, or reading)
-    for frame in frames:
+    for source, frame in fleet(thin(frames, cfg.every), cfg.robots):
+        buf = buffers.get(source)
+        if buf is None:  # each robot has its own TF tree
+            buf = buffers[source] = TransformBuffer(cache_ns=30_000_000_000)
+            buf.add("base_link", "camera_optical", 0, T_base_camera, static=True)
         for e in frame.tf:
             buf.add(e.parent, e.child, e.stamp_ns, e.T)
         ids, counts = np.unique(frame.instance_ids, return_counts=True)
@@ -410,8 +425,8 @@ def map_and_score(
                     detected[i] = detected.get(i, 0) + 1
         view = View(K, T, frame.depth_m)
         for m, key, floor in zip(methods, keys, weak_confs, strict=True):
-            if floor is not None and isinstance(m, SemmapMethod):
-                m.step(frame.stamp_ns, by_key[key], view, weak_by[key, floor])
+            if isinstance(m, SemmapMethod):
+                m.step(frame.stamp_ns, by_key[key], view, weak_by[key, floor] if floor is not None else (), source)
             else:
                 m.step(frame.stamp_ns, by_key[key], view)
         t_end = time.perf_counter()
@@ -424,6 +439,8 @@ def map_and_score(
     gt = [g for g in world.ground_truth() if seen_frames.get(g.id, 0) >= cfg.min_gt_frames]
     out: dict[str, Any] = {
         "seed": seed,
+        "robots": cfg.robots,
+        "every": cfg.every,
         "conf": base_conf,
         "class_conf": dict(own.class_conf) if own is not None else {},
         "class_confirm": {c: f"{n}/{m}" for c, (n, m) in own_confirm.items()},
@@ -448,6 +465,51 @@ def map_and_score(
             found = explain_errors(lms, gt, others, seen=seen_frames, detected=detected, retired=retired)
             out["errors"] = {"seed": seed, **found}
     return out
+
+
+def thin(frames: Iterable[SimFrame], every: int) -> Iterator[SimFrame]:
+    """Every ``every``-th frame (the first one first); the TF edges of the frames left out travel with the next
+    frame kept, so the TF tree stays complete."""
+    if every == 1:
+        yield from frames
+        return
+    pending: list[TFEdge] = []
+    for k, frame in enumerate(frames):
+        pending += frame.tf
+        if k % every == 0:
+            yield replace(frame, tf=pending)
+            pending = []
+
+
+def fleet(frames: Iterable[SimFrame], robots: int) -> Iterator[tuple[str, SimFrame]]:
+    """(robot, frame) for ``robots`` robots driving one patrol together: the patrol is cut into that many stretches
+    of (nearly) equal length, each stretch's stamps are shifted so all start at once, and the frames come in stamp
+    order. One robot: the patrol as it is, from robot ``""``. More: the frames are held in memory."""
+    if robots == 1:
+        yield from (("", f) for f in frames)
+        return
+    every = list(frames)
+    bounds = np.linspace(0, len(every), robots + 1).round().astype(int)
+    stretches = [every[a:b] for a, b in itertools.pairwise(bounds.tolist()) if b > a]
+    if not stretches:
+        return
+
+    # A stretch's first frame also carries the edges the frame before it brought, so its pose can be
+    # interpolated from the start.
+    firsts = [[*(stretches[r - 1][-1].tf if r else []), *s[0].tf] for r, s in enumerate(stretches)]
+    starts = [min([s[0].stamp_ns, *(e.stamp_ns for e in tf)]) for s, tf in zip(stretches, firsts, strict=True)]
+    timed: list[list[tuple[int, int, str, SimFrame]]] = []
+    for r, stretch in enumerate(stretches):
+        shift = starts[r] - starts[0]
+        out = []
+        for k, f in enumerate(stretch):
+            tf = firsts[r] if k == 0 else f.tf
+            moved = [replace(e, stamp_ns=e.stamp_ns - shift) for e in tf]
+            g = replace(f, stamp_ns=f.stamp_ns - shift, true_stamp_ns=f.true_stamp_ns - shift, tf=moved)
+            out.append((g.stamp_ns, r, f"robot{r + 1}", g))
+        timed.append(out)
+    for _stamp, _r, name, frame in heapq.merge(*timed, key=lambda t: (t[0], t[1])):
+        yield name, frame
 
 
 def _detected_objects(det: Detections, instance_ids: NDArray[np.int32], classes: dict[int, str]) -> set[int]:

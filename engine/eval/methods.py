@@ -49,9 +49,14 @@ class SemmapMethod:
         self.registrar = Registrar(config, doorways)
 
     def step(
-        self, stamp_ns: int, observations: Sequence[Observation], view: View | None, weak: Sequence[Observation] = ()
+        self,
+        stamp_ns: int,
+        observations: Sequence[Observation],
+        view: View | None,
+        weak: Sequence[Observation] = (),
+        source: str = "",
     ) -> None:
-        self.registrar.step(stamp_ns, observations, view, weak)
+        self.registrar.step(stamp_ns, observations, view, weak, source)
 
     def landmarks(self) -> list[MappedObject]:
         return self._mapped(self.registrar.landmarks())

@@ -5,6 +5,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,9 +138,10 @@ class Track:
         "keys",
         "label",
         "landmark_id",
-        "last_hit_frame",
+        "last_global",
+        "last_hit",
         "last_seen_ns",
-        "last_weak_frame",
+        "last_weak",
         "logodds",
         "min_width",
         "n_missed",
@@ -159,10 +161,15 @@ class Track:
         self.landmark_id = 0
         self.class_name = class_name
         self.state = LandmarkState.TENTATIVE
-        self.hits: deque[int] = deque(maxlen=64)
-        self.last_hit_frame = frame_index
-        self.last_weak_frame = -1
-        """The last frame a weak detection lay on this tentative track (``ClassPolicy.confirm_total``)."""
+        self.hits: deque[tuple[str, int]] = deque(maxlen=64)
+        """(source, that source's frame number) of the frames an observation matched this track in."""
+        self.last_hit: dict[str, int] = {}
+        """Per source (robot, camera): the last of its frames an observation matched this track in."""
+        self.last_weak: dict[str, int] = {}
+        """Per source: the last of its frames a weak detection lay on this tentative track
+        (``ClassPolicy.confirm_total``)."""
+        self.last_global = frame_index
+        """The registrar's frame count (all sources) when this track was last hit or weakly seen."""
         self.keys: NDArray[np.int64] = np.zeros(0, np.int64)
         self.sums: NDArray[np.float64] = np.zeros((0, 3))
         self.counts: NDArray[np.float64] = np.zeros(0)
@@ -181,8 +188,18 @@ class Track:
         self.label: str | None = None
         self.pinned = False
 
-    def hits_in_window(self, frame_index: int, window: int) -> int:
-        return sum(1 for f in self.hits if f > frame_index - window)
+    def hits_in_window(self, clocks: Mapping[str, int], window: int) -> int:
+        """Hits within the last ``window`` frames of the source that made each (``clocks``: each source's frame
+        count): a robot's frames never count against a track that only another robot saw."""
+        return sum(1 for s, f in self.hits if f > clocks.get(s, 0) - window)
+
+    def idle(self, clocks: Mapping[str, int]) -> int:
+        """Frames since this track was last hit or weakly seen, in the frames of the source that saw it most
+        recently in its own count (the fewest over the sources that saw it)."""
+        seen = self.last_hit.keys() | self.last_weak.keys()
+        if not seen:
+            return 0
+        return min(clocks.get(s, 0) - max(self.last_hit.get(s, -1), self.last_weak.get(s, -1)) for s in seen)
 
     def add_observation(self, obs: Observation, voxel_m: float, max_points: int) -> None:
         """Fuse an observation's voxels, each with the observation's weight."""
@@ -288,9 +305,13 @@ class Track:
         shift = (self.min_width - fp.width) / 2 * (along / n if n > 1e-9 else 0.0)
         return Footprint(fp.cx + ax * shift, fp.cy + ay * shift, max(fp.length, self.min_width), self.min_width, fp.yaw)
 
-    def observe(self, obs: Observation, frame_index: int, cfg_hit: float, cfg_max: float) -> None:
-        self.hits.append(frame_index)
-        self.last_hit_frame = frame_index
+    def observe(
+        self, obs: Observation, source: str, frame_index: int, global_frame: int, cfg_hit: float, cfg_max: float
+    ) -> None:
+        """``frame_index``: ``source``'s own frame count; ``global_frame``: the registrar's (all sources)."""
+        self.hits.append((source, frame_index))
+        self.last_hit[source] = frame_index
+        self.last_global = global_frame
         self.n_observations += 1
         self.n_missed = 0
         self.score_sum += obs.score

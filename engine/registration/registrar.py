@@ -9,6 +9,11 @@ Per frame:
 4. negative evidence: a confirmed landmark in view, unoccluded and in range, but not matched, loses
    confidence and is retired below a threshold.
 Every change to a confirmed landmark is returned as a :class:`LandmarkEvent`.
+
+Several robots may map one building at once (``step(source=...)``): the N of M frames and the M frames of
+expiry are counted in the frames of the source (robot, camera) that saw the track, never in the map's frames
+from every robot, and negative evidence comes only from a view that could contain the landmark. Association
+is shared, so two robots seeing one object make one landmark.
 """
 
 from __future__ import annotations
@@ -35,6 +40,9 @@ from engine.transforms import F64, as_transform, invert_transform
 
 STATE_VERSION = 1
 _GATED = 1e6
+STALE_WINDOWS = 4
+"""A tentative track not hit in ``STALE_WINDOWS * confirm_window`` frames per source streaming (all sources
+counted) expires even if the source that saw it went silent."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,6 +116,9 @@ class Registrar:
         self._next_track_id = 1
         self._next_landmark_id = 1
         self.frame_index = 0
+        """Frames stepped, from every source."""
+        self._clocks: dict[str, int] = {}
+        """Per source (robot, camera): its frames stepped."""
         self.stats = {
             "frames": 0,
             "observations": 0,
@@ -145,17 +156,24 @@ class Registrar:
         observations: Sequence[Observation],
         view: View | None = None,
         weak: Sequence[Observation] = (),
+        source: str = "",
     ) -> list[LandmarkEvent]:
         """Register one frame's observations; ``view`` enables negative evidence. Returns the events.
 
         ``weak``: the frame's detections below their class's threshold (but above a floor, see
         ``semmap eval --weak-conf``). They never start, confirm or move a landmark; a confirmed landmark that
-        one of its own class lies on (within the class's gate) was seen, if faintly, so the frame is no miss."""
+        one of its own class lies on (within the class's gate) was seen, if faintly, so the frame is no miss.
+        ``source``: the robot (camera) that took the frame; confirmation and expiry count each source's own
+        frames."""
         for obs in [*observations, *weak]:
             if obs.class_name not in CLASSES:
                 raise InputError(f"observation class {obs.class_name!r} unknown; known: {', '.join(CLASSES)}")
+        if not isinstance(source, str):
+            raise InputError(f"frame source must be a string, got {type(source).__name__}")
         self.frame_index += 1
         frame = self.frame_index
+        clocks = self._clocks
+        clocks[source] = mine = clocks.get(source, 0) + 1
         self.stats["frames"] += 1
         self.stats["observations"] += len(observations)
         events: list[LandmarkEvent] = []
@@ -174,14 +192,14 @@ class Registrar:
             seen.append(track)
             matched_tracks.add(id(track))
             matched_obs.add(i)
-            track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
+            track.observe(obs, source, mine, frame, cfg.hit_logodds, cfg.max_logodds)
             track.add_observation(obs, cfg.voxel_m, cfg.max_points)
             if track.state is LandmarkState.CONFIRMED:
                 events.append(LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, frame, "observed"))
             else:
                 pol = cfg.policy(track.class_name)
                 if (
-                    track.hits_in_window(frame, pol.confirm_window) >= pol.confirm_hits
+                    track.hits_in_window(clocks, pol.confirm_window) >= pol.confirm_hits
                     or 0 < pol.confirm_total <= track.n_observations
                 ) and self._long_enough(track, pol.min_length_m):
                     event = self._confirm(track, stamp_ns, frame)
@@ -197,7 +215,7 @@ class Registrar:
             track.min_width = cfg.policy(obs.class_name).depth_prior_m
             self._next_track_id += 1
             self.stats["tracks_started"] += 1
-            track.observe(obs, frame, cfg.hit_logodds, cfg.max_logodds)
+            track.observe(obs, source, mine, frame, cfg.hit_logodds, cfg.max_logodds)
             track.add_observation(obs, cfg.voxel_m, cfg.max_points)
             matched_tracks.add(id(track))
             seen.append(track)
@@ -219,12 +237,14 @@ class Registrar:
         for obs in weak:  # sparse confirmation: a weakly seen tentative track lives on
             if cfg.policy(obs.class_name).confirm_total:
                 for t in self._weakly_seen(obs, LandmarkState.TENTATIVE):
-                    t.last_weak_frame = frame
+                    t.last_weak[source] = mine
+                    t.last_global = frame
         alive: list[Track] = []
+        stale = STALE_WINDOWS * len(clocks)
         for track in self._tracks:
             if track.state is LandmarkState.TENTATIVE:
                 window = cfg.policy(track.class_name).confirm_window
-                if frame - max(track.last_hit_frame, track.last_weak_frame) >= window:
+                if track.idle(clocks) >= window or frame - track.last_global >= stale * window:
                     self.stats["tracks_expired"] += 1
                     continue
             elif track.state is LandmarkState.RETIRED:
