@@ -106,7 +106,11 @@ def cmd_keys_list(args: argparse.Namespace) -> int:
     engine = make_engine(_settings(args).database_url)
     prepare(engine)
     with session_factory(engine)() as db:
-        for r in db.scalars(select(ApiKeyRow).order_by(ApiKeyRow.id)):
+        rows = list(db.scalars(select(ApiKeyRow).order_by(ApiKeyRow.id)))
+        if not rows:
+            print(f"no API keys in {engine.url.render_as_string(hide_password=True)}: the service runs without "
+                  "authentication on loopback; create one with `semmap keys create --role admin --name NAME`")  # fmt: skip
+        for r in rows:
             state = f"revoked {r.revoked_at:%Y-%m-%d}" if r.revoked_at else "active"
             print(f"{r.id:4d}  {r.role:8s}  {r.name:24s}  robot={r.robot_id or '-':10s} map={r.map_id or '-'}  {state}")
     return 0

@@ -6,7 +6,7 @@ from datetime import datetime
 from typing import Any
 
 from fastapi import Depends, Request
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.auth import LOCKED, Principal
 from app.service import Service
@@ -57,6 +57,8 @@ class Footprint(BaseModel):
 
 
 class MapCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
+
     name: str = Field(min_length=1, max_length=120, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\- ]*$")
     description: str = ""
 
@@ -115,12 +117,16 @@ class LandmarkDetail(LandmarkOut):
 
 
 class LandmarkPatch(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
+
     class_name: str | None = Field(default=None, description="relabel: one of the known classes")
     verified: bool | None = Field(default=None, description="pin as verified (never retired automatically)")
     notes: str | None = Field(default=None, max_length=2000)
 
 
 class MergeIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
+
     other: int = Field(ge=1, le=2**63 - 1, description="id of the landmark to merge into this one (it leaves the map)")
 
 
@@ -185,6 +191,8 @@ class SessionOut(BaseModel):
 
 
 class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
+
     name: str = Field(min_length=1, max_length=100)
     role: str = Field(pattern="^(robot|operator|admin)$")
     robot_id: str | None = Field(default=None, max_length=64)
@@ -213,11 +221,11 @@ class Health(BaseModel):
 
 class Ready(BaseModel):
     ready: bool
-    database: str
-    schema_revision: str
-    detector: str
-    robots_connected: int
-    dev_mode: bool
+    database: str | None = Field(default=None, description="only for a caller with a key")
+    schema_revision: str | None = Field(default=None, description="only for a caller with a key")
+    detector: str | None = Field(default=None, description="only for a caller with a key")
+    robots_connected: int | None = Field(default=None, description="only for a caller with a key")
+    dev_mode: bool | None = Field(default=None, description="only for a caller with a key")
 
 
 class ViewerOut(BaseModel):

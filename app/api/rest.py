@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import cv2
-from fastapi import APIRouter, Depends, File, Form, Query, Response, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Request, Response, UploadFile
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import func, select, text
@@ -35,6 +35,7 @@ from app.api.common import (
     RobotOut,
     SessionOut,
     ViewerOut,
+    api_key_of,
     error_responses,
     get_service,
 )
@@ -60,7 +61,8 @@ def _db(svc: Service = Depends(get_service)) -> Any:
 
 
 def find_map(db: Session, ref: str) -> MapRow:
-    row = db.get(MapRow, int(ref)) if ref.isdigit() and len(ref) < 19 else None
+    # A map id is ASCII digits only ('¹'.isdigit() is true, int('¹') raises).
+    row = db.get(MapRow, int(ref)) if ref.isascii() and ref.isdigit() and len(ref) < 19 else None
     if row is None:
         row = db.scalars(select(MapRow).where(MapRow.name == ref)).first()
     if row is None:
@@ -98,6 +100,13 @@ def _landmark(db: Session, landmark_id: int) -> LandmarkRow:
     return row
 
 
+def _one_robot(robot_id: str | None, robot: str | None) -> str | None:
+    """``robot_id`` (the name every answer uses), or its older spelling ``robot``; both must agree."""
+    if robot_id is not None and robot is not None and robot_id != robot:
+        raise ApiError(400, "invalid_input", f"robot_id {robot_id!r} and robot {robot!r} disagree; give robot_id only")
+    return robot_id if robot_id is not None else robot
+
+
 def _check_map_access(p: Principal, map_id: int) -> None:
     if p.map_id is not None and p.map_id != map_id and p.role != "admin":
         raise ApiError(403, "forbidden", f"this key is limited to map {p.map_id}")
@@ -110,7 +119,9 @@ def health(svc: Service = Depends(get_service)) -> Health:
 
 
 @router.get("/ready", response_model=Ready, tags=["health"], summary="Readiness", responses=error_responses(503))
-def ready(response: Response, svc: Service = Depends(get_service)) -> Ready:
+def ready(request: Request, response: Response, svc: Service = Depends(get_service)) -> Ready:
+    """Ready or not for anyone (a load balancer's probe needs no key); the database, schema, detector and
+    authentication mode only for a caller with a valid key (or in local development mode)."""
     from app.db.core import current_revision
 
     ok, revision = True, ""
@@ -123,6 +134,8 @@ def ready(response: Response, svc: Service = Depends(get_service)) -> Ready:
         ok = False
     if not ok:
         response.status_code = 503
+    if svc.keys.principal(api_key_of(request.headers, request.query_params)) is None:
+        return Ready(ready=ok)
     return Ready(
         ready=ok,
         database=svc.engine.url.render_as_string(hide_password=True),
@@ -570,7 +583,8 @@ async def split_landmark(
 def query(
     map_ref: str,
     q: str = Query(..., min_length=1, max_length=300, description="the question, in plain words"),
-    robot: str | None = Query(None, description="start at this robot's live pose"),
+    robot_id: str | None = Query(None, max_length=64, description="start at this robot's live pose"),
+    robot: str | None = Query(None, max_length=64, deprecated=True, description="the same as robot_id"),
     x: float | None = Query(None, description="start x, map metres"),
     y: float | None = Query(None, description="start y, map metres"),
     count: int | None = Query(None, ge=1, le=100),
@@ -578,6 +592,7 @@ def query(
     svc: Service = Depends(get_service),
     p: Principal = READ,
 ) -> dict[str, Any]:
+    robot = _one_robot(robot_id, robot)
     m = find_map(db, map_ref)
     _check_map_access(p, m.id)
     if (x is None) != (y is None):
@@ -643,11 +658,13 @@ def _session_out(s: SessionRow) -> SessionOut:
 
 @router.get("/sessions", response_model=list[SessionOut], tags=["robots"], responses=error_responses())
 def list_sessions(
-    robot: str | None = None,
+    robot_id: str | None = Query(None, max_length=64, description="only this robot's sessions"),
+    robot: str | None = Query(None, max_length=64, deprecated=True, description="the same as robot_id"),
     map_id: int | None = Query(None, ge=1, le=MAX_ID),
     db: Session = Depends(_db),
     _p: Principal = READ,
 ) -> list[SessionOut]:
+    robot = _one_robot(robot_id, robot)
     q = select(SessionRow).order_by(SessionRow.id)
     if _p.map_id is not None and _p.role != "admin":
         q = q.where(SessionRow.map_id == _p.map_id)

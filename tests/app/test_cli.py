@@ -186,3 +186,12 @@ def test_smooth_selection_prefers_the_inside_of_a_plateau_to_its_edge() -> None:
     assert best_per_class(both, variants, "smooth") == {"door": ("semmap@c0.7/3of5", 0.95)}
     with pytest.raises(ValueError, match="select"):
         best_per_class(report, variants, "median")
+
+
+def test_keys_list_says_when_there_are_none(tmp_path: Path) -> None:
+    db = f"sqlite:///{tmp_path / 'keys.db'}"
+    out = semmap("keys", "list", "--database", db).stdout
+    assert "no API keys in" in out and "keys.db" in out and "semmap keys create" in out
+    semmap("keys", "create", "--role", "admin", "--name", "ops", "--database", db)
+    listed = semmap("keys", "list", "--database", db).stdout
+    assert "no API keys" not in listed and "ops" in listed and "active" in listed

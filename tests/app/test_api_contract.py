@@ -1,0 +1,69 @@
+"""The REST API as its OpenAPI document states it: what anonymous callers see, strict bodies, map references."""
+
+from __future__ import annotations
+
+import urllib.parse
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.client import ClientError, rest
+
+
+def _status(url: str, method: str, path: str, key: str | None = None, body: Any = None) -> int:
+    try:
+        rest(url, method, path, key, body)
+    except ClientError as exc:
+        assert exc.status is not None, exc
+        return exc.status
+    return 200
+
+
+@pytest.fixture
+def server(server_factory: Any, tmp_path: Path) -> Any:
+    return server_factory(f"sqlite:///{tmp_path / 'semmap.db'}").start()
+
+
+def test_ready_shows_only_ready_to_a_caller_without_a_key(server: Any) -> None:
+    dev = rest(server.http, "GET", "/api/v1/ready")
+    assert dev["ready"] is True and dev["dev_mode"] is True  # local development: everyone is admin
+    key = rest(server.http, "POST", "/api/v1/keys", body={"name": "ops", "role": "admin"})["key"]
+    anonymous = rest(server.http, "GET", "/api/v1/ready")
+    assert anonymous["ready"] is True
+    assert all(anonymous[k] is None for k in ("database", "schema_revision", "detector", "dev_mode")), anonymous
+    full = rest(server.http, "GET", "/api/v1/ready", key)
+    assert full["ready"] is True and full["dev_mode"] is False and "semmap.db" in full["database"]
+    assert _status(server.http, "GET", "/api/v1/ready", "not-a-key") == 200  # a probe never fails on a key
+
+
+def test_a_map_reference_in_unicode_digits_is_a_404_not_a_500(server: Any) -> None:
+    rest(server.http, "POST", "/api/v1/maps", body={"name": "lobby"})
+    for ref in ("\u00b9", "\u0661", "\uff11", "1\u00b2"):  # superscript one, Arabic-Indic one, fullwidth one
+        path = "/api/v1/maps/" + urllib.parse.quote(ref)
+        assert _status(server.http, "GET", path) == 404, ref
+        assert _status(server.http, "GET", path + "/landmarks") == 404, ref
+        assert _status(server.http, "GET", path + "/query?q=nearest%20door") == 404, ref
+    assert rest(server.http, "GET", "/api/v1/maps/1")["name"] == "lobby"
+
+
+def test_unknown_fields_in_a_body_are_refused(server: Any) -> None:
+    assert _status(server.http, "POST", "/api/v1/maps", body={"name": "lobby", "colour": "red"}) == 422
+    assert _status(server.http, "POST", "/api/v1/keys", body={"name": "k", "role": "admin", "scope": "all"}) == 422
+    assert rest(server.http, "GET", "/api/v1/maps") == []
+    assert _status(server.http, "PATCH", "/api/v1/landmarks/1", body={"label": "lobby bench"}) == 422
+
+
+def test_the_robot_is_named_robot_id_everywhere(server: Any) -> None:
+    rest(server.http, "POST", "/api/v1/maps", body={"name": "lobby"})
+    assert rest(server.http, "GET", "/api/v1/sessions?robot_id=r9") == []
+    assert rest(server.http, "GET", "/api/v1/sessions?robot=r9") == []  # the older spelling still works
+    assert _status(server.http, "GET", "/api/v1/sessions?robot_id=r1&robot=r2") == 400
+    # A robot that is not connected is named in the error, whichever spelling asked for it.
+    for name in ("robot_id", "robot"):
+        try:
+            rest(server.http, "GET", f"/api/v1/maps/lobby/query?q=nearest%20door&{name}=r9")
+        except ClientError as exc:
+            assert exc.status == 400 and "r9" in str(exc), exc
+        else:
+            pytest.fail(f"a query from an unknown robot ({name}=r9) was answered")
