@@ -7,7 +7,9 @@ import asyncio
 import logging
 import math
 import os
+import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -38,8 +40,47 @@ def _logging(level: str = "info") -> None:
     logging.basicConfig(level=level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
 
+class RedactKeys(logging.Filter):
+    """Masks API keys sent as ``?api_key=`` (the dashboard's websockets) in uvicorn's access log lines."""
+
+    PATTERN = re.compile(r"(?i)((?:api_key|token)=)[^&\s]+")
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple):
+            record.args = tuple(self.PATTERN.sub(r"\1***", a) if isinstance(a, str) else a for a in record.args)
+        if isinstance(record.msg, str):
+            record.msg = self.PATTERN.sub(r"\1***", record.msg)
+        return True
+
+
+def _port_in_use(host: str, port: int) -> bool:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
+def check_ports(settings: Any) -> None:
+    """Refuse to start (before migrating anything) when the service's or the 3D view's port is taken."""
+    from app.auth import is_loopback
+
+    wanted = [(settings.host, settings.port, "--port / SEMMAP_PORT")]
+    if settings.viewer:  # where Service.start_viewer binds it
+        host = settings.viewer_host or (settings.host if is_loopback(settings.host) else "127.0.0.1")
+        wanted.append((host, settings.viewer_port, "SEMMAP_VIEWER_PORT, or SEMMAP_VIEWER=0"))
+    for host, port, how in wanted:
+        if port and _port_in_use(host, port):
+            raise SystemExit(
+                f"semmap: error: {host}:{port} is already in use (another semmap serve?); choose another with {how}"
+            )
+
+
 def build_server(settings: Any) -> Any:
-    """A uvicorn server for the app, with the database migrated and access rules checked first."""
+    """A uvicorn server for the app, with the ports, access rules and database checked (and migrated) first."""
     import uvicorn
 
     from app.auth import is_loopback
@@ -48,6 +89,7 @@ def build_server(settings: Any) -> Any:
     from app.service import Service
     from engine.errors import SemmapError
 
+    check_ports(settings)
     try:
         service = Service(settings)
     except (DatabaseError, SemmapError) as exc:
@@ -68,6 +110,9 @@ def build_server(settings: Any) -> Any:
         ws_per_message_deflate=False,
         timeout_graceful_shutdown=10,
     )
+    access = logging.getLogger("uvicorn.access")  # configured by uvicorn.Config above
+    if not any(isinstance(f, RedactKeys) for f in access.filters):
+        access.addFilter(RedactKeys())
     return uvicorn.Server(config)
 
 
@@ -108,8 +153,9 @@ def cmd_keys_list(args: argparse.Namespace) -> int:
     with session_factory(engine)() as db:
         rows = list(db.scalars(select(ApiKeyRow).order_by(ApiKeyRow.id)))
         if not rows:
-            print(f"no API keys in {engine.url.render_as_string(hide_password=True)}: the service runs without "
-                  "authentication on loopback; create one with `semmap keys create --role admin --name NAME`")  # fmt: skip
+            where = engine.url.render_as_string(hide_password=True)
+            print(f"no API keys in {where}: the service runs without authentication on loopback; "
+                  "create one with `semmap keys create --role admin --name NAME`")  # fmt: skip
         for r in rows:
             state = f"revoked {r.revoked_at:%Y-%m-%d}" if r.revoked_at else "active"
             print(f"{r.id:4d}  {r.role:8s}  {r.name:24s}  robot={r.robot_id or '-':10s} map={r.map_id or '-'}  {state}")

@@ -12,6 +12,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.common import ApiError
@@ -63,7 +64,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         finally:
             await asyncio.to_thread(svc.close)
 
-    app = FastAPI(
+    # Swagger UI and ReDoc served from the package (fastapi-offline): /docs works without internet.
+    app = FastAPIOffline(
         title="semmap",
         version=VERSION,
         summary="Semantic landmark maps for indoor service robots",

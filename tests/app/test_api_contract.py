@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
 import urllib.parse
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -67,3 +74,44 @@ def test_the_robot_is_named_robot_id_everywhere(server: Any) -> None:
             assert exc.status == 400 and "r9" in str(exc), exc
         else:
             pytest.fail(f"a query from an unknown robot ({name}=r9) was answered")
+
+
+def test_api_docs_load_without_internet(server: Any) -> None:
+    for page in ("/docs", "/redoc"):
+        with urllib.request.urlopen(server.http + page, timeout=30) as r:
+            html = r.read().decode()
+        assets = re.findall(r'(?:src|href)="([^"]+)"', html) + re.findall(r"url: '([^']+)'", html)
+        assert assets, html
+        for url in assets:
+            assert not url.startswith(("http://", "https://", "//")), f"{page} loads {url} from outside"
+            if url.endswith((".js", ".css")):
+                with urllib.request.urlopen(server.http + url, timeout=30) as r:
+                    assert r.status == 200 and len(r.read()) > 10_000, url
+
+
+def test_keys_sent_in_the_query_never_reach_the_access_log(server: Any) -> None:
+    key = rest(server.http, "POST", "/api/v1/keys", body={"name": "ops", "role": "admin"})["key"]
+    with urllib.request.urlopen(f"{server.http}/api/v1/maps?api_key={key}", timeout=30) as r:
+        assert r.status == 200
+    marker = "/api/v1/maps?api_key=***"
+
+    deadline = time.monotonic() + 60
+    while marker not in server.log() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert marker in server.log()
+    assert key not in server.log()
+
+
+def test_a_busy_port_is_refused_before_the_database_is_touched(tmp_path: Path) -> None:
+    db = tmp_path / "untouched.db"
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        out = subprocess.run(
+            [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+             "--database", f"sqlite:///{db}"],
+            capture_output=True, text=True, timeout=120, env={**os.environ, "SEMMAP_VIEWER": "0"},
+        )  # fmt: skip
+    assert out.returncode != 0 and f"127.0.0.1:{port} is already in use" in out.stderr, out.stderr
+    assert not db.exists()
