@@ -8,7 +8,8 @@ Robot -> server
 ---------------
 ``hello`` (first message; sent again after a reconnect)
     ``map``           str, name of the map (a floor) being mapped
-    ``camera_info``   map, sensor_msgs/CameraInfo fields: ``width``, ``height``, ``k`` (9 floats,
+    ``camera_info``   map, sensor_msgs/CameraInfo fields: ``width``, ``height`` (at most 4096 x 4096
+                      by default, :class:`Limits`), ``k`` (9 floats,
                       row-major), ``d`` (distortion), ``distortion_model`` ("plumb_bob" or
                       "rational_polynomial"; "" when ``d`` is all zero)
     ``camera_frame``  str, the optical frame of the images (z forward, x right, y down)
@@ -37,7 +38,9 @@ Robot -> server
     ``T_map_camera``  16 floats (row-major 4x4), optional: the pose directly, instead of ``tf``
     ``detections``    list, optional (edge inference: the robot ran the model): each
                       ``{class, score, box: [x0, y0, x1, y1], rle: [counts]}`` (row-major runs starting
-                      with background, see :mod:`engine.masks`) or ``polygons: [[[x, y], ...], ...]``
+                      with background, see :mod:`engine.masks`; the runs cover the image exactly) or
+                      ``polygons: [[[x, y], ...], ...]``. At most ``max_detections`` per frame (256 by
+                      default), whose masks decode to at most ``max_mask_megapixels`` (:class:`Limits`)
 
 ``tf``      ``edges``: TF edges as above, between frames (e.g. 100 Hz odometry)
 ``bye``     the patrol is over: the session is closed
@@ -97,6 +100,23 @@ class ProtocolError(SemmapError):
         super().__init__(message)
         self.code = code
         self.seq = seq
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one robot's messages may make the server decode: refused beyond these, before the work."""
+
+    max_detections: int = 256
+    """edge detections per frame"""
+    max_mask_megapixels: float = 100.0
+    """decoded edge-detection masks per frame: detections x width x height, in millions of pixels"""
+    max_width: int = 4096
+    """camera image width (hello.camera_info)"""
+    max_height: int = 4096
+    """camera image height (hello.camera_info)"""
+
+
+DEFAULT_LIMITS = Limits()
 
 
 # ------------------------------------------------------------------ helpers
@@ -172,7 +192,7 @@ class Hello:
     session_id: int | None = None
 
 
-def parse_hello(msg: Mapping[str, Any]) -> Hello:
+def parse_hello(msg: Mapping[str, Any], limits: Limits = DEFAULT_LIMITS) -> Hello:
     if msg.get("type") != "hello":
         raise ProtocolError("hello_required", f"the first message must be 'hello', got {msg.get('type')!r}")
     name = msg.get("map")
@@ -185,6 +205,12 @@ def parse_hello(msg: Mapping[str, Any]) -> Hello:
         K = CameraIntrinsics.from_camera_info(info)
     except SemmapError as exc:
         raise ProtocolError("bad_camera_info", f"hello.camera_info: {exc}") from exc
+    if K.width > limits.max_width or K.height > limits.max_height:
+        raise ProtocolError(
+            "bad_camera_info",
+            f"hello.camera_info: a {K.width}x{K.height} image is larger than this server takes "
+            f"({limits.max_width}x{limits.max_height}, SEMMAP_MAX_CAMERA_WIDTH / SEMMAP_MAX_CAMERA_HEIGHT)",
+        )
     enc = msg.get("depth_encoding")
     if enc not in ("16UC1", "32FC1"):
         raise ProtocolError("bad_hello", f"hello.depth_encoding must be '16UC1' or '32FC1', got {enc!r}")
@@ -311,14 +337,15 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 
 
 def _check_image_size(data: bytes, width: int, height: int, what: str, seq: int) -> None:
-    """Refuse an image whose header declares another size before decoding it (no pixel bombs)."""
+    """Refuse an image whose header declares another size, or has no PNG or JPEG header that says,
+    before decoding it (no pixel bombs: OpenCV would decode any format it knows, at any size)."""
     size = image_size(data)
-    if size is not None and size != (width, height):
-        raise ProtocolError(
-            f"bad_{'color' if what == 'colour' else what}",
-            f"{what} image is {size[0]}x{size[1]}, camera_info says {width}x{height}",
-            seq,
-        )
+    code = f"bad_{'color' if what == 'colour' else what}"
+    if size is None:
+        why = "no PNG or JPEG header gives its size"
+        raise ProtocolError(code, f"{what} image ({len(data)} bytes) is corrupt: {why}", seq)
+    if size != (width, height):
+        raise ProtocolError(code, f"{what} image is {size[0]}x{size[1]}, camera_info says {width}x{height}", seq)
 
 
 def decode_depth_blob(fmt: str, data: bytes, hello: Hello, seq: int) -> NDArray[np.float32]:
@@ -364,12 +391,34 @@ def decode_depth_blob(fmt: str, data: bytes, hello: Hello, seq: int) -> NDArray[
     return decode_depth(arr, hello.depth_encoding)
 
 
-def parse_detections(items: Any, hello: Hello, seq: int) -> Detections:
-    """Edge detections (the ``frame.detections`` list) as engine Detections at the camera's size."""
+def parse_detections(items: Any, hello: Hello, seq: int, limits: Limits = DEFAULT_LIMITS) -> Detections:
+    """Edge detections (the ``frame.detections`` list) as engine Detections at the camera's size.
+
+    The number of detections and the pixels their masks decode to are checked against ``limits``
+    before any mask is decoded, and the masks are decoded into one array of exactly that size."""
     K = hello.intrinsics
     if not isinstance(items, list):
         raise ProtocolError("bad_detections", "frame.detections must be a list", seq)
-    names, scores, masks = [], [], []
+    n = len(items)
+    if n > limits.max_detections:
+        raise ProtocolError(
+            "too_many_detections",
+            f"frame has {n} detections; this server takes at most {limits.max_detections} per frame "
+            "(SEMMAP_MAX_DETECTIONS)",
+            seq,
+        )
+    pixels = n * K.width * K.height
+    if pixels > limits.max_mask_megapixels * 1e6:
+        raise ProtocolError(
+            "too_many_detections",
+            f"frame has {n} detections of {K.width}x{K.height}: {pixels / 1e6:.3g} million mask pixels; this server "
+            f"decodes at most {limits.max_mask_megapixels:g} million per frame (SEMMAP_MAX_MASK_MEGAPIXELS)",
+            seq,
+        )
+    if not n:
+        return Detections.empty(K.height, K.width)
+    names, scores = [], []
+    masks = np.empty((n, K.height, K.width), bool)
     for i, d in enumerate(items):
         if not isinstance(d, Mapping):
             raise ProtocolError("bad_detections", f"detections[{i}] must be a map", seq)
@@ -382,24 +431,21 @@ def parse_detections(items: Any, hello: Hello, seq: int) -> Detections:
             raise ProtocolError("bad_detections", f"detections[{i}].score must be in [0, 1], got {score!r}", seq)
         try:
             if "rle" in d:
-                mask = rle_decode(d["rle"], K.height, K.width)
+                masks[i] = rle_decode(d["rle"], K.height, K.width)
             elif "polygons" in d:
-                mask = polygon_mask(d["polygons"], K.height, K.width)
+                masks[i] = polygon_mask(d["polygons"], K.height, K.width)
             else:
                 raise ProtocolError("bad_detections", f"detections[{i}] needs 'rle' or 'polygons'", seq)
         except SemmapError as exc:
             raise ProtocolError("bad_detections", f"detections[{i}]: {exc}", seq) from exc
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise ProtocolError("bad_detections", f"detections[{i}]: malformed mask: {exc}", seq) from exc
         names.append(str(name))
         scores.append(float(score))
-        masks.append(mask)
-    if not names:
-        return Detections.empty(K.height, K.width)
-    return Detections.from_masks(names, np.asarray(scores, np.float32), np.stack(masks))
+    return Detections.from_masks(names, np.asarray(scores, np.float32), masks)
 
 
-def decode_frame(msg: Mapping[str, Any], hello: Hello) -> Frame:
+def decode_frame(msg: Mapping[str, Any], hello: Hello, limits: Limits = DEFAULT_LIMITS) -> Frame:
     """Validate and decode a ``frame`` message (CPU work: call it off the event loop)."""
     seq = _seq_of(msg)
     if seq is None or not 0 <= seq < MAX_INT64:
@@ -437,7 +483,7 @@ def decode_frame(msg: Mapping[str, Any], hello: Hello) -> Frame:
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or not np.allclose(T[3], [0, 0, 0, 1]):
             raise ProtocolError("bad_pose", "frame.T_map_camera is not a rigid transform", seq)
     tf = parse_tf_edges(msg.get("tf"), seq)
-    dets = parse_detections(msg["detections"], hello, seq) if msg.get("detections") is not None else None
+    dets = parse_detections(msg["detections"], hello, seq, limits) if msg.get("detections") is not None else None
     return Frame(seq, stamp, depth, color, tf, T, dets)
 
 

@@ -26,7 +26,7 @@ from app.db.core import make_engine, prepare, session_factory
 from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.metrics import Metrics
-from app.protocol import Frame, Hello, ProtocolError, decode_frame
+from app.protocol import Frame, Hello, Limits, ProtocolError, decode_frame
 from app.settings import Settings
 from engine.detections import Detections
 from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
@@ -370,7 +370,7 @@ class RobotStream:
         st = self.stats
         t0 = time.perf_counter()
         try:
-            frame = decode_frame(item.msg, self.hello)
+            frame = decode_frame(item.msg, self.hello, self.service.limits)
         except ProtocolError as exc:
             return self._reject(item, exc.code, str(exc))
         t1 = time.perf_counter()
@@ -510,6 +510,9 @@ class Service:
         self.last_stats: dict[str, dict[str, Any]] = {}
         self.started_at = time.time()
         self.keys = Keys(self.sessions, settings.host, settings.allow_dev_mode)
+        self.limits = Limits(
+            settings.max_detections, settings.max_mask_megapixels, settings.max_camera_width, settings.max_camera_height
+        )
         self.viewer: Any = None
         from app.query import MapQueries
 

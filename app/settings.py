@@ -71,6 +71,17 @@ class Settings(BaseSettings):
     )
     queue_frames: int = Field(default=8, ge=1, le=1024, description="unprocessed frames kept per robot")
     max_message_mb: float = Field(default=32.0, gt=0, description="websocket messages larger than this are refused")
+    max_detections: int = Field(
+        default=256, ge=1, description="edge detections per frame; a frame with more is refused (an error reply)"
+    )
+    max_mask_megapixels: float = Field(
+        default=100.0,
+        gt=0,
+        description="edge-detection masks one frame may decode to, in millions of pixels (detections x width x "
+        "height: 100 is 325 masks at 640x480, 24 at 2048x2048); a frame with more is refused",
+    )
+    max_camera_width: int = Field(default=4096, ge=1, description="widest camera image a robot's hello may declare")
+    max_camera_height: int = Field(default=4096, ge=1, description="tallest camera image a robot's hello may declare")
     landmark_flush_s: float = Field(default=2.0, ge=0, description="how often a landmark's fused points are saved")
     viewer: bool = Field(default=True, description="start the viser 3D view (its own port, see viewer_port)")
     viewer_port: int = 8081

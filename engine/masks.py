@@ -29,9 +29,18 @@ def rle_encode(mask: NDArray[np.bool_]) -> list[int]:
 
 def rle_decode(counts: Sequence[int] | NDArray[np.integer], height: int, width: int) -> NDArray[np.bool_]:
     """The (H, W) mask of :func:`rle_encode`'s runs; the runs must cover the image exactly."""
-    runs = np.asarray(counts, dtype=np.int64).reshape(-1)
-    if runs.size == 0 or np.any(runs < 0):
-        raise InputError("mask RLE: counts must be a non-empty list of non-negative run lengths")
+    raw = np.asarray(counts)
+    if raw.size == 0 or raw.dtype.kind not in "iu":
+        raise InputError("mask RLE: counts must be a non-empty list of non-negative integer run lengths")
+    runs = raw.astype(np.int64).reshape(-1)
+    pixels = height * width
+    # Each run checked on its own first, so that the sum cannot wrap around and nothing is allocated for
+    # runs that do not fit the image.
+    if runs.size > pixels + 1 or np.any(runs < 0) or np.any(runs > pixels):
+        raise InputError(
+            f"mask RLE: {runs.size} runs, each must be a non-negative length of at most the image's "
+            f"{height}x{width}={pixels} pixels"
+        )
     total = int(runs.sum())
     if total != height * width:
         raise InputError(f"mask RLE: runs cover {total} pixels, the image has {height}x{width}={height * width}")

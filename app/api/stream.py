@@ -158,7 +158,7 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
 async def _hello(
     svc: Service, ws: WebSocket, p: Principal, robot_id: str, msg: dict[str, Any], send: Any
 ) -> RobotStream:
-    hello = parse_hello(msg)
+    hello = parse_hello(msg, svc.limits)
     row = await run_in_threadpool(svc.map_by_name, hello.map_name)
     if row is None:
         raise ProtocolError(

@@ -192,3 +192,81 @@ def test_simulated_robot_sends_colour_in_opencv_order() -> None:
     assert np.abs(f.color[..., ::-1].astype(int) - rgb).mean() < 6
     if np.abs(rgb[..., 0] - rgb[..., 2]).mean() > 5:  # the check can only fail on a colourful image
         assert np.abs(f.color.astype(int) - rgb).mean() > np.abs(f.color[..., ::-1].astype(int) - rgb).mean()
+
+
+def test_hypothesis_runs_without_deadlines() -> None:
+    """The suite's profile (tests/conftest.py): property tests never fail for being slow."""
+    from hypothesis import HealthCheck
+
+    assert settings.default.deadline is None
+    assert HealthCheck.too_slow in settings.default.suppress_health_check
+
+
+def _frame_with(detections: list[dict[str, object]]) -> dict[str, object]:
+    return unpack(pack(frame_message(4, 9, encode_depth_blob(_depth_mm(), "raw+zstd"), detections=detections)))
+
+
+def test_detections_beyond_the_cap_are_refused_before_any_mask_is_decoded() -> None:
+    import tracemalloc
+
+    from app.protocol import Limits
+
+    empty = {"class": "bench", "score": 0.5, "rle": [64 * 48]}
+    f = decode_frame(_frame_with([empty] * 256), _hello())  # the default cap: 256
+    assert f.detections is not None and len(f.detections) == 256
+    tracemalloc.start()
+    with pytest.raises(ProtocolError, match="257 detections; this server takes at most 256") as info:
+        decode_frame(_frame_with([empty] * 257), _hello())
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert info.value.code == "too_many_detections" and info.value.seq == 4
+    assert peak < 2 * 64 * 48 * 257, f"{peak} bytes allocated for a refused frame"
+    with pytest.raises(ProtocolError, match="at most 3 per frame") as info:
+        decode_frame(_frame_with([empty] * 4), _hello(), Limits(max_detections=3))
+    # The masks' pixels are bounded too: 64x48 x 4 masks = 0.012 million pixels.
+    with pytest.raises(ProtocolError, match=r"0\.0123 million mask pixels.*at most 0\.01 million") as info:
+        decode_frame(_frame_with([empty] * 4), _hello(), Limits(max_mask_megapixels=0.01))
+    assert info.value.code == "too_many_detections"
+
+
+@pytest.mark.parametrize(
+    ("counts", "text"),
+    [
+        ([2**62, 2**62, 2**62, 2**62 + 64 * 48], "each must be a non-negative length of at most"),  # sum wraps to 3072
+        ([2**64 - 1], "each must be a non-negative length"),  # wraps to -1 as int64
+        ([1536.0, 1536.0], "integer run lengths"),
+        ([1] * (64 * 48 + 2), "3074 runs"),
+        ([3071], "runs cover 3071 pixels"),
+    ],
+)
+def test_rle_runs_that_cannot_cover_the_image_are_refused_without_allocating(counts: list[int], text: str) -> None:
+    with pytest.raises(ProtocolError, match=text) as info:
+        decode_frame(_frame_with([{"class": "bench", "score": 0.5, "rle": counts}]), _hello())
+    assert info.value.code == "bad_detections"
+
+
+def test_camera_size_is_bounded_in_the_hello() -> None:
+    from app.protocol import Limits
+
+    big = CameraIntrinsics.from_fov(4096, 4096, math.radians(60))
+    assert parse_hello(unpack(pack(hello_message("floor", big, T_BC)))).intrinsics.width == 4096
+    for w, h in ((4097, 480), (640, 100_000)):
+        msg = hello_message("floor", CameraIntrinsics.from_fov(w, h, math.radians(60)), T_BC)
+        with pytest.raises(ProtocolError, match=f"a {w}x{h} image is larger than this server takes") as info:
+            parse_hello(unpack(pack(msg)))
+        assert info.value.code == "bad_camera_info"
+    with pytest.raises(ProtocolError, match=r"\(320x240"):
+        parse_hello(unpack(pack(hello_message("floor", big, T_BC))), Limits(max_width=320, max_height=240))
+
+
+def test_images_in_another_format_are_refused_before_decoding() -> None:
+    """OpenCV decodes any format it knows whatever the frame says; only PNG and JPEG headers are checked."""
+    _ok, bmp = cv2.imencode(".bmp", np.zeros((48, 64, 3), np.uint8))
+    msg = frame_message(0, 0, encode_depth_blob(_depth_mm()), {"format": "png", "data": bmp.tobytes()})
+    with pytest.raises(ProtocolError, match="no PNG or JPEG header") as info:
+        decode_frame(unpack(pack(msg)), _hello())
+    assert info.value.code == "bad_color"
+    _ok, tiff = cv2.imencode(".tiff", _depth_mm())
+    with pytest.raises(ProtocolError, match="no PNG or JPEG header") as info:
+        decode_frame(unpack(pack(frame_message(0, 0, {"format": "png16", "data": tiff.tobytes()}))), _hello())
+    assert info.value.code == "bad_depth"

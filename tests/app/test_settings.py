@@ -104,3 +104,29 @@ def test_a_detector_s_tuned_rules_apply_unless_the_settings_name_one(monkeypatch
     monkeypatch.setenv("SEMMAP_REGISTRAR_CONFIRM", "2/4")
     cfg = registrar_config(Settings(), tuned)
     assert cfg is not None and all(cfg.policy(c).confirm_hits == 2 for c in CLASSES)
+
+
+def test_decode_limits_reach_the_service_and_bad_values_are_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.protocol import DEFAULT_LIMITS, Limits
+
+    s = Settings()
+    defaults = (s.max_detections, s.max_mask_megapixels, s.max_camera_width, s.max_camera_height)
+    assert defaults == (256, 100.0, 4096, 4096)
+    assert Limits(*defaults) == DEFAULT_LIMITS
+    monkeypatch.setenv("SEMMAP_MAX_DETECTIONS", "32")
+    monkeypatch.setenv("SEMMAP_MAX_MASK_MEGAPIXELS", "20")
+    monkeypatch.setenv("SEMMAP_MAX_CAMERA_WIDTH", "1920")
+    monkeypatch.setenv("SEMMAP_MAX_CAMERA_HEIGHT", "1080")
+    monkeypatch.setenv("SEMMAP_DATABASE_URL", "sqlite:///:memory:")
+    from app.service import Service
+
+    svc = Service(Settings())
+    try:
+        assert svc.limits == Limits(32, 20.0, 1920, 1080)
+    finally:
+        svc.close()
+    for name in ("SEMMAP_MAX_DETECTIONS", "SEMMAP_MAX_CAMERA_WIDTH", "SEMMAP_MAX_MASK_MEGAPIXELS"):
+        monkeypatch.setenv(name, "0")
+        with pytest.raises(ValidationError, match=name.removeprefix("SEMMAP_").lower()):
+            Settings()
+        monkeypatch.setenv(name, "1")

@@ -288,3 +288,60 @@ def test_a_restarted_robot_starts_a_new_session_a_reconnect_continues(
         time.sleep(0.05)
     assert [s["last_seq"] for s in sessions] == [7, 11]
     assert sessions[0]["ended_at"] is not None and sessions[1]["ended_at"] is not None
+
+
+def _peak_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no VmHWM in /proc/PID/status")
+
+
+def test_small_frames_cannot_force_huge_decodes(server_factory: Any, tmp_path: Path, sequence_dir: Path) -> None:
+    """Thousands of tiny masks, too many detections, a camera too large: each refused with an error
+    reply before the work, on a connection that stays open and goes on mapping."""
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}", SEMMAP_MAX_DETECTIONS="8").start()
+    src, hello, frames = messages(sequence_dir, 6)
+    ensure_map(server.ws, src)
+    w, h = hello["camera_info"]["width"], hello["camera_info"]["height"]
+    url = f"{server.ws}/api/v1/robots/r1/stream"
+    assert server.proc is not None
+    pid = server.proc.pid
+
+    async def go() -> None:
+        async with websockets.connect(url, max_size=None, compression=None) as ws:
+            huge = {**hello, "camera_info": {**hello["camera_info"], "width": 100_000, "height": 100_000}}
+            await ws.send(pack(huge))
+            err = await _recv_until(ws, "error")
+            assert err["code"] == "bad_camera_info" and "100000x100000 image is larger" in err["message"]
+            await ws.send(pack(hello))
+            await _recv_until(ws, "welcome")
+
+            async def accepted(f: dict[str, Any]) -> None:
+                await ws.send(pack(f))
+                ack = await _recv_until(ws, "ack", f["seq"])
+                assert ack["status"] == "accepted", ack
+
+            await accepted(frames[0])
+            before = _peak_rss_mb(pid)
+            bomb = dict(frames[1])
+            bomb["depth"] = encode_depth_blob(np.zeros((h, w), np.uint16), "raw+zstd")
+            bomb["detections"] = [{"class": "bench", "score": 0.9, "rle": [w * h]}] * 2000
+            data = pack(bomb)
+            assert len(data) < 100_000
+            await ws.send(data)
+            err = await _recv_until(ws, "error", 1)
+            assert err["code"] == "too_many_detections" and "2000 detections" in err["message"], err
+            assert (await _recv_until(ws, "ack", 1))["status"] == "rejected"
+            few = dict(frames[2])
+            few["detections"] = [{"class": "bench", "score": 0.9, "rle": [w * h]}] * 9
+            await ws.send(pack(few))
+            err = await _recv_until(ws, "error", 2)
+            assert err["code"] == "too_many_detections" and "at most 8 per frame" in err["message"], err
+            await accepted(frames[3])
+            grown = _peak_rss_mb(pid) - before
+            assert grown < 100, f"the server's peak memory grew by {grown:.0f} MB for refused frames"
+
+    asyncio.run(go())
+    robot = rest(server.http, "GET", "/api/v1/robots/r1")
+    assert robot["frames_processed"] == 2 and robot["frames_rejected"] == 2
