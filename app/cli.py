@@ -379,7 +379,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"{f' sliced {cfg.slicing.spec}' if cfg.slicing else ''} (conf {_conf_text(run)}), "
             f"seeds {list(cfg.seeds)}, {w}x{h}"
             f"{f', {robots} robots at once' if robots > 1 else ''}"
-            f"{f', every {every}th frame ({10 / every:g} Hz)' if every > 1 else ''}: "
+            f"{f', 1 frame in {every} ({10 / every:g} Hz)' if every > 1 else ''}: "
             f"{run['frames']} frames, "
             f"wall {run['wall_s']:.0f} s on {cfg.workers} worker(s); render+detect {run['render_and_detect_s']:.0f} s, "
             f"mapping (all methods) {run['map_s']:.0f} s "

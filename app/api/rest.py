@@ -107,8 +107,12 @@ def _one_robot(robot_id: str | None, robot: str | None) -> str | None:
     return robot_id if robot_id is not None else robot
 
 
+def _may_see_map(p: Principal, map_id: int | None) -> bool:
+    return p.map_id is None or p.role == "admin" or p.map_id == map_id
+
+
 def _check_map_access(p: Principal, map_id: int) -> None:
-    if p.map_id is not None and p.map_id != map_id and p.role != "admin":
+    if not _may_see_map(p, map_id):
         raise ApiError(403, "forbidden", f"this key is limited to map {p.map_id}")
 
 
@@ -534,11 +538,14 @@ async def merge_landmarks(
 ) -> dict[str, Any]:
     def work() -> dict[str, Any]:
         with svc.sessions() as db:
-            a, b = _landmark(db, landmark_id), _landmark(db, body.other)
+            a = _landmark(db, landmark_id)
+            _check_map_access(p, a.map_id)
+            b = _landmark(db, body.other)
             if a.map_id != b.map_id:
+                if not _may_see_map(p, b.map_id):  # a map-scoped key learns nothing of other maps
+                    raise ApiError(404, "not_found", f"no landmark {body.other}")
                 raise ApiError(400, "invalid_input", f"landmarks {a.id} and {b.id} are on different maps")
             map_id = a.map_id
-        _check_map_access(p, map_id)
         other = _engine_id(svc, map_id, body.other)
         _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other))
         with svc.sessions() as db:
@@ -623,19 +630,18 @@ def _robot_out(svc: Service, row: RobotRow) -> RobotOut:
 @router.get("/robots", response_model=list[RobotOut], tags=["robots"], responses=error_responses())
 def list_robots(db: Session = Depends(_db), svc: Service = Depends(get_service), p: Principal = READ) -> list[RobotOut]:
     out = [_robot_out(svc, r) for r in db.scalars(select(RobotRow).order_by(RobotRow.id))]
-    if p.map_id is not None and p.role != "admin":
-        out = [r for r in out if r.map_id == p.map_id]
-    return out
+    return [r for r in out if _may_see_map(p, r.map_id)]
 
 
 @router.get("/robots/{robot_id}", response_model=RobotOut, tags=["robots"], responses=error_responses(404))
 def get_robot(
-    robot_id: str, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = READ
+    robot_id: str, db: Session = Depends(_db), svc: Service = Depends(get_service), p: Principal = READ
 ) -> RobotOut:
     row = db.get(RobotRow, robot_id)
-    if row is None:
+    out = _robot_out(svc, row) if row is not None else None
+    if out is None or not _may_see_map(p, out.map_id):  # a robot on another map is no robot to a map-scoped key
         raise ApiError(404, "not_found", f"no robot {robot_id!r} has connected yet")
-    return _robot_out(svc, row)
+    return out
 
 
 def _session_out(s: SessionRow) -> SessionOut:
@@ -676,11 +682,10 @@ def list_sessions(
 
 
 @router.get("/sessions/{session_id}", response_model=SessionOut, tags=["robots"], responses=error_responses(404))
-def get_session(session_id: Id, db: Session = Depends(_db), _p: Principal = READ) -> SessionOut:
+def get_session(session_id: Id, db: Session = Depends(_db), p: Principal = READ) -> SessionOut:
     s = db.get(SessionRow, session_id)
-    if s is None:
+    if s is None or not _may_see_map(p, s.map_id):
         raise ApiError(404, "not_found", f"no session {session_id}")
-    _check_map_access(_p, s.map_id)
     return _session_out(s)
 
 

@@ -1,0 +1,70 @@
+"""A key limited to one map learns nothing of another map: its robots, sessions and landmarks."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.client import ClientError, ClientStats, RobotClient, rest, stream_frames
+from app.simrobot import ensure_map
+from tests.app.helpers import messages
+
+pytestmark = pytest.mark.slow
+
+
+def _refused(url: str, method: str, path: str, key: str, body: Any = None) -> tuple[int | None, str]:
+    with pytest.raises(ClientError) as info:
+        rest(url, method, path, key, body)
+    return info.value.status, str(info.value)
+
+
+async def _stream(url: str, robot: str, hello: dict[str, Any], frames: list[dict[str, Any]], key: str) -> ClientStats:
+    async with RobotClient(url, robot, hello, key) as client:
+        return await stream_frames(client, frames)
+
+
+def test_a_map_scoped_key_sees_nothing_of_another_map(server_factory: Any, tmp_path: Path, sequence_dir: Path) -> None:
+    server = server_factory(f"sqlite:///{tmp_path / 'semmap.db'}").start()
+    admin = rest(server.http, "POST", "/api/v1/keys", body={"name": "ops", "role": "admin"})["key"]
+    src, _hello, frames = messages(sequence_dir)
+    mine = ensure_map(server.ws, src, admin, name="ground-floor")
+    ensure_map(server.ws, src, admin, name="first-floor")
+    # r1 maps the first floor, r2 the ground floor; the scoped operator works on the ground floor.
+    for robot_id, floor in (("r1", "first-floor"), ("r2", "ground-floor")):
+        key = rest(
+            server.http, "POST", "/api/v1/keys", admin, body={"name": robot_id, "role": "robot", "robot_id": robot_id}
+        )["key"]
+        stats = asyncio.run(_stream(server.ws, robot_id, src.hello(floor), frames, key))
+        assert stats.accepted == len(frames)
+    scoped = rest(
+        server.http, "POST", "/api/v1/keys", admin, body={"name": "bob", "role": "operator", "map_id": mine["id"]}
+    )["key"]
+
+    robot = rest(server.http, "GET", "/api/v1/robots/r1", admin)
+    assert robot["map_id"] != mine["id"] and robot["pose"] is not None
+    status, text = _refused(server.http, "GET", "/api/v1/robots/r1", scoped)
+    assert status == 404 and "pose" not in text
+    assert rest(server.http, "GET", "/api/v1/robots/r2", scoped)["map_id"] == mine["id"]
+    assert [r["id"] for r in rest(server.http, "GET", "/api/v1/robots", scoped)] == ["r2"]
+    sessions = {s["robot_id"]: s for s in rest(server.http, "GET", "/api/v1/sessions", admin)}
+    assert _refused(server.http, "GET", f"/api/v1/sessions/{sessions['r1']['id']}", scoped)[0] == 404
+    assert rest(server.http, "GET", f"/api/v1/sessions/{sessions['r2']['id']}", scoped)["robot_id"] == "r2"
+    assert [s["robot_id"] for s in rest(server.http, "GET", "/api/v1/sessions", scoped)] == ["r2"]
+
+    theirs = rest(server.http, "GET", "/api/v1/maps/first-floor/landmarks", admin)
+    ours = rest(server.http, "GET", "/api/v1/maps/ground-floor/landmarks", scoped)
+    assert theirs and ours, "the patrol should confirm landmarks on both floors"
+    assert _refused(server.http, "GET", f"/api/v1/landmarks/{theirs[0]['id']}", scoped)[0] == 403
+    # Merging a landmark of another map into one of ours: told only that it does not exist.
+    status, text = _refused(
+        server.http, "POST", f"/api/v1/landmarks/{ours[0]['id']}/merge", scoped, {"other": theirs[0]["id"]}
+    )
+    assert status == 404 and "different maps" not in text
+    # An admin is told why.
+    status, text = _refused(
+        server.http, "POST", f"/api/v1/landmarks/{ours[0]['id']}/merge", admin, {"other": theirs[0]["id"]}
+    )
+    assert status == 400 and "different maps" in text
