@@ -1,7 +1,8 @@
 """A time-stamped graph of named frames that answers ``T_target_source`` at a stamp.
 
-Like tf2: each frame has at most one parent; an edge is static (valid at every time) or a sorted
-series of stamped samples, interpolated (lerp + slerp) between neighbours and never extrapolated.
+Like tf2: each frame has at most one parent and no frame is its own ancestor (an edge that would
+close a cycle is refused); an edge is static (valid at every time) or a sorted series of stamped
+samples, interpolated (lerp + slerp) between neighbours and never extrapolated.
 Lookups at the image's stamp are the point: a pose from "the latest transform" is wrong by the
 robot's motion during the transport delay.
 """
@@ -9,6 +10,7 @@ robot's motion during the transport delay.
 from __future__ import annotations
 
 import bisect
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,21 +58,64 @@ class TransformBuffer:
         self.cache_ns = cache_ns
         self._edges: dict[str, _Edge] = {}
 
-    def add(self, parent: str, child: str, stamp_ns: int, T_parent_child: ArrayLike, static: bool = False) -> None:
-        """Add the transform ``T_parent_child`` valid at ``stamp_ns`` (or always, if ``static``)."""
+    def _parent_of(self, frame: str, batch: Mapping[str, str]) -> str | None:
+        if frame in batch:
+            return batch[frame]
+        edge = self._edges.get(frame)
+        return edge.parent if edge is not None else None
+
+    def _check(self, parent: str, child: str, static: bool, batch: Mapping[str, str]) -> None:
+        """Raise InputError if the edge ``parent -> child`` cannot join the graph (with the edges of
+        ``batch``, child -> parent, added before it): a second parent, a static/dynamic mix, or a cycle."""
         if not parent or not child or parent == child:
             raise InputError(f"edge needs two different non-empty frame names, got {parent!r} -> {child!r}")
-        T = as_transform(T_parent_child, f"T_{parent}_{child}")
+        known = self._parent_of(child, batch)
+        if known is not None and known != parent:
+            raise InputError(f"frame {child!r} already has parent {known!r}; refusing second parent {parent!r}")
         edge = self._edges.get(child)
-        if edge is None:
-            edge = self._edges[child] = _Edge(parent=parent, static=static)
-        elif edge.parent != parent:
-            raise InputError(f"frame {child!r} already has parent {edge.parent!r}; refusing second parent {parent!r}")
-        elif edge.static != static:
+        if edge is not None and edge.static != static:
             kind = "static" if edge.static else "dynamic"
             raise InputError(
                 f"edge {parent} -> {child} is {kind}; cannot add a {'static' if static else 'dynamic'} sample"
             )
+        if known is not None:
+            return  # a new sample of an edge the graph has: its shape does not change
+        frame: str | None = parent
+        seen = set()
+        while frame is not None and frame not in seen:
+            if frame == child:
+                raise InputError(
+                    f"edge {parent} -> {child} would close a cycle: {child!r} is already an ancestor of {parent!r}"
+                )
+            seen.add(frame)
+            frame = self._parent_of(frame, batch)
+
+    def add(self, parent: str, child: str, stamp_ns: int, T_parent_child: ArrayLike, static: bool = False) -> None:
+        """Add the transform ``T_parent_child`` valid at ``stamp_ns`` (or always, if ``static``).
+
+        An edge that gives ``child`` a second parent, mixes static and dynamic samples, or would make a
+        frame its own ancestor raises InputError and leaves the buffer as it was."""
+        self._check(parent, child, static, {})
+        T = as_transform(T_parent_child, f"T_{parent}_{child}")
+        self._insert(parent, child, stamp_ns, T, static)
+
+    def add_all(self, edges: Iterable[tuple[str, str, int, ArrayLike]]) -> None:
+        """Add dynamic edges ``(parent, child, stamp_ns, T_parent_child)`` all or none: if one cannot be
+        added (as :meth:`add` would refuse it, given the edges before it too), InputError is raised and
+        the buffer is left as it was."""
+        batch: dict[str, str] = {}
+        checked = []
+        for parent, child, stamp_ns, T_parent_child in edges:
+            self._check(parent, child, False, batch)
+            checked.append((parent, child, stamp_ns, as_transform(T_parent_child, f"T_{parent}_{child}")))
+            batch[child] = parent
+        for parent, child, stamp_ns, T in checked:
+            self._insert(parent, child, stamp_ns, T, False)
+
+    def _insert(self, parent: str, child: str, stamp_ns: int, T: F64, static: bool) -> None:
+        edge = self._edges.get(child)
+        if edge is None:
+            edge = self._edges[child] = _Edge(parent=parent, static=static)
         if static:
             edge.stamps = [stamp_ns]
             edge.transforms = [T]
