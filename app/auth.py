@@ -172,8 +172,13 @@ class Keys:
             return None
         if len(key) > 200:
             return None
+        return self.principal_for_hash(hash_key(key))
+
+    def principal_for_hash(self, digest: str) -> Principal | None:
+        """:meth:`principal` for a key known by its hash (a token handed out for it)."""
+        if self.dev_mode:
+            return DEV
         now = time.monotonic()
-        digest = hash_key(key)
         hit = self._cache.get(digest)
         if hit is not None and now - hit[0] < 5.0:
             return hit[1]

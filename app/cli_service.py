@@ -66,11 +66,10 @@ def _port_in_use(host: str, port: int) -> bool:
 
 def check_ports(settings: Any) -> None:
     """Refuse to start (before migrating anything) when the service's or the 3D view's port is taken."""
-    from app.auth import is_loopback
 
     wanted = [(settings.host, settings.port, "--port / SEMMAP_PORT")]
     if settings.viewer:  # where Service.start_viewer binds it
-        host = settings.viewer_host or (settings.host if is_loopback(settings.host) else "127.0.0.1")
+        host = settings.viewer_host or "127.0.0.1"
         wanted.append((host, settings.viewer_port, "SEMMAP_VIEWER_PORT, or SEMMAP_VIEWER=0"))
     for host, port, how in wanted:
         if port and _port_in_use(host, port):

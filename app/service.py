@@ -600,15 +600,12 @@ class Service:
             from app.auth import is_loopback
             from app.viewer import Viewer
 
-            host = self.settings.viewer_host
-            if host is None:
-                host = self.settings.host if is_loopback(self.settings.host) else "127.0.0.1"
-                if host != self.settings.host:
-                    log.warning(
-                        "the 3D view has no authentication: bound to 127.0.0.1, not %s (set SEMMAP_VIEWER_HOST "
-                        "to expose it anyway)",
-                        self.settings.host,
-                    )
+            # viser has no authentication: it listens on loopback only, and the app serves it under /viewer/
+            # behind the keys (app.api.viewer_proxy). SEMMAP_VIEWER_HOST exposes its own port anyway.
+            host = self.settings.viewer_host or "127.0.0.1"
+            if not is_loopback(host):
+                log.warning("the 3D view's own port %s:%d has no authentication (SEMMAP_VIEWER_HOST)", host,
+                            self.settings.viewer_port)  # fmt: skip
             self.viewer = Viewer(self, host, self.settings.viewer_port)
 
     def close(self) -> None:

@@ -87,8 +87,9 @@ class Settings(BaseSettings):
     viewer_port: int = 8081
     viewer_host: str | None = Field(
         default=None,
-        description="where the 3D view listens (default: the service's host if that is loopback, else 127.0.0.1, "
-        "since viser has no authentication)",
+        description="where viser's own port listens (default 127.0.0.1: viser has no authentication, and the "
+        "dashboard reaches it through the service under /viewer/, behind the keys); another address exposes it "
+        "without authentication",
     )
     allow_dev_mode: bool = Field(
         default=False,

@@ -434,7 +434,7 @@ function connectEvents() {
 async function setupViewer() {
   const v = await api("/api/v1/viewer");
   if (!v.enabled) { $("#viewer").hidden = true; $("#viewer-off").hidden = false; return; }
-  const url = `${location.protocol}//${location.hostname}:${v.port}/`;
+  const url = v.url;  // on this origin, behind the dashboard's key (a token for it)
   $("#viewer").src = url;
   $("#viewer-link").href = url;
 }

@@ -39,7 +39,7 @@ from app.api.common import (
     error_responses,
     get_service,
 )
-from app.auth import Principal, create_key, revoke
+from app.auth import Principal, create_key, hash_key, revoke
 from app.db.models import ApiKeyRow, LandmarkRow, MapRow, RobotRow, SessionRow
 from app.db.store import landmark_json, map_from_row, set_map_grid
 from app.service import Service
@@ -151,11 +151,18 @@ def ready(request: Request, response: Response, svc: Service = Depends(get_servi
 
 
 @router.get("/viewer", response_model=ViewerOut, tags=["health"], summary="Where the 3D view runs")
-def viewer(svc: Service = Depends(get_service), _p: Principal = READ) -> ViewerOut:
+def viewer(request: Request, svc: Service = Depends(get_service), p: Principal = READ) -> ViewerOut:
+    """The 3D view's address on this origin, with a token for the caller's key (``app.api.viewer_proxy``)."""
+    from app.api.viewer_proxy import issue_token, may_open
+
     v = getattr(svc, "viewer", None)
     if v is None:
         return ViewerOut(enabled=False, url=None, port=None)
-    return ViewerOut(enabled=True, url=v.url, port=v.port)
+    if not may_open(p):
+        raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
+    key = api_key_of(request.headers, request.query_params)
+    token = issue_token(svc, None if svc.keys.dev_mode or not key else hash_key(key))
+    return ViewerOut(enabled=True, url=f"/viewer/?token={token}", port=v.port)
 
 
 @router.get("/classes", tags=["health"], summary="The landmark classes and their display colours")

@@ -110,12 +110,12 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
 
     # The 3D view is embedded and draws into a canvas.
     viewer = rest(server.http, "GET", "/api/v1/viewer")
-    assert viewer["enabled"] and page.locator("#viewer").get_attribute("src").endswith(f":{viewer['port']}/")
+    assert viewer["enabled"] and page.locator("#viewer").get_attribute("src").startswith("/viewer/?token=")
     page.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=60000)
     page.wait_for_timeout(1500)
     page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
     v = browser.new_page(viewport={"width": 1200, "height": 800})
-    v.goto(f"http://127.0.0.1:{viewer['port']}/")
+    v.goto(server.http + viewer["url"])  # the 3D view, through the service
     v.locator("canvas").first.wait_for(timeout=60000)
     v.wait_for_timeout(6000)
     v.screenshot(path=str(ARTIFACTS / "viewer-3d.png"))
