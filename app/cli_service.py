@@ -310,7 +310,9 @@ def cmd_query(args: argparse.Namespace) -> int:
         row = db.scalars(select(MapRow).where(MapRow.name == args.map)).first()
         if row is None:
             names = list(db.scalars(select(MapRow.name).order_by(MapRow.name)))
-            print(f"semmap: error: no map {args.map!r}; maps: {', '.join(names) or '(none)'}", file=sys.stderr)
+            where = sessions.kw["bind"].url.render_as_string(hide_password=True)
+            print(f"semmap: error: no map {args.map!r} in {where}; maps there: {', '.join(names) or '(none)'} "
+                  "(another database? --database-url / SEMMAP_DATABASE_URL)", file=sys.stderr)  # fmt: skip
             return 2
         out = MapQueries().answer(db, row, args.text, args.at, None, None, args.count)
     if args.json:
@@ -374,7 +376,8 @@ def _server_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; SEMMAP_HOST)")
     p.add_argument("--port", type=int, default=None, help="port (default 8000; SEMMAP_PORT)")
     p.add_argument(
-        "--database-url", default=None, help="SQLAlchemy URL (default sqlite:///data/semmap.db; SEMMAP_DATABASE_URL)"
+        "--database-url", default=None,
+        help="SQLAlchemy URL (default: semmap.db in the user's data directory; SEMMAP_DATABASE_URL)"
     )
 
 

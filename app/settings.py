@@ -10,12 +10,20 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from engine.registration.config import WEAK_CONF, parse_confirm_rule
 
 
+def default_database_url() -> str:
+    """A SQLite file in the per-user data directory, so every command finds the same database from any folder."""
+    import platformdirs
+
+    return f"sqlite:///{platformdirs.user_data_path('semmap') / 'semmap.db'}"
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SEMMAP_", env_file=".env", extra="ignore")
 
     database_url: str = Field(
-        default="sqlite:///data/semmap.db",
-        description="SQLAlchemy URL; sqlite:///PATH (WAL mode) or postgresql+psycopg://USER@HOST/DB",
+        default_factory=lambda: default_database_url(),
+        description="SQLAlchemy URL; sqlite:///PATH (WAL mode) or postgresql+psycopg://USER@HOST/DB (default: "
+        "semmap.db in the user's data directory, e.g. ~/.local/share/semmap/, whatever the working directory)",
     )
     host: str = "127.0.0.1"
     port: int = 8000

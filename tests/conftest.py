@@ -18,3 +18,12 @@ def fixtures() -> Path:
     if not FIXTURES.is_dir():
         pytest.fail(f"real-data fixtures missing: expected {FIXTURES} (../shared/fixtures beside the repository)")
     return FIXTURES
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_user_data(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The default database lives in the user's data directory: tests (and the commands they run) get their own,
+    so nothing a test writes there outlives the run or meets a user's real maps."""
+    import os
+
+    os.environ["XDG_DATA_HOME"] = str(tmp_path_factory.mktemp("user-data"))

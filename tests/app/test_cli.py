@@ -195,3 +195,26 @@ def test_keys_list_says_when_there_are_none(tmp_path: Path) -> None:
     semmap("keys", "create", "--role", "admin", "--name", "ops", "--database", db)
     listed = semmap("keys", "list", "--database", db).stdout
     assert "no API keys" not in listed and "ops" in listed and "active" in listed
+
+
+def test_the_default_database_is_the_same_from_any_folder(tmp_path: Path) -> None:
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "SEMMAP_DATABASE_URL"}
+    env["XDG_DATA_HOME"] = str(tmp_path / "xdg")
+    root = Path(__file__).resolve().parents[2]
+    env["PYTHONPATH"] = str(root)
+
+    def run(cwd: Path, *args: str) -> subprocess.CompletedProcess[str]:
+        cwd.mkdir(exist_ok=True)
+        return subprocess.run(
+            [sys.executable, "-m", "app.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+        )
+
+    assert run(tmp_path / "a", "keys", "create", "--role", "admin", "--name", "ops").returncode == 0
+    listed = run(tmp_path / "b", "keys", "list")
+    assert "ops" in listed.stdout, listed
+    assert (tmp_path / "xdg" / "semmap" / "semmap.db").exists()
+    assert not (tmp_path / "a" / "data").exists() and not (tmp_path / "b" / "data").exists()
+    missing = run(tmp_path / "b", "query", "--map", "lobby", "nearest door")
+    assert missing.returncode == 2 and str(tmp_path / "xdg" / "semmap" / "semmap.db") in missing.stderr
