@@ -85,7 +85,7 @@ def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path:
         rest(server.http, "GET", "/api/v1/viewer", scoped["key"])
 
     # Revoke the key: its token opens nothing any more.
-    mine = [k for k in rest(server.http, "GET", "/api/v1/keys", admin) if k["name"] == "ops"][0]
+    mine = next(k for k in rest(server.http, "GET", "/api/v1/keys", admin) if k["name"] == "ops")
     other = rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "ops2", "role": "admin"})["key"]
     rest(server.http, "DELETE", f"/api/v1/keys/{mine['id']}", other)
     _wait_for("the revoked key's token to be refused", lambda: _get(server.http + "/viewer/", cookie)[0] == 401)
