@@ -12,6 +12,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -88,8 +89,22 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and request.method in ("POST", "PUT", "PATCH"):
+            # A body that is no JSON at all fails validation like one of the wrong shape (documented 422).
+            return _error(422, "invalid_input", f"request does not validate: body: {exc.detail}")
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(exc.status_code, code, str(exc.detail))
+        out = _error(exc.status_code, code, str(exc.detail))
+        for name, value in (exc.headers or {}).items():
+            out.headers[name] = value
+        if exc.status_code == 405:  # every method of every route at this path, not only the one matched
+            methods = {
+                m
+                for r in request.app.router.routes
+                if isinstance(r, APIRoute) and r.path_regex.match(request.url.path)
+                for m in r.methods
+            }
+            out.headers["Allow"] = ", ".join(sorted(methods))
+        return out
 
     @app.exception_handler(SemmapError)
     async def _semmap(request: Request, exc: SemmapError) -> JSONResponse:

@@ -2,14 +2,30 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Any
+from datetime import UTC, datetime
+from typing import Annotated, Any
 
-from fastapi import Depends, Request
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi import Depends, Request, Security
+from fastapi.security import APIKeyHeader, HTTPBearer
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from app.auth import LOCKED, Principal
 from app.service import Service
+from engine.classes import CLASSES
+
+
+def _utc(at: datetime) -> datetime:
+    """Timestamps are UTC; SQLite hands them back without a zone, PostgreSQL and the process with one."""
+    return at.replace(tzinfo=UTC) if at.tzinfo is None else at.astimezone(UTC)
+
+
+UtcDatetime = Annotated[datetime, AfterValidator(_utc)]
+"""A date-time always sent with its zone (``Z``), as the OpenAPI ``date-time`` format requires."""
+
+_CLASS = "|".join(CLASSES)
+CLASS_LIST_PATTERN = f"^({_CLASS})(,({_CLASS}))*$"
+"""``?class=`` values: one class or several, comma-separated."""
+STATE_PATTERN = "^(confirmed|retired|deleted|all)$"
 
 
 class ApiError(Exception):
@@ -74,13 +90,13 @@ class MapOut(BaseModel):
     height: int
     has_grid: bool
     landmarks: int = Field(description="confirmed landmarks")
-    created_at: datetime
-    updated_at: datetime
+    created_at: UtcDatetime
+    updated_at: UtcDatetime
 
 
 class HistoryOut(BaseModel):
     id: int
-    at: datetime
+    at: UtcDatetime
     stamp_ns: int
     kind: str
     actor: str
@@ -108,8 +124,8 @@ class LandmarkOut(BaseModel):
     last_seen_ns: int
     notes: str
     session_id: int | None
-    created_at: datetime
-    updated_at: datetime
+    created_at: UtcDatetime
+    updated_at: UtcDatetime
 
 
 class LandmarkDetail(LandmarkOut):
@@ -154,7 +170,7 @@ class RobotOut(BaseModel):
     id: str
     name: str
     connected: bool
-    last_seen_at: datetime | None
+    last_seen_at: UtcDatetime | None
     map_id: int | None = None
     session_id: int | None = None
     queued: int | None = None
@@ -176,8 +192,8 @@ class SessionOut(BaseModel):
     id: int
     robot_id: str
     map_id: int
-    started_at: datetime
-    ended_at: datetime | None
+    started_at: UtcDatetime
+    ended_at: UtcDatetime | None
     last_seq: int
     frames_received: int
     frames_processed: int
@@ -195,7 +211,7 @@ class KeyCreate(BaseModel):
 
     name: str = Field(min_length=1, max_length=100)
     role: str = Field(pattern="^(robot|operator|admin)$")
-    robot_id: str | None = Field(default=None, max_length=64)
+    robot_id: str | None = Field(default=None, min_length=1, max_length=64)
     map_id: int | None = Field(default=None, ge=1, le=2**31 - 1)
 
 
@@ -205,8 +221,8 @@ class KeyOut(BaseModel):
     role: str
     robot_id: str | None
     map_id: int | None
-    created_at: datetime
-    revoked_at: datetime | None
+    created_at: UtcDatetime
+    revoked_at: UtcDatetime | None
 
 
 class KeyCreated(KeyOut):
@@ -248,7 +264,16 @@ def api_key_of(headers: Any, query: Any) -> str | None:
     return str(key) if key else None
 
 
-def principal(request: Request) -> Principal:
+# Declared for the OpenAPI document (and /docs' Authorize button); the key is read by api_key_of.
+_BEARER = HTTPBearer(auto_error=False, description="Authorization: Bearer KEY")
+_HEADER = APIKeyHeader(name="X-API-Key", auto_error=False, description="the key in an X-API-Key header")
+
+
+def principal(
+    request: Request,
+    _bearer: Any = Security(_BEARER),
+    _header: Any = Security(_HEADER),
+) -> Principal:
     keys = request.app.state.service.keys
     key = api_key_of(request.headers, request.query_params)
     p: Principal | None = keys.principal(key)

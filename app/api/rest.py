@@ -18,8 +18,10 @@ from sqlalchemy.orm import Session
 
 from app.api.common import (
     ADMIN,
+    CLASS_LIST_PATTERN,
     OPERATOR,
     READ,
+    STATE_PATTERN,
     ApiError,
     Health,
     KeyCreate,
@@ -150,7 +152,9 @@ def ready(request: Request, response: Response, svc: Service = Depends(get_servi
     )
 
 
-@router.get("/viewer", response_model=ViewerOut, tags=["health"], summary="Where the 3D view runs")
+@router.get(
+    "/viewer", response_model=ViewerOut, tags=["health"], summary="Where the 3D view runs", responses=error_responses()
+)
 def viewer(request: Request, svc: Service = Depends(get_service), p: Principal = READ) -> ViewerOut:
     """The 3D view's address on this origin, with a token for the caller's key (``app.api.viewer_proxy``)."""
     from app.api.viewer_proxy import issue_token, may_open
@@ -384,8 +388,10 @@ def query_landmarks(
 )
 def list_landmarks(
     map_ref: str,
-    class_name: str | None = Query(None, alias="class", description="class name(s), comma-separated"),
-    state: str | None = Query(None, description="confirmed (default), retired, deleted or all"),
+    class_name: str | None = Query(
+        None, alias="class", pattern=CLASS_LIST_PATTERN, description="class name(s), comma-separated"
+    ),
+    state: str | None = Query(None, pattern=STATE_PATTERN, description="confirmed (default), retired, deleted or all"),
     bbox: str | None = Query(None, description="xmin,ymin,xmax,ymax in metres (footprint centre inside)"),
     min_confidence: float | None = Query(None, ge=0, le=1),
     since_ns: int | None = Query(None, ge=0, le=MAX_ID, description="last seen at or after this stamp (ns)"),
@@ -406,8 +412,10 @@ def list_landmarks(
 )
 def landmarks_geojson(
     map_ref: str,
-    class_name: str | None = Query(None, alias="class"),
-    state: str | None = Query(None),
+    class_name: str | None = Query(
+        None, alias="class", pattern=CLASS_LIST_PATTERN, description="class name(s), comma-separated"
+    ),
+    state: str | None = Query(None, pattern=STATE_PATTERN, description="confirmed (default), retired, deleted or all"),
     db: Session = Depends(_db),
     p: Principal = READ,
 ) -> Response:
@@ -598,7 +606,7 @@ def query(
     map_ref: str,
     q: str = Query(..., min_length=1, max_length=300, description="the question, in plain words"),
     robot_id: str | None = Query(None, max_length=64, description="start at this robot's live pose"),
-    robot: str | None = Query(None, max_length=64, deprecated=True, description="the same as robot_id"),
+    robot: str | None = Query(None, max_length=64, include_in_schema=False),  # the older spelling of robot_id
     x: float | None = Query(None, description="start x, map metres"),
     y: float | None = Query(None, description="start y, map metres"),
     count: int | None = Query(None, ge=1, le=100),
@@ -672,7 +680,7 @@ def _session_out(s: SessionRow) -> SessionOut:
 @router.get("/sessions", response_model=list[SessionOut], tags=["robots"], responses=error_responses())
 def list_sessions(
     robot_id: str | None = Query(None, max_length=64, description="only this robot's sessions"),
-    robot: str | None = Query(None, max_length=64, deprecated=True, description="the same as robot_id"),
+    robot: str | None = Query(None, max_length=64, include_in_schema=False),  # the older spelling of robot_id
     map_id: int | None = Query(None, ge=1, le=MAX_ID),
     db: Session = Depends(_db),
     _p: Principal = READ,

@@ -55,7 +55,7 @@ def test_cli_query_errors(paper_db: str) -> None:
     r = _cli(paper_db, "query", "nearest sofa", "--map", "paper", "--at", "0,0")
     assert r.returncode == 2 and "known classes: door, rubbish_bin" in r.stderr
     r = _cli(paper_db, "query", "nearest door", "--map", "nowhere", "--at", "0,0")
-    assert r.returncode == 2 and "no map 'nowhere'; maps: paper" in r.stderr
+    assert r.returncode == 2 and "no map 'nowhere' in " in r.stderr and "maps there: paper" in r.stderr
 
 
 @pytest.mark.slow
