@@ -9,7 +9,8 @@ Importable without a server and without FastAPI::
 ``frames`` yields ``frame`` messages (:func:`app.protocol.frame_message`) with increasing ``seq``.
 On a lost connection the client reconnects (with backoff), says hello again and continues after the
 server's ``last_seq``: a recorded sequence (``resend=True``) picks up with the first frame the server
-has not handled, a live robot just goes on with its newest frame.
+has not handled, a live robot just goes on with its newest frame. A frame the server answered with
+an error (or acked as rejected or dropped) is done and never resent.
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ class RobotClient:
         self.welcome: dict[str, Any] = {}
         self.stats = ClientStats()
         self.in_flight: dict[int, float] = {}
+        self._refused: set[int] = set()
+        """Frames the server answered with an error (done, counted as rejected), its ack not yet seen."""
         self._acked = asyncio.Event()
         self._receiver: asyncio.Task[None] | None = None
         self.closed_code: int | None = None
@@ -129,6 +132,7 @@ class RobotClient:
         except TimeoutError as exc:
             raise ClientError("no welcome from the server within 30 s") from exc
         self.in_flight.clear()
+        self._refused.clear()
         self._receiver = asyncio.create_task(self._receive())
         return self.welcome
 
@@ -144,17 +148,33 @@ class RobotClient:
                 elif msg["type"] == "error":
                     self.stats.errors.append(msg)
                     log.warning("server error for seq %s: %s: %s", msg.get("seq"), msg.get("code"), msg.get("message"))
+                    self._on_error(msg)
         except ConnectionClosed as exc:
             if exc.rcvd is not None:
                 self.closed_code, self.closed_reason = exc.rcvd.code, exc.rcvd.reason
         finally:
             self._acked.set()
 
+    def _on_error(self, err: dict[str, Any]) -> None:
+        """An error for a frame in flight: the server refused it, so it is done (never resent)."""
+        seq = err.get("seq")
+        if not isinstance(seq, int) or self.in_flight.pop(seq, None) is None:
+            return
+        if len(self._refused) >= 1024:
+            self._refused.clear()
+        self._refused.add(seq)
+        self.stats.rejected += 1
+        self._acked.set()
+
     def _on_ack(self, ack: dict[str, Any]) -> None:
         seq = ack["seq"]
         sent = self.in_flight.pop(seq, None)
         status = ack.get("status")
         st = self.stats
+        if seq in self._refused:
+            self._refused.discard(seq)
+            if status == "rejected":
+                return  # counted with its error
         if status == "accepted":
             st.accepted += 1
             st.events.extend(ack.get("events") or [])

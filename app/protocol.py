@@ -24,7 +24,7 @@ Robot -> server
                       frames from 0 again is mapped, not ignored as duplicates.
 
 ``frame``
-    ``seq``           int >= 0, strictly increasing over a robot's session (reconnects included)
+    ``seq``           int in [0, 2^53), strictly increasing over a robot's session (reconnects included)
     ``stamp_ns``      int, the image stamp
     ``depth``         map ``{format, data}``: ``format`` "png16" (16-bit PNG, 16UC1 only), "raw"
                       (little-endian rows of ``depth_encoding``), "raw+zstd" or "raw+lz4"
@@ -47,17 +47,21 @@ Robot -> server
 
 Server -> robot
 ---------------
-``welcome`` ``session_id``, ``map_id``, ``last_seq`` (the highest sequence number already handled
-            in this session, -1 for a new one: continue after it), ``resumed`` (bool: the hello's
+``welcome`` ``session_id``, ``map_id``, ``last_seq`` (the highest sequence number mapped in this
+            session, -1 for a new one: continue after it; rejected and dropped frames do not
+            count), ``resumed`` (bool: the hello's
             ``session_id`` was open and is continued), ``queue_frames``,
             ``detector`` ("edge" or the model's name)
 ``ack``     ``seq``, ``status`` ("accepted", "dropped" (the queue was full: a newer frame replaced it),
-            "rejected" (bad frame; ``reason``), "duplicate" (seq already handled)), ``reason``,
+            "rejected" (bad frame; ``reason``), "duplicate" (seq not above the last mapped or
+            a still queued frame's)), ``reason``,
             ``detections`` (list of ``{class, score, box}``), ``observations`` (int), ``rejections``
             (``{reason: count}`` of detections not turned into observations), ``events`` (list of
             ``{kind, id, class, reason}``, landmark ids as in the REST API), ``latency_ms`` (server time
             from receipt to ack)
-``error``   ``seq`` (or nil), ``code``, ``message``: a bad message; the connection stays open
+``error``   ``seq`` (or nil), ``code``, ``message``: a bad message; the connection stays open. An
+            error for a frame's ``seq`` means that frame is done (refused: not mapped); sending
+            it again unchanged is refused again
 
 The server closes the connection only for protocol violations: a text message (1003), a message
 larger than the size limit (1009, refused before it is read), a bad or missing API key (4401 / 4403).
@@ -84,6 +88,8 @@ from engine.transforms import pq_from_transform, transform_from_pq
 
 PROTOCOL_VERSION = 1
 MAX_INT64 = 2**63
+MAX_SEQ = 2**53
+"""Frame sequence numbers are below this: exact in JSON (the REST API, the dashboard) and far beyond any patrol."""
 DEPTH_FORMATS = ("png16", "raw", "raw+zstd", "raw+lz4")
 COLOR_FORMATS = ("jpeg", "png")
 
@@ -145,12 +151,13 @@ def unpack(data: bytes) -> dict[str, Any]:
         raise ProtocolError(
             "unsupported_version",
             f"protocol version {version!r} is not supported; this server speaks version {PROTOCOL_VERSION}",
-            _seq_of(msg),
+            seq_of(msg),
         )
     return msg
 
 
-def _seq_of(msg: Mapping[str, Any]) -> int | None:
+def seq_of(msg: Mapping[str, Any]) -> int | None:
+    """The message's ``seq`` if it is an integer (not yet range-checked)."""
     seq = msg.get("seq")
     return seq if isinstance(seq, int) and not isinstance(seq, bool) else None
 
@@ -447,9 +454,9 @@ def parse_detections(items: Any, hello: Hello, seq: int, limits: Limits = DEFAUL
 
 def decode_frame(msg: Mapping[str, Any], hello: Hello, limits: Limits = DEFAULT_LIMITS) -> Frame:
     """Validate and decode a ``frame`` message (CPU work: call it off the event loop)."""
-    seq = _seq_of(msg)
-    if seq is None or not 0 <= seq < MAX_INT64:
-        raise ProtocolError("bad_frame", f"frame.seq must be an integer in [0, 2^63), got {msg.get('seq')!r}")
+    seq = seq_of(msg)
+    if seq is None or not 0 <= seq < MAX_SEQ:
+        raise ProtocolError("bad_frame", f"frame.seq must be an integer in [0, 2^53), got {msg.get('seq')!r}")
     stamp = msg.get("stamp_ns")
     if not isinstance(stamp, int) or isinstance(stamp, bool) or not 0 <= stamp < MAX_INT64:
         raise ProtocolError("bad_frame", f"frame.stamp_ns must be a non-negative integer, got {stamp!r}", seq)

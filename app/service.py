@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy import select, update
+from sqlalchemy import case, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.auth import Keys
@@ -29,7 +29,7 @@ from app.metrics import Metrics
 from app.protocol import Frame, Hello, Limits, ProtocolError, decode_frame
 from app.settings import Settings
 from engine.detections import Detections
-from engine.errors import ExtrapolationError, SemmapError, TransformLookupError
+from engine.errors import ExtrapolationError, InputError, SemmapError, TransformLookupError
 from engine.occupancy import OccupancyMap
 from engine.pipeline import map_frame
 from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
@@ -266,6 +266,9 @@ class RobotStream:
         self.map_id = session.map_id
         self.map = service.map_worker(session.map_id)
         self.last_seq = session.last_seq
+        """The highest sequence number mapped (accepted) in this session."""
+        self._unfinished: set[int] = set()
+        """Sequence numbers queued or being processed (guarded by ``_cond``)."""
         self._send = send
         # Counters carry on over reconnects (they are the session's).
         self.stats = StreamStats(
@@ -286,20 +289,41 @@ class RobotStream:
         self._thread.start()
 
     # ----------------------------------------------------------- event-loop side
-    def add_tf(self, edges: list[Any]) -> None:
-        with self.tf_lock:
-            for e in edges:
-                self.tf.add(e.parent, e.child, e.stamp_ns, e.T)
+    def add_tf(self, edges: list[Any], seq: int | None = None) -> None:
+        """Add a message's TF edges, all or none: an edge the buffer refuses (a second parent, a cycle)
+        is a ProtocolError for that message and changes nothing."""
+        try:
+            with self.tf_lock:
+                self.tf.add_all((e.parent, e.child, e.stamp_ns, e.T) for e in edges)
+        except InputError as exc:
+            raise ProtocolError("bad_tf", f"tf: {exc}", seq) from exc
+
+    def duplicate(self, seq: int) -> str | None:
+        """Why a frame with this sequence number is not taken (already mapped, or not newer than a
+        frame still queued), or None. Frames rejected or dropped earlier do not count."""
+        if seq <= self.last_seq:
+            return f"seq <= {self.last_seq}"
+        with self._cond:
+            newest = max(self._unfinished, default=-1)
+        if seq <= newest:
+            return f"seq <= {newest} (queued)"
+        return None
+
+    def refused(self, seq: int) -> None:
+        """Count a frame refused on receipt (before it was queued)."""
+        self.stats.rejected += 1
+        self.service.metrics.frames.labels(self.robot_id, "rejected").inc()
 
     def submit(self, seq: int, msg: dict[str, Any], t_recv: float) -> None:
         """Queue a frame; a full queue drops its oldest frame (acked as dropped)."""
         self.stats.received += 1
-        self.last_seq = max(self.last_seq, seq)
         dropped = None
         with self._cond:
             if len(self._queue) >= self.service.settings.queue_frames:
                 dropped = self._queue.popleft()
+                self._unfinished.discard(dropped.seq)
             self._queue.append(_Queued(seq, msg, t_recv))
+            self._unfinished.add(seq)
             self._cond.notify()
         if dropped is not None:
             self.stats.dropped += 1
@@ -314,6 +338,7 @@ class RobotStream:
         """Stop the worker; ``drain`` first processes what is queued (acks go nowhere)."""
         with self._cond:
             if not drain:
+                self._unfinished.difference_update(item.seq for item in self._queue)
                 self._queue.clear()
             self._stop = True
             self._cond.notify()
@@ -335,6 +360,9 @@ class RobotStream:
             except Exception as exc:  # never let one frame kill the robot's worker
                 log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
                 ack = self._reject(item, "internal_error", f"the server failed on this frame: {exc!r}")
+            finally:
+                with self._cond:
+                    self._unfinished.discard(item.seq)
             ack["latency_ms"] = round((time.perf_counter() - item.t_recv) * 1000.0, 3)
             self.stats.latency_ms.append(ack["latency_ms"])
             self.service.metrics.latency.observe(ack["latency_ms"] / 1000.0)
@@ -409,6 +437,7 @@ class RobotStream:
                 log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
                 self.map.reload()
                 return self._reject(item, "database_error", f"the frame could not be stored: {exc.__class__.__name__}")
+            self.last_seq = max(self.last_seq, item.seq)
             st.processed += 1
             st.detections += len(det)
             st.observations += len(result.observations)
@@ -476,11 +505,16 @@ class RobotStream:
         self, db: Session, seq: int, processed: int = 0, detections: int = 0, created: int = 0, rejected: bool = False
     ) -> None:
         st = self.stats
+        # Only a mapped frame moves the session's sequence number: a rejected one (which may carry any
+        # number) must not make the robot's later frames duplicates.
+        last_seq = (
+            SessionRow.last_seq if rejected else case((SessionRow.last_seq < seq, seq), else_=SessionRow.last_seq)
+        )
         db.execute(
             update(SessionRow)
             .where(SessionRow.id == self.session_id)
             .values(
-                last_seq=seq,
+                last_seq=last_seq,
                 frames_received=st.received,
                 frames_processed=st.processed + processed,
                 frames_dropped=st.dropped,

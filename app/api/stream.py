@@ -19,16 +19,18 @@ from app.protocol import (
     CLOSE_FORBIDDEN,
     CLOSE_UNAUTHORIZED,
     CLOSE_UNSUPPORTED,
-    MAX_INT64,
+    MAX_SEQ,
     PROTOCOL_VERSION,
     ProtocolError,
     error_message,
     pack,
     parse_hello,
     parse_tf_edges,
+    seq_of,
     unpack,
 )
 from app.service import RobotStream, Service
+from engine.errors import SemmapError
 
 log = logging.getLogger("semmap.stream")
 router = APIRouter()
@@ -76,6 +78,13 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
             except Exception:
                 return
 
+    def refuse(stream: RobotStream | None, code: str, message: str, seq: int | None) -> None:
+        """The error reply; a frame refused on receipt is then also acked as rejected (it is done)."""
+        send(error_message(code, message, seq))
+        if stream is not None and seq is not None and stream.duplicate(seq) is None:
+            stream.refused(seq)
+            send({"type": "ack", "v": PROTOCOL_VERSION, "seq": seq, "status": "rejected", "reason": code})
+
     send_task = asyncio.create_task(sender())
     stream: RobotStream | None = None
     close_code, close_reason = 1000, ""
@@ -89,8 +98,10 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
             if data is None:
                 close_code, close_reason = CLOSE_UNSUPPORTED, "text messages are not part of the protocol: send msgpack"
                 break
+            seq_hint: int | None = None
             try:
                 msg = unpack(data)
+                seq_hint = seq_of(msg)
                 kind = msg["type"]
                 if kind == "hello":
                     if stream is not None:
@@ -100,22 +111,17 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
                     raise ProtocolError("hello_required", f"send 'hello' before {kind!r}", msg.get("seq"))
                 elif kind == "frame":
                     seq = msg.get("seq")
-                    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < MAX_INT64:
-                        raise ProtocolError("bad_frame", f"frame.seq must be an integer in [0, 2^63), got {seq!r}")
-                    if seq <= stream.last_seq:
-                        stream.stats.duplicates += 1
-                        send(
-                            {
-                                "type": "ack",
-                                "v": PROTOCOL_VERSION,
-                                "seq": seq,
-                                "status": "duplicate",
-                                "reason": f"seq <= {stream.last_seq}",
-                            }
+                    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < MAX_SEQ:
+                        raise ProtocolError(
+                            "bad_frame", f"frame.seq must be an integer in [0, 2^53), got {seq!r}", seq_hint
                         )
+                    why = stream.duplicate(seq)
+                    if why is not None:
+                        stream.stats.duplicates += 1
+                        send({"type": "ack", "v": PROTOCOL_VERSION, "seq": seq, "status": "duplicate", "reason": why})
                         continue
                     # TF first, on receipt: a frame dropped from the queue must not take its TF with it.
-                    stream.add_tf(parse_tf_edges(msg.get("tf"), seq))
+                    stream.add_tf(parse_tf_edges(msg.get("tf"), seq), seq)
                     stream.submit(seq, msg, t_recv)
                 elif kind == "tf":
                     stream.add_tf(parse_tf_edges(msg.get("edges")))
@@ -129,12 +135,12 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
                         "unknown_type", f"message type {kind!r} unknown; expected hello, frame, tf, bye"
                     )
             except ProtocolError as exc:
-                if stream is not None and exc.seq is not None and exc.seq > stream.last_seq:
-                    stream.stats.rejected += 1
-                    send(
-                        {"type": "ack", "v": PROTOCOL_VERSION, "seq": exc.seq, "status": "rejected", "reason": exc.code}
-                    )
-                send(error_message(exc.code, str(exc), exc.seq))
+                refuse(stream, exc.code, str(exc), exc.seq)
+            except SemmapError as exc:  # any other input problem: the message is refused, the stream goes on
+                refuse(stream, "bad_input", str(exc), seq_hint)
+            except Exception as exc:
+                log.exception("robot %s: unexpected error on a %d-byte message", robot_id, len(data))
+                refuse(stream, "internal_error", f"the server failed on this message: {exc!r}", seq_hint)
     except WebSocketDisconnect:
         pass
     finally:

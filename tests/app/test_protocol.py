@@ -109,7 +109,7 @@ def test_frame_carries_detections_tf_and_colour() -> None:
             "bad_detections",
             "'sofa' unknown",
         ),
-        (lambda m: m.update(seq=-1), "bad_frame", r"seq must be an integer in \[0, 2\^63\)"),
+        (lambda m: m.update(seq=-1), "bad_frame", r"seq must be an integer in \[0, 2\^53\)"),
         (lambda m: m.update(depth={"format": "tiff", "data": b""}), "bad_depth", "format 'tiff' unknown"),
     ],
 )
@@ -171,11 +171,14 @@ def test_images_declaring_another_size_are_refused_before_decoding() -> None:
     assert info.value.code == "bad_color"
 
 
-def test_sequence_numbers_beyond_64_bits_are_refused() -> None:
+@pytest.mark.parametrize("seq", [2**53, 2**63 - 1, 2**63])
+def test_sequence_numbers_beyond_2_to_the_53_are_refused(seq: int) -> None:
     msg = frame_message(0, 0, encode_depth_blob(_depth_mm()))
-    msg["seq"] = 2**63
-    with pytest.raises(ProtocolError, match=r"\[0, 2\^63\)"):
+    msg["seq"] = seq
+    with pytest.raises(ProtocolError, match=r"\[0, 2\^53\)"):
         decode_frame(unpack(pack(msg)), _hello())
+    msg["seq"] = 2**53 - 1
+    assert decode_frame(unpack(pack(msg)), _hello()).seq == 2**53 - 1
 
 
 def test_simulated_robot_sends_colour_in_opencv_order() -> None:

@@ -345,3 +345,94 @@ def test_small_frames_cannot_force_huge_decodes(server_factory: Any, tmp_path: P
     asyncio.run(go())
     robot = rest(server.http, "GET", "/api/v1/robots/r1")
     assert robot["frames_processed"] == 2 and robot["frames_rejected"] == 2
+
+
+def test_bad_tf_edges_are_refused_and_the_robot_goes_on(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path
+) -> None:
+    """A second parent, parent == child, a cycle: each frame refused with an error reply on an open
+    connection; the client does not resend it and later frames are mapped (the cycle was not kept)."""
+    from app.protocol import tf_fields
+
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+    src, hello, frames = messages(sequence_dir, 14)
+    ensure_map(server.ws, src)
+    bad = {
+        3: ("map", "base_link", "already has parent 'odom'; refusing second parent 'map'"),
+        5: ("odom", "odom", "two different non-empty frame names"),
+        7: ("camera_optical", "map", "would close a cycle: 'map' is already an ancestor of 'camera_optical'"),
+    }
+    for seq, (parent, child, _) in bad.items():
+        f = frames[seq] = dict(frames[seq])
+        f["tf"] = [*f["tf"], tf_fields(parent, child, f["stamp_ns"], np.eye(4))]
+
+    async def go() -> Any:
+        async with RobotClient(server.ws, "r1", hello) as client:
+            return await asyncio.wait_for(stream_frames(client, frames, window=2, reconnect_s=10), 90)
+
+    stats = asyncio.run(go())
+    assert stats.reconnects == 0 and stats.accepted == 11 and stats.rejected == 3, stats
+    errors = {e["seq"]: e for e in stats.errors}
+    assert sorted(errors) == sorted(bad)
+    for seq, (_, _, text) in bad.items():
+        assert errors[seq]["code"] == "bad_tf" and text in errors[seq]["message"], errors[seq]
+    robot = rest(server.http, "GET", "/api/v1/robots/r1")
+    assert robot["frames_processed"] == 11 and robot["frames_rejected"] == 3
+    sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
+    assert [s["last_seq"] for s in sessions] == [13]
+
+
+def test_a_rejected_frame_never_moves_the_sessions_sequence_number(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path
+) -> None:
+    """Frames with any seq that are rejected (out of range, bad depth) and a TF cycle between frames
+    leave the session as it was: later frames are mapped, not duplicates, and a resumed session
+    continues after the last frame mapped."""
+    from app.protocol import tf_fields
+
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+    src, hello, frames = messages(sequence_dir, 8)
+    ensure_map(server.ws, src)
+    url = f"{server.ws}/api/v1/robots/r1/stream"
+
+    async def accepted(ws: Any, f: dict[str, Any]) -> None:
+        await ws.send(pack(f))
+        ack = await _recv_until(ws, "ack", f["seq"])
+        assert ack["status"] == "accepted", ack
+
+    async def go() -> dict[str, Any]:
+        async with websockets.connect(url, max_size=None, compression=None) as ws:
+            await ws.send(pack(hello))
+            welcome = await _recv_until(ws, "welcome")
+            for f in frames[:3]:
+                await accepted(ws, f)
+            for seq in (2**63 - 1, 2**53):  # beyond the range: refused on receipt
+                await ws.send(pack({**frames[3], "seq": seq}))
+                err = await _recv_until(ws, "error", seq)
+                assert err["code"] == "bad_frame" and "[0, 2^53)" in err["message"], err
+                assert (await _recv_until(ws, "ack", seq))["status"] == "rejected"
+            late = {**frames[3], "seq": 1000, "depth": encode_depth_blob(np.zeros((10, 10), np.uint16), "png16")}
+            await ws.send(pack(late))  # in range, rejected by the worker
+            assert (await _recv_until(ws, "error", 1000))["code"] == "bad_depth"
+            assert (await _recv_until(ws, "ack", 1000))["status"] == "rejected"
+            cycle = tf_fields("camera_optical", "map", frames[3]["stamp_ns"], np.eye(4))
+            await ws.send(pack({"type": "tf", "v": 1, "edges": [cycle]}))
+            err = await _recv_until(ws, "error")
+            assert err["code"] == "bad_tf" and "would close a cycle" in err["message"] and err["seq"] is None
+            for f in frames[3:6]:
+                await accepted(ws, f)
+            await ws.send(pack(frames[5]))
+            dup = await _recv_until(ws, "ack", 5)
+            assert dup["status"] == "duplicate" and dup["reason"] == "seq <= 5"
+        # The connection is lost (no bye); the robot comes back and continues its session.
+        async with websockets.connect(url, max_size=None, compression=None) as ws:
+            await ws.send(pack({**hello, "session_id": welcome["session_id"]}))
+            resumed = await _recv_until(ws, "welcome")
+            await accepted(ws, frames[6])
+            await ws.send(pack({"type": "bye", "v": 1}))
+            return resumed
+
+    resumed = asyncio.run(go())
+    assert resumed["resumed"] is True and resumed["last_seq"] == 5, resumed
+    sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
+    assert [(s["last_seq"], s["frames_processed"]) for s in sessions] == [(6, 7)]
