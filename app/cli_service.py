@@ -201,9 +201,14 @@ async def _drive(args: argparse.Namespace, src: Any, quiet: bool) -> dict[str, A
 
 
 def cmd_robot_sim(args: argparse.Namespace) -> int:
-    from app.client import ClientError
+    from app.client import ClientError, ws_url
     from app.simrobot import live_source, recorded_source
 
+    try:
+        args.url = ws_url(args.url)  # checked before the patrol is rendered
+    except ClientError as exc:
+        print(f"semmap: error: --url: {exc}", file=sys.stderr)
+        return 2
     if args.sequence:
         src = recorded_source(args.sequence, args.frames)
     else:
@@ -424,21 +429,26 @@ def add_service_commands(sub: Any) -> None:
         "with the client library: depth (raw+zstd), JPEG colour, TF, and the simulator's oracle detections. The map is "
         "imported first if the server does not have it (needs an admin key, or local development mode).",
     )
-    rs.add_argument("--url", required=True, help="server, e.g. ws://127.0.0.1:8000")
+    rs.add_argument(
+        "--url", required=True, metavar="URL",
+        help="the server: ws://HOST:PORT or http://HOST:PORT (wss:// or https:// behind TLS), e.g. http://127.0.0.1:8000",
+    )  # fmt: skip
     rs.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
     rs.add_argument("--sequence", metavar="DIR", help="stream a recorded sequence (semmap sim record) instead")
-    rs.add_argument("--robot-id", default="sim-1", help="robot id (default sim-1)")
+    rs.add_argument("--robot-id", default="sim-1", metavar="ID", help="robot id (default sim-1)")
     rs.add_argument("--map", default=None, help="map name (default sim-building-SEED)")
     rs.add_argument("--rate", type=_rate, default="10", help="frames per second, or 'max' (default 10, the sim's rate)")
     rs.add_argument("--window", type=int, default=4, help="unacknowledged frames allowed (0: do not wait; default 4)")
     rs.add_argument("--frames", type=int, default=None, help="at most this many frames")
     rs.add_argument("--noise", default="default", help="none, default or harsh")
-    rs.add_argument("--resolution", type=_resolution, default=(640, 480), help="image size (default 640x480)")
+    rs.add_argument(
+        "--resolution", type=_resolution, default=(640, 480), metavar="WxH", help="image size (default 640x480)"
+    )
     rs.add_argument(
         "--depth-format", default="raw+zstd", choices=["raw+zstd", "raw+lz4", "raw", "png16"],
         help="depth encoding on the wire (default raw+zstd: 5x cheaper to decode than png16, 20%% larger)",
     )  # fmt: skip
-    rs.add_argument("--api-key", default=None, help="API key (default: SEMMAP_API_KEY)")
+    rs.add_argument("--api-key", default=None, metavar="KEY", help="API key (default: SEMMAP_API_KEY)")
     rs.add_argument("--quiet", action="store_true", help="no progress bar")
     rs.set_defaults(func=cmd_robot_sim)
 

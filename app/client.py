@@ -30,7 +30,7 @@ from typing import Any
 
 import websockets
 from websockets.asyncio.client import ClientConnection
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 
 from app.protocol import pack, unpack
 
@@ -44,6 +44,20 @@ class ClientError(RuntimeError):
     def __init__(self, message: str, status: int | None = None) -> None:
         super().__init__(message)
         self.status = status
+
+
+_SCHEMES = {"ws": "ws", "wss": "wss", "http": "ws", "https": "wss"}
+
+
+def ws_url(url: str) -> str:
+    """The server's websocket address: ``ws://`` / ``wss://`` as given, ``http://`` / ``https://`` turned into
+    them. Any other form is a ClientError that says what is expected."""
+    scheme, sep, rest = url.strip().partition("://")
+    if not sep or scheme.lower() not in _SCHEMES or not rest.strip("/"):
+        raise ClientError(
+            f"{url!r} is not a server address: give ws://HOST:PORT or http://HOST:PORT (or wss://, https://)"
+        )
+    return f"{_SCHEMES[scheme.lower()]}://{rest}"
 
 
 @dataclass
@@ -70,7 +84,7 @@ class RobotClient:
         max_message_bytes: int = 64 * 1024 * 1024,
         on_ack: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
-        base = url.rstrip("/")
+        base = ws_url(url).rstrip("/")
         self.url = base if "/api/v1/robots/" in base else f"{base}/api/v1/robots/{robot_id}/stream"
         self.robot_id = robot_id
         self.hello = hello
@@ -108,10 +122,12 @@ class RobotClient:
             )
         except InvalidStatus as exc:
             raise ClientError(f"{self.url}: server answered HTTP {exc.response.status_code}") from exc
+        except InvalidURI as exc:
+            raise ClientError(f"{self.url} is not a valid websocket address: {exc}") from exc
         except InvalidHandshake as exc:
             # e.g. a connection that a dying server had accepted and then dropped mid-handshake
             raise ClientError(f"{self.url}: websocket handshake failed: {exc}") from exc
-        except (OSError, TimeoutError) as exc:
+        except (OSError, TimeoutError, ValueError) as exc:
             raise ClientError(f"{self.url}: cannot connect: {exc}") from exc
         hello = dict(self.hello)
         if self.welcome.get("session_id"):
@@ -325,7 +341,7 @@ async def reconnect(client: RobotClient, within_s: float, cause: BaseException) 
 
 # ------------------------------------------------------------------ REST (stdlib only)
 def _http_base(url: str) -> str:
-    base = url.split("/api/v1")[0].rstrip("/")
+    base = ws_url(url).split("/api/v1")[0].rstrip("/")
     return base.replace("ws://", "http://", 1).replace("wss://", "https://", 1)
 
 
@@ -374,6 +390,8 @@ def rest(
             raise ClientError(f"{method} {path}: HTTP {exc.code}: {text[:300]}", exc.code) from exc
     except urllib.error.URLError as exc:
         raise ClientError(f"{method} {path}: cannot reach {_http_base(url)}: {exc.reason}") from exc
+    except (OSError, ValueError) as exc:  # e.g. a port out of range, a connection reset
+        raise ClientError(f"{method} {path}: cannot reach {_http_base(url)}: {exc}") from exc
     if not payload:
         return None
     try:
