@@ -87,6 +87,8 @@ class Observation:
     n_pixels: int = field(default=0)
     view_dir_xy: tuple[float, float] = (0.0, 0.0)
     """Unit vector (x, y) from the camera to the centroid; (0, 0) when there was no camera."""
+    camera_xy: tuple[float, float] | None = None
+    """Where the camera stood (map x, y); None when there was no camera."""
     voxel_m: float = 0.0
     voxel_keys: NDArray[np.int64] | None = None
     """Sorted unique voxel key of each point (see :func:`voxel_keys`), so fusion need not regroup."""
@@ -228,7 +230,9 @@ def _observation(
     distance = angle = math.nan
     weight = float(score)
     view_dir = (0.0, 0.0)
+    camera_xy = None
     if camera_T_map is not None:
+        camera_xy = (float(camera_T_map[0, 3]), float(camera_T_map[1, 3]))
         ray = centroid - camera_T_map[:3, 3]
         flat = math.hypot(float(ray[0]), float(ray[1]))
         if flat > 1e-9:
@@ -253,6 +257,7 @@ def _observation(
         detection_index=detection_index,
         n_pixels=n_pixels,
         view_dir_xy=view_dir,
+        camera_xy=camera_xy,
         voxel_m=config.voxel_m,
         voxel_keys=keys,
     )

@@ -140,11 +140,13 @@ class Variant:
         return cfg
 
 
-POLICY_FIELDS = ("gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total", "apart_m")
+POLICY_FIELDS = (
+    "gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total", "apart_m", "max_bottom_m", "min_top_m",
+)  # fmt: skip
 """The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
 REGISTRAR_FIELDS = (
     "class_conflict_overlap", "class_conflict_ratio", "merge_overlap", "miss_logodds", "retire_logodds",
-    "min_visible_fraction", "door_leaf_gap_m",
+    "min_visible_fraction", "door_leaf_gap_m", "min_baseline_m", "min_bearing_deg",
 )  # fmt: skip
 """The :class:`RegistrarConfig` fields ``--sweep-policy FIELD=...`` (no class) may change."""
 

@@ -157,9 +157,11 @@ def observations_from_markers(
 def register_markers(
     points: Sequence[MarkerPoint], points_per_observation: int = 10, config: RegistrarConfig | None = None
 ) -> tuple[Registrar, dict[str, Any]]:
-    """Replay the raw points through a fresh registrar, one observation per frame."""
+    """Replay the raw points through a fresh registrar, one observation per frame. The markers are points on
+    objects, not their shapes: the default registrar judges no height rule (``ClassPolicy.max_bottom_m``,
+    ``min_top_m``) on them."""
     observations, rejected = observations_from_markers(points, points_per_observation)
-    reg = Registrar(config)
+    reg = Registrar(config or RegistrarConfig().with_all_policies(max_bottom_m=0.0, min_top_m=0.0))
     for k, obs in enumerate(observations):
         reg.step(k, [obs])
     stats = {

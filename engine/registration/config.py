@@ -42,7 +42,19 @@ class ClassPolicy:
     first landmark's footprint covers both, and every track of the second bin would otherwise join it. Shorter than
     the class's objects: one object detected twice in a frame gives two observations closer than that."""
 
+    max_bottom_m: float = 0.0
+    """Stands on the floor (0: no condition): a tentative track is confirmed only once its points reach down to
+    within this height of the floor (map z = 0). A bench or a bin stands on the floor; a magazine rack on a worktop,
+    a table top or a cabinet front above a counter, each of them something a detector has taken for a bench, does
+    not (``MOUNTING``)."""
+    min_top_m: float = 0.0
+    """Is tall (0: no condition): a tentative track is confirmed only once its points reach up to this height. A door
+    spans from the floor to above a person's head; a fridge front, a panel or a cupboard door below a worktop is no
+    doorway (``MOUNTING``)."""
+
     def __post_init__(self) -> None:
+        if not 0 <= self.max_bottom_m <= 3 or not 0 <= self.min_top_m <= 3:
+            raise InputError(f"need max_bottom_m and min_top_m in [0, 3] m, got {self.max_bottom_m}, {self.min_top_m}")
         if not (1 <= self.confirm_hits <= self.confirm_window):
             raise InputError(f"need 1 <= confirm_hits <= confirm_window, got {self.confirm_hits}/{self.confirm_window}")
         if not 0 <= self.confirm_total <= 64:
@@ -115,6 +127,16 @@ buildings 6-15 with the 7-bit INT8 MS-YOLO (F1 0.946 -> 0.956 on 6-10 and 0.947 
 0.25-0.4 as good or up to 0.004 worse, 0.5 worse), never on the reported buildings 1-5 (whose error listing,
 objects "mapped, then retired", prompted it)."""
 
+MOUNTING: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {"bench": (0.30, 0.0), "rubbish_bin": (0.30, 0.0), "door": (0.30, 1.50)}
+)
+"""(``max_bottom_m``, ``min_top_m``) per class: where an object of the class stands, in height. Benches and bins
+stand on the floor; a door reaches from the floor to above 1.5 m. Extinguishers stand on the floor or hang on a
+wall, hydrant cabinets and evacuation boxes hang at any height: no rule. Margins: on simulated building 1 the
+fused points of the true benches, bins and doors reach down to 0.03-0.22 m (mask erosion keeps the lowest
+centimetres of thin legs out), the doors up to 1.93-2.10 m; the false benches of a real kitchen (stands and racks on
+a worktop, a magazine on a table, the table top) lie at 0.72 m and above."""
+
 DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
     {
         name: ClassPolicy(
@@ -123,6 +145,8 @@ DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
             gate_m=_GATE.get(name, 0.30),
             min_length_m=_MIN_LENGTH.get(name, 0.0),
             apart_m=_APART.get(name, 0.0),
+            max_bottom_m=MOUNTING.get(name, (0.0, 0.0))[0],
+            min_top_m=MOUNTING.get(name, (0.0, 0.0))[1],
         )
         for name in CLASSES
     }
@@ -186,6 +210,13 @@ class RegistrarConfig:
     taken for its leaf."""
     class_conflict_ratio: float = 3.0
     """How many times the other class's observations the stronger landmark needs (``class_conflict_overlap``)."""
+    min_baseline_m: float = 0.5
+    """More than one standpoint (0: off): a tentative track is confirmed only once it was seen from camera positions
+    at least this far apart, or from directions at least ``min_bearing_deg`` apart. A false detection that persists
+    while the robot stands still (a poster, a reflection) is seen from one place only; a real object the robot
+    passes or turns around is seen from several. Observations without a camera (imported points) pass."""
+    min_bearing_deg: float = 15.0
+    """See ``min_baseline_m``."""
 
     def __post_init__(self) -> None:
         missing = [c for c in CLASSES if c not in self.policies]
@@ -197,6 +228,11 @@ class RegistrarConfig:
             raise InputError("need retire_logodds < 0 < max_logodds")
         if not -1 <= self.miss_view_cos < 1:
             raise InputError(f"miss_view_cos must be in [-1, 1), got {self.miss_view_cos}")
+        if not 0 <= self.min_baseline_m <= 10 or not 0 <= self.min_bearing_deg <= 180:
+            raise InputError(
+                f"need min_baseline_m in [0, 10] m and min_bearing_deg in [0, 180], got {self.min_baseline_m}, "
+                f"{self.min_bearing_deg}"
+            )
         if not 0 <= self.door_leaf_gap_m <= 2:
             raise InputError(f"door_leaf_gap_m must be in [0, 2] m, got {self.door_leaf_gap_m}")
         if not 0 <= self.class_conflict_overlap <= 1 or self.class_conflict_ratio < 1:

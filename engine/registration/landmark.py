@@ -148,9 +148,11 @@ class Track:
         "n_observations",
         "pinned",
         "score_sum",
+        "spread",
         "state",
         "sums",
         "track_id",
+        "view_first",
         "view_sum",
         "z_max",
         "z_min",
@@ -187,6 +189,23 @@ class Track:
         self.gate_fp = self.footprint
         self.label: str | None = None
         self.pinned = False
+        self.view_first: tuple[float, float, float, float] | None = None
+        """The first observation's camera x, y and unit direction to the object (for ``spread``)."""
+        self.spread = (0.0, 1.0)
+        """(Farthest camera distance from the first one, metres; least cosine between a direction and the first)."""
+
+    def note_viewpoint(self, obs: Observation) -> None:
+        """Widen ``spread`` with this observation's standpoint; one without a camera counts as any standpoint."""
+        if obs.camera_xy is None:
+            self.spread = (math.inf, -1.0)
+            return
+        (x, y), (dx, dy) = obs.camera_xy, obs.view_dir_xy
+        if self.view_first is None:
+            self.view_first = (x, y, dx, dy)
+            return
+        x0, y0, dx0, dy0 = self.view_first
+        far, cos = self.spread
+        self.spread = (max(far, math.hypot(x - x0, y - y0)), min(cos, dx * dx0 + dy * dy0))
 
     def hits_in_window(self, clocks: Mapping[str, int], window: int) -> int:
         """Hits within the last ``window`` frames of the source that made each (``clocks``: each source's frame

@@ -33,7 +33,7 @@ from engine.classes import CLASSES
 from engine.errors import InputError
 from engine.footprint import MIN_SIDE_FOR_OVERLAP_M, Footprint
 from engine.observation import Observation, voxel_keys
-from engine.registration.config import APART_FRAMES, RegistrarConfig
+from engine.registration.config import APART_FRAMES, ClassPolicy, RegistrarConfig
 from engine.registration.doorways import Doorways
 from engine.registration.landmark import EventKind, Landmark, LandmarkEvent, LandmarkState, Track
 from engine.transforms import F64, as_transform, invert_transform
@@ -128,6 +128,9 @@ class Registrar:
             "door_leaves": 0,
             "merged": 0,
             "suppressed": 0,
+            "held_off_floor": 0,
+            "held_too_low": 0,
+            "held_one_standpoint": 0,
         }
 
     # ---------------------------------------------------------------- queries
@@ -194,6 +197,8 @@ class Registrar:
             matched_obs.add(i)
             track.observe(obs, source, mine, frame, cfg.hit_logodds, cfg.max_logodds)
             track.add_observation(obs, cfg.voxel_m, cfg.max_points)
+            if track.state is LandmarkState.TENTATIVE:
+                track.note_viewpoint(obs)
             if track.state is LandmarkState.CONFIRMED:
                 events.append(LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, frame, "observed"))
             else:
@@ -201,7 +206,7 @@ class Registrar:
                 if (
                     track.hits_in_window(clocks, pol.confirm_window) >= pol.confirm_hits
                     or 0 < pol.confirm_total <= track.n_observations
-                ) and self._long_enough(track, pol.min_length_m):
+                ) and self._long_enough(track, pol.min_length_m) and self._plausible(track, pol):
                     event = self._confirm(track, stamp_ns, frame)
                     if event is not None:
                         events.append(event)
@@ -217,11 +222,12 @@ class Registrar:
             self.stats["tracks_started"] += 1
             track.observe(obs, source, mine, frame, cfg.hit_logodds, cfg.max_logodds)
             track.add_observation(obs, cfg.voxel_m, cfg.max_points)
+            track.note_viewpoint(obs)
             matched_tracks.add(id(track))
             seen.append(track)
             self._tracks.append(track)
             pol = cfg.policy(track.class_name)
-            if pol.confirm_hits <= 1 and self._long_enough(track, pol.min_length_m):
+            if pol.confirm_hits <= 1 and self._long_enough(track, pol.min_length_m) and self._plausible(track, pol):
                 event = self._confirm(track, stamp_ns, frame)
                 if event is not None:
                     events.append(event)
@@ -289,6 +295,26 @@ class Registrar:
             return True
         place = self._doorway(track)
         return place is not None and place.length >= min_length_m
+
+    def _plausible(self, track: Track, pol: ClassPolicy) -> bool:
+        """The 3D rules a detector's appearance cannot fake, checked before a track is confirmed (each failure counted
+        in ``stats["held_<rule>"]``; the track stays tentative and is checked again when next seen): it stands where
+        its class stands (``ClassPolicy.max_bottom_m``, ``min_top_m``) and was seen from more than one standpoint
+        (``RegistrarConfig.min_baseline_m``, ``min_bearing_deg``)."""
+        cfg = self.config
+        rule = ""
+        if pol.max_bottom_m > 0 and track.z_min > pol.max_bottom_m:
+            rule = "held_off_floor"
+        elif pol.min_top_m > 0 and track.z_max < pol.min_top_m:
+            rule = "held_too_low"
+        elif cfg.min_baseline_m > 0:
+            far, cos = track.spread
+            if far < cfg.min_baseline_m and cos > math.cos(math.radians(cfg.min_bearing_deg)):
+                rule = "held_one_standpoint"
+        if rule:
+            self.stats[rule] = self.stats.get(rule, 0) + 1
+            return False
+        return True
 
     def _class_conflicts(self, seen: Sequence[Track], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
         """Retire the landmarks of another class that the confirmed landmarks in ``seen`` show to be the same

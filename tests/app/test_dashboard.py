@@ -72,26 +72,30 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     assert page.locator("#map-select option").count() == 1
     assert page.locator("#landmarks tbody tr").count() == 0  # the map is stored, nobody has streamed yet
 
-    done = threading.Event()
+    # The robot streams its patrol, then stays connected until the page has been checked: nothing here races
+    # the patrol's length, however slow the machine.
+    release = threading.Event()
 
     def robot() -> None:
         async def go() -> None:
             async with RobotClient(server.ws, "r1", hello) as client:
                 await stream_frames(client, frames, rate_hz=20, window=4)
+                while not release.is_set():
+                    await asyncio.sleep(0.05)
 
         asyncio.run(go())
-        done.set()
 
     t = threading.Thread(target=robot)
     t.start()
     try:
-        # Landmarks appear while the robot streams (live updates over /api/v1/events).
-        page.wait_for_function("document.querySelectorAll('#landmarks tbody tr').length >= 2", timeout=60000)
-        assert not done.is_set(), "the patrol ended before the dashboard showed anything live"
-        page.wait_for_function("document.querySelector('#status [data-k=robots] b').textContent === '1'", timeout=20000)
-        page.wait_for_function("document.querySelector('#conn').textContent === 'live'", timeout=20000)
+        # Landmarks appear on a page that loaded with none and was never reloaded: live updates over
+        # /api/v1/events.
+        page.wait_for_function("document.querySelectorAll('#landmarks tbody tr').length >= 2", timeout=120000)
+        page.wait_for_function("document.querySelector('#status [data-k=robots] b').textContent === '1'", timeout=60000)
+        page.wait_for_function("document.querySelector('#conn').textContent === 'live'", timeout=60000)
     finally:
-        t.join()
+        release.set()
+        t.join(timeout=600)
     # After the patrol: rows and footprints match the REST API.
     api = rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks")
     n = len(api)

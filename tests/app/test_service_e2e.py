@@ -167,7 +167,8 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     assert [x["id"] for x in rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks?bbox={box}")] == [
         lms[0]["id"]
     ]
-    with pytest.raises(Exception, match="HTTP 400 invalid_input: unknown class"):
+    unknown_class = r"HTTP 422 invalid_input: request does not validate: query.class: .*door\|rubbish_bin"
+    with pytest.raises(Exception, match=unknown_class):
         rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks?class=sofa")
     with pytest.raises(Exception, match="HTTP 400 invalid_input: bbox"):
         rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks?bbox=1,2,3")
@@ -176,7 +177,7 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     metrics = urllib.request.urlopen(f"{server.http}/metrics").read().decode()
     assert 'semmap_frames_total{robot="r1",status="processed"} 120.0' in metrics
     ready = rest(server.http, "GET", "/api/v1/ready")
-    assert ready["ready"] and ready["schema_revision"] == "0001" and ready["dev_mode"]
+    assert ready["ready"] and ready["schema_revision"] == "0002" and ready["dev_mode"]
     openapi = rest(server.http, "GET", "/openapi.json")
     assert "ErrorOut" in openapi["components"]["schemas"]
     for path, ops in openapi["paths"].items():

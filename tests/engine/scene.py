@@ -7,11 +7,14 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from engine import CameraIntrinsics, Detections, Observation, Registrar, View, extract_observations
+from engine import CameraIntrinsics, Detections, Observation, Registrar, RegistrarConfig, View, extract_observations
 from engine.registration import LandmarkEvent
 from engine.synthetic import Box, camera_pose, oracle_detections, render
 
 K_SMALL = CameraIntrinsics.from_fov(320, 240, math.radians(60.0))
+ONE_PLACE = RegistrarConfig(min_baseline_m=0.0)
+"""For scenes watched from (nearly) one place, a fraction of a second long, that test something else: one
+standpoint is enough (``RegistrarConfig.min_baseline_m`` has tests of its own)."""
 WALL = Box((6.0, 0.0, 1.5), (0.1, 8.0, 3.0))
 
 

@@ -130,18 +130,25 @@ def test_eval_config_refuses_unknown_names() -> None:
 
 
 def test_sweep_variants_run_in_lockstep_with_semmap_on_the_same_detections() -> None:
-    variants = (Variant(), Variant(gate_m=0.3), Variant(conf=0.9), Variant(confirm=(1, 1)), Variant(confirm=(5, 5)))
+    # The confirmation rules compared with one standpoint allowed (RegistrarConfig.min_baseline_m = 0): with it, a
+    # one-frame false positive is never confirmed, whatever the rule.
+    anywhere = (("", "min_baseline_m", 0.0),)
+    variants = (
+        Variant(), Variant(gate_m=0.3), Variant(conf=0.9), Variant(confirm=(1, 1), policy=anywhere),
+        Variant(confirm=(5, 5), policy=anywhere),
+    )
     cfg = EvalConfig(seeds=(1,), methods=("semmap",), max_frames=250, workers=1, confirm=(2, 4), variants=variants)
     r = run_building(1, cfg)
     m = {k: v["overall"] for k, v in r["methods"].items()}
-    assert set(m) == {"semmap", "semmap@default", "semmap@g0.3", "semmap@c0.9", "semmap@1of1", "semmap@5of5"}
+    assert set(m) == {"semmap", "semmap@default", "semmap@g0.3", "semmap@c0.9", "semmap@1of1/min_baseline_m=0",
+                      "semmap@5of5/min_baseline_m=0"}
     # Same frames, detections and registrar settings (the run's --confirm 2/4, the default gates): same map.
     assert m["semmap@default"] == m["semmap"]
     assert m["semmap@g0.3"]["gt_objects"] == m["semmap"]["gt_objects"]  # a gate variant maps the same frames
     assert m["semmap"]["landmarks"] >= 3
     # A higher threshold keeps fewer detections; a looser rule confirms more tracks than a stricter one.
     assert m["semmap@c0.9"]["raw_detections"] < m["semmap"]["raw_detections"]
-    assert m["semmap@1of1"]["landmarks"] > m["semmap@5of5"]["landmarks"]
+    assert m["semmap@1of1/min_baseline_m=0"]["landmarks"] > m["semmap@5of5/min_baseline_m=0"]["landmarks"]
 
 
 def test_doors_are_placed_at_the_buildings_doorways() -> None:

@@ -19,10 +19,10 @@ WORLD = [Box((6.0, 0.0, 1.5), (0.1, 16.0, 3.0)), bin_at(3.0, 6.0, 1), bin_at(3.0
 # Each robot sees what no other sees at the same time (robots elsewhere on the floor): robot1 watches bin 1; robot2
 # watches bin 2, then turns to bin 3 from the right; robot3 watches bin 3 from the left.
 ROUTES = {
-    "robot1": [camera_pose(0.05 * k, 6.0, 0.0) for k in range(16)],
-    "robot2": [camera_pose(0.05 * k, -6.0, 0.0) for k in range(8)]
-    + [camera_pose(0.5 + 0.05 * k, -1.0, 0.35) for k in range(8)],
-    "robot3": [camera_pose(0.05 * k, 1.0, -0.3) for k in range(16)],
+    "robot1": [camera_pose(0.1 * k, 6.0, 0.0) for k in range(16)],
+    "robot2": [camera_pose(0.1 * k, -6.0, 0.0) for k in range(8)]
+    + [camera_pose(0.5 + 0.1 * k, -1.0, 0.35) for k in range(8)],
+    "robot3": [camera_pose(0.1 * k, 1.0, -0.3) for k in range(16)],
 }
 
 

@@ -12,7 +12,7 @@ from engine import EventKind, Footprint, InputError, Registrar, RegistrarConfig,
 from engine.observation import Observation
 from engine.synthetic import Box, camera_pose, oracle_detections, render
 from engine.transforms import transform_from_xyz_rpy
-from tests.engine.scene import K_SMALL, WALL, arc, bin_at, drive, view_frame
+from tests.engine.scene import K_SMALL, ONE_PLACE, WALL, arc, bin_at, drive, view_frame
 
 
 def _shifted(obs: Observation, dy: float) -> Observation:
@@ -54,7 +54,7 @@ def test_bins_half_a_metre_apart_stay_two() -> None:
 
 def test_bin_seen_alone_first_does_not_swallow_its_neighbour() -> None:
     a, b = bin_at(3.0, -0.25, 1), bin_at(3.0, 0.25, 2)
-    reg = Registrar()
+    reg = Registrar(ONE_PLACE)
     drive(reg, [WALL, a], arc(6))  # only bin 1 exists (is detected) at first
     drive(reg, [WALL, a, b], arc(6), start_ns=10**9)
     assert len(reg.landmarks()) == 2
@@ -80,7 +80,7 @@ def test_one_frame_false_positive_never_registers() -> None:
 
 def test_removed_object_is_retired() -> None:
     bin1 = bin_at(3.0, 0.0, 1)
-    reg = Registrar()
+    reg = Registrar(ONE_PLACE)
     drive(reg, [WALL, bin1], arc(6))
     assert len(reg.landmarks()) == 1
     events = drive(reg, [WALL], arc(20), start_ns=10**9)  # the bin is gone; the wall behind shows through
@@ -92,7 +92,7 @@ def test_removed_object_is_retired() -> None:
 
 def test_occluded_landmark_is_not_retired() -> None:
     bin1 = bin_at(3.0, 0.0, 1)
-    reg = Registrar()
+    reg = Registrar(ONE_PLACE)
     drive(reg, [WALL, bin1], arc(6))
     # A person-sized occluder stands between camera and bin: no detection, but no negative evidence.
     occluder = Box((1.8, 0.0, 0.9), (0.4, 1.2, 1.8))
@@ -102,7 +102,7 @@ def test_occluded_landmark_is_not_retired() -> None:
 
 
 def test_landmark_out_of_view_is_not_retired() -> None:
-    reg = Registrar()
+    reg = Registrar(ONE_PLACE)
     drive(reg, [WALL, bin_at(3.0, 0.0, 1)], arc(6))
     away = [camera_pose(0.0, 0.0, math.pi)] * 20  # looking the other way
     drive(reg, [WALL, bin_at(3.0, 0.0, 1)], away, start_ns=10**9, detect=False)
@@ -135,7 +135,7 @@ def test_pose_is_taken_at_image_stamp() -> None:
 
 def test_confirmation_rule_is_configurable_per_class() -> None:
     world = [WALL, bin_at(3.0, 0.0, 1)]
-    strict = RegistrarConfig().with_policy("rubbish_bin", confirm_hits=5, confirm_window=5)
+    strict = ONE_PLACE.with_policy("rubbish_bin", confirm_hits=5, confirm_window=5)
     reg = Registrar(strict)
     drive(reg, world, arc(4))
     assert reg.landmarks() == []
@@ -181,7 +181,7 @@ def test_misses_from_a_side_it_was_never_detected_from_do_not_retire_it() -> Non
     world = [WALL, bin_at(3.0, 0.0, 1)]
     a = math.radians(60)
     side = [camera_pose(3.0 - 1.6 * math.cos(a), -1.6 * math.sin(a), a)]
-    regs = {cos: Registrar(RegistrarConfig(miss_view_cos=cos)) for cos in (0.7, -1.0)}
+    regs = {cos: Registrar(replace(ONE_PLACE, miss_view_cos=cos)) for cos in (0.7, -1.0)}
     for reg in regs.values():
         drive(reg, world, arc(6))
         assert len(reg.landmarks()) == 1
@@ -198,7 +198,7 @@ def test_a_weak_detection_on_a_landmark_is_no_miss() -> None:
     Without them those frames retire it; weak evidence of another class, or elsewhere, does not keep it either."""
     world = [WALL, bin_at(3.0, 0.0, 1)]
     poses = arc(20)
-    kept, retired, other, away = (Registrar() for _ in range(4))
+    kept, retired, other, away = (Registrar(ONE_PLACE) for _ in range(4))
     for reg in (kept, retired, other, away):
         drive(reg, world, arc(6))
         assert len(reg.landmarks()) == 1
@@ -247,8 +247,8 @@ def test_one_object_under_two_names_keeps_the_name_it_is_given_most() -> None:
     again; without it both stay. An extinguisher 1 m away, or one seen as often as the bin, is another object."""
     world = [WALL, bin_at(3.0, 0.0, 1)]
     assert RegistrarConfig().class_conflict_overlap == 0  # off by default
-    rule = replace(RegistrarConfig(), class_conflict_overlap=0.8)
-    on, off, away, even = Registrar(rule), Registrar(), Registrar(rule), Registrar(rule)
+    rule = replace(ONE_PLACE, class_conflict_overlap=0.8)
+    on, off, away, even = Registrar(rule), Registrar(ONE_PLACE), Registrar(rule), Registrar(rule)
     for reg in (on, off, away):
         drive(reg, world, arc(12))
     drive(even, world, arc(4))

@@ -1,0 +1,136 @@
+"""3D rules a detector's appearance cannot fake: where a class stands, and more than one standpoint."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from engine import EventKind, InputError, Registrar, RegistrarConfig, observation_from_points
+from engine.registration import LandmarkEvent
+from engine.registration.config import MOUNTING
+from engine.synthetic import Box, camera_pose
+from tests.engine.scene import WALL, bin_at, view_frame
+
+
+def _drive(reg: Registrar, world: list[Box], poses: list[np.ndarray]) -> list[LandmarkEvent]:
+    events: list[LandmarkEvent] = []
+    for k, T in enumerate(poses):
+        obs, view, _ = view_frame(world, T, k * 100_000_000)
+        events += reg.step(k * 100_000_000, obs, view)
+    return events
+
+
+def _passing(n: int = 12, y: float = 0.0) -> list[np.ndarray]:
+    """The robot walks past at 1 m/s (0.1 m a frame at 10 Hz)."""
+    return [camera_pose(0.1 * k, y, 0.0) for k in range(n)]
+
+
+def test_an_object_seen_from_one_standpoint_only_is_never_confirmed() -> None:
+    world = [WALL, bin_at(3.0, 0.0, 1)]
+    still = Registrar()
+    _drive(still, world, [camera_pose(0.0, 0.0, 0.0)] * 30)  # the robot stands still, 3 s
+    assert still.landmarks() == [] and len(still.tentative()) == 1
+    assert still.stats["held_one_standpoint"] >= 25
+    turning = Registrar()  # turning on the spot is one standpoint too
+    _drive(turning, world, [camera_pose(0.0, 0.0, 0.01 * k) for k in range(30)])
+    assert turning.landmarks() == []
+    walking = Registrar()
+    events = _drive(walking, world, _passing())
+    assert [lm.class_name for lm in walking.landmarks()] == ["rubbish_bin"]
+    (created,) = [e for e in events if e.kind is EventKind.CREATED]
+    assert created.landmark.n_observations == 6  # confirmed once 0.5 m apart, not before
+    allowed = Registrar(RegistrarConfig(min_baseline_m=0.0))  # the rule off: 3 of 5 frames, as before
+    _drive(allowed, world, [camera_pose(0.0, 0.0, 0.0)] * 3)
+    assert len(allowed.landmarks()) == 1
+
+
+def test_a_wide_bearing_counts_as_a_second_standpoint() -> None:
+    """Two positions only 0.3 m apart but 20 degrees apart as seen from the bin: two standpoints."""
+    world = [WALL, bin_at(1.5, 0.0, 1)]
+    a = math.radians(20)
+    poses = [camera_pose(0.0, 0.0, 0.0)] * 3 + [camera_pose(1.5 - 1.5 * math.cos(a), -1.5 * math.sin(a), a)] * 3
+    assert math.dist((0, 0), (1.5 - 1.5 * math.cos(a), -1.5 * math.sin(a))) < 0.55
+    reg = Registrar(RegistrarConfig(min_baseline_m=0.6))
+    _drive(reg, world, poses)
+    assert len(reg.landmarks()) == 1
+    narrow = Registrar(RegistrarConfig(min_baseline_m=0.6, min_bearing_deg=30.0))
+    _drive(narrow, world, poses)
+    assert narrow.landmarks() == []
+
+
+def test_a_bench_on_a_worktop_is_no_bench() -> None:
+    """A bench-shaped thing 0.9 m up (a rack on a counter) stays off the map; the same on the floor is mapped."""
+    up = Box((3.0, 0.0, 1.1), (0.45, 1.5, 0.4), 0.0, "bench", 1)
+    down = Box((3.0, 0.0, 0.25), (0.45, 1.5, 0.5), 0.0, "bench", 1)
+    high, low = Registrar(), Registrar()
+    _drive(high, [WALL, up], _passing())
+    _drive(low, [WALL, down], _passing())
+    assert high.landmarks() == [] and high.stats["held_off_floor"] > 0
+    assert [lm.class_name for lm in low.landmarks()] == ["bench"] and low.stats["held_off_floor"] == 0
+    off = Registrar(RegistrarConfig().with_policy("bench", max_bottom_m=0.0))  # the rule off
+    _drive(off, [WALL, up], _passing())
+    assert [lm.class_name for lm in off.landmarks()] == ["bench"]
+
+
+def test_a_door_is_tall() -> None:
+    """A door-like panel 0.8 m tall (a cupboard front) is no door; a 2 m one at the floor is."""
+    low_panel = Box((3.0, 0.0, 0.4), (0.06, 0.9, 0.8), 0.0, "door", 1)
+    door = Box((3.0, 0.0, 1.0), (0.06, 0.9, 2.0), 0.0, "door", 1)
+    poses = [camera_pose(0.1 * k - 1.0, 0.0, 0.0) for k in range(12)]  # from 4 m: the whole door is in view
+    short, tall = Registrar(), Registrar()
+    _drive(short, [WALL, low_panel], poses)
+    _drive(tall, [WALL, door], poses)
+    assert short.landmarks() == [] and short.stats["held_too_low"] > 0
+    assert [lm.class_name for lm in tall.landmarks()] == ["door"]
+    assert tall.landmarks()[0].z_max >= MOUNTING["door"][1]
+
+
+def test_imported_points_pass_the_standpoint_rule_and_rules_are_validated() -> None:
+    reg = Registrar()
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        pts = np.column_stack([rng.uniform(-0.2, 0.2, 80) + 2, rng.uniform(-0.2, 0.2, 80), rng.uniform(0, 0.7, 80)])
+        reg.step(k, [observation_from_points("rubbish_bin", pts, k)])
+    assert len(reg.landmarks()) == 1  # no camera, no standpoint to judge
+    with pytest.raises(InputError, match="min_baseline_m"):
+        RegistrarConfig(min_baseline_m=-1.0)
+    with pytest.raises(InputError, match="max_bottom_m"):
+        RegistrarConfig().with_policy("bench", max_bottom_m=5.0)
+
+
+def test_a_real_living_room_gives_no_landmark_even_at_a_low_threshold(fixtures: Path) -> None:
+    """The five real redwood frames (a living room: a sofa, a table, shelves, none of our classes), replayed six
+    times as a robot looking around: at score 0.3, far below the model's thresholds, the model finds benches,
+    doors and a hydrant in them; without the 3D rules some become landmarks, with them none does."""
+    from engine.detect.onnx_detector import load_detector
+    from engine.io import load_rgbd_folder
+    from engine.observation import extract_observations
+    from engine.registration import View
+    from engine.transforms import transform_from_xyz_rpy
+
+    K, it = load_rgbd_folder(fixtures / "redwood-rgbd")
+    frames = list(it)
+    up = transform_from_xyz_rpy(0, 0, 0, math.pi / 2, 0.0, 0.0)  # Open3D's y-up world to the map's z-up
+    poses = [up @ f.T_world_camera for f in frames]
+    heights = np.concatenate([(T[:3, :3] @ K.backproject_image(f.depth_m, 4).T)[2] + T[2, 3] for f, T in
+                              zip(frames, poses, strict=True)])  # fmt: skip
+    floor = float(np.percentile(heights, 1))
+    for T in poses:
+        T[2, 3] -= floor
+    det = load_detector("model", threads=1)
+    det.conf, det.class_conf = 0.3, {}
+    detections = [det(f.color) for f in frames]
+    assert sum(len(d) for d in detections) >= 20
+    plain = Registrar(RegistrarConfig(min_baseline_m=0.0).with_all_policies(max_bottom_m=0.0, min_top_m=0.0))
+    ruled = Registrar()
+    for rep in range(6):
+        for f, T, d in zip(frames, poses, detections, strict=True):
+            obs, _ = extract_observations(d, f.depth_m, K, T, rep * 10 + f.index)
+            for reg in (plain, ruled):
+                reg.step(rep * 10 + f.index, obs, View(K, T, f.depth_m))
+    assert len(plain.landmarks()) >= 1, "the model no longer errs on these frames: pick a lower score"
+    assert ruled.landmarks() == []
+    assert ruled.stats["held_too_low"] + ruled.stats["held_one_standpoint"] + ruled.stats["held_off_floor"] > 0
