@@ -6,7 +6,8 @@ Keys are random strings shown once; only their SHA-256 is stored. A request carr
 websockets), ``?api_key=KEY``. With no keys in the database and the service bound to loopback, every
 request is treated as admin: local development mode, announced in the log.
 
-Once a database has held a key (active or revoked), revoking the last one does not bring local
+Once a database has held a key (active, revoked, or gone with the map it was limited to: the
+``service_state`` table keeps that fact), revoking the last one does not bring local
 development mode back: the service refuses every request until an operator creates a key with
 ``semmap keys create`` on the database, or starts the service with ``SEMMAP_ALLOW_DEV_MODE=1``
 (``semmap serve --allow-dev-mode``). Every change of mode is logged as a warning.
@@ -23,9 +24,10 @@ import time
 from dataclasses import dataclass
 
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db.models import ApiKeyRow, utcnow
+from app.db.models import ApiKeyRow, ServiceStateRow, utcnow
 
 ROLES = ("robot", "operator", "admin")
 
@@ -49,6 +51,28 @@ class Principal:
 
 
 DEV = Principal("admin", "local-development")
+
+KEYS_EXISTED = "keys_existed"
+"""The ``service_state`` row that says an API key was created on this database. It outlives every key row
+(map-scoped keys go with their map), so a restarted service never falls back to development mode."""
+
+
+def note_keys_existed(db: Session) -> None:
+    """Record (once) that this database has had an API key; the caller commits."""
+    if db.get(ServiceStateRow, KEYS_EXISTED) is not None:
+        return
+    try:
+        with db.begin_nested():
+            db.add(ServiceStateRow(name=KEYS_EXISTED, value="1"))
+    except IntegrityError:
+        pass  # a concurrent first key wrote it
+
+
+def keys_existed(db: Session) -> bool:
+    """Whether this database has ever held an API key (active, revoked or gone with its map)."""
+    if db.get(ServiceStateRow, KEYS_EXISTED) is not None:
+        return True
+    return bool(db.scalar(select(func.count()).select_from(ApiKeyRow)))
 
 
 def hash_key(key: str) -> str:
@@ -75,6 +99,7 @@ def create_key(
     row = ApiKeyRow(name=name, key_hash=hash_key(key), role=role, robot_id=robot_id, map_id=map_id)
     db.add(row)
     db.flush()
+    note_keys_existed(db)
     return row, key
 
 
@@ -101,9 +126,9 @@ class Keys:
                 return
             with self.sessions() as db:
                 active = db.scalar(select(func.count()).select_from(ApiKeyRow).where(ApiKeyRow.revoked_at.is_(None)))
-                total = db.scalar(select(func.count()).select_from(ApiKeyRow))
+                existed = self._existed or keys_existed(db)
             self._count = int(active or 0)
-            self._existed = self._existed or int(total or 0) > 0
+            self._existed = existed
             self._count_at = now
             self._note_mode()
 

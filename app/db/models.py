@@ -178,3 +178,14 @@ class ApiKeyRow(Base):
     map_id: Mapped[int | None] = mapped_column(ForeignKey("maps.id", ondelete="CASCADE"), nullable=True)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
+class ServiceStateRow(Base):
+    """Facts about the service kept apart from the rows they are about, e.g. ``keys_existed``: an API key
+    was created on this database (it outlives every key row, so deleting the maps that scoped keys never
+    brings local development mode back)."""
+
+    __tablename__ = "service_state"
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(Text, default="")
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)

@@ -125,3 +125,52 @@ def test_the_operator_may_allow_development_mode_after_keys_were_revoked(
     assert "SEMMAP_ALLOW_DEV_MODE is set" in allowed.log()
     assert rest(allowed.http, "GET", "/api/v1/maps") == []
     assert rest(allowed.http, "GET", "/api/v1/ready")["dev_mode"] is True
+
+
+def test_keys_have_existed_after_their_maps_were_deleted(server_factory: Any, db_url: str) -> None:
+    """Every key limited to a map that is then deleted: the key rows go, the fact that keys existed stays."""
+    server = server_factory(db_url).start()
+    floor = rest(server.http, "POST", "/api/v1/maps", body={"name": "floor-1"})
+    scoped = rest(server.http, "POST", "/api/v1/keys", body={"name": "ops", "role": "admin", "map_id": floor["id"]})
+    rest(server.http, "DELETE", f"/api/v1/maps/{floor['id']}", scoped["key"])
+    _refused(server.http, "GET", "/api/v1/maps")
+    server.stop()
+
+    server = server_factory(db_url).start()
+    text = _refused(server.http, "GET", "/api/v1/maps")
+    assert "no API key is active" in text
+    assert "LOCAL DEVELOPMENT MODE" not in server.log()
+
+
+def test_the_migration_keeps_that_keys_existed(db_url: str) -> None:
+    """Upgrading a database from before the service_state table: its key rows (here a revoked one) say that
+    keys existed, and that fact then outlives them; a database without keys says nothing."""
+    from alembic import command
+    from sqlalchemy import delete, insert
+
+    from app.auth import KEYS_EXISTED, keys_existed
+    from app.db.core import alembic_config, make_engine, session_factory
+    from app.db.models import ApiKeyRow, ServiceStateRow, utcnow
+
+    engine = make_engine(db_url)
+    cfg = alembic_config(db_url)
+
+    def migrate(to: str, down: bool = False) -> None:
+        with engine.begin() as conn:
+            cfg.attributes["connection"] = conn
+            (command.downgrade if down else command.upgrade)(cfg, to)
+
+    migrate("head")
+    with session_factory(engine)() as db:
+        assert db.get(ServiceStateRow, KEYS_EXISTED) is None and not keys_existed(db)
+    migrate("0001", down=True)
+    with engine.begin() as conn:
+        row = {"name": "old", "key_hash": "0" * 64, "role": "admin", "created_at": utcnow(), "revoked_at": utcnow()}
+        conn.execute(insert(ApiKeyRow).values(**row))
+    migrate("head")
+    with session_factory(engine)() as db:
+        assert db.get(ServiceStateRow, KEYS_EXISTED) is not None
+        db.execute(delete(ApiKeyRow))
+        db.commit()
+        assert keys_existed(db)
+    engine.dispose()
