@@ -26,7 +26,6 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
 from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
@@ -516,6 +515,8 @@ class Registrar:
             if rows[oi] > 1 or cols[tj] > 1:
                 iou = tracks[tj].gate_fp.iou(observations[oi].footprint)
             cost[oi, tj] = c + (1.0 - iou)
+        from scipy.optimize import linear_sum_assignment  # here: importing scipy.optimize costs a second
+
         r_idx, c_idx = linear_sum_assignment(cost)
         return [(int(r), int(c)) for r, c in zip(r_idx, c_idx, strict=True) if cost[r, c] < _GATED]
 
