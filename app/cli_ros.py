@@ -112,7 +112,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
             try:
                 summary, _ = replay_online(
-                    bag, args.url, map_name, args.robot_id, args.api_key, args.rate, args.window, progress
+                    bag, args.url, map_name, args.robot_id, args.api_key, args.rate, args.window, progress,
+                    color_format=args.color_format,
                 )
             except ClientError as exc:
                 raise InputError(f"service at {args.url}: {exc}") from exc
@@ -214,7 +215,8 @@ def add_ros_commands(sub: Any) -> None:
         "the image stamp. --url streams the frames to a semmap service (the map is created when missing); "
         "--offline maps them in-process and writes landmarks.json (REST-shaped records and the summary), "
         "registrar_state.json and map.yaml/map.pgm (a log-odds grid from the depth) to --out. Offline detections "
-        "come from the bag's edge-detections topic or --detector MODEL.onnx. " + _EPILOG_TOPICS,
+        "come from the bag's edge-detections topic or --detector (model or MODEL.onnx); without either, offline "
+        "replay writes the occupancy grid only. " + _EPILOG_TOPICS,
     )
     rp.add_argument("bag", help="rosbag2 directory, .db3 or .mcap")
     mode = rp.add_argument_group("mode")
@@ -226,7 +228,12 @@ def add_ros_commands(sub: Any) -> None:
     rp.add_argument("--window", type=int, default=8, help="online: unacknowledged frames in flight")
     rp.add_argument("--robot-id", default="bag-replay", help="online: the robot id to stream as")
     rp.add_argument("--api-key", default=None, help="online: a robot or admin key")
-    rp.add_argument("--detector", default=None, metavar="MODEL.onnx", help="offline: detect on the colour images")
+    rp.add_argument("--detector", default=None, metavar="model|MODEL.onnx",
+                    help="offline: detect on the colour images (model: the shipped MS-YOLO)")
+    rp.add_argument("--color-format", choices=("png", "jpeg"), default="png",
+                    help="online: how raw colour images travel to the server's detector: png (lossless, the "
+                    "pixels an offline replay sees; default) or jpeg (quality 85, smaller, other pixels); "
+                    "compressed images travel as recorded")
     rp.add_argument("--no-occupancy", action="store_true", help="offline: skip the occupancy grid")
     rp.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -86,9 +86,9 @@ class OfflineResult:
 
 def _no_detections(bag: RosBag) -> BagError:
     return BagError(
-        f"no detections to map: the bag has no edge-detections topic (/semmap/detections, std_msgs/String) "
-        f"and no --detector was given; pass --detector MODEL.onnx, or replay online into a server that runs "
-        f"one. Topics used: {bag.plan.describe()}"
+        f"nothing to map: the bag has no edge-detections topic (/semmap/detections, std_msgs/String), no "
+        f"--detector was given and the occupancy grid is off; pass --detector model (or MODEL.onnx), drop "
+        f"--no-occupancy, or replay online into a server that runs a detector. Topics used: {bag.plan.describe()}"
     )
 
 
@@ -103,7 +103,8 @@ def replay_offline(
     """Map every posed frame of ``bag`` in-process; ``occupancy`` also builds a log-odds grid; ``config``: the
     registrar's settings (None: the defaults); ``weak_conf``: a local ONNX detector's detections from this score
     up to their class's threshold are weak evidence, as the server's (1: none)."""
-    if bag.plan.detections is None and detector is None:
+    landmarks = bag.plan.detections is not None or detector is not None
+    if not landmarks and not occupancy:
         raise _no_detections(bag)
     if detector is not None and bag.plan.detections is None and bag.plan.color is None:
         raise BagError(f"--detector needs colour images and the bag has none; topics used: {bag.plan.describe()}")
@@ -118,14 +119,14 @@ def replay_offline(
         if f.T_map_camera is None:
             continue
         det, weak = f.detections, None
-        if det is None:
-            assert detector is not None
+        if det is None and detector is not None:
             if f.color is None:
                 extra_drops["no_color"] = extra_drops.get("no_color", 0) + 1
                 continue
             split = getattr(detector, "split", None)  # a ServerDetector; a plain callable gives no weak ones
             det, weak = split(f.color, weak_conf) if split is not None else (detector(f.color), None)
-        map_frame(reg, det, f.depth_m, bag.intrinsics, f.T_map_camera, f.stamp_ns, weak=weak)
+        if det is not None:  # without detections the bag still gives poses and the occupancy grid
+            map_frame(reg, det, f.depth_m, bag.intrinsics, f.T_map_camera, f.stamp_ns, weak=weak)
         poses.append((f.stamp_ns, f.T_map_camera))
         if grid is not None:
             grid.integrate(f.depth_m, bag.intrinsics, f.T_map_camera)
@@ -133,8 +134,9 @@ def replay_offline(
     dropped = {**bag.stats.dropped, **extra_drops}
     used = bag.stats.frames - sum(extra_drops.values())
     lms = reg.landmarks()
+    note = {} if landmarks else {"detections": "none in the bag and no --detector: the occupancy grid only"}
     summary = ReplaySummary(
-        bag.stats.depth_images, used, dropped, bag.stats.color_without_depth, len(lms), time.perf_counter() - t0
+        bag.stats.depth_images, used, dropped, bag.stats.color_without_depth, len(lms), time.perf_counter() - t0, note
     )
     occ = grid.to_occupancy_map() if grid is not None and grid.frames else None
     return OfflineResult(summary, lms, poses, occ, reg)
@@ -175,37 +177,48 @@ def write_offline(result: OfflineResult, out_dir: str | Path, map_name: str, bag
 
 
 # --------------------------------------------------------------------------- online
-def frame_messages(bag: RosBag) -> Iterator[dict[str, Any]]:
+COLOR_FORMATS = ("png", "jpeg")
+"""How raw colour images travel online: PNG (lossless, the default: the server's detector sees the pixels an
+offline replay sees) or JPEG (quality 85, a third of the bytes, other pixels)."""
+
+
+def frame_messages(bag: RosBag, color_format: str = "png") -> Iterator[dict[str, Any]]:
     """The bag's posed frames as protocol ``frame`` messages (TF edges since the previous one sent;
-    edge detections when the bag has them, else the colour for the server's detector)."""
+    edge detections when the bag has them, else the colour for the server's detector, raw colour encoded as
+    ``color_format``)."""
+    if color_format not in COLOR_FORMATS:
+        raise BagError(f"colour format {color_format!r} unknown; expected one of {', '.join(COLOR_FORMATS)}")
     carry: list[dict[str, Any]] = []
     for f in bag.frames():
         carry += [tf_fields(s.parent, s.child, s.stamp_ns, s.T) for s in f.tf]
         if f.T_map_camera is None:
             continue
-        yield protocol_frame(f, bag.depth_encoding, carry)
+        yield protocol_frame(f, bag.depth_encoding, carry, color_format)
         carry = []
 
 
-def protocol_frame(f: BagFrame, depth_encoding: str, tf: list[dict[str, Any]]) -> dict[str, Any]:
+def protocol_frame(
+    f: BagFrame, depth_encoding: str, tf: list[dict[str, Any]], color_format: str = "png"
+) -> dict[str, Any]:
     """One posed frame as a ``frame`` message: depth as PNG-16 (16UC1) or raw+zstd (32FC1), the
-    original JPEG/PNG bytes of a compressed colour image (else JPEG), ``tf`` edges as given."""
+    original JPEG/PNG bytes of a compressed colour image (a raw one encoded as ``color_format``), ``tf`` edges
+    as given."""
     depth_fmt = "png16" if depth_encoding == "16UC1" else "raw+zstd"
     return frame_message(
         f.index,
         f.stamp_ns,
         encode_depth_blob(encode_depth(f.depth_m, depth_encoding), depth_fmt),
-        _color_blob(f) if f.detection_items is None else None,
+        _color_blob(f, color_format) if f.detection_items is None else None,
         tf,
         None,
         f.detection_items,
     )
 
 
-def _color_blob(f: BagFrame) -> dict[str, Any] | None:
-    if f.color_blob is not None:
+def _color_blob(f: BagFrame, color_format: str) -> dict[str, Any] | None:
+    if f.color_blob is not None:  # a compressed image's own bytes: the pixels the recording holds
         return {"format": f.color_blob[0], "data": f.color_blob[1]}
-    return encode_color_blob(f.color) if f.color is not None else None
+    return encode_color_blob(f.color, color_format) if f.color is not None else None
 
 
 def bag_hello(bag: RosBag, map_name: str) -> dict[str, Any]:
@@ -244,9 +257,11 @@ def replay_online(
     rate: float | None = 1.0,
     window: int = 8,
     progress: Callable[[int], None] | None = None,
+    color_format: str = "png",
 ) -> tuple[ReplaySummary, list[dict[str, Any]]]:
     """Stream the bag to the service at ``rate`` x its recorded frame rate (None: as fast as a window
-    of ``window`` unacknowledged frames allows); returns the summary and the server's landmarks."""
+    of ``window`` unacknowledged frames allows); returns the summary and the server's landmarks. Raw colour
+    travels as ``color_format`` (:data:`COLOR_FORMATS`)."""
     from app.client import RobotClient, rest, stream_frames
 
     if bag.plan.detections is None and bag.plan.color is None:
@@ -263,7 +278,8 @@ def replay_online(
 
     async def go() -> Any:
         async with RobotClient(url, robot_id, hello, api_key) as client:
-            return await stream_frames(client, frame_messages(bag), rate_hz=rate_hz, window=window, progress=progress)
+            messages = frame_messages(bag, color_format)
+            return await stream_frames(client, messages, rate_hz=rate_hz, window=window, progress=progress)
 
     stats = asyncio.run(go())
     _check_any_posed(bag)

@@ -62,12 +62,22 @@ def test_explicit_topic_must_exist(ros_sequence: Path, tmp_path: Path) -> None:
         RosBag(bag, camera_info_topic="/camera/color/image_raw")
 
 
-def test_offline_without_detections_says_how_to_get_them(ros_sequence: Path, tmp_path: Path) -> None:
+def test_offline_without_detections_maps_the_occupancy_grid_only(ros_sequence: Path, tmp_path: Path) -> None:
     from app.ros import replay_offline
 
-    bag = write_sequence_bag(ros_sequence, tmp_path / "b", BagSpec(detections=False, frames=3))
-    with RosBag(bag) as b, pytest.raises(BagError, match=r"--detector MODEL\.onnx"):
-        replay_offline(b)
+    bag = write_sequence_bag(ros_sequence, tmp_path / "b", BagSpec(detections=False, frames=20))
+    with RosBag(bag) as b:
+        result = replay_offline(b)
+    assert result.landmarks == [] and result.grid is not None and result.grid.counts()["occupied"] > 0
+    assert "occupancy grid only" in " ".join(result.summary.lines())
+    with RosBag(bag) as b, pytest.raises(BagError, match=r"--detector model \(or MODEL\.onnx\), drop --no-occupancy"):
+        replay_offline(b, occupancy=False)  # then there is nothing to map
+    out = subprocess.run(
+        [sys.executable, "-m", "app.cli", "replay", str(bag), "--offline", "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "o" / "map.yaml").exists() and "landmarks: 0" in out.stdout
 
 
 def test_cli_replay_offline_then_export(ros_sequence: Path, tmp_path: Path) -> None:

@@ -28,10 +28,22 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[str]:
     """``semmap serve`` on loopback with a fresh SQLite database (as tests/app's server_factory starts it)."""
+    yield from _serve(tmp_path)
+
+
+@pytest.fixture
+def model_server(tmp_path: Path) -> Iterator[str]:
+    """The same, running the shipped detector on the colour it is sent."""
+    yield from _serve(tmp_path, SEMMAP_DETECTOR="model")
+
+
+def _serve(tmp_path: Path, **extra: str) -> Iterator[str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
-    env = {**os.environ, "SEMMAP_DATABASE_URL": f"sqlite:///{tmp_path / 'semmap.db'}", "SEMMAP_VIEWER": "0"}
+    env = {
+        **os.environ, "SEMMAP_DATABASE_URL": f"sqlite:///{tmp_path / 'semmap.db'}", "SEMMAP_VIEWER": "0", **extra
+    }
     log = (tmp_path / "server.log").open("ab")
     proc = subprocess.Popen(
         [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
@@ -70,6 +82,36 @@ def test_online_replay_gives_the_offline_landmarks(ros_sequence: Path, tmp_path:
     assert summary.frames_used == 60
     assert (summary.extra["sent"], summary.extra["accepted"], summary.extra["dropped_by_server"]) == (60, 60, 0)
     _same(online, offline)
+
+
+@pytest.mark.parametrize("color_format", ["png", "jpeg"])
+def test_raw_colour_reaches_the_servers_detector_as_the_offline_replay_sees_it(
+    ros_sequence: Path, tmp_path: Path, model_server: str, color_format: str
+) -> None:
+    """A bag with raw rgb8 colour and no edge detections, mapped by the shipped model offline and by a server
+    running it: PNG (the default) gives the server the very pixels, so the same landmarks to 1e-9 m; JPEG gives
+    it other pixels, and the test shows the difference is real (other scores)."""
+    from app.detector import load
+    from app.settings import Settings
+    from engine.registration.config import per_class_confirm
+
+    bag_path = write_sequence_bag(ros_sequence, tmp_path / "bag", BagSpec(color="raw", detections=False))
+    detector = load("model")
+    with RosBag(bag_path) as bag:
+        result = replay_offline(
+            bag, detector, occupancy=False, config=per_class_confirm(detector.class_confirm),
+            weak_conf=Settings().detector_weak_conf,
+        )  # fmt: skip
+    offline = [landmark_record(lm) for lm in result.landmarks]
+    with RosBag(bag_path) as bag:
+        summary, online = replay_online(bag, model_server, "raw", rate=None, window=4, color_format=color_format)
+    assert summary.extra["accepted"] == 60
+    if color_format == "png":
+        _same(online, offline)
+    else:
+        keys = ("class_name", "n_observations", "z_min", "z_max")
+        pairs = zip(sorted(online, key=lambda r: r["engine_id"]), offline, strict=False)
+        assert len(online) != len(offline) or any({k: a[k] for k in keys} != {k: b[k] for k in keys} for a, b in pairs)
 
 
 def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
