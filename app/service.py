@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy import case, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.auth import Keys
@@ -44,6 +45,10 @@ log = logging.getLogger("semmap.service")
 
 TF_WAIT_S = 0.25
 """How long a frame waits for TF to reach its stamp before it is rejected."""
+
+
+class MapGone(LookupError):
+    """The map a robot says hello to is no longer in the database (deleted meanwhile)."""
 
 
 class EventBus:
@@ -540,6 +545,7 @@ class Service:
         self.detector_name = "edge" if self.detector is None else settings.detector
         self._maps: dict[int, MapWorker] = {}
         self._maps_lock = threading.Lock()
+        self._map_gates: dict[int, threading.Lock] = {}
         self.streams: dict[str, RobotStream] = {}
         self.last_stats: dict[str, dict[str, Any]] = {}
         self.started_at = time.time()
@@ -575,10 +581,51 @@ class Service:
         with self._maps_lock:
             self._maps.pop(map_id, None)
 
+    def map_gate(self, map_id: int) -> threading.Lock:
+        """The lock that makes a robot's hello on a map and the map's deletion exclusive: a hello either
+        finds the map and registers its stream (then the deletion sees the robot), or finds it gone."""
+        with self._maps_lock:
+            return self._map_gates.setdefault(map_id, threading.Lock())
+
+    def open_stream(
+        self, robot_id: str, map_id: int, hello: Hello, send: Callable[[dict[str, Any]], None]
+    ) -> tuple[RobotStream, SessionRow, bool]:
+        """Open (or resume) the robot's session on the map and register its stream, under the map's gate.
+        Raises MapGone when the map was deleted meanwhile. Returns (stream, session, resumed)."""
+        with self.map_gate(map_id):
+            session, resumed = self.open_session(robot_id, map_id, hello)
+            stream = RobotStream(self, robot_id, hello, session, send)
+            self.streams[robot_id] = stream
+        return stream, session, resumed
+
+    def delete_map(self, map_id: int) -> list[str]:
+        """Delete the map with everything on it, unless robots are streaming to it: then nothing is
+        deleted and their ids are returned."""
+        with self.map_gate(map_id):
+            busy = sorted(s.robot_id for s in list(self.streams.values()) if s.map_id == map_id)
+            if busy:
+                return busy
+            with self.sessions.begin() as db:
+                row = db.get(MapRow, map_id)
+                if row is not None:
+                    db.delete(row)
+            self.forget_map(map_id)
+        return []
+
     def open_session(self, robot_id: str, map_id: int, hello: Hello) -> tuple[SessionRow, bool]:
         """Continue the session the hello names (if it is this robot's, on this map, and open), else end
-        the robot's open sessions on this map and start a new one. Returns (session, resumed)."""
+        the robot's open sessions on this map and start a new one. Returns (session, resumed); raises
+        MapGone when the map is not in the database."""
+        try:
+            return self._open_session(robot_id, map_id, hello)
+        except IntegrityError:
+            # Another connection of this robot added its robot row first: that row is there now.
+            return self._open_session(robot_id, map_id, hello)
+
+    def _open_session(self, robot_id: str, map_id: int, hello: Hello) -> tuple[SessionRow, bool]:
         with self.sessions.begin() as db:
+            if db.get(MapRow, map_id) is None:
+                raise MapGone(map_id)
             robot = db.get(RobotRow, robot_id)
             if robot is None:
                 robot = RobotRow(id=robot_id, name=robot_id)

@@ -269,12 +269,11 @@ def delete_map(
     map_ref: str, db: Session = Depends(_db), svc: Service = Depends(get_service), _p: Principal = ADMIN
 ) -> Response:
     row = find_map(db, map_ref)
-    busy = [s.robot_id for s in list(svc.streams.values()) if s.map_id == row.id]
+    map_id, name = row.id, row.name
+    db.rollback()  # the deletion is the service's, under the map's gate (exclusive of a robot's hello)
+    busy = svc.delete_map(map_id)
     if busy:
-        raise ApiError(409, "conflict", f"robots {busy} are streaming to map {row.name!r}; stop them first")
-    db.delete(row)
-    db.commit()
-    svc.forget_map(row.id)
+        raise ApiError(409, "conflict", f"robots {busy} are streaming to map {name!r}; stop them first")
     svc.keys.invalidate()  # its map-scoped keys went with it
     return Response(status_code=204)
 

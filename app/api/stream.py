@@ -29,7 +29,7 @@ from app.protocol import (
     seq_of,
     unpack,
 )
-from app.service import RobotStream, Service
+from app.service import MapGone, RobotStream, Service
 from engine.errors import SemmapError
 
 log = logging.getLogger("semmap.stream")
@@ -176,9 +176,12 @@ async def _hello(
     old = svc.streams.get(robot_id)
     if old is not None:  # a reconnect that beat the old connection's timeout: the new one wins
         await run_in_threadpool(old.close, True)
-    session, resumed = await run_in_threadpool(svc.open_session, robot_id, row.id, hello)
-    stream = await run_in_threadpool(RobotStream, svc, robot_id, hello, session, send)
-    svc.streams[robot_id] = stream
+    try:
+        stream, session, resumed = await run_in_threadpool(svc.open_stream, robot_id, row.id, hello, send)
+    except MapGone:
+        raise ProtocolError(
+            "unknown_map", f"map {hello.map_name!r} was deleted while this robot said hello; no session was opened"
+        ) from None
     svc.metrics.robots.set(len(svc.streams))
     send(
         {
