@@ -1,4 +1,5 @@
-"""API keys with roles: ``robot`` (stream as its own robot id, to its map), ``operator`` (read, query,
+"""API keys with roles: ``robot`` (stream as its own robot id, to its map; to any map only when created
+so), ``operator`` (read, query,
 correct), ``admin`` (everything, including maps, robots and keys).
 
 Keys are random strings shown once; only their SHA-256 is stored. A request carries one as
@@ -89,12 +90,27 @@ def is_loopback(host: str) -> bool:
 
 
 def create_key(
-    db: Session, name: str, role: str, robot_id: str | None = None, map_id: int | None = None
+    db: Session,
+    name: str,
+    role: str,
+    robot_id: str | None = None,
+    map_id: int | None = None,
+    any_map: bool = False,
 ) -> tuple[ApiKeyRow, str]:
+    """A new key (the row, and the key itself to show once). A robot key names the robot it streams as
+    and the map it streams to; ``any_map`` instead lets it stream to every map, said explicitly. (Robot
+    keys made before this rule, with no map, keep streaming to any map.)"""
     if role not in ROLES:
         raise ValueError(f"role must be one of {ROLES}, got {role!r}")
     if role == "robot" and not robot_id:
         raise ValueError("a robot key needs the robot id it may stream as")
+    if any_map and map_id is not None:
+        raise ValueError(f"a key is limited to map {map_id} or to no map (any map), not both")
+    if role == "robot" and map_id is None and not any_map:
+        raise ValueError(
+            "a robot key needs the map it streams to (--map-id N; REST: map_id), or --any-map "
+            '(REST: "any_map": true) to let it stream to every map'
+        )
     key = "smk_" + secrets.token_urlsafe(24)
     row = ApiKeyRow(name=name, key_hash=hash_key(key), role=role, robot_id=robot_id, map_id=map_id)
     db.add(row)

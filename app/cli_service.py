@@ -126,13 +126,16 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_keys_create(args: argparse.Namespace) -> int:
     from app.auth import create_key
     from app.db.core import make_engine, prepare, session_factory
+    from app.db.models import MapRow
 
     settings = _settings(args)
     engine = make_engine(settings.database_url)
     prepare(engine)
     with session_factory(engine).begin() as db:
         try:
-            row, key = create_key(db, args.name, args.role, args.robot, args.map_id)
+            if args.map_id is not None and db.get(MapRow, args.map_id) is None:
+                raise ValueError(f"--map-id {args.map_id}: no such map in this database")
+            row, key = create_key(db, args.name, args.role, args.robot, args.map_id, args.any_map)
         except ValueError as exc:
             print(f"semmap: error: {exc}", file=sys.stderr)
             return 2
@@ -473,7 +476,11 @@ def add_service_commands(sub: Any) -> None:
     kc.add_argument("--name", required=True)
     kc.add_argument("--role", required=True, choices=["robot", "operator", "admin"])
     kc.add_argument("--robot", default=None, help="robot keys: the robot id it may stream as")
-    kc.add_argument("--map-id", type=int, default=None, help="limit the key to one map")
+    kc.add_argument(
+        "--map-id", type=int, default=None, metavar="N",
+        help="limit the key to map N (a robot key streams to this map; it needs --map-id or --any-map)",
+    )  # fmt: skip
+    kc.add_argument("--any-map", action="store_true", help="a robot key without --map-id: may stream to every map")
     kc.add_argument("--database-url", default=None)
     kc.set_defaults(func=cmd_keys_create)
     kl = ks_sub.add_parser("list", help="list keys (never the keys themselves)")

@@ -212,7 +212,10 @@ class KeyCreate(BaseModel):
     name: str = Field(min_length=1, max_length=100)
     role: str = Field(pattern="^(robot|operator|admin)$")
     robot_id: str | None = Field(default=None, min_length=1, max_length=64)
-    map_id: int | None = Field(default=None, ge=1, le=2**31 - 1)
+    map_id: int | None = Field(
+        default=None, ge=1, le=2**31 - 1, description="limit the key to this map (a robot key needs one, or any_map)"
+    )
+    any_map: bool = Field(default=False, description="a robot key without map_id: may stream to every map")
 
 
 class KeyOut(BaseModel):

@@ -728,7 +728,7 @@ def add_key(
     if body.map_id is not None and db.get(MapRow, body.map_id) is None:
         raise ApiError(400, "invalid_input", f"map_id {body.map_id}: no such map")
     try:
-        row, key = create_key(db, body.name, body.role, body.robot_id, body.map_id)
+        row, key = create_key(db, body.name, body.role, body.robot_id, body.map_id, body.any_map)
     except ValueError as exc:
         raise ApiError(400, "invalid_input", str(exc)) from exc
     db.commit()

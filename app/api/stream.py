@@ -215,10 +215,11 @@ async def events(ws: WebSocket) -> None:
     scope = p.map_id if p.role != "admin" else None
 
     async def forward() -> None:
-        await ws.send_json({"type": "hello", "robots": list(svc.streams)})
+        robots = [rid for rid, s in list(svc.streams.items()) if scope is None or s.map_id == scope]
+        await ws.send_json({"type": "hello", "robots": robots})
         while True:
             msg = await q.get()
-            if scope is not None and msg.get("map_id") not in (None, scope):
+            if scope is not None and msg.get("map_id") != scope:
                 continue  # a key limited to one map sees that map's events only
             await ws.send_json(msg)
 

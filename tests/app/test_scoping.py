@@ -31,12 +31,11 @@ def test_a_map_scoped_key_sees_nothing_of_another_map(server_factory: Any, tmp_p
     admin = rest(server.http, "POST", "/api/v1/keys", body={"name": "ops", "role": "admin"})["key"]
     src, _hello, frames = messages(sequence_dir)
     mine = ensure_map(server.ws, src, admin, name="ground-floor")
-    ensure_map(server.ws, src, admin, name="first-floor")
+    theirs_map = ensure_map(server.ws, src, admin, name="first-floor")
     # r1 maps the first floor, r2 the ground floor; the scoped operator works on the ground floor.
-    for robot_id, floor in (("r1", "first-floor"), ("r2", "ground-floor")):
-        key = rest(
-            server.http, "POST", "/api/v1/keys", admin, body={"name": robot_id, "role": "robot", "robot_id": robot_id}
-        )["key"]
+    for robot_id, floor, floor_id in (("r1", "first-floor", theirs_map["id"]), ("r2", "ground-floor", mine["id"])):
+        body = {"name": robot_id, "role": "robot", "robot_id": robot_id, "map_id": floor_id}
+        key = rest(server.http, "POST", "/api/v1/keys", admin, body=body)["key"]
         stats = asyncio.run(_stream(server.ws, robot_id, src.hello(floor), frames, key))
         assert stats.accepted == len(frames)
     scoped = rest(
