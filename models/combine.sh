@@ -7,13 +7,13 @@
 # OUT/images/{train,val} and OUT/labels/{train,val} link to every file of BASE's and each EXTRA's training split
 # and to BASE's validation split; OUT/data.yaml is BASE's with its path set to OUT. File names carry the building
 # seed (b<seed>_<frame>), so the sets must come from disjoint seeds (`--first-seed`); a clash is an error, and an
-# error leaves no OUT behind. Stage 8's, 9's and 10's data (the model card's "Recipe"):
-#   bash models/combine.sh out/dataset-wide2 out/dataset2 out/dataset-extra out/dataset-extra2
-#   bash models/combine.sh out/dataset-wide3 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3
-#   bash models/combine.sh out/dataset-wide4 out/dataset2 out/dataset-extra out/dataset-extra2 out/dataset-extra3 \
-#       out/dataset-extra4
-# and stage 12's (half of its buildings new: extra5 and extra6 are --first-seed 6000 and 7000):
-#   bash models/combine.sh out/dataset-s12 out/dataset2 out/dataset-extra4 out/dataset-extra5 out/dataset-extra6
+# error leaves no OUT behind. The shipped model's training set (the model card's "Data"), from the base set and
+# four sets of 34 new buildings each (`semmap sim dataset ... --first-seed 2000`, 3000, 4000, 5000):
+#   bash models/combine.sh out/dataset-wide out/dataset2 out/dataset-extra-2000 out/dataset-extra-3000 \
+#       out/dataset-extra-4000 out/dataset-extra-5000
+# A set with fewer old buildings and more new ones is built the same way, e.g.:
+#   bash models/combine.sh out/dataset-new out/dataset2 out/dataset-extra-5000 out/dataset-extra-6000 \
+#       out/dataset-extra-7000
 set -euo pipefail
 [[ $# -ge 2 ]] || { sed -n 2,16p "$0"; exit 2; }
 OUT=$1

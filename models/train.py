@@ -115,7 +115,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
-    p.add_argument("--device", default="cpu", help="cpu, or a CUDA device index such as 0 (see models/gpu_train.sh)")
+    p.add_argument("--device", default="cpu", help="cpu, or a CUDA device index such as 0 (see models/train_gpu.sh)")
     p.add_argument("--amp", action="store_true",
                    help="mixed precision on CUDA (ultralytics' AMP check downloads a model: leave off when offline)")
     p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True,
