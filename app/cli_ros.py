@@ -113,7 +113,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             try:
                 summary, _ = replay_online(
                     bag, args.url, map_name, args.robot_id, args.api_key, args.rate, args.window, progress,
-                    color_format=args.color_format,
+                    color_format=args.color_format, occupancy=not args.no_occupancy,
                 )
             except ClientError as exc:
                 raise InputError(f"service at {args.url}: {exc}") from exc
@@ -234,7 +234,8 @@ def add_ros_commands(sub: Any) -> None:
                     help="online: how raw colour images travel to the server's detector: png (lossless, the "
                     "pixels an offline replay sees; default) or jpeg (quality 85, smaller, other pixels); "
                     "compressed images travel as recorded")
-    rp.add_argument("--no-occupancy", action="store_true", help="offline: skip the occupancy grid")
+    rp.add_argument("--no-occupancy", action="store_true",
+                    help="skip the occupancy grid (offline: map.yaml/.pgm; online: the grid stored as the map's)")
     rp.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
     _topic_args(rp)

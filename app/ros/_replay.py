@@ -182,10 +182,12 @@ COLOR_FORMATS = ("png", "jpeg")
 offline replay sees) or JPEG (quality 85, a third of the bytes, other pixels)."""
 
 
-def frame_messages(bag: RosBag, color_format: str = "png") -> Iterator[dict[str, Any]]:
+def frame_messages(
+    bag: RosBag, color_format: str = "png", grid: LogOddsGrid | None = None
+) -> Iterator[dict[str, Any]]:
     """The bag's posed frames as protocol ``frame`` messages (TF edges since the previous one sent;
     edge detections when the bag has them, else the colour for the server's detector, raw colour encoded as
-    ``color_format``)."""
+    ``color_format``). ``grid``: each posed frame's depth is also integrated into it, as the offline replay does."""
     if color_format not in COLOR_FORMATS:
         raise BagError(f"colour format {color_format!r} unknown; expected one of {', '.join(COLOR_FORMATS)}")
     carry: list[dict[str, Any]] = []
@@ -193,6 +195,8 @@ def frame_messages(bag: RosBag, color_format: str = "png") -> Iterator[dict[str,
         carry += [tf_fields(s.parent, s.child, s.stamp_ns, s.T) for s in f.tf]
         if f.T_map_camera is None:
             continue
+        if grid is not None:
+            grid.integrate(f.depth_m, bag.intrinsics, f.T_map_camera)
         yield protocol_frame(f, bag.depth_encoding, carry, color_format)
         carry = []
 
@@ -248,6 +252,29 @@ def ensure_server_map(url: str, name: str, api_key: str | None = None) -> dict[s
     return created
 
 
+def _upload_grid(url: str, map_name: str, grid: LogOddsGrid, api_key: str | None) -> str:
+    """Store ``grid`` as the map's occupancy grid (``POST /api/v1/maps/import``) unless the map has one already (an
+    imported SLAM map is kept); returns what happened, for the summary."""
+    import tempfile
+
+    from app.client import ClientError, rest
+
+    try:
+        if rest(url, "GET", f"/api/v1/maps/{map_name}", api_key).get("has_grid"):
+            return "kept the map's own grid"
+    except ClientError:
+        pass  # a robot key may not read maps: try the upload, which says why it is refused
+    occ = grid.to_occupancy_map()
+    with tempfile.TemporaryDirectory() as tmp:
+        y = occ.save(Path(tmp) / "map")
+        files = {"yaml": ("map.yaml", y.read_bytes()), "image": ("map.pgm", (Path(tmp) / "map.pgm").read_bytes())}
+    try:
+        rest(url, "POST", "/api/v1/maps/import", api_key, files=files, fields={"name": map_name})
+    except ClientError as exc:
+        return f"not stored ({exc}); store it with an admin key: semmap replay --offline, then semmap map import"
+    return f"stored, {occ.width}x{occ.height} cells at {occ.resolution} m"
+
+
 def replay_online(
     bag: RosBag,
     url: str,
@@ -258,10 +285,13 @@ def replay_online(
     window: int = 8,
     progress: Callable[[int], None] | None = None,
     color_format: str = "png",
+    occupancy: bool = True,
 ) -> tuple[ReplaySummary, list[dict[str, Any]]]:
     """Stream the bag to the service at ``rate`` x its recorded frame rate (None: as fast as a window
     of ``window`` unacknowledged frames allows); returns the summary and the server's landmarks. Raw colour
-    travels as ``color_format`` (:data:`COLOR_FORMATS`)."""
+    travels as ``color_format`` (:data:`COLOR_FORMATS`). ``occupancy``: the log-odds grid of the streamed depth (the
+    offline replay's) is built on the way and stored as the map's grid when the stream ends, if the map has none
+    yet (an admin key's right; with another key the summary says it was not stored)."""
     from app.client import RobotClient, rest, stream_frames
 
     if bag.plan.detections is None and bag.plan.color is None:
@@ -278,17 +308,20 @@ def replay_online(
 
     async def go() -> Any:
         async with RobotClient(url, robot_id, hello, api_key) as client:
-            messages = frame_messages(bag, color_format)
+            messages = frame_messages(bag, color_format, grid)
             return await stream_frames(client, messages, rate_hz=rate_hz, window=window, progress=progress)
 
+    grid = LogOddsGrid(GridConfig()) if occupancy else None
     stats = asyncio.run(go())
     _check_any_posed(bag)
+    stored = _upload_grid(url, map_name, grid, api_key) if grid is not None and grid.frames else None
     landmarks: list[dict[str, Any]] = rest(url, "GET", f"/api/v1/maps/{map_name}/landmarks", api_key)
     extra = {
         "sent": stats.sent,
         "accepted": stats.accepted,
         "dropped_by_server": stats.dropped,
         "rejected_by_server": stats.rejected,
+        **({"occupancy_grid": stored} if stored else {}),
     }
     summary = ReplaySummary(
         bag.stats.depth_images,

@@ -76,12 +76,26 @@ def _serve(tmp_path: Path, **extra: str) -> Iterator[str]:
 def test_online_replay_gives_the_offline_landmarks(ros_sequence: Path, tmp_path: Path, server: str) -> None:
     bag_path = write_sequence_bag(ros_sequence, tmp_path / "bag-mcap", BagSpec(storage="mcap", color="compressed"))
     with RosBag(bag_path) as bag:
-        offline = [landmark_record(lm) for lm in replay_offline(bag, occupancy=False).landmarks]
+        result = replay_offline(bag)
+    offline = [landmark_record(lm) for lm in result.landmarks]
     with RosBag(bag_path) as bag:
         summary, online = replay_online(bag, server, "ros-bag", rate=None, window=4)
     assert summary.frames_used == 60
     assert (summary.extra["sent"], summary.extra["accepted"], summary.extra["dropped_by_server"]) == (60, 60, 0)
     _same(online, offline)
+    # The server holds the offline replay's occupancy grid for the map, cell for cell.
+    assert summary.extra["occupancy_grid"].startswith("stored")
+    assert rest(server, "GET", "/api/v1/maps/ros-bag")["has_grid"] is True
+    for name in ("map.yaml", "map.pgm"):
+        with urllib.request.urlopen(server.replace("ws://", "http://") + f"/api/v1/maps/ros-bag/export/{name}") as r:
+            (tmp_path / "served" / name).parent.mkdir(exist_ok=True)
+            (tmp_path / "served" / name).write_bytes(r.read())
+    served = OccupancyMap.load(tmp_path / "served" / "map.yaml")
+    assert result.grid is not None
+    written = OccupancyMap.load(result.grid.save(tmp_path / "offline" / "map"))  # what --offline writes
+    assert served.data.shape == written.data.shape and (served.data == written.data).all()
+    assert served.origin == pytest.approx(written.origin) and served.resolution == written.resolution
+    assert written.counts()["occupied"] > 100
 
 
 @pytest.mark.parametrize("color_format", ["png", "jpeg"])
@@ -136,6 +150,7 @@ def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
     assert "replay [" in r.stderr and "ETA" in r.stderr  # the progress bar
     online = rest(server, "GET", "/api/v1/maps/floor-2/landmarks")
     _same(online, offline)
+    assert s["occupancy_grid"] == "kept the map's own grid"  # an imported map's grid is never replaced
     r = subprocess.run(
         [*run, "export", "ros", "--url", server, "--map", "floor-2", "--out", str(tmp_path / "exp")],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
