@@ -10,7 +10,7 @@ training images. ``--from-onnx FP32.onnx`` quantises an exported FP32 file again
 The weights use 7 of their 8 bits (onnxruntime's ``reduce_range``) unless ``--full-range``: onnxruntime's x86
 u8s8 convolution multiplies activation/weight byte pairs and adds each pair into a signed 16-bit lane
 (``vpmaddubsw``) on CPUs without VNNI (AVX2, pre-VNNI AVX-512), which saturates when both pairs are large
-(255 x 127 x 2 > 32767). Measured on an AVX2-only AMD EPYC here: the stage-6 MS-YOLO INT8 file with full-range
+(255 x 127 x 2 > 32767). Measured on an AVX2-only AMD EPYC: an 84-epoch MS-YOLO INT8 file with full-range
 weights scored mask mAP50 0.591 against its FP32 file's 0.696 (0.696 for both on the machine that exported it).
 With 7-bit weights a pair sums to at most 255 x 64 x 2 = 32640, which no kernel saturates: 0.687.
 
@@ -19,14 +19,14 @@ run) QDQ on every supported op was barely faster than FP32 (36.4 vs 37.1 ms; the
 Concat cost what int8 saves), convolutions only 24.7 ms, convolutions + the attention MatMuls 26.6 ms
 (an untrained checkpoint, training running beside it: ratios only). Adding ``Clip`` lets onnxruntime's quantiser
 drop each backbone ReLU6 into the range of its convolution's uint8 output (one Q/DQ pair fewer per convolution),
-and the stem (3 input channels) stays FP32. Session 14, stage 7, 2 threads, one run with training paused
+and the stem (3 input channels) stays FP32. A 94-epoch MS-YOLO, 2 threads, one run with training paused
 (``semmap model bench``, network median): convolutions only 16.1 ms, + Clip 14.0, + FP32 stem 13.3; mask mAP50
 (ultralytics / semmap's evaluator) 0.712 / 0.716, 0.724 / 0.721, 0.718 / 0.720; FP32 0.714 / 0.721.
 
 The box decoder (the head's DFL: a softmax over 16 bins and a fixed 1x1 convolution with weights 0..15) stays in
 FP32 by default (``DFL`` below; ``--int8-exclude`` with other patterns replaces it, ``--int8-exclude none``
 quantises it too): quantised, its weights 0..15 on a 7-bit grid become 0, 0.95, 1.90, 3.10, ... and its output
-is rounded to 1/17 of a bin, which moves box edges by up to ~2 px at stride 32. Measured on stage 7 (one run,
+is rounded to 1/17 of a bin, which moves box edges by up to ~2 px at stride 32. Measured on a 94-epoch MS-YOLO (one run,
 ultralytics' validator on out/dataset2's 300 val frames): mask mAP50 FP32 0.714, INT8 with the DFL quantised
 0.699, with the DFL in FP32 0.712; also keeping the head's last 1x1 convolutions and the mask prototypes in FP32
 gave 0.710, percentile calibration 0.725 (semmap's evaluator: 0.715 against min-max's 0.716, so min-max stays);

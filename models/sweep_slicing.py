@@ -5,9 +5,9 @@
 
 Runs the detector once without slicing, then once per ``GRIDxTILE/MAX_SIDE`` setting (``--settings``), on one
 dataset split, and prints mask AP50 overall and per object size, best first. Choose on buildings you do not
-report on (session 19 chose on ``semmap sim dataset --out out/dataset-tune --images 350 --val-fraction 0.86
---images-per-building 50 --first-seed 9000``: 301 frames of buildings 9001-9007) and report on the validation
-set. Needs only the runtime environment (no torch).
+report on (the shipped defaults were chosen on ``semmap sim dataset --out out/dataset-tune --images 350
+--val-fraction 0.86 --images-per-building 50 --first-seed 9000``: 301 frames of buildings 9001-9007) and report on
+the validation set. Needs only the runtime environment (no torch).
 """
 
 from __future__ import annotations

@@ -302,7 +302,7 @@ EXCLUSIVE_MIN_SCORE = 0.25
 EXCLUSIVE_CLASSES = ("rubbish_bin",)
 """The classes whose masks are exclusive: bins, which stand side by side in pairs. Doors and benches are long and
 detected in pieces (a jamb, half a bench) beside a detection of the whole: shared out, the whole would lose its
-middle to the pieces (session 12, simulated buildings 6-15: exclusive masks for every class lost two benches). For
+middle to the pieces (simulated buildings 6-15: exclusive masks for every class lost two benches). For
 extinguishers, hydrants and evacuation boxes it changed no landmark on 6-15 but cost mask AP50 on the validation
 frames (FP32: 0.675 -> 0.624, 0.723 -> 0.644, 0.671 -> 0.668; bins 0.640 either way)."""
 

@@ -18,8 +18,8 @@ to it: the tile's mask is the finer one, and it takes the higher of the two scor
 removes the copies that overlapping tiles found of one object, best score first.
 
 Measured on the 300 validation frames of ``out/dataset2`` (unseen buildings) with the shipped MS-YOLO, semmap's mask
-AP50 0.790 -> 0.834 (FP32), small objects 0.358 -> 0.532, at 5.5x the time per frame (the model card's "Measured",
-session 19; the defaults were chosen on 301 frames of other buildings with ``python -m models.sweep_slicing``).
+AP50 0.790 -> 0.834 (FP32), small objects 0.358 -> 0.532, at 5.5x the time per frame (the model card's "Metrics";
+the defaults were chosen on 301 frames of other buildings with ``python -m models.sweep_slicing``).
 """
 
 from __future__ import annotations

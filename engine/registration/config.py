@@ -103,15 +103,15 @@ _GATE = {"door": 1.2}
 # nothing), never on the reported buildings 1-5, whose error listing (chairs taken for benches) prompted it.
 # A door is a doorway's width: a door track whose points span less than 0.7 m waits for the rest of it, unless the
 # occupancy map shows a doorway at least that wide where it lies (a door seen as one jamb is as wide as its doorway;
-# a bin taken for a door is not). Chosen on buildings 6-15 (7-bit INT8 MS-YOLO with weak evidence and the session-10
-# thresholds: door F1 0.966 -> 0.974 at 0.65-0.8 m, the two door landmarks on bins gone, no true door lost; 0.5 m
-# changed nothing, 1.0 m lost a true door), never on 1-5. Session 7 (before doorways) found no gain at 0.4-0.8 m.
+# a bin taken for a door is not). Chosen on buildings 6-15 (7-bit INT8 MS-YOLO with weak evidence and thresholds
+# tuned with it: door F1 0.966 -> 0.974 at 0.65-0.8 m, the two door landmarks on bins gone, no true door lost; 0.5 m
+# changed nothing, 1.0 m lost a true door), never on 1-5. Without doorway placement 0.4-0.8 m gave no gain.
 _MIN_LENGTH = {"bench": 0.8, "door": 0.7}
 
 # Two objects side by side (``ClassPolicy.apart_m``, default 0: off). Bins stand in pairs; the detector's early masks
 # of a pair span both (tracing building 6: every mask held a fifth to a half of the neighbour), the first landmark
 # covers both, and the second bin's tracks joined it as duplicates. Chosen on simulated buildings 6-15 with the
-# detector's exclusive masks (session 12: bin F1 0.903 -> 0.921 at 0.2-0.35 m, nothing else changed; 6-19: 0.886 ->
+# detector's exclusive masks (bin F1 0.903 -> 0.921 at 0.2-0.35 m, nothing else changed; 6-19: 0.886 ->
 # 0.899 at 0.25-0.3 m), never on 1-5. Extinguishers stand in pairs too, but 0.2-0.25 m changed nothing on 6-19.
 _APART = {"rubbish_bin": 0.3}
 
@@ -177,7 +177,7 @@ class RegistrarConfig:
     the mean direction it was detected from (-1: from anywhere; a landmark with no detection direction, e.g.
     imported, counts misses from anywhere). A detector that misses an object seen from a side it was seldom
     detected from says little about whether the object is still there. Chosen on simulated buildings 6-10
-    (stage-6 MS-YOLO: F1 0.942 -> 0.950 at 0.7 and 0.87, 0.943 at 0.5; 3 doors fewer retired), never on the
+    (an 84-epoch MS-YOLO: F1 0.942 -> 0.950 at 0.7 and 0.87, 0.943 at 0.5; 3 doors fewer retired), never on the
     reported buildings 1-5. Limits: the mean of widely spread directions is a poor summary (an object passed
     along a corridor is seen from both ends), a histogram of bearings would be better; and the simulated
     buildings have no removed objects, so what this costs in retiring objects that are really gone was not
@@ -195,7 +195,7 @@ class RegistrarConfig:
     makes two landmarks in one place. When a landmark is seen, a landmark of another class whose footprint lies at
     least this much (intersection over the smaller) inside its own, whose height range overlaps its own by at least
     half the shorter one's, and which has at most 1/``class_conflict_ratio`` of its observations is retired.
-    Measured on simulated buildings 6-15 (7-bit INT8 MS-YOLO, session 11): F1 0.972 -> 0.973 (one false bin fewer)
+    Measured on simulated buildings 6-15 (7-bit INT8 MS-YOLO): F1 0.972 -> 0.973 (one false bin fewer)
     at overlap 0.7-0.9 with ratio 3; ratios 1-2 also retired true objects (0.968-0.971), 4-6 changed nothing; on 1-5
     0.8 / 3 changed nothing. Off by default: one object is thin evidence, and real buildings put different objects
     in one place (an extinguisher inside a hose cabinet), which the simulator does not."""
@@ -204,8 +204,8 @@ class RegistrarConfig:
     placed at a doorway, is that door's leaf swung open beside it (a panel a detector calls a door). It is never
     confirmed, and a door landmark that turns out to be one (mapped before its door) is retired. Needs the map's
     doorways (``Registrar(doorways=...)``). Where it came from: door landmarks 0.9 m long, their centres 0.93-0.95 m
-    from a true door's, just beyond a doorway's reach (buildings 12 and 1). Chosen on simulated buildings 6-19
-    (session 12): F1 0.963 -> 0.967 at 0.15-0.5 m (4 false doors fewer, no true door lost; 0.05: 0.966), never on
+    from a true door's, just beyond a doorway's reach (buildings 12 and 1). Chosen on simulated buildings 6-19:
+    F1 0.963 -> 0.967 at 0.15-0.5 m (4 false doors fewer, no true door lost; 0.05: 0.966), never on
     1-5. Limit: a real door at no doorway of the map (closed while it was mapped) within this of an open one is
     taken for its leaf."""
     class_conflict_ratio: float = 3.0
