@@ -548,7 +548,7 @@ def add_model_commands(sub: Any) -> None:
     pk = dsub.add_parser("pack", help="a shrunk copy (images at the training size) to carry to another machine",
                          description="Copy a valid dataset with its images shrunk to --imgsz on the long side (the "
                          "size the trainer letterboxes them to anyway) and re-encoded as JPEG; labels unchanged; "
-                         "the new data.yaml resolves its splits beside itself. See models/gpu_train.sh.")
+                         "the new data.yaml resolves its splits beside itself. See models/train_gpu.sh.")
     pk.add_argument("src", help="dataset folder holding data.yaml")
     pk.add_argument("--out", required=True, help="new folder to write")
     pk.add_argument("--imgsz", type=int, default=320,

@@ -328,17 +328,20 @@ def test_tuned_confirmation_rules_from_metadata_reach_semmap_in_the_eval_harness
     assert cfg is not None and (cfg.policy("door").confirm_hits, cfg.policy("door").confirm_window) == (5, 8)
     assert cfg.policy("bench") == DEFAULT_POLICIES["bench"] and per_class_confirm({}) is None
     assert per_class_confirm({}, RegistrarConfig()) == RegistrarConfig()
-    # The same detections every frame: 9 of 9 confirms nothing in 6 frames, 1 of 1 confirms at once; --confirm
-    # (here a variant's rule) replaces the model's rules for every class.
+    # The same detections every frame: 9 of 9 confirms nothing in 6 frames, 1 of 1 confirms at once; --confirm (here a
+    # variant's rule) replaces the model's rules for every class. The dummy model's masks are anywhere in the image
+    # and the robot moves less than RegistrarConfig.min_baseline_m in 6 frames: the 3D rules are off here.
+    any_shape = (("", "min_baseline_m", 0.0), ("all", "max_bottom_m", 0.0), ("all", "min_top_m", 0.0))
+    own, rule = Variant(policy=any_shape), Variant(confirm=(2, 3), policy=any_shape)
     got = {}
     for name, path in [("strict", strict), ("loose", loose)]:
         cfg6 = EvalConfig(seeds=(1,), methods=("semmap",), detector=str(path), max_frames=6, workers=1, conf=0.5,
-                          variants=(Variant(confirm=(2, 3)),))
+                          variants=(own, rule))
         r = run_building(1, cfg6)
         got[name] = {k: v["overall"]["landmarks"] for k, v in r["methods"].items()}
         assert r["class_confirm"] == {c: f"{n}/{m}" for c, (n, m) in OnnxDetector(path).class_confirm.items()}
-    assert got["strict"]["semmap"] == 0 < got["loose"]["semmap"]
-    assert got["strict"]["semmap@2of3"] == got["loose"]["semmap@2of3"]
+    assert got["strict"][own.name] == 0 < got["loose"][own.name]
+    assert got["strict"][rule.name] == got["loose"][rule.name]
 
 
 def test_detect_split_gives_the_thresholded_detections_and_the_weak_ones_apart(tmp_path: Path) -> None:
