@@ -82,6 +82,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise InputError("replay needs exactly one of --url ws://HOST:PORT (online) or --offline --out DIR")
     if args.offline and not args.out:
         raise InputError("--offline needs --out DIR for landmarks.json and the map files")
+    if args.up != "z" and not args.offline:
+        raise InputError(f"--up {args.up} works offline; online, the server maps in --fixed-frame, which must be z-up")
     bag = _open_bag(args)
     with bag:
         map_name = args.map or Path(args.bag).stem
@@ -103,7 +105,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
             weak = Settings().detector_weak_conf  # SEMMAP_DETECTOR_WEAK_CONF, as the service
             result = replay_offline(
-                bag, detector, progress, occupancy=not args.no_occupancy, config=config, weak_conf=weak
+                bag, detector, progress, occupancy=not args.no_occupancy, config=config, weak_conf=weak, up=args.up
             )
             summary = result.summary
             paths = write_offline(result, args.out, map_name, bag)
@@ -234,6 +236,9 @@ def add_ros_commands(sub: Any) -> None:
                     help="online: how raw colour images travel to the server's detector: png (lossless, the "
                     "pixels an offline replay sees; default) or jpeg (quality 85, smaller, other pixels); "
                     "compressed images travel as recorded")
+    rp.add_argument("--up", choices=("z", "y", "-y"), default="z",
+                    help="offline: the --fixed-frame's up axis (default z, as ROS maps; y or -y for a vision-style "
+                    "world such as 7-Scenes'); a fixed frame that is not z-up is refused unless this says so")
     rp.add_argument("--no-occupancy", action="store_true",
                     help="skip the occupancy grid (offline: map.yaml/.pgm; online: the grid stored as the map's)")
     rp.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON")

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +85,42 @@ class OfflineResult:
     registrar: Registrar
 
 
+UP_AXES = ("z", "y", "-y")
+"""The fixed frame's up axis (``--up``): ROS map frames are z-up (REP-103); Open3D, 7-Scenes and other vision
+worlds are often y-up or (-y)-up."""
+UP_CHECK_FRAMES = 15
+"""Posed frames looked at before the up check (:func:`check_z_up`) decides."""
+
+
+def up_transform(up: str) -> F64:
+    """``T_map_fixed``: the rotation that turns the fixed frame's ``up`` axis into the map's z."""
+    if up not in UP_AXES:
+        raise BagError(f"--up {up!r} unknown; expected one of {', '.join(UP_AXES)}")
+    c = {"z": 0.0, "y": math.pi / 2, "-y": -math.pi / 2}[up]
+    T = np.eye(4)
+    T[1:3, 1:3] = [[math.cos(c), -math.sin(c)], [math.sin(c), math.cos(c)]]  # about x: y -> z for +90 degrees
+    return T
+
+
+def check_z_up(poses: list[F64], fixed_frame: str) -> None:
+    """Refuse a fixed frame that is not z-up. A robot's (or a hand-held) camera looks about level, so its image's
+    down axis (optical +y) points down the world's up axis; in a z-up map its z component is near -1 (-0.99 for a
+    camera pitched 8 degrees). Median above -0.5: the map would be a side view (points above the ceiling, no floor)."""
+    if not poses:
+        return
+    down = np.array([T[:3, 1] for T in poses])
+    z = float(np.median(down[:, 2]))
+    if z > -0.5:
+        axis = np.median(down, axis=0)
+        hint = "y" if axis[1] < -0.5 else "-y" if axis[1] > 0.5 else None
+        raise BagError(
+            f"the fixed frame {fixed_frame!r} is not z-up: the camera's image-down axis points along "
+            f"({axis[0]:+.2f}, {axis[1]:+.2f}, {axis[2]:+.2f}) in it, where a z-up map has (0, 0, -1); the map would "
+            f"be a side view. Pass --fixed-frame with a z-up frame (REP-103 map or odom)"
+            + (f", or --up {hint} (offline) if {fixed_frame!r} is {hint}-up" if hint else "")
+        )
+
+
 def _no_detections(bag: RosBag) -> BagError:
     return BagError(
         f"nothing to map: the bag has no edge-detections topic (/semmap/detections, std_msgs/String), no "
@@ -99,10 +136,13 @@ def replay_offline(
     occupancy: bool = True,
     config: RegistrarConfig | None = None,
     weak_conf: float = WEAK_CONF,
+    up: str = "z",
 ) -> OfflineResult:
     """Map every posed frame of ``bag`` in-process; ``occupancy`` also builds a log-odds grid; ``config``: the
     registrar's settings (None: the defaults); ``weak_conf``: a local ONNX detector's detections from this score
-    up to their class's threshold are weak evidence, as the server's (1: none)."""
+    up to their class's threshold are weak evidence, as the server's (1: none); ``up``: the fixed frame's up axis
+    (:data:`UP_AXES`): the map is that frame turned z-up. A fixed frame that is not z-up is refused
+    (:func:`check_z_up`) before anything is mapped."""
     landmarks = bag.plan.detections is not None or detector is not None
     if not landmarks and not occupancy:
         raise _no_detections(bag)
@@ -113,7 +153,8 @@ def replay_offline(
     grid = LogOddsGrid(GridConfig()) if occupancy else None
     poses: list[tuple[int, F64]] = []
     extra_drops: dict[str, int] = {}
-    for k, f in enumerate(bag.frames()):
+    T_map_fixed = up_transform(up)
+    for k, f in enumerate(_checked_up(bag, T_map_fixed)):
         if progress is not None:
             progress(k + 1)
         if f.T_map_camera is None:
@@ -150,6 +191,29 @@ def _check_any_posed(bag: RosBag) -> None:
             f"{bag.camera_frame!r} never covers their stamps (dropped: {st.dropped}); "
             f"frames found: {bag.frames_found()}"
         )
+
+
+def _checked_up(bag: RosBag, T_map_fixed: F64) -> Iterator[BagFrame]:
+    """The bag's frames posed in the map (``T_map_fixed`` applied), held back until :data:`UP_CHECK_FRAMES` posed
+    ones show that the map is z-up (:func:`check_z_up`)."""
+    held: list[BagFrame] = []
+    checked = False
+    for f in bag.frames():
+        if f.T_map_camera is not None:
+            f = replace(f, T_map_camera=T_map_fixed @ f.T_map_camera)
+        if checked:
+            yield f
+            continue
+        held.append(f)
+        posed = [h.T_map_camera for h in held if h.T_map_camera is not None]
+        if len(posed) >= UP_CHECK_FRAMES:
+            check_z_up(posed, bag.fixed_frame)
+            checked = True
+            yield from held
+            held = []
+    if not checked:
+        check_z_up([h.T_map_camera for h in held if h.T_map_camera is not None], bag.fixed_frame)
+        yield from held
 
 
 def write_offline(result: OfflineResult, out_dir: str | Path, map_name: str, bag: RosBag) -> list[Path]:
@@ -191,7 +255,7 @@ def frame_messages(
     if color_format not in COLOR_FORMATS:
         raise BagError(f"colour format {color_format!r} unknown; expected one of {', '.join(COLOR_FORMATS)}")
     carry: list[dict[str, Any]] = []
-    for f in bag.frames():
+    for f in _checked_up(bag, np.eye(4)):  # the server maps in the fixed frame as it is: it must be z-up
         carry += [tf_fields(s.parent, s.child, s.stamp_ns, s.T) for s in f.tf]
         if f.T_map_camera is None:
             continue

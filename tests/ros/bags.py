@@ -44,6 +44,8 @@ class BagSpec:
     static_chain: bool = False
     """/tf_static as base_link -> camera_link -> optical frame instead of one edge."""
     map_frame: str = "map"
+    world_up: str = "z"
+    """The fixed frame's up axis: "y" or "-y" record the patrol in a vision-style world (the map turned on its side)."""
     frames: int | None = None
 
 
@@ -114,8 +116,11 @@ def write_sequence_bag(sequence: Path, out: Path, spec: BagSpec = BagSpec()) -> 
                     (s0 + spec.tf_offset_ns, interpolate_transform(m0, m1, alpha), interpolate_transform(o0, o1, alpha))
                 )
             samples = shifted
+        from app.ros._replay import up_transform
+
+        T_world_map = np.linalg.inv(up_transform(spec.world_up))
         for s, T_map_odom, T_odom_base in samples:
-            tfs = [_tf(spec.map_frame, "odom", s, T_map_odom), _tf("odom", "base_link", s, T_odom_base)]
+            tfs = [_tf(spec.map_frame, "odom", s, T_world_map @ T_map_odom), _tf("odom", "base_link", s, T_odom_base)]
             msgs.append(("/tf", "tf2_msgs/msg/TFMessage", {"transforms": tfs}, s))
     for f in frames:
         st, t_rec = f.stamp_ns, f.stamp_ns + spec.image_delay_ns

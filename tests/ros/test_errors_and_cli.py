@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -111,3 +113,28 @@ def test_cli_errors_are_one_line_with_exit_code_2(ros_sequence: Path, tmp_path: 
     if importlib.util.find_spec("rclpy") is None:  # true here and in CI: nothing ROS 2 is installed
         r = _semmap("ros2", "bridge", "--url", "ws://127.0.0.1:1", "--map", "m")
         assert r.returncode == 2 and "needs rclpy" in r.stderr
+
+
+def test_a_fixed_frame_that_is_not_z_up_is_refused_and_up_maps_it(ros_sequence: Path, tmp_path: Path) -> None:
+    """The patrol recorded in a y-up world (the map on its side, as 7-Scenes' world is): refused, naming the fix,
+    online and offline, with nothing written; with --up y the map equals the z-up recording's."""
+    from app.ros import replay_offline
+
+    spec = BagSpec(detections=True, frames=30)
+    upright = write_sequence_bag(ros_sequence, tmp_path / "z", spec)
+    sideways = write_sequence_bag(ros_sequence, tmp_path / "y", replace(spec, world_up="y"))
+    with RosBag(sideways) as b, pytest.raises(BagError, match=r"'map' is not z-up.*--up y"):
+        replay_offline(b)
+    out = subprocess.run(
+        [sys.executable, "-m", "app.cli", "replay", str(sideways), "--offline", "--out", str(tmp_path / "o")],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 2 and "not z-up" in out.stderr and not (tmp_path / "o" / "map.yaml").exists()
+    with RosBag(upright) as b:
+        want = replay_offline(b)
+    with RosBag(sideways) as b:
+        got = replay_offline(b, up="y")
+    assert [lm.class_name for lm in got.landmarks] == [lm.class_name for lm in want.landmarks]
+    for a, w in zip(got.landmarks, want.landmarks, strict=True):
+        assert math.dist(a.position, w.position) < 1e-6
+    assert got.grid is not None and want.grid is not None and (got.grid.data == want.grid.data).all()
