@@ -69,6 +69,7 @@ larger than the size limit (1009, refused before it is read), a bad or missing A
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -185,6 +186,14 @@ def transform_fields(T: NDArray[np.float64]) -> dict[str, list[float]]:
 
 
 # ------------------------------------------------------------------ hello
+def _is_json(value: Any) -> bool:
+    try:
+        json.dumps(value, allow_nan=False)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 @dataclass(frozen=True)
 class Hello:
     map_name: str
@@ -208,9 +217,11 @@ def parse_hello(msg: Mapping[str, Any], limits: Limits = DEFAULT_LIMITS) -> Hell
     info = msg.get("camera_info")
     if not isinstance(info, Mapping):
         raise ProtocolError("bad_hello", "hello.camera_info must be a map of sensor_msgs/CameraInfo fields")
+    if not all(isinstance(key, str) for key in info):
+        raise ProtocolError("bad_camera_info", "hello.camera_info: field names must be strings")
     try:
         K = CameraIntrinsics.from_camera_info(info)
-    except SemmapError as exc:
+    except (SemmapError, OverflowError) as exc:  # OverflowError: an infinite width or height
         raise ProtocolError("bad_camera_info", f"hello.camera_info: {exc}") from exc
     if K.width > limits.max_width or K.height > limits.max_height:
         raise ProtocolError(
@@ -229,9 +240,16 @@ def parse_hello(msg: Mapping[str, Any], limits: Limits = DEFAULT_LIMITS) -> Hell
         frames[key] = value
     T = _transform(msg.get("T_base_camera"), "hello.T_base_camera")
     session_id = msg.get("session_id")
-    if session_id is not None and (not isinstance(session_id, int) or isinstance(session_id, bool) or session_id < 1):
-        raise ProtocolError("bad_hello", f"hello.session_id must be a positive integer, got {session_id!r}")
-    raw = {k: v for k, v in msg.items() if isinstance(v, str | int | float | list | dict) and k != "camera_info"}
+    if session_id is not None and (
+        not isinstance(session_id, int) or isinstance(session_id, bool) or not 1 <= session_id < MAX_INT64
+    ):
+        raise ProtocolError("bad_hello", f"hello.session_id must be an integer in [1, 2^63), got {session_id!r}")
+    # The session keeps the hello as JSON: fields JSON cannot hold (bytes, NaN, a non-string key) are left out.
+    raw = {
+        k: v
+        for k, v in msg.items()
+        if isinstance(k, str) and k != "camera_info" and isinstance(v, str | int | float | list | dict) and _is_json(v)
+    }
     raw["camera_info"] = K.to_camera_info()
     return Hello(
         name.strip(),

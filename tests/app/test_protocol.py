@@ -144,6 +144,54 @@ def test_bad_hellos() -> None:
         _hello(T_base_camera={"translation": [0, 0, 0], "rotation": [0, 0, 0, 3]})
 
 
+def _camera_info(**kw: object) -> dict[object, object]:
+    info: dict[object, object] = dict(hello_message("floor", K, T_BC)["camera_info"])
+    info.update(kw)
+    return info
+
+
+@pytest.mark.parametrize(
+    "info, text",
+    [
+        ({**{k: v for k, v in _camera_info().items() if k != "k"}, b"k": [1.0] * 9}, "field names must be strings"),
+        ({**_camera_info(k=3), 1: 2}, "field names must be strings"),
+        (_camera_info(width=math.inf), "cannot convert float infinity to integer"),
+        (_camera_info(height=-math.inf), "cannot convert float infinity to integer"),
+    ],
+)
+def test_camera_info_that_broke_the_server_is_a_bad_camera_info(info: dict[object, object], text: str) -> None:
+    """Found by tests/app/test_ws_fuzz.py: a non-string key in camera_info (the engine's error message sorts
+    the keys) and an infinite width or height (int(inf)) were internal errors."""
+    with pytest.raises(ProtocolError, match=text) as exc:
+        _hello(camera_info=info)
+    assert exc.value.code == "bad_camera_info"
+
+
+@pytest.mark.parametrize("session_id", [2**63, 2**64 - 1, 0, -(2**63)])
+def test_session_ids_beyond_the_database_are_a_bad_hello(session_id: int) -> None:
+    """Found by the fuzz test: a session_id >= 2^63 reached SQLite, which cannot bind it (an internal error)."""
+    with pytest.raises(ProtocolError, match=r"session_id must be an integer in \[1, 2\^63\)") as exc:
+        _hello(session_id=session_id)
+    assert exc.value.code == "bad_hello"
+    assert _hello(session_id=2**63 - 1).session_id == 2**63 - 1  # type: ignore[attr-defined]
+
+
+def test_hello_fields_json_cannot_hold_are_not_kept_with_the_session() -> None:
+    """Found by the fuzz test: a hello field with bytes in it (client=[b"..."], a bytes key) made the session's
+    JSON column fail (an internal error). The hello is taken; such fields are left out of ``raw``."""
+    import json
+
+    hello = _hello(client=[b"\x00"], extra={b"k": b"v"}, nan=[math.nan], ok={"a": [1, 2]}, **{"odd": {1: 2}})
+    raw = hello.raw  # type: ignore[attr-defined]
+    assert "client" not in raw and "extra" not in raw and "nan" not in raw
+    assert raw["ok"] == {"a": [1, 2]} and raw["odd"] == {1: 2}
+    json.dumps(raw, allow_nan=False)
+    assert hello.client == "[b'\\x00']"  # type: ignore[attr-defined]
+    keyed = parse_hello(unpack(pack({**hello_message("floor", K, T_BC), b"junk": 1, 7: "seven"})))
+    assert b"junk" not in keyed.raw and 7 not in keyed.raw
+    json.dumps(keyed.raw, allow_nan=False)
+
+
 @pytest.mark.parametrize("fmt", ["raw+zstd", "raw+lz4"])
 def test_decompression_bomb_is_refused_without_expanding(fmt: str) -> None:
     import tracemalloc
