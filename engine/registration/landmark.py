@@ -134,6 +134,7 @@ class Track:
         "first_seen_ns",
         "footprint",
         "gate_fp",
+        "held",
         "hits",
         "keys",
         "label",
@@ -189,6 +190,9 @@ class Track:
         self.gate_fp = self.footprint
         self.label: str | None = None
         self.pinned = False
+        self.held = False
+        """The confirmation rule (N of M) was met, but a 3D rule held the track back: it lives longer, to be seen
+        from another standpoint or in full (``Registrar`` keeps it ``HELD_WINDOWS`` windows)."""
         self.view_first: tuple[float, float, float, float] | None = None
         """The first observation's camera x, y and unit direction to the object (for ``spread``)."""
         self.spread = (0.0, 1.0)

@@ -39,6 +39,10 @@ from engine.transforms import F64, as_transform, invert_transform
 
 STATE_VERSION = 1
 _GATED = 1e6
+HELD_WINDOWS = 4
+"""A tentative track that met its confirmation rule but was held back by a 3D rule (``Registrar._plausible``)
+expires only after this many of its class's windows without a sighting: a robot needs a few seconds to see an
+object from a second standpoint, and a track that expired would start again from one."""
 STALE_WINDOWS = 4
 """A tentative track not hit in ``STALE_WINDOWS * confirm_window`` frames per source streaming (all sources
 counted) expires even if the source that saw it went silent."""
@@ -239,16 +243,25 @@ class Registrar:
         if cfg.door_leaf_gap_m > 0 and self.doorways is not None:
             events += self._door_leaves(seen, stamp_ns, frame)
 
-        for obs in weak:  # sparse confirmation: a weakly seen tentative track lives on
-            if cfg.policy(obs.class_name).confirm_total:
+        standpoints = cfg.min_baseline_m > 0
+        for obs in weak:
+            # Sparse confirmation: a weakly seen tentative track lives on. A weak sighting is also a standpoint the
+            # object was seen from (``min_baseline_m``).
+            sparse = cfg.policy(obs.class_name).confirm_total > 0
+            if sparse or standpoints:
                 for t in self._weakly_seen(obs, LandmarkState.TENTATIVE):
-                    t.last_weak[source] = mine
-                    t.last_global = frame
+                    if standpoints:
+                        t.note_viewpoint(obs)
+                    if sparse:
+                        t.last_weak[source] = mine
+                        t.last_global = frame
         alive: list[Track] = []
         stale = STALE_WINDOWS * len(clocks)
         for track in self._tracks:
             if track.state is LandmarkState.TENTATIVE:
                 window = cfg.policy(track.class_name).confirm_window
+                if track.held:
+                    window *= HELD_WINDOWS
                 if track.idle(clocks) >= window or frame - track.last_global >= stale * window:
                     self.stats["tracks_expired"] += 1
                     continue
@@ -312,6 +325,7 @@ class Registrar:
                 rule = "held_one_standpoint"
         if rule:
             self.stats[rule] = self.stats.get(rule, 0) + 1
+            track.held = True
             return False
         return True
 

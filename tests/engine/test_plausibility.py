@@ -41,7 +41,7 @@ def test_an_object_seen_from_one_standpoint_only_is_never_confirmed() -> None:
     events = _drive(walking, world, _passing())
     assert [lm.class_name for lm in walking.landmarks()] == ["rubbish_bin"]
     (created,) = [e for e in events if e.kind is EventKind.CREATED]
-    assert created.landmark.n_observations == 6  # confirmed once 0.5 m apart, not before
+    assert created.landmark.n_observations == 4  # confirmed once 0.3 m apart (min_baseline_m), not before
     allowed = Registrar(RegistrarConfig(min_baseline_m=0.0))  # the rule off: 3 of 5 frames, as before
     _drive(allowed, world, [camera_pose(0.0, 0.0, 0.0)] * 3)
     assert len(allowed.landmarks()) == 1
