@@ -228,6 +228,8 @@ class Keys:
         if row is None or row.revoked_at is not None:
             return None  # misses are not cached: junk keys must not grow memory
         p = Principal(row.role, row.name, row.robot_id, row.map_id)
+        if self._mode == LOCKED:  # a key made on the database while locked: the mode changes now, and is logged now
+            self._refresh(force=True)
         if len(self._cache) >= 1024:
             self._cache.clear()
         self._cache[digest] = (now, p)
