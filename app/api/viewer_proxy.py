@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import http.client
 import secrets
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -33,6 +35,8 @@ router = APIRouter()
 COOKIE = "semmap_viewer"
 TOKEN_TTL_S = 12 * 3600.0
 MAX_TOKENS = 4096
+WATCH_S = 5.0
+"""How often an open 3D-view websocket checks that its token (and key) is still good."""
 
 
 @dataclass(frozen=True)
@@ -46,15 +50,23 @@ class ViewerTokens:
 
     def __init__(self) -> None:
         self._tokens: dict[str, _Token] = {}
+        self._by_key: dict[str | None, str] = {}
+        """One live token per key: a key that asks again gets the same one, so no key can crowd others out."""
 
     def issue(self, key_hash: str | None) -> str:
         now = time.monotonic()
+        mine = self._by_key.get(key_hash)
+        if mine is not None and mine in self._tokens and self._tokens[mine].expires > now + TOKEN_TTL_S / 2:
+            return mine
         if len(self._tokens) >= MAX_TOKENS:
             self._tokens = {t: v for t, v in self._tokens.items() if v.expires > now}
-            while len(self._tokens) >= MAX_TOKENS:
-                self._tokens.pop(next(iter(self._tokens)))
+            self._by_key = {k: t for k, t in self._by_key.items() if t in self._tokens}
+            while len(self._tokens) >= MAX_TOKENS:  # as many live keys as tokens: the oldest token goes
+                gone = next(iter(self._tokens))
+                self._by_key.pop(self._tokens.pop(gone).key_hash, None)
         token = secrets.token_urlsafe(24)
         self._tokens[token] = _Token(key_hash, now + TOKEN_TTL_S)
+        self._by_key[key_hash] = token
         return token
 
     def check(self, svc: Service, token: str | None) -> bool:
@@ -109,12 +121,14 @@ async def viewer_http(request: Request, path: str = "") -> Response:
     host, port = up
 
     def fetch() -> tuple[int, bytes, str]:
-        url = f"http://{host}:{port}/{path}"
+        url = f"http://{host}:{port}/{urllib.parse.quote(path)}"
         try:
             with urllib.request.urlopen(url, timeout=30) as r:
                 return r.status, r.read(), r.headers.get("Content-Type", "application/octet-stream")
         except urllib.error.HTTPError as exc:
             return exc.code, exc.read(), exc.headers.get("Content-Type", "text/plain")
+        except (urllib.error.URLError, ValueError, http.client.HTTPException, OSError) as exc:
+            return 502, f"the 3D view is not answering: {exc.__class__.__name__}\n".encode(), "text/plain"
 
     status, body, ctype = await run_in_threadpool(fetch)
     out = Response(body, status_code=status, media_type=ctype, headers={"Cache-Control": "no-store"})
@@ -158,13 +172,24 @@ async def viewer_ws(ws: WebSocket) -> None:
             data = msg.get("bytes")
             await upstream.send(data if data is not None else msg.get("text") or "")
 
-    tasks = [asyncio.create_task(down()), asyncio.create_task(up_())]
+    tokens = _tokens(svc)
+    token = ws.query_params.get("token") or ws.cookies.get(COOKIE)
+
+    async def watch() -> None:  # a revoked key or an expired token ends an open view too
+        while tokens.check(svc, token):
+            await asyncio.sleep(WATCH_S)
+
+    watcher = asyncio.create_task(watch())
+    tasks = [asyncio.create_task(down()), asyncio.create_task(up_()), watcher]
+    code = 1000
     try:
         await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        if watcher.done() and not watcher.cancelled() and watcher.exception() is None:
+            code = 4401  # the token or its key is no longer good
     finally:
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         await upstream.close()
         with contextlib.suppress(RuntimeError):  # already closed
-            await ws.close()
+            await ws.close(code=code, reason="the key behind this view was revoked" if code == 4401 else "")

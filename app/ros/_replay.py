@@ -326,8 +326,10 @@ def _upload_grid(url: str, map_name: str, grid: LogOddsGrid, api_key: str | None
     try:
         if rest(url, "GET", f"/api/v1/maps/{map_name}", api_key).get("has_grid"):
             return "kept the map's own grid"
-    except ClientError:
-        pass  # a robot key may not read maps: try the upload, which says why it is refused
+    except ClientError as exc:
+        if exc.status not in (401, 403):
+            return f"not stored: could not check the map's own grid ({exc})"
+        # a robot key may not read maps: try the upload, which says why it is refused
     occ = grid.to_occupancy_map()
     with tempfile.TemporaryDirectory() as tmp:
         y = occ.save(Path(tmp) / "map")

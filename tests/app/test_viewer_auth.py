@@ -77,6 +77,8 @@ def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path:
     assert status == 200 and b"<html" in body.lower() and set_cookie and "HttpOnly" in set_cookie
     cookie = set_cookie.split(";")[0]
     assert isinstance(asyncio.run(_first_message(ws_url, cookie)), bytes)  # viser's scene, through the proxy
+    for odd in ("/viewer/a%20b", "/viewer/%C3%A9", "/viewer/..%2F..%2Fetc"):  # odd paths are refused, never a 500
+        assert _get(server.http + odd, cookie)[0] in (400, 404, 502), odd
 
     # A key limited to one map cannot open a view of every map.
     rest(server.http, "POST", "/api/v1/maps", admin, body={"name": "lobby"})
@@ -84,9 +86,23 @@ def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path:
     with pytest.raises(ClientError, match="403"):
         rest(server.http, "GET", "/api/v1/viewer", scoped["key"])
 
-    # Revoke the key: its token opens nothing any more.
+    # Revoke the key: its token opens nothing any more, and a view open at that moment is closed.
     mine = next(k for k in rest(server.http, "GET", "/api/v1/keys", admin) if k["name"] == "ops")
     other = rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "ops2", "role": "admin"})["key"]
-    rest(server.http, "DELETE", f"/api/v1/keys/{mine['id']}", other)
+
+    async def open_view_outlives() -> int | None:
+        async with websockets.connect(
+            ws_url, subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            additional_headers={"Cookie": cookie}, open_timeout=30,
+        ) as ws:  # fmt: skip
+            await ws.recv()
+            rest(server.http, "DELETE", f"/api/v1/keys/{mine['id']}", other)
+            try:
+                while True:
+                    await asyncio.wait_for(ws.recv(), timeout=120)
+            except websockets.ConnectionClosed as exc:
+                return exc.rcvd.code if exc.rcvd else None
+
+    assert asyncio.run(open_view_outlives()) == 4401
     _wait_for("the revoked key's token to be refused", lambda: _get(server.http + "/viewer/", cookie)[0] == 401)
     assert _refused_ws(ws_url, cookie)
