@@ -220,6 +220,10 @@ class RegistrarConfig:
     short stretch of the patrol); the five real Redwood frames replayed six times, every detection from score 0.3:
     3 false landmarks with the height rules alone, none at 0.3 m. 0.3 m was chosen between those two values on
     buildings 1-5 themselves, not on buildings kept apart for tuning."""
+    merge_confirmed: bool = True
+    """Two confirmed landmarks of one class that come to overlap (``merge_overlap``) when one is seen are one object:
+    the younger is fused into the older. Two robots seeing one hydrant cabinet from its two sides at once confirmed
+    two partial footprints 0.15 m apart (simulated building 5, two robots)."""
     min_bearing_deg: float = 15.0
     """See ``min_baseline_m``."""
 

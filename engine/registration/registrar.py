@@ -238,6 +238,8 @@ class Registrar:
         if apart and started:  # the new tracks' pairs (a new track confirmed at once was checked without them)
             self._note_apart(sightings + started, len(sightings))
 
+        if cfg.merge_confirmed:
+            events += self._merge_confirmed(seen, stamp_ns, frame)
         if cfg.class_conflict_overlap > 0:
             events += self._class_conflicts(seen, stamp_ns, frame)
         if cfg.door_leaf_gap_m > 0 and self.doorways is not None:
@@ -307,6 +309,32 @@ class Registrar:
             return True
         place = self._doorway(track)
         return place is not None and place.length >= min_length_m
+
+    def _merge_confirmed(self, seen: Sequence[Track], stamp_ns: int, frame: int) -> list[LandmarkEvent]:
+        """Two landmarks of one class that a sighting shows to be one object (``RegistrarConfig.merge_confirmed``):
+        the younger is fused into the older when their footprints overlap as a track joining a landmark must
+        (``merge_overlap``), unless they were seen apart or an operator verified the younger. Two robots that start
+        tracks on two sides of one object confirm two partial footprints; later sightings make them overlap."""
+        events: list[LandmarkEvent] = []
+        for track in seen:
+            if track.state is not LandmarkState.CONFIRMED:
+                continue
+            mine = self._merge_fp(track)
+            for other in list(self._tracks):
+                if other is track or other.state is not LandmarkState.CONFIRMED or other.class_name != track.class_name:
+                    continue
+                ofp = self._merge_fp(other)
+                if math.hypot(mine.cx - ofp.cx, mine.cy - ofp.cy) > (mine.length + ofp.length) / 2:
+                    continue
+                if self._seen_apart(track, other) or mine.io_min(ofp) < self.config.merge_overlap:
+                    continue
+                keep, gone = (track, other) if track.landmark_id < other.landmark_id else (other, track)
+                if gone.pinned:
+                    continue
+                events += self.merge(keep.landmark_id, gone.landmark_id, stamp_ns)
+                if gone is track:
+                    break
+        return events
 
     def _plausible(self, track: Track, pol: ClassPolicy) -> bool:
         """The 3D rules a detector's appearance cannot fake, checked before a track is confirmed (each failure counted

@@ -171,3 +171,29 @@ def test_interleaved_building_frames_agree_with_the_sequential_run() -> None:
     assert len(seq.landmarks()) >= 3
     assert len(tog.landmarks()) == len(seq.landmarks())
     assert _same(tog.landmarks(), seq.landmarks(), 0.1)
+
+
+def test_two_landmarks_that_come_to_overlap_are_merged() -> None:
+    """Two robots saw one bin from two sides at once and confirmed a partial footprint each; a later sighting of the
+    whole bin shows them to be one object: the younger joins the older (off: both stay)."""
+    from dataclasses import replace as _replace
+
+    from engine import RegistrarConfig, observation_from_points
+
+    rng = np.random.default_rng(3)
+
+    def bin_points(x0: float, x1: float) -> np.ndarray:
+        n = 120
+        return np.column_stack([rng.uniform(x0, x1, n), rng.uniform(-0.15, 0.15, n), rng.uniform(0.0, 0.7, n)])
+
+    regs = {on: Registrar(_replace(RegistrarConfig(), merge_confirmed=on)) for on in (True, False)}
+    for reg in regs.values():
+        for k in range(3):
+            reg.step(k, [observation_from_points("rubbish_bin", bin_points(-0.5, -0.3), k)], source="robot1")
+            reg.step(k, [observation_from_points("rubbish_bin", bin_points(0.0, 0.2), k)], source="robot2")
+        assert len(reg.landmarks()) == 2
+        for k in range(3, 6):
+            reg.step(k, [observation_from_points("rubbish_bin", bin_points(-0.5, 0.2), k)], source="robot1")
+    (merged,) = regs[True].landmarks()
+    assert merged.id == 1 and merged.footprint.length > 0.6
+    assert len(regs[False].landmarks()) == 2
