@@ -69,8 +69,7 @@ def check_ports(settings: Any) -> None:
 
     wanted = [(settings.host, settings.port, "--port / SEMMAP_PORT")]
     if settings.viewer:  # where Service.start_viewer binds it
-        host = settings.viewer_host or "127.0.0.1"
-        wanted.append((host, settings.viewer_port, "SEMMAP_VIEWER_PORT, or SEMMAP_VIEWER=0"))
+        wanted.append((settings.viewer_bind_host(), settings.viewer_port, "SEMMAP_VIEWER_PORT, or SEMMAP_VIEWER=0"))
     for host, port, how in wanted:
         if port and _port_in_use(host, port):
             raise SystemExit(

@@ -20,6 +20,7 @@ from app.api.common import ApiError
 from app.api.rest import VERSION
 from app.api.rest import router as rest_router
 from app.api.stream import router as stream_router
+from app.api.viewer_proxy import ViewerTokens
 from app.api.viewer_proxy import router as viewer_router
 from app.auth import is_loopback
 from app.service import Service
@@ -118,6 +119,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     app.include_router(rest_router)
     app.include_router(stream_router)
     app.include_router(viewer_router)
+    app.state.viewer_tokens = ViewerTokens()
 
     @app.get("/metrics", include_in_schema=False)
     def metrics(request: Request) -> Response:

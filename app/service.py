@@ -683,7 +683,7 @@ class Service:
 
             # viser has no authentication: it listens on loopback only, and the app serves it under /viewer/
             # behind the keys (app.api.viewer_proxy). SEMMAP_VIEWER_HOST exposes its own port anyway.
-            host = self.settings.viewer_host or "127.0.0.1"
+            host = self.settings.viewer_bind_host()
             if not is_loopback(host):
                 log.warning("the 3D view's own port %s:%d has no authentication (SEMMAP_VIEWER_HOST)", host,
                             self.settings.viewer_port)  # fmt: skip

@@ -123,6 +123,10 @@ class Settings(BaseSettings):
         Slicing.parse(v)  # InputError is a ValueError: pydantic reports it against the field
         return v
 
+    def viewer_bind_host(self) -> str:
+        """Where viser's own port listens: ``viewer_host``, else loopback (the app serves it under /viewer/)."""
+        return self.viewer_host or "127.0.0.1"
+
     def sqlite_path(self) -> Path | None:
         prefix = "sqlite:///"
         if self.database_url.startswith(prefix) and self.database_url != "sqlite:///:memory:":

@@ -165,7 +165,7 @@ def viewer(request: Request, svc: Service = Depends(get_service), p: Principal =
     if not may_open(p):
         raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
     key = api_key_of(request.headers, request.query_params)
-    token = issue_token(svc, None if svc.keys.dev_mode or not key else hash_key(key))
+    token = issue_token(request, None if svc.keys.dev_mode or not key else hash_key(key))
     return ViewerOut(enabled=True, url=f"/viewer/?token={token}", port=v.port)
 
 

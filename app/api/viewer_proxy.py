@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
+from starlette.requests import HTTPConnection
 
 from app.auth import Principal
 
@@ -85,15 +86,14 @@ def may_open(p: Principal) -> bool:
     return p.can("read") and (p.map_id is None or p.role == "admin")
 
 
-def _tokens(svc: Service) -> ViewerTokens:
-    tokens = getattr(svc, "viewer_tokens", None)
-    if tokens is None:
-        tokens = svc.viewer_tokens = ViewerTokens()  # type: ignore[attr-defined]
+def _tokens(conn: HTTPConnection) -> ViewerTokens:
+    """The app's tokens (``create_app`` puts one :class:`ViewerTokens` in ``app.state``)."""
+    tokens: ViewerTokens = conn.app.state.viewer_tokens
     return tokens
 
 
-def issue_token(svc: Service, key_hash: str | None) -> str:
-    return _tokens(svc).issue(key_hash)
+def issue_token(conn: HTTPConnection, key_hash: str | None) -> str:
+    return _tokens(conn).issue(key_hash)
 
 
 def _upstream(svc: Service) -> tuple[str, int] | None:
@@ -113,7 +113,7 @@ async def viewer_http(request: Request, path: str = "") -> Response:
     if up is None:
         return _refused(404, "the 3D view is off on this service (SEMMAP_VIEWER=0)")
     token = request.query_params.get("token")
-    tokens = _tokens(svc)
+    tokens = _tokens(request)
     if not tokens.check(svc, token or request.cookies.get(COOKIE)):
         return _refused(401, "open the 3D view from the dashboard (its link carries a token for your key)")
     if request.url.path == "/viewer":  # the client's websocket URL is the page's without the slash
@@ -143,7 +143,7 @@ async def viewer_ws(ws: WebSocket) -> None:
 
     svc: Service = ws.app.state.service
     up = _upstream(svc)
-    if up is None or not _tokens(svc).check(svc, ws.query_params.get("token") or ws.cookies.get(COOKIE)):
+    if up is None or not _tokens(ws).check(svc, ws.query_params.get("token") or ws.cookies.get(COOKIE)):
         await ws.close(code=4401, reason="open the 3D view from the dashboard")
         return
     host, port = up
@@ -172,7 +172,7 @@ async def viewer_ws(ws: WebSocket) -> None:
             data = msg.get("bytes")
             await upstream.send(data if data is not None else msg.get("text") or "")
 
-    tokens = _tokens(svc)
+    tokens = _tokens(ws)
     token = ws.query_params.get("token") or ws.cookies.get(COOKIE)
 
     async def watch() -> None:  # a revoked key or an expired token ends an open view too
