@@ -352,7 +352,7 @@ class Registrar:
             if far < cfg.min_baseline_m and cos > math.cos(math.radians(cfg.min_bearing_deg)):
                 rule = "held_one_standpoint"
         if rule:
-            self.stats[rule] = self.stats.get(rule, 0) + 1
+            self.stats[rule] += 1
             track.held = True
             return False
         return True
