@@ -3,14 +3,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, settings
 
 FIXTURES = Path(__file__).resolve().parent.parent.parent / "shared" / "fixtures"
 
 # Property tests judge results, never speed: no per-example deadline and no "too slow" health check,
 # so a loaded or slow machine does not fail them.
-settings.register_profile("semmap", deadline=None, suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile("semmap")
+# The training venv runs only the model tests and has no hypothesis.
+try:
+    from hypothesis import HealthCheck, settings
+except ImportError:
+    pass
+else:
+    settings.register_profile("semmap", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    settings.load_profile("semmap")
 
 
 @pytest.fixture(scope="session")
