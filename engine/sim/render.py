@@ -4,10 +4,17 @@ Chosen over MuJoCo/EGL: Embree (``embreex``) needs no GL libraries or display, r
 (one scene per process, thread-safe queries) and was measured at about 9 ms for 320x240 rays here.
 Ray directions are ``R @ (x_n, y_n, 1)``, so Embree's hit distance is already the **planar** depth
 (z along the optical axis), not the ray length.
+
+Shading is per face: a face's colour under the light is fixed, and which of its sides the camera
+sees depends only on the camera position, so each frame shades the faces (thousands) and looks the
+colour up per pixel (hundreds of thousands) instead of normalising one normal per pixel. Embree
+releases the GIL, so the rays are cast in two halves on two threads.
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,12 +49,26 @@ class Renderer:
             + [np.full(o.mesh.n_faces, o.id, np.int32) for o in world.objects]
         )
         self.face_colors = mesh.colors.astype(np.float32)
+        tri = mesh.triangles()
         self._scene = rtcore_scene.EmbreeScene()
-        self._mesh = mesh_construction.TriangleMesh(self._scene, mesh.triangles())
+        self._mesh = mesh_construction.TriangleMesh(self._scene, tri)
         light = np.asarray(world.light, dtype=np.float32)
         self.light = light / np.linalg.norm(light)
         self.ambient = np.float32(world.ambient)
         self._rays: dict[tuple[int, int, float, float], NDArray[np.float32]] = {}
+        # Per face: its unit normal n, the plane offset n . v0, and its light intensity from either side (Lambert,
+        # one light, ambient; the normal is turned toward the camera).
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), np.float32(1e-9))
+        self._normals = n.astype(np.float32)
+        self._offsets = np.einsum("ij,ij->i", self._normals, tri[:, 0]).astype(np.float32)
+        lit = self._normals @ self.light
+        tilt = np.abs(self._normals[:, 2]) * np.float32(0.1) + np.float32(0.25)
+        front = self.ambient + (np.clip(lit, 0.0, 1.0) * np.float32(0.5) + tilt)  # seen from the side n points to
+        back = self.ambient + (np.clip(-lit, 0.0, 1.0) * np.float32(0.5) + tilt)
+        self._lit = np.stack([front, back]).astype(np.float32)
+        threads = min(2, os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="embree") if threads > 1 else None
 
     def _camera_rays(self, K: CameraIntrinsics) -> NDArray[np.float32]:
         key = (K.width, K.height, K.fx, K.cx)
@@ -58,31 +79,46 @@ class Renderer:
             self._rays[key] = rays
         return rays
 
+    def _cast(self, origins: NDArray[np.float32], dirs: NDArray[np.float32]) -> tuple[NDArray[Any], NDArray[Any]]:
+        """(primID, tfar) per ray: two halves on two threads where there are two cores."""
+        if self._pool is None or len(dirs) < 2:
+            hit = self._scene.run(origins, dirs, output=1)
+            return hit["primID"], hit["tfar"]
+        h = len(dirs) // 2
+        parts = [
+            self._pool.submit(self._scene.run, origins[a:b], dirs[a:b], None, "INTERSECT", 1)
+            for a, b in ((0, h), (h, len(dirs)))
+        ]
+        hits = [p.result() for p in parts]
+        return np.concatenate([x["primID"] for x in hits]), np.concatenate([x["tfar"] for x in hits])
+
     def render(self, K: CameraIntrinsics, T_map_camera: F64, shade: bool = True) -> RenderedView:
         d_cam = self._camera_rays(K)
         R = T_map_camera[:3, :3].astype(np.float32)
         dirs = np.ascontiguousarray(d_cam @ R.T)
-        origins = np.ascontiguousarray(np.broadcast_to(T_map_camera[:3, 3].astype(np.float32), dirs.shape))
-        hit: dict[str, NDArray[Any]] = self._scene.run(origins, dirs, output=1)
-        prim = hit["primID"]
+        eye = T_map_camera[:3, 3].astype(np.float32)
+        origins = np.ascontiguousarray(np.broadcast_to(eye, dirs.shape))
+        prim, tfar = self._cast(origins, dirs)
         ok = prim >= 0
-        depth = np.where(ok, hit["tfar"], 0.0).astype(np.float32)
+        depth = np.where(ok, tfar, 0.0).astype(np.float32)
         ids = np.zeros(len(prim), np.int32)
-        ids[ok] = self.face_ids[prim[ok]]
+        hit_prim = prim[ok]
+        ids[ok] = self.face_ids[hit_prim]
         if not shade:
             blank = np.zeros((K.height, K.width, 3), np.uint8)
             return RenderedView(blank, depth.reshape(K.height, K.width), ids.reshape(K.height, K.width))
-        # Lambert shading: normals turned toward the camera, one light, ambient, texture noise.
-        color = np.zeros((len(prim), 3), np.float32)
-        n = hit["Ng"][ok]
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
-        flip = np.einsum("ij,ij->i", n, dirs[ok]) > 0
-        n[flip] *= -1
-        diffuse = np.clip(n @ self.light, 0.0, 1.0) * 0.5 + np.abs(n[:, 2]) * 0.1 + 0.25
-        p = origins[ok] + dirs[ok] * hit["tfar"][ok, None]
-        cell = np.floor(p * 25.0).astype(np.int64)
+        # The camera sees a face's back where it stands behind the face's plane; texture noise per 4 cm cell.
+        # Computed for every ray (misses at distance 0) and blanked after: cheaper than gathering the hits.
+        back = (self._offsets - self._normals @ eye) > 0
+        lit = np.where(back, self._lit[1], self._lit[0])
+        p = dirs * np.where(ok, tfar, np.float32(0.0))[:, None]
+        p += eye
+        p *= np.float32(25.0)
+        cell = np.floor(p, out=p).astype(np.int64)
         noise = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)) % 1000 / 1000.0
-        intensity = ((self.ambient + diffuse) * (0.92 + 0.16 * noise)).astype(np.float32)
-        color[ok] = self.face_colors[prim[ok]] * intensity[:, None]
+        face = np.maximum(prim, 0)
+        color = self.face_colors[face]
+        color *= (lit[face] * (0.92 + 0.16 * noise)).astype(np.float32)[:, None]
+        color[~ok] = 0.0
         rgb = np.clip(color * 255.0, 0, 255).astype(np.uint8).reshape(K.height, K.width, 3)
         return RenderedView(rgb, depth.reshape(K.height, K.width), ids.reshape(K.height, K.width))

@@ -164,3 +164,51 @@ def test_every_object_stands_inside_its_building() -> None:
             # Lift doors sit in the west wall (x = 0 +- wall thickness); nothing may stand beyond a wall.
             assert v[:, 0].min() > -0.2 and v[:, 0].max() < w.width + 0.2, (seed, o.id, o.kind)
             assert v[:, 1].min() > -0.2 and v[:, 1].max() < w.height + 0.2, (seed, o.id, o.kind)
+
+
+def _reference_render(r: Renderer, K: CameraIntrinsics, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The renderer's definition, pixel by pixel: one cast, Lambert shading of each hit's own normal turned toward
+    the camera, texture noise per 4 cm cell."""
+    xn, yn = K.ray_maps()
+    d_cam = np.stack([xn.ravel(), yn.ravel(), np.ones(xn.size, np.float32)], axis=1)
+    dirs = np.ascontiguousarray(d_cam @ T[:3, :3].astype(np.float32).T)
+    origins = np.ascontiguousarray(np.broadcast_to(T[:3, 3].astype(np.float32), dirs.shape))
+    hit = r._scene.run(origins, dirs, output=1)
+    prim = hit["primID"]
+    ok = prim >= 0
+    depth = np.where(ok, hit["tfar"], 0.0).astype(np.float32)
+    ids = np.zeros(len(prim), np.int32)
+    ids[ok] = r.face_ids[prim[ok]]
+    n = hit["Ng"][ok]
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+    n[np.einsum("ij,ij->i", n, dirs[ok]) > 0] *= -1
+    diffuse = np.clip(n @ r.light, 0.0, 1.0) * 0.5 + np.abs(n[:, 2]) * 0.1 + 0.25
+    p = origins[ok] + dirs[ok] * hit["tfar"][ok, None]
+    cell = np.floor(p * 25.0).astype(np.int64)
+    noise = ((cell[:, 0] * 73856093) ^ (cell[:, 1] * 19349663) ^ (cell[:, 2] * 83492791)) % 1000 / 1000.0
+    color = np.zeros((len(prim), 3), np.float32)
+    color[ok] = r.face_colors[prim[ok]] * ((r.ambient + diffuse) * (0.92 + 0.16 * noise)).astype(np.float32)[:, None]
+    rgb = np.clip(color * 255.0, 0, 255).astype(np.uint8)
+    return rgb.reshape(K.height, K.width, 3), depth.reshape(K.height, K.width), ids.reshape(K.height, K.width)
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_renderer_equals_its_per_pixel_definition(worlds, seed: int) -> None:  # type: ignore[no-untyped-def]
+    """Per-face shading and the two-thread cast change nothing: colour, depth and ids equal the per-pixel
+    definition to the last bit, along the patrol (both sides of walls, objects near and far)."""
+    w = worlds[seed]
+    cfg = RobotConfig()
+    K, Tb = cfg.intrinsics(), cfg.T_base_camera()
+    _stamps, poses = patrol(w, cfg)
+    r = Renderer(w)
+    objects_seen = 0
+    for k in np.linspace(0, len(poses) - 1, 6).astype(int):
+        T = T_from_xyyaw(*poses[k]) @ Tb
+        view = r.render(K, T)
+        rgb, depth, ids = _reference_render(r, K, T)
+        np.testing.assert_array_equal(view.depth_m, depth)
+        np.testing.assert_array_equal(view.instance_ids, ids)
+        np.testing.assert_array_equal(view.color, rgb)
+        assert view.color.std() > 3  # shaded, not blank
+        objects_seen += int((ids > 0).any())
+    assert objects_seen >= 2
