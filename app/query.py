@@ -28,6 +28,7 @@ class StoredLandmark:
     z_min: float
     z_max: float
     state: str = "confirmed"
+    confidence: float | None = None
 
 
 class MapQueries:
@@ -69,7 +70,7 @@ class MapQueries:
         )
         version = db.scalar(select(func.max(LandmarkRow.updated_at)).where(LandmarkRow.map_id == row.id))
         lms = [
-            StoredLandmark(r.id, r.class_name, Footprint(r.cx, r.cy, r.length, r.width, r.yaw), r.z_min, r.z_max)
+            StoredLandmark(r.id, r.class_name, r.footprint, r.z_min, r.z_max, confidence=r.confidence)
             for r in rows
         ]
         out = self.engine.answer(

@@ -23,22 +23,13 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from engine.classes import CLASSES
+from engine.classes import CLASS_COLORS, CLASSES
 from engine.occupancy.mapio import MapMode, cells_to_image
 
 if TYPE_CHECKING:
     from app.service import Service
 
 log = logging.getLogger("semmap.viewer")
-
-CLASS_COLORS: dict[str, tuple[int, int, int]] = {
-    "door": (66, 133, 244),
-    "rubbish_bin": (120, 144, 156),
-    "bench": (141, 110, 99),
-    "fire_extinguisher": (229, 57, 53),
-    "fire_hydrant": (255, 112, 67),
-    "evacuation_box": (67, 160, 71),
-}
 
 
 def _yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:

@@ -10,7 +10,7 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -64,6 +64,19 @@ def head_revision() -> str:
 def current_revision(engine: Engine) -> str | None:
     with engine.connect() as conn:
         return MigrationContext.configure(conn).get_current_revision()
+
+
+def check_ready(engine: Engine, schema: str) -> tuple[bool, str]:
+    """Whether the database answers and holds schema revision ``schema``, and the revision it holds ("" when
+    it cannot be read). Any failure to reach it means not ready, never an error."""
+    revision = ""
+    try:
+        with engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+        revision = current_revision(engine) or ""
+    except Exception:
+        return False, revision
+    return revision == schema, revision
 
 
 def prepare(engine: Engine, upgrade: bool = True) -> str:

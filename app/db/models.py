@@ -26,6 +26,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from engine.footprint import Footprint
+
 NAMING = {
     "ix": "ix_%(table_name)s_%(column_0_N_name)s",
     "uq": "uq_%(table_name)s_%(column_0_N_name)s",
@@ -144,6 +146,11 @@ class LandmarkRow(Base):
         Index(None, "map_id", "last_seen_ns"),
         {"sqlite_autoincrement": True},
     )
+
+    @property
+    def footprint(self) -> Footprint:
+        """The stored rectangle as the engine's :class:`Footprint` (metres, radians, map frame)."""
+        return Footprint(self.cx, self.cy, self.length, self.width, self.yaw)
 
 
 class HistoryRow(Base):

@@ -1,4 +1,5 @@
-"""Reading and writing the landmark database: maps, landmarks (with the registrar's state), history."""
+"""Reading and writing the landmark database: maps, landmarks (with the registrar's state), history, and
+the look-ups the REST API makes (robots, sessions, keys)."""
 
 from __future__ import annotations
 
@@ -8,13 +9,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.db.models import HistoryRow, LandmarkRow, MapRow, utcnow
+from app.db.models import ApiKeyRow, HistoryRow, LandmarkRow, MapRow, RobotRow, SessionRow, utcnow
 from engine.occupancy.mapio import OccupancyMap
 from engine.registration import Landmark, LandmarkState
 from engine.registration.registrar import STATE_VERSION
+from engine.registration.serialize import landmark_core
 
 # A landmark's history gets an "updated" row only when it moved or changed size this much, or this
 # long after the last one: a 30 Hz stream updates every landmark in view on every frame.
@@ -43,6 +45,59 @@ def set_map_grid(row: MapRow, grid: OccupancyMap) -> None:
     row.width, row.height = grid.width, grid.height
     row.occupied_thresh, row.free_thresh = float(grid.occupied_thresh), float(grid.free_thresh)
     row.frame_id = grid.frame_id
+
+
+# ------------------------------------------------------------------ maps
+def map_by_ref(db: Session, ref: str) -> MapRow | None:
+    """The map whose id is ``ref`` (ASCII digits) or, failing that, whose name is ``ref``."""
+    # ASCII digits only: '¹'.isdigit() is true and int('¹') raises.
+    row = db.get(MapRow, int(ref)) if ref.isascii() and ref.isdigit() and len(ref) < 19 else None
+    return row if row is not None else map_by_name(db, ref)
+
+
+def map_by_name(db: Session, name: str) -> MapRow | None:
+    return db.scalars(select(MapRow).where(MapRow.name == name)).first()
+
+
+def map_names(db: Session, limit: int = 20) -> list[str]:
+    """The first ``limit`` map names in alphabetical order (for an error that lists what exists)."""
+    return list(db.scalars(select(MapRow.name).order_by(MapRow.name).limit(limit)))
+
+
+def list_maps(db: Session, only_id: int | None = None) -> list[MapRow]:
+    """Every map by id, or only map ``only_id`` (a key limited to one map)."""
+    q = select(MapRow).order_by(MapRow.id)
+    if only_id is not None:
+        q = q.where(MapRow.id == only_id)
+    return list(db.scalars(q))
+
+
+def count_confirmed_landmarks(db: Session, map_id: int) -> int:
+    n = db.scalar(
+        select(func.count())
+        .select_from(LandmarkRow)
+        .where(LandmarkRow.map_id == map_id, LandmarkRow.state == "confirmed")
+    )
+    return int(n or 0)
+
+
+def add_map(db: Session, name: str, description: str = "") -> MapRow:
+    """A new map without a grid (the caller commits)."""
+    row = MapRow(name=name, description=description)
+    db.add(row)
+    return row
+
+
+def import_map_grid(db: Session, name: str, grid: OccupancyMap, description: str = "") -> MapRow:
+    """The map called ``name`` with ``grid`` as its occupancy grid: created if new, its grid replaced (and its
+    description, where one is given) if not. The caller commits."""
+    row = map_by_name(db, name)
+    if row is None:
+        row = add_map(db, name, description)
+    elif description:
+        row.description = description
+    set_map_grid(row, grid)
+    return row
 
 
 def _blob(a: Any) -> bytes:
@@ -220,19 +275,16 @@ def _significant(row: LandmarkRow, before: dict[str, Any], after: dict[str, Any]
 
 
 def landmark_json(row: LandmarkRow, map_name: str | None = None) -> dict[str, Any]:
+    """A stored landmark as the REST API sends it: the shared landmark JSON
+    (:func:`engine.registration.serialize.landmark_core`, ``id`` the database's) with the stored fields;
+    ``map`` (its map's name) where ``map_name`` is given."""
     out: dict[str, Any] = {
-        "id": row.id,
+        **landmark_core(row),
         "map_id": row.map_id,
         "engine_id": row.engine_id,
-        "class_name": row.class_name,
         "detected_class": row.detected_class,
-        "state": row.state,
         "verified": row.verified,
-        "footprint": {"cx": row.cx, "cy": row.cy, "length": row.length, "width": row.width, "yaw": row.yaw},
-        "z_min": row.z_min,
-        "z_max": row.z_max,
         "height": row.z_max - row.z_min,
-        "confidence": row.confidence,
         "mean_score": row.mean_score,
         "n_observations": row.n_observations,
         "n_missed": row.n_missed,
@@ -246,6 +298,85 @@ def landmark_json(row: LandmarkRow, map_name: str | None = None) -> dict[str, An
     if map_name is not None:
         out["map"] = map_name
     return out
+
+
+def history_json(h: HistoryRow) -> dict[str, Any]:
+    """One history row; ``detail`` is always a map (a stored non-map value comes back as ``{"value": ...}``)."""
+    return {
+        "id": h.id,
+        "at": h.at,
+        "stamp_ns": h.stamp_ns,
+        "kind": h.kind,
+        "actor": h.actor,
+        "session_id": h.session_id,
+        "detail": h.detail if isinstance(h.detail, dict) else {"value": h.detail},
+    }
+
+
+def landmark_detail_json(row: LandmarkRow) -> dict[str, Any]:
+    """:func:`landmark_json` with the landmark's whole history, oldest first."""
+    return {**landmark_json(row), "history": [history_json(h) for h in row.history]}
+
+
+def find_landmarks(
+    db: Session,
+    map_id: int,
+    *,
+    classes: Sequence[str] = (),
+    state: str | None = "confirmed",
+    bbox: tuple[float, float, float, float] | None = None,
+    min_confidence: float | None = None,
+    since_ns: int | None = None,
+) -> list[LandmarkRow]:
+    """A map's landmarks by id: of ``classes`` (all when empty), in ``state`` (every state when None), with the
+    footprint centre inside ``bbox`` ``(xmin, ymin, xmax, ymax)`` metres, ``confidence >= min_confidence``,
+    last seen at or after ``since_ns``."""
+    q = select(LandmarkRow).where(LandmarkRow.map_id == map_id)
+    if classes:
+        q = q.where(LandmarkRow.class_name.in_(classes))
+    if state is not None:
+        q = q.where(LandmarkRow.state == state)
+    if bbox is not None:
+        x0, y0, x1, y1 = bbox
+        q = q.where(LandmarkRow.cx.between(x0, x1), LandmarkRow.cy.between(y0, y1))
+    if min_confidence is not None:
+        q = q.where(LandmarkRow.confidence >= min_confidence)
+    if since_ns is not None:
+        q = q.where(LandmarkRow.last_seen_ns >= since_ns)
+    return list(db.scalars(q.order_by(LandmarkRow.id)))
+
+
+def set_landmark_notes(row: LandmarkRow, notes: str, actor: str) -> None:
+    """Replace the operator's notes, with a ``notes`` history row (the caller commits)."""
+    # ``before`` / ``after`` are maps in every history row (an engine row's hold the footprint).
+    detail = {"before": {"notes": row.notes}, "after": {"notes": notes}}
+    row.history.append(HistoryRow(kind="notes", actor=actor[:120], detail=detail))
+    row.notes = notes
+
+
+# ------------------------------------------------------------------ robots, sessions, keys
+def list_robots(db: Session) -> list[RobotRow]:
+    return list(db.scalars(select(RobotRow).order_by(RobotRow.id)))
+
+
+def list_sessions(
+    db: Session, *, robot_id: str | None = None, map_id: int | None = None, scope_map_id: int | None = None
+) -> list[SessionRow]:
+    """Mapping sessions by id: of ``robot_id`` (every robot when empty), on ``map_id``, and only on
+    ``scope_map_id`` (the map a key is limited to) where one is given."""
+    q = select(SessionRow).order_by(SessionRow.id)
+    if scope_map_id is not None:
+        q = q.where(SessionRow.map_id == scope_map_id)
+    if robot_id:
+        q = q.where(SessionRow.robot_id == robot_id)
+    if map_id is not None:
+        q = q.where(SessionRow.map_id == map_id)
+    return list(db.scalars(q))
+
+
+def list_keys(db: Session) -> list[ApiKeyRow]:
+    """Every API key by id, revoked ones included (only their hashes are stored)."""
+    return list(db.scalars(select(ApiKeyRow).order_by(ApiKeyRow.id)))
 
 
 LIVE_STATES = (LandmarkState.CONFIRMED.value,)

@@ -18,7 +18,9 @@ from typing import Any
 import yaml
 
 from app.ros._types import to_dict, to_ros, typestore
+from engine.classes import RVIZ_CLASS_COLORS
 from engine.errors import InputError
+from engine.registration.serialize import landmark_core
 from engine.stamps import to_ros_time
 
 MARKERS_TOPIC = "/semmap/landmarks/markers"
@@ -26,34 +28,18 @@ DETECTIONS3D_TOPIC = "/semmap/landmarks/detections"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 DETECTION3D_ARRAY = "vision_msgs/msg/Detection3DArray"
 
-# RGB per class for RViz markers (door magenta as in the paper's semantic_rectangles.yaml; the dashboard has its own
-# palette, app.viewer.CLASS_COLORS); unknown classes are grey.
-CLASS_COLORS: dict[str, tuple[float, float, float]] = {
-    "door": (1.0, 0.0, 1.0),
-    "rubbish_bin": (1.0, 1.0, 0.0),
-    "bench": (0.6, 0.4, 0.2),
-    "fire_extinguisher": (0.0, 1.0, 0.0),
-    "fire_hydrant": (0.0, 0.0, 1.0),
-    "evacuation_box": (1.0, 0.0, 0.0),
-}
 _CUBE, _LINE_STRIP, _TEXT, _DELETEALL = 1, 4, 9, 3
 
 
 def landmark_record(lm: Any) -> dict[str, Any]:
-    """The REST-shaped record of an :class:`engine.registration.Landmark`."""
-    fp = lm.footprint
+    """The REST-shaped record of an :class:`engine.registration.Landmark`: the shared landmark JSON
+    (:func:`engine.registration.serialize.landmark_core`) with the registrar's counters."""
     return {
-        "id": int(lm.id),
-        "class_name": lm.class_name,
+        **landmark_core(lm),
         "detected_class": lm.detected_class or lm.class_name,
-        "state": lm.state.value,
         "verified": bool(lm.verified),
-        "footprint": {"cx": fp.cx, "cy": fp.cy, "length": fp.length, "width": fp.width, "yaw": fp.yaw},
-        "z_min": float(lm.z_min),
-        "z_max": float(lm.z_max),
         "height": float(lm.z_max - lm.z_min),
         "centroid": [float(v) for v in lm.centroid],
-        "confidence": float(lm.confidence),
         "mean_score": float(lm.mean_score),
         "n_observations": int(lm.n_observations),
         "n_missed": int(lm.n_missed),
@@ -126,7 +112,7 @@ def marker_array(
     markers: list[dict[str, Any]] = [{"header": header, "action": _DELETEALL}] if clear else []
     for r in records:
         pose, size = _box(r)
-        rgb = CLASS_COLORS.get(str(r["class_name"]), (0.6, 0.6, 0.6))
+        rgb = RVIZ_CLASS_COLORS.get(str(r["class_name"]), (0.6, 0.6, 0.6))
         markers.append(
             {
                 "header": header,
@@ -166,7 +152,7 @@ def paper_rectangles(records: Sequence[Mapping[str, Any]], frame_id: str = "map"
     for r in records:
         pose, size = _box(r)
         fp = r["footprint"]
-        rgb = CLASS_COLORS.get(str(r["class_name"]), (0.6, 0.6, 0.6))
+        rgb = RVIZ_CLASS_COLORS.get(str(r["class_name"]), (0.6, 0.6, 0.6))
         color = {"r": rgb[0], "g": rgb[1], "b": rgb[2], "a": 1.0}
         c, s = math.cos(float(fp["yaw"])), math.sin(float(fp["yaw"]))
         hl, hw = float(fp["length"]) / 2, float(fp["width"]) / 2

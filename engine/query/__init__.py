@@ -57,7 +57,6 @@ from typing import Any
 
 from engine.occupancy.mapio import OccupancyMap
 from engine.query._answer import (
-    LandmarkLike,
     QueryEngine,
     footprint_gap_m,
     landmark_dict,
@@ -69,6 +68,7 @@ from engine.query._goals import DEFAULT_STANDOFFS, GoalCandidate, SideRule, Stan
 from engine.query._parser import Intent, ParsedQuery, QueryParser, Reference, ReferenceKind
 from engine.query._planner import DistanceField, GridPlanner, PlannerConfig, grid_key
 from engine.query._vocabulary import DEFAULT_SYNONYMS, Vocabulary
+from engine.registration.serialize import LandmarkLike
 
 _DEFAULT = QueryEngine()
 

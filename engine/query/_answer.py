@@ -9,7 +9,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -20,21 +20,9 @@ from engine.query._goals import DEFAULT_STANDOFFS, GoalCandidate, Standoff, goal
 from engine.query._parser import Intent, ParsedQuery, QueryParser, ReferenceKind
 from engine.query._planner import DistanceField, GridPlanner, PlannerConfig, grid_key
 from engine.query._vocabulary import Vocabulary, plural
+from engine.registration.serialize import LandmarkLike, landmark_core
 
 _SKIPPED_STATES = frozenset({"tentative", "retired", "deleted"})
-
-
-class LandmarkLike(Protocol):
-    """What a landmark must offer: :class:`engine.registration.Landmark` does, so do ground-truth objects."""
-
-    @property
-    def id(self) -> int: ...
-
-    @property
-    def class_name(self) -> str: ...
-
-    @property
-    def footprint(self) -> Footprint: ...
 
 
 RobotPoses = Mapping[str, Any]
@@ -290,14 +278,8 @@ def pose_stamped(x: float, y: float, yaw: float, frame_id: str = "map") -> dict[
 
 
 def landmark_dict(lm: LandmarkLike) -> dict[str, Any]:
-    fp = lm.footprint
-    return {
-        "id": int(lm.id),
-        "class": lm.class_name,
-        "footprint": {"cx": fp.cx, "cy": fp.cy, "length": fp.length, "width": fp.width, "yaw": fp.yaw},
-        "z_min": getattr(lm, "z_min", None),
-        "z_max": getattr(lm, "z_max", None),
-    }
+    """A landmark in an answer: the shared landmark JSON (:func:`engine.registration.serialize.landmark_core`)."""
+    return landmark_core(lm)
 
 
 class _Answerer:
