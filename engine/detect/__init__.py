@@ -6,6 +6,7 @@
 - ``dataset``: check a YOLO-seg training set, convert Labelme polygons (the paper's annotations) to it,
   pack a shrunk copy to train on another machine.
 - ``bench``: latency medians of ONNX models on this CPU.
+- ``metadata``: write tuned thresholds and confirmation rules into a model file's metadata.
 
 Training, export and the architecture live in ``models/`` (torch + ultralytics, the ``train`` extra).
 """

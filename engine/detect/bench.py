@@ -16,6 +16,7 @@ and 14.9 ms): the idle cores are handed back and must be woken.
 from __future__ import annotations
 
 import os
+import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -37,6 +38,17 @@ class BenchCase:
     name: str
     path: Path
     slicing: Slicing | None = None
+
+
+def baselines_by_size(names: Sequence[str]) -> dict[int, str]:
+    """Input size -> the case name that is its YOLOv8n-seg FP32 baseline: ``yolov8n-seg-SIZE-fp32`` (the default
+    cases' names) or ``yolov8n-seg-SIZE`` (a shipped file's stem); any other name is no baseline."""
+    out = {}
+    for n in names:
+        m = re.fullmatch(r"yolov8n-seg-(\d+)(?:-fp32)?", n)
+        if m:
+            out[int(m[1])] = n
+    return out
 
 
 def bench_models(
