@@ -17,8 +17,8 @@ from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.common import ApiError
-from app.api.rest import VERSION
-from app.api.rest import router as rest_router
+from app.api.routes import health, keys, landmarks, maps, query, robots
+from app.api.routes.health import VERSION
 from app.api.stream import router as stream_router
 from app.api.viewer_proxy import ViewerTokens
 from app.api.viewer_proxy import router as viewer_router
@@ -116,7 +116,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return _error(500, "internal_error", f"the server failed: {exc!r} (this is a bug; the log has the details)")
 
-    app.include_router(rest_router)
+    for resource in (health, maps, landmarks, query, robots, keys):
+        app.include_router(resource.router)
     app.include_router(stream_router)
     app.include_router(viewer_router)
     app.state.viewer_tokens = ViewerTokens()

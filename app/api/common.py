@@ -1,16 +1,15 @@
-"""What every route shares: the error shape, the response models, authentication dependencies."""
+"""What every route shares: the error shape, the request and response models, reading a request's key.
+
+The dependencies a route declares (service, session, role) are in :mod:`app.api.deps`.
+"""
 
 from __future__ import annotations
 
 from datetime import UTC, datetime
 from typing import Annotated, Any
 
-from fastapi import Depends, Request, Security
-from fastapi.security import APIKeyHeader, HTTPBearer
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from app.auth import LOCKED, Principal
-from app.service import Service
 from engine.classes import CLASSES
 
 
@@ -253,13 +252,9 @@ class ViewerOut(BaseModel):
     port: int | None
 
 
-# ------------------------------------------------------------------ dependencies
-def get_service(request: Request) -> Service:
-    svc: Service = request.app.state.service
-    return svc
-
-
+# ------------------------------------------------------------------ request helpers
 def api_key_of(headers: Any, query: Any) -> str | None:
+    """The API key a request or websocket sends: ``Authorization: Bearer KEY``, ``X-API-Key`` or ``?api_key=``."""
     auth = headers.get("authorization")
     if auth and auth.lower().startswith("bearer "):
         return str(auth[7:].strip())
@@ -267,42 +262,8 @@ def api_key_of(headers: Any, query: Any) -> str | None:
     return str(key) if key else None
 
 
-# Declared for the OpenAPI document (and /docs' Authorize button); the key is read by api_key_of.
-_BEARER = HTTPBearer(auto_error=False, description="Authorization: Bearer KEY")
-_HEADER = APIKeyHeader(name="X-API-Key", auto_error=False, description="the key in an X-API-Key header")
-
-
-def principal(
-    request: Request,
-    _bearer: Any = Security(_BEARER),
-    _header: Any = Security(_HEADER),
-) -> Principal:
-    keys = request.app.state.service.keys
-    key = api_key_of(request.headers, request.query_params)
-    p: Principal | None = keys.principal(key)
-    if p is None:
-        if keys.mode == LOCKED:
-            raise ApiError(
-                401,
-                "unauthorized",
-                "no API key is active on this service (every key was revoked): create one with "
-                "`semmap keys create --role admin --name NAME` on its database",
-            )
-        if key:
-            raise ApiError(401, "unauthorized", "this API key is unknown or revoked")
-        raise ApiError(401, "unauthorized", "send an API key: 'Authorization: Bearer KEY' or 'X-API-Key: KEY'")
-    return p
-
-
-def require(role: str) -> Any:
-    def check(p: Principal = Depends(principal)) -> Principal:
-        if not p.can(role):
-            raise ApiError(403, "forbidden", f"a {p.role!r} key may not do this (needs {role!r})")
-        return p
-
-    return Depends(check)
-
-
-READ = require("read")
-OPERATOR = require("operator")
-ADMIN = require("admin")
+def one_robot(robot_id: str | None, robot: str | None) -> str | None:
+    """``robot_id`` (the name every answer uses), or its older spelling ``robot``; both must agree."""
+    if robot_id is not None and robot is not None and robot_id != robot:
+        raise ApiError(400, "invalid_input", f"robot_id {robot_id!r} and robot {robot!r} disagree; give robot_id only")
+    return robot_id if robot_id is not None else robot

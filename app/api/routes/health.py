@@ -1,0 +1,62 @@
+"""Liveness, readiness, where the 3D view runs, and the landmark classes with their display colours."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, Request, Response
+
+from app.api.common import ApiError, Health, Ready, ViewerOut, api_key_of, error_responses
+from app.api.deps import API, Reader, ServiceDep
+from app.auth import hash_key
+from app.db.core import check_ready
+from engine.classes import CLASSES, class_color_hex
+
+VERSION = "0.1.0"
+
+router = APIRouter(prefix=API, tags=["health"])
+
+
+@router.get("/health", response_model=Health, summary="Liveness")
+def health(svc: ServiceDep) -> Health:
+    return Health(status="ok", version=VERSION, uptime_s=round(time.time() - svc.started_at, 3))
+
+
+@router.get("/ready", response_model=Ready, summary="Readiness", responses=error_responses(503))
+def ready(request: Request, response: Response, svc: ServiceDep) -> Ready:
+    """Ready or not for anyone (a load balancer's probe needs no key); the database, schema, detector and
+    authentication mode only for a caller with a valid key (or in local development mode)."""
+    ok, revision = check_ready(svc.engine, svc.schema)
+    if not ok:
+        response.status_code = 503
+    if svc.keys.principal(api_key_of(request.headers, request.query_params)) is None:
+        return Ready(ready=ok)
+    return Ready(
+        ready=ok,
+        database=svc.engine.url.render_as_string(hide_password=True),
+        schema_revision=revision,
+        detector=svc.detector_name,
+        robots_connected=len(svc.streams),
+        dev_mode=svc.keys.dev_mode,
+    )
+
+
+@router.get("/viewer", response_model=ViewerOut, summary="Where the 3D view runs", responses=error_responses())
+def viewer(request: Request, svc: ServiceDep, p: Reader) -> ViewerOut:
+    """The 3D view's address on this origin, with a token for the caller's key (``app.api.viewer_proxy``)."""
+    from app.api.viewer_proxy import issue_token, may_open
+
+    v = getattr(svc, "viewer", None)
+    if v is None:
+        return ViewerOut(enabled=False, url=None, port=None)
+    if not may_open(p):
+        raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
+    key = api_key_of(request.headers, request.query_params)
+    token = issue_token(request, None if svc.keys.dev_mode or not key else hash_key(key))
+    return ViewerOut(enabled=True, url=f"/viewer/?token={token}", port=v.port)
+
+
+@router.get("/classes", summary="The landmark classes and their display colours")
+def classes() -> list[dict[str, Any]]:
+    return [{"name": c, "color": class_color_hex(c)} for c in CLASSES]

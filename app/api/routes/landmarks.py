@@ -1,0 +1,322 @@
+"""Landmarks: a map's landmarks (filtered, or as GeoJSON), one landmark with its history, and the operator's
+corrections (relabel, verify, notes, delete, merge, split).
+
+A correction changes the map's registrar and the database together, under the map's lock: the registrar
+applies it, the events are stored in one transaction, and only then are they published; a failed write
+reloads the registrar from the database, so the two never disagree.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query, Response
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy.orm import Session
+
+from app.api.common import (
+    CLASS_LIST_PATTERN,
+    STATE_PATTERN,
+    ApiError,
+    LandmarkDetail,
+    LandmarkOut,
+    LandmarkPatch,
+    MergeIn,
+    error_responses,
+)
+from app.api.deps import (
+    API,
+    MAX_ID,
+    Id,
+    Operator,
+    Reader,
+    ServiceDep,
+    SessionDep,
+    check_map_access,
+    find_landmark,
+    find_map,
+    may_see_map,
+)
+from app.db import store
+from app.db.models import LandmarkRow
+from app.service import Service
+from engine.classes import CLASSES
+from engine.errors import SemmapError
+from engine.registration import LandmarkEvent, Registrar
+
+router = APIRouter(prefix=API, tags=["landmarks"])
+
+ClassFilter = Annotated[
+    str | None, Query(alias="class", pattern=CLASS_LIST_PATTERN, description="class name(s), comma-separated")
+]
+StateFilter = Annotated[
+    str | None, Query(pattern=STATE_PATTERN, description="confirmed (default), retired, deleted or all")
+]
+STATES = ("confirmed", "retired", "deleted", "all")
+
+
+# ------------------------------------------------------------------ reading
+def _parse_bbox(bbox: str | None) -> tuple[float, float, float, float] | None:
+    if not bbox:
+        return None
+    try:
+        x0, y0, x1, y1 = (float(v) for v in bbox.split(","))
+    except ValueError as exc:
+        raise ApiError(400, "invalid_input", f"bbox must be 'xmin,ymin,xmax,ymax' in metres, got {bbox!r}") from exc
+    if not all(math.isfinite(v) for v in (x0, y0, x1, y1)) or x0 > x1 or y0 > y1:
+        raise ApiError(400, "invalid_input", f"bbox needs finite xmin <= xmax and ymin <= ymax, got {bbox!r}")
+    return x0, y0, x1, y1
+
+
+def query_landmarks(
+    db: Session,
+    map_id: int,
+    class_name: str | None,
+    state: str | None,
+    bbox: str | None,
+    min_confidence: float | None,
+    since_ns: int | None,
+) -> list[LandmarkRow]:
+    """The landmarks a listing's query parameters select (a 400 names what is wrong with them)."""
+    names = [c.strip() for c in (class_name or "").split(",") if c.strip()]
+    bad = [c for c in names if c not in CLASSES]
+    if bad:
+        raise ApiError(400, "invalid_input", f"unknown class {bad}; known classes: {', '.join(CLASSES)}")
+    st = state or "confirmed"
+    if st not in STATES:
+        raise ApiError(400, "invalid_input", f"state must be one of {STATES}, got {st!r}")
+    return store.find_landmarks(
+        db,
+        map_id,
+        classes=names,
+        state=None if st == "all" else st,
+        bbox=_parse_bbox(bbox),
+        min_confidence=min_confidence,
+        since_ns=since_ns,
+    )
+
+
+@router.get(
+    "/maps/{map_ref}/landmarks",
+    response_model=list[LandmarkOut],
+    responses=error_responses(400, 404),
+)
+def list_landmarks(
+    map_ref: str,
+    db: SessionDep,
+    p: Reader,
+    class_name: ClassFilter = None,
+    state: StateFilter = None,
+    bbox: Annotated[str | None, Query(description="xmin,ymin,xmax,ymax in metres (footprint centre inside)")] = None,
+    min_confidence: Annotated[float | None, Query(ge=0, le=1)] = None,
+    since_ns: Annotated[int | None, Query(ge=0, le=MAX_ID, description="last seen at or after this stamp (ns)")] = None,
+) -> list[dict[str, Any]]:
+    m = find_map(db, map_ref)
+    check_map_access(p, m.id)
+    rows = query_landmarks(db, m.id, class_name, state, bbox, min_confidence, since_ns)
+    return [store.landmark_json(r) for r in rows]
+
+
+def _geojson_feature(r: LandmarkRow) -> dict[str, Any]:
+    """The footprint as a closed polygon ring (map-frame metres), the landmark's fields as properties."""
+    c, s = math.cos(r.yaw), math.sin(r.yaw)
+    hl, hw = r.length / 2, r.width / 2
+    ring = [
+        [round(r.cx + c * a - s * b, 4), round(r.cy + s * a + c * b, 4)]
+        for a, b in ((-hl, -hw), (hl, -hw), (hl, hw), (-hl, hw), (-hl, -hw))
+    ]
+    props = {k: v for k, v in store.landmark_json(r).items() if k not in ("footprint", "created_at", "updated_at")}
+    props["yaw"] = r.yaw
+    return {"type": "Feature", "id": r.id, "geometry": {"type": "Polygon", "coordinates": [ring]}, "properties": props}
+
+
+@router.get(
+    "/maps/{map_ref}/landmarks.geojson",
+    responses={200: {"content": {"application/geo+json": {}}}, **error_responses(400, 404)},
+    response_class=Response,
+    summary="Landmark footprints as a GeoJSON FeatureCollection (map-frame metres, not WGS84)",
+)
+def landmarks_geojson(
+    map_ref: str,
+    db: SessionDep,
+    p: Reader,
+    class_name: ClassFilter = None,
+    state: StateFilter = None,
+) -> Response:
+    m = find_map(db, map_ref)
+    check_map_access(p, m.id)
+    body = {
+        "type": "FeatureCollection",
+        "name": m.name,
+        "crs_note": f"coordinates are metres in the map frame {m.frame_id!r} of map {m.name!r}, not longitude/latitude",
+        "features": [_geojson_feature(r) for r in query_landmarks(db, m.id, class_name, state, None, None, None)],
+    }
+    return Response(json.dumps(body), media_type="application/geo+json")
+
+
+@router.get("/landmarks/{landmark_id}", response_model=LandmarkDetail, responses=error_responses(404))
+def get_landmark(landmark_id: Id, db: SessionDep, p: Reader) -> dict[str, Any]:
+    row = find_landmark(db, landmark_id)
+    check_map_access(p, row.map_id)
+    return store.landmark_detail_json(row)
+
+
+# ------------------------------------------------------------------ corrections
+Edit = Callable[[Registrar, int], list[LandmarkEvent]]
+"""A correction: ``edit(registrar, engine_id)`` applies it and returns its events."""
+
+
+def _engine_id(svc: Service, map_id: int, landmark_id: int) -> int:
+    try:
+        return svc.map_worker(map_id).engine_id(landmark_id)
+    except KeyError as exc:
+        raise ApiError(404, "not_found", f"landmark {landmark_id} is not in map {map_id}'s engine") from exc
+
+
+def _correct(svc: Service, map_id: int, landmark_id: int, actor: str, edit: Edit) -> list[dict[str, Any]]:
+    """Apply ``edit`` through the map's worker (one transaction); returns the events as JSON."""
+    eid = _engine_id(svc, map_id, landmark_id)
+    try:
+        events: list[dict[str, Any]] = svc.map_worker(map_id).correct(lambda reg: edit(reg, eid), actor)
+    except SemmapError as exc:
+        raise ApiError(400, "invalid_input", str(exc)) from exc
+    return events
+
+
+def _correct_with_notes(
+    svc: Service, map_id: int, landmark_id: int, actor: str, edit: Edit, notes: str | None
+) -> list[dict[str, Any]]:
+    """:func:`_correct` with the operator's notes written in the same transaction as the edit's events: both
+    are stored or neither is (``MapWorker.correct`` commits on its own, so the steps are spelled out here)."""
+    worker = svc.map_worker(map_id)
+    eid = _engine_id(svc, map_id, landmark_id)
+    with worker.lock:
+        try:
+            # The edit's checks come before its changes: one that raises has changed nothing.
+            events = edit(worker.registrar, eid)
+        except SemmapError as exc:
+            raise ApiError(400, "invalid_input", str(exc)) from exc
+        try:
+            with svc.sessions.begin() as db:
+                out = worker.commit_events(db, events, None, actor)
+                if notes is not None:
+                    store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
+        except Exception:
+            worker.reload()
+            raise
+    for e in out:
+        svc.bus.publish({"type": "landmark", **e})
+    if svc.viewer is not None:
+        svc.viewer.notify()
+    return out
+
+
+def _detail(svc: Service, landmark_id: int) -> dict[str, Any]:
+    with svc.sessions() as db:
+        return store.landmark_detail_json(find_landmark(db, landmark_id))
+
+
+def _live_landmark(svc: Service, landmark_id: int) -> tuple[int, str]:
+    """The landmark's map and state (a 404 when there is no such landmark)."""
+    with svc.sessions() as db:
+        row = find_landmark(db, landmark_id)
+        return row.map_id, row.state
+
+
+@router.patch(
+    "/landmarks/{landmark_id}",
+    response_model=LandmarkDetail,
+    responses=error_responses(400, 404, 409),
+    summary="Operator corrections: relabel, pin as verified, notes",
+)
+async def patch_landmark(landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, p: Operator) -> dict[str, Any]:
+    """The fields given are applied together, in one transaction: all of them or, on any failure, none."""
+
+    def work() -> dict[str, Any]:
+        map_id, state = _live_landmark(svc, landmark_id)
+        check_map_access(p, map_id)
+        if state == "deleted":
+            raise ApiError(409, "conflict", f"landmark {landmark_id} was deleted")
+        if body.class_name is not None and body.class_name not in CLASSES:
+            raise ApiError(400, "invalid_input", f"unknown class {body.class_name!r}; known: {', '.join(CLASSES)}")
+        actor = f"operator:{p.name}"
+        class_name, verified = body.class_name, body.verified
+
+        def edit(reg: Registrar, eid: int) -> list[LandmarkEvent]:
+            events = []
+            if class_name is not None:
+                events.append(reg.relabel(eid, class_name))
+            if verified is not None:
+                events.append(reg.verify(eid, verified))
+            return events
+
+        if class_name is not None or verified is not None:
+            _correct_with_notes(svc, map_id, landmark_id, actor, edit, body.notes)
+        elif body.notes is not None:  # notes alone do not touch the registrar
+            with svc.sessions.begin() as db:
+                store.set_landmark_notes(find_landmark(db, landmark_id), body.notes, actor)
+        return _detail(svc, landmark_id)
+
+    return await run_in_threadpool(work)
+
+
+@router.delete(
+    "/landmarks/{landmark_id}",
+    status_code=204,
+    responses=error_responses(404),
+    summary="Delete a false positive (the same object is not registered again)",
+)
+async def delete_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> Response:
+    def work() -> None:
+        map_id, state = _live_landmark(svc, landmark_id)
+        check_map_access(p, map_id)
+        if state != "deleted":
+            _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: [reg.delete(eid)])
+
+    await run_in_threadpool(work)
+    return Response(status_code=204)
+
+
+@router.post(
+    "/landmarks/{landmark_id}/merge",
+    response_model=LandmarkDetail,
+    responses=error_responses(400, 404),
+    summary="Merge another landmark into this one (two registrations of one object)",
+)
+async def merge_landmarks(landmark_id: Id, body: MergeIn, svc: ServiceDep, p: Operator) -> dict[str, Any]:
+    def work() -> dict[str, Any]:
+        with svc.sessions() as db:
+            a = find_landmark(db, landmark_id)
+            check_map_access(p, a.map_id)
+            b = find_landmark(db, body.other)
+            if a.map_id != b.map_id:
+                if not may_see_map(p, b.map_id):  # a map-scoped key learns nothing of other maps
+                    raise ApiError(404, "not_found", f"no landmark {body.other}")
+                raise ApiError(400, "invalid_input", f"landmarks {a.id} and {b.id} are on different maps")
+            map_id = a.map_id
+        other = _engine_id(svc, map_id, body.other)
+        _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other))
+        return _detail(svc, landmark_id)
+
+    return await run_in_threadpool(work)
+
+
+@router.post(
+    "/landmarks/{landmark_id}/split",
+    response_model=list[LandmarkOut],
+    responses=error_responses(400, 404),
+    summary="Split a landmark that is two objects side by side (along its long side); returns the two new ones",
+)
+async def split_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> list[dict[str, Any]]:
+    def work() -> list[dict[str, Any]]:
+        map_id, _state = _live_landmark(svc, landmark_id)
+        check_map_access(p, map_id)
+        events = _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.split(eid))
+        ids = [e["id"] for e in events if e["kind"] == "created"]
+        with svc.sessions() as db:
+            return [store.landmark_json(find_landmark(db, i)) for i in ids]
+
+    return await run_in_threadpool(work)
