@@ -195,7 +195,8 @@ def _correct_with_notes(
     eid = _engine_id(svc, map_id, landmark_id)
     with worker.lock:
         try:
-            # The edit's checks come before its changes: one that raises has changed nothing.
+            # Relabel and verify find the landmark before they change it, so an edit that raises has changed
+            # nothing: the second step cannot fail where the first found the landmark.
             events = edit(worker.registrar, eid)
         except SemmapError as exc:
             raise ApiError(400, "invalid_input", str(exc)) from exc
@@ -219,7 +220,7 @@ def _detail(svc: Service, landmark_id: int) -> dict[str, Any]:
         return store.landmark_detail_json(find_landmark(db, landmark_id))
 
 
-def _live_landmark(svc: Service, landmark_id: int) -> tuple[int, str]:
+def _map_and_state(svc: Service, landmark_id: int) -> tuple[int, str]:
     """The landmark's map and state (a 404 when there is no such landmark)."""
     with svc.sessions() as db:
         row = find_landmark(db, landmark_id)
@@ -236,7 +237,7 @@ async def patch_landmark(landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, 
     """The fields given are applied together, in one transaction: all of them or, on any failure, none."""
 
     def work() -> dict[str, Any]:
-        map_id, state = _live_landmark(svc, landmark_id)
+        map_id, state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
         if state == "deleted":
             raise ApiError(409, "conflict", f"landmark {landmark_id} was deleted")
@@ -271,7 +272,7 @@ async def patch_landmark(landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, 
 )
 async def delete_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> Response:
     def work() -> None:
-        map_id, state = _live_landmark(svc, landmark_id)
+        map_id, state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
         if state != "deleted":
             _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: [reg.delete(eid)])
@@ -312,7 +313,7 @@ async def merge_landmarks(landmark_id: Id, body: MergeIn, svc: ServiceDep, p: Op
 )
 async def split_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> list[dict[str, Any]]:
     def work() -> list[dict[str, Any]]:
-        map_id, _state = _live_landmark(svc, landmark_id)
+        map_id, _state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
         events = _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.split(eid))
         ids = [e["id"] for e in events if e["kind"] == "created"]
