@@ -36,7 +36,8 @@ def app_client(tmp_path: Path, fixtures: Path) -> Iterator[tuple[TestClient, Ser
 def _a_door(client: TestClient) -> dict[str, Any]:
     doors = client.get("/api/v1/maps/paper/landmarks?class=door").json()
     assert doors and doors[0]["verified"] is False and doors[0]["notes"] == ""
-    return client.get(f"/api/v1/landmarks/{doors[0]['id']}").json()  # type: ignore[no-any-return]
+    detail: dict[str, Any] = client.get(f"/api/v1/landmarks/{doors[0]['id']}").json()
+    return detail
 
 
 def _engine_view(svc: Service, lm: dict[str, Any]) -> tuple[str, bool]:
