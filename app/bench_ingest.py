@@ -1,4 +1,4 @@
-"""``semmap bench ingest``: the whole service path for one robot at 640x480, measured.
+"""The whole service path for one robot at 640x480, measured (``semmap bench ingest``, ``app.cli.bench``).
 
 websocket -> msgpack -> decode (PNG-16 depth, JPEG colour, RLE masks) -> detect -> register ->
 database -> ack. The server is ``semmap serve`` in its own process on loopback with a fresh SQLite
@@ -10,9 +10,7 @@ no database): the ratio is what the service costs on top of the engine.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
-import json
 import os
 import statistics
 import subprocess
@@ -144,84 +142,26 @@ def _service(
     }
 
 
-def cmd_bench_ingest(args: argparse.Namespace) -> int:
-    report: dict[str, Any] = {
-        "frames": args.frames,
-        "resolution": "640x480",
-        "window": args.window,
-        "depth_format": args.depth_format,
-        "threads": args.threads,
-        "spin": args.spin,
-        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-        "paths": {},
+def measure(
+    n_frames: int,
+    seed: int,
+    with_detections: bool,
+    depth_format: str,
+    detector: Any,
+    env: dict[str, str],
+    window: int,
+    repeat: int,
+) -> dict[str, Any]:
+    """One path (oracle detections from the robot when ``with_detections``, else ``detector`` on the server):
+    the engine alone in this process, then ``repeat`` service runs on the same frames, and their ratio.
+    ``env`` is added to the server's environment (its detector settings)."""
+    src, hello, frames = _frames(n_frames, seed, with_detections, depth_format)
+    base = _engine_only(hello, frames, detector)
+    runs = [_service(src, hello, frames, env, window) for _ in range(repeat)]
+    fps = statistics.median(r["fps"] for r in runs)
+    return {
+        "engine_only": base,
+        "service_runs": runs,
+        "service_fps_median": fps,
+        "ratio_service_to_engine": fps / base["fps"],
     }
-    paths = ["oracle", "model"] if args.detector == "both" else [args.detector]
-    for path in paths:
-        env: dict[str, str] = {}
-        detector = None
-        if path == "model":
-            from engine.detect.onnx_detector import default_model
-
-            model = default_model() if args.model == "model" else Path(args.model)
-            if not model.is_file():
-                print(f"model path: skipped, no model at {model} (train and export one: semmap model --help)")
-                report["paths"]["model"] = {"skipped": f"no model at {model}"}
-                continue
-            from app.detector import load
-
-            detector = load(model, args.threads, spin=args.spin)
-            env = {
-                "SEMMAP_DETECTOR": str(model.resolve()),
-                "SEMMAP_DETECTOR_THREADS": str(args.threads),
-                "SEMMAP_DETECTOR_SPIN": "1" if args.spin else "0",
-            }
-        print(f"[{path}] rendering {args.frames} frames of building {args.seed} ...", flush=True)
-        src, hello, frames = _frames(args.frames, args.seed, path == "oracle", args.depth_format)
-        base = _engine_only(hello, frames, detector)
-        runs = [_service(src, hello, frames, env, args.window) for _ in range(args.repeat)]
-        fps = statistics.median(r["fps"] for r in runs)
-        out = {
-            "engine_only": base,
-            "service_runs": runs,
-            "service_fps_median": fps,
-            "ratio_service_to_engine": fps / base["fps"],
-        }
-        report["paths"][path] = out
-        best = runs[len(runs) // 2]
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in best["stage_ms_p50"].items())
-        print(
-            f"[{path}] service {fps:.1f} frames/s (median of {len(runs)}), server latency p50 "
-            f"{best['server_latency_ms']['p50']:.1f} ms p95 {best['server_latency_ms']['p95']:.1f} ms, "
-            f"round trip p50 {best['round_trip_ms']['p50']:.1f} ms; dropped {best['dropped']}\n"
-            f"[{path}] per stage (ms, p50): {stages}\n"
-            f"[{path}] baseline engine-only {base['fps']:.1f} frames/s (median {base['median_ms']:.1f} ms); "
-            f"ratio service/engine {fps / base['fps']:.2f}"
-        )
-    if args.json:
-        p = Path(args.json)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(report, indent=2) + "\n")
-        print(f"wrote {p}")
-    return 0
-
-
-def add_bench_ingest(bench_sub: Any) -> None:
-    bi = bench_sub.add_parser(
-        "ingest",
-        help="the whole service path for one robot at 640x480: frames/s, latency, time per stage",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    bi.add_argument("--frames", type=int, default=150, help="frames streamed per run (default 150)")
-    bi.add_argument("--repeat", type=int, default=3, help="service runs (median reported; default 3)")
-    bi.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
-    bi.add_argument("--detector", choices=["oracle", "model", "both"], default="both")
-    bi.add_argument(
-        "--model", default="model", help="ONNX model (default: the shipped MS-YOLO, INT8 or FP32 by the CPU's VNNI)"
-    )
-    bi.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the model (default 1)")
-    bi.add_argument("--spin", action="store_true", help="let the model's onnxruntime threads busy-wait")
-    bi.add_argument("--window", type=int, default=4, help="unacknowledged frames allowed (default 4)")
-    bi.add_argument("--depth-format", default="raw+zstd", choices=["raw+zstd", "raw+lz4", "raw", "png16"])
-    bi.add_argument("--json", metavar="PATH", help="write the report as JSON here")
-    bi.set_defaults(func=cmd_bench_ingest)

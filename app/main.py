@@ -35,6 +35,17 @@ class StartupError(RuntimeError):
     """The service refuses to start (the message says why and what to do)."""
 
 
+def refuse_unprotected(service: Service, settings: Settings) -> None:
+    """Raise StartupError (closing ``service``) when it would serve beyond loopback without any API key; reading
+    the keys logs the authentication mode. The app's lifespan checks this, and ``semmap serve`` before starting."""
+    if service.keys.count() == 0 and not is_loopback(settings.host):
+        service.close()
+        raise StartupError(
+            f"refusing to serve on {settings.host} without API keys: create one with "
+            "`semmap keys create --role admin --name NAME` (same SEMMAP_DATABASE_URL), or bind to 127.0.0.1"
+        )
+
+
 def _error(status: int, code: str, message: str, detail: Any = None) -> JSONResponse:
     return JSONResponse({"error": {"code": code, "message": message, "detail": detail}}, status_code=status)
 
@@ -45,13 +56,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         svc = service or await asyncio.to_thread(Service, settings)
-        # Reading the keys logs the authentication mode.
-        if svc.keys.count() == 0 and not is_loopback(settings.host):
-            svc.close()
-            raise StartupError(
-                f"refusing to serve on {settings.host} without API keys: create one with "
-                "`semmap keys create --role admin --name NAME` (same SEMMAP_DATABASE_URL), or bind to 127.0.0.1"
-            )
+        refuse_unprotected(svc, settings)
         svc.bus.bind(asyncio.get_running_loop())
         await asyncio.to_thread(svc.start_viewer)
         app.state.service = svc

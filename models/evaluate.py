@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -245,8 +246,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--by-size-only", action="store_true",
                    help="only semmap's by-size scores (--by-size), without ultralytics' validator: runs in the runtime "
                         "environment, no torch needed")
-    p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
-                   help="JSON: printed after the table, or written to PATH")
+    p.add_argument("--json", dest="json_path", default=None, metavar="PATH",
+                   help="write the scores as JSON to PATH (-: to stdout, the tables to stderr)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -271,14 +272,15 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(w).is_file():
             raise SystemExit(f"semmap: error: weights {w!r} do not exist")
     results: list[dict[str, Any]] = []
+    text = sys.stderr if a.json_path == "-" else sys.stdout  # --json -: the JSON alone on stdout
     if not a.by_size_only:
         results = [evaluate(Path(w), data_yaml, a.imgsz, a.split) for w in a.weights]
-        print(_table(results))
+        print(_table(results), file=text)
     if a.by_size:
         runs = [None, *[s for s in slicings if s is not None]]
         sized = [[evaluate_by_size(Path(w), data_yaml, a.split, slicing=s) for s in runs] for w in a.weights]
-        print()
-        print(_size_table([z for zs in sized for z in zs]))
+        print(file=text)
+        print(_size_table([z for zs in sized for z in zs]), file=text)
         if a.by_size_only:
             results = [{"weights": w} for w in a.weights]
         for r, zs in zip(results, sized, strict=True):

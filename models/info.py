@@ -18,7 +18,9 @@ Parameters are counted unfused (BN separate) and fused (BN folded into the convo
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -87,8 +89,8 @@ def unused_trunk_head() -> dict[str, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None, metavar="PATH",
-                   help="JSON: printed instead of the table, or written to PATH")
+    p.add_argument("--json", dest="json_path", default=None, metavar="PATH",
+                   help="write the counts as JSON to PATH (-: to stdout, the table to stderr)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -97,9 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     result = {arch: count(arch) for arch in ("msyolo", "yolov8n-seg")}
     result["notes"] = {"unused_mobilenetv4_layers": unused_trunk_head()}
-    if a.json_path == "-":
-        print(json.dumps(result, indent=2))
-    else:
+    # --json -: the JSON alone on stdout, the table on stderr
+    with contextlib.redirect_stdout(sys.stderr) if a.json_path == "-" else contextlib.nullcontext():
         print(f"{'model':<12} {'params':>8} {'fused':>8} {'paper':>7}   GFLOPs@640 conv / +matmul / thop  paper"
               "   @320 conv / +matmul / thop")
         for arch in ("msyolo", "yolov8n-seg"):
@@ -117,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{u['params'] / 1e6:.3f} M parameters, {u['gflops_640']:.2f} GFLOPs at 640; with them MS-YOLO would "
               f"be {with_params:.3f} M (fused) and {with_gflops:.2f} conv GFLOPs "
               f"(paper: {m['paper']['params_m']} M / {m['paper']['gflops_640']} G)")
-    if a.json_path and a.json_path != "-":
+    if a.json_path == "-":
+        print(json.dumps(result, indent=2))
+    elif a.json_path:
         Path(a.json_path).write_text(json.dumps(result, indent=2) + "\n")
     return 0
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -18,10 +19,53 @@ def semmap(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
     )
 
 
+COMMANDS = ["bench", "import", "rgbd", "eval", "sim", "map", "model", "serve", "demo", "robot", "query", "keys",
+            "replay", "ros2", "export"]  # fmt: skip
+
+
 def test_help_lists_the_commands() -> None:
     out = semmap("--help").stdout
-    for word in ("bench", "import", "rgbd", "map"):
-        assert word in out
+    listed = re.findall(r"^    (\S+)(?:\s|$)", out.split("positional arguments:")[1].split("options:")[0], re.MULTILINE)
+    assert listed == COMMANDS
+
+
+@pytest.mark.parametrize("command", [[c] for c in COMMANDS] + [["model", "train"], ["map", "import"]])
+def test_every_command_has_help(command: list[str]) -> None:
+    out = semmap(*command, "--help")
+    assert out.stdout.startswith(f"usage: semmap {' '.join(command)}") and not out.stderr
+
+
+def test_building_the_parser_imports_no_heavy_library() -> None:
+    """``semmap --help`` stays fast: the command modules import what they need when their command runs."""
+    code = "import sys, app.cli; app.cli.build_parser(); print(' '.join(sys.modules))"
+    names = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    loaded = {n.split(".")[0] for n in names} | {n for n in names if n.startswith("engine.")}
+    heavy = {"scipy", "torch", "onnxruntime", "viser", "embreex", "engine.sim", "fastapi", "sqlalchemy", "uvicorn"}
+    assert not loaded & heavy, loaded & heavy
+
+
+def test_command_modules_share_only_the_leaf_modules() -> None:
+    """No import circle: a command module imports, of the CLI, only ``args``, ``output`` and ``database``, which
+    import no other part of it; the package imports the command modules."""
+    import ast
+
+    folder = Path(__file__).resolve().parents[2] / "app" / "cli"
+    leaves = {"args", "output", "database"}
+    for path in folder.glob("*.py"):
+        if path.stem == "__init__":
+            continue
+        tree = ast.parse(path.read_text())
+        used = {a.name.split(".")[2] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names
+                if a.name.startswith("app.cli.")}  # fmt: skip
+        for n in ast.walk(tree):
+            if isinstance(n, ast.ImportFrom) and n.module == "app.cli":
+                used |= {a.name for a in n.names}
+            elif isinstance(n, ast.ImportFrom) and (n.module or "").startswith("app.cli."):
+                used.add((n.module or "").split(".")[2])
+        if path.stem in leaves or path.stem == "__main__":
+            assert used <= ({"main"} if path.stem == "__main__" else set()), (path.name, used)
+        else:
+            assert used <= leaves, (path.name, used)
 
 
 def test_import_paper_registers_six_landmarks_and_writes_files(fixtures: Path, tmp_path: Path) -> None:
@@ -40,7 +84,7 @@ def test_rgbd_builds_a_map_from_real_frames(fixtures: Path, tmp_path: Path) -> N
     out = semmap("rgbd", str(fixtures / "redwood-rgbd"), "--out", str(tmp_path))
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["frames"] == 5 and all(p["median_nn_m"] < 0.01 for p in report["pairs"])
-    info = json.loads(semmap("map", "info", str(tmp_path / "map.yaml"), "--json").stdout)
+    info = json.loads(semmap("map", "info", str(tmp_path / "map.yaml"), "--json", "-").stdout)
     assert info["cells"]["occupied"] > 100 and info["cells"]["free"] > 200
     assert "occupancy grid" in out.stdout
 
@@ -142,50 +186,6 @@ def test_eval_errors_lists_causes_in_the_output_and_the_json(
     assert f"missed objects: {missed}" in text and "semmap's errors by likeliest cause" in text
     assert main(["eval", "--frames", "1", "--method", "paper", "--errors"]) == 2
     assert "listing errors needs the semmap method" in capsys.readouterr().err
-
-
-def test_best_per_class_reproduces_the_shipped_settings_from_their_sweep() -> None:
-    """Ties (equal F1 and precision) go to the higher threshold: session 6's stored values, from its report."""
-    from app.cli import best_per_class
-    from engine.eval import Variant
-
-    path = Path(__file__).parents[2] / "models" / "weights" / "training" / "msyolo" / "sweep-seeds6-10-stage5.json"
-    report = json.loads(path.read_text())
-    confs = [0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65]
-    variants = [Variant(conf=c, confirm=r) for c in confs for r in [(3, 5), (5, 8)]]
-    assert {c: n for c, (n, _f1) in best_per_class(report, variants).items()} == {
-        "door": "semmap@c0.55/3of5", "rubbish_bin": "semmap@c0.35/3of5", "bench": "semmap@c0.65/3of5",
-        "fire_extinguisher": "semmap@c0.55/3of5", "fire_hydrant": "semmap@c0.65/3of5",
-        "evacuation_box": "semmap@c0.6/3of5",
-    }  # fmt: skip
-
-
-def _sweep_report(lines: dict[tuple[int, int], dict[float, float]]) -> dict:  # type: ignore[type-arg]
-    """A sweep report whose door scores F1 ``lines[rule][conf]`` (precision 1) and whose other classes are absent."""
-    report: dict = {"_run": {"detector": "m.onnx", "conf": 0.25, "seeds": [6]}}  # type: ignore[type-arg]
-    for (n, m), f1s in lines.items():
-        for c, f1 in f1s.items():
-            report[f"semmap@c{c:g}/{n}of{m}"] = {"per_class": {"door": {"f1": f1, "precision": 1.0, "gt_objects": 9}}}
-    return report
-
-
-def test_smooth_selection_prefers_the_inside_of_a_plateau_to_its_edge() -> None:
-    from app.cli import best_per_class
-    from engine.eval import Variant
-
-    line = {0.5: 0.95, 0.6: 0.95, 0.7: 0.95, 0.8: 1.0, 0.9: 0.6}
-    report = _sweep_report({(3, 5): line})
-    variants = [Variant(conf=c, confirm=(3, 5)) for c in line]
-    assert best_per_class(report, variants) == {"door": ("semmap@c0.8/3of5", 1.0)}  # the peak, next to a cliff
-    # smooth: 0.7 scores (0.95 + 0.95 + 1.0) / 3, 0.8 only (0.95 + 1.0 + 0.6) / 3
-    assert best_per_class(report, variants, "smooth") == {"door": ("semmap@c0.7/3of5", 0.95)}
-    # neighbours are taken along one rule's thresholds, never across rules
-    other = {0.5: 0.0, 0.6: 0.0, 0.7: 0.0, 0.8: 0.97, 0.9: 0.0}
-    both = _sweep_report({(3, 5): line, (5, 8): other})
-    variants += [Variant(conf=c, confirm=(5, 8)) for c in other]
-    assert best_per_class(both, variants, "smooth") == {"door": ("semmap@c0.7/3of5", 0.95)}
-    with pytest.raises(ValueError, match="select"):
-        best_per_class(report, variants, "median")
 
 
 def test_keys_list_says_when_there_are_none(tmp_path: Path) -> None:

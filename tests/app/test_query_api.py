@@ -35,7 +35,7 @@ def paper_db(tmp_path: Path, fixtures: Path) -> str:
 
 
 def test_cli_query_json(paper_db: str) -> None:
-    r = _cli(paper_db, "query", "nearest fire extinguisher", "--map", "paper", "--at", "0,0", "--json")
+    r = _cli(paper_db, "query", "nearest fire extinguisher", "--map", "paper", "--at", "0,0", "--json", "-")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["parse"]["intent"] == "nearest" and out["parse"]["class"] == "fire_extinguisher"

@@ -11,37 +11,38 @@ import pytest
 import yaml
 
 from app.cli import main
-from app.cli_model import argv_from_namespace
+from app.cli.model import handed_over
 from engine.classes import CLASSES
 from engine.detect import validate_dataset
 
 
-def test_arguments_are_handed_to_the_training_env_as_typed() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--arch", default="msyolo")
-    p.add_argument("--weights", nargs="+")
-    p.add_argument("--val", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--no-int8", action="store_true")
-    p.add_argument("--json", dest="json_path", nargs="?", const="-", default=None)
-    argv = ["--arch", "yolov8n-seg", "--weights", "a.onnx", "b.pt", "--no-val", "--no-int8", "--json"]
-    assert p.parse_args(argv_from_namespace(p, p.parse_args(argv))) == p.parse_args(argv)
+def test_arguments_are_handed_to_the_training_env_as_given(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The training environment's command gets the user's arguments untouched (its module parses them with the
+    same definitions), after they were checked here."""
+    handed: list[list[str]] = []
+    monkeypatch.setattr("app.cli.model._run_in_train_env", lambda module, argv: handed.append([module, *argv]) or 0)
+    argv = ["--weights", "a.onnx", "b.pt", "--data", str(tmp_path), "--json", "-", "--imgsz=320"]
+    assert main(["model", "eval", *argv]) == 0
+    assert handed == [["evaluate", *argv]]
+    with pytest.raises(SystemExit) as e:  # refused here, before anything is handed over
+        main(["model", "eval", "--no-such-option"])
+    assert e.value.code == 2 and len(handed) == 1
 
 
-def test_an_empty_list_option_is_left_out_of_the_handed_over_arguments() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--int8-exclude", nargs="+", default=[])
-    p.add_argument("--calibrate", default="minmax")
-    for argv in (["--calibrate", "entropy"], ["--int8-exclude", "/dfl/", "/proto/"]):
-        handed = argv_from_namespace(p, p.parse_args(argv))
-        assert p.parse_args(handed) == p.parse_args(argv)
-    assert "--int8-exclude" not in argv_from_namespace(p, p.parse_args([]))
+def test_model_commands_are_handed_the_words_after_the_action() -> None:
+    ns = argparse.Namespace(command_line=("model", "train", "--data", "model"), model_command="train")
+    assert handed_over(ns) == ["--data", "model"]
+    ns = argparse.Namespace(command_line=("model", "info"), model_command="info")
+    assert handed_over(ns) == []
 
 
 def test_torch_commands_without_a_training_env_say_how_to_make_one(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
     monkeypatch.setenv("SEMMAP_TRAIN_PYTHON", str(tmp_path / "no-python"))
-    monkeypatch.setattr("app.cli_model.TRAIN_VENV_PYTHON", tmp_path / "none")
+    monkeypatch.setattr("app.cli.model.TRAIN_VENV_PYTHON", tmp_path / "none")
     assert main(["model", "info"]) == 2
     err = capsys.readouterr().err
     assert "semmap: error:" in err and "torch==2.14.1" in err
@@ -279,8 +280,8 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
     import json
     import shutil
 
-    from app.cli_model import parse_variant
     from engine.detect.onnx_detector import OnnxDetector
+    from engine.eval.tuning import variant_settings
 
     weights = Path(__file__).parents[2] / "models" / "weights"
     models = [tmp_path / "a.onnx", tmp_path / "b.onnx"]
@@ -304,7 +305,7 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
         det = OnnxDetector(m)
         for cls in CLASSES:
             if cls in best:
-                v = parse_variant(best[cls])
+                v = variant_settings(best[cls])
                 assert det.threshold(cls) == v["conf"] and "/".join(map(str, det.class_confirm[cls])) == v["confirm"]
             else:  # a class the buildings did not hold keeps what it had
                 assert det.threshold(cls) == before.threshold(cls)
@@ -343,15 +344,15 @@ def test_apply_sweep_stores_each_classes_best_setting_in_every_file(
         assert main(["model", "apply-sweep", *args]) == 2
         assert message in capsys.readouterr().err
     assert [m.read_bytes() for m in models] == saved
-    assert parse_variant("semmap@default") == {
+    assert variant_settings("semmap@default") == {
         "conf": None, "confirm": None, "gate_m": None, "door_min_m": None, "bench_min_m": None, "doorways": None,
         "miss_view_cos": None, "weak_conf": None, "policy": ()}  # fmt: skip
-    assert parse_variant("semmap@c0.4/5of8/g0.5/dmin0.6/bmin0.8/nodoorways/mv-1/w0.2") == {
+    assert variant_settings("semmap@c0.4/5of8/g0.5/dmin0.6/bmin0.8/nodoorways/mv-1/w0.2") == {
         "conf": 0.4, "confirm": "5/8", "gate_m": 0.5, "door_min_m": 0.6, "bench_min_m": 0.8, "doorways": False,
         "miss_view_cos": -1.0, "weak_conf": 0.2, "policy": ()}
-    assert parse_variant("semmap@doorways")["doorways"] is True
+    assert variant_settings("semmap@doorways")["doorways"] is True
     with pytest.raises(Exception, match="not a semmap sweep variant"):
-        parse_variant("semmap@x0.3")
+        variant_settings("semmap@x0.3")
 
     # A variant that left the threshold or the rule alone ran with the sweep's own: that is what is stored.
     own = tmp_path / "own.json"

@@ -1,10 +1,12 @@
-"""``semmap model ...``: the detector's architecture, training, export, evaluation and benchmark.
+"""``semmap model ...``: the detector's architecture, training, export, evaluation, benchmark, tuned metadata and
+datasets.
 
 ``info``, ``train``, ``export`` and ``eval`` need torch and ultralytics (AGPL-3.0, the ``train`` extra), which
 live in a separate environment (``.venv-train``: ultralytics needs opencv-python, which clashes with the
-runtime's opencv-python-headless). These commands re-run themselves there as ``python -m models.<x>``
-with the repository on ``PYTHONPATH``; ``SEMMAP_TRAIN_PYTHON`` names another interpreter. ``bench`` and
-``dataset`` run here, on onnxruntime and numpy only.
+runtime's opencv-python-headless). These commands re-run themselves there as ``python -m models.<x>`` with the
+arguments exactly as given and the repository on ``PYTHONPATH``; ``SEMMAP_TRAIN_PYTHON`` names another
+interpreter. Their arguments are defined once, by ``models.<x>.add_arguments``, which imports no torch, so that
+``--help`` and argument errors come from here. The other actions run here, on onnxruntime and numpy only.
 """
 
 from __future__ import annotations
@@ -12,16 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
-import shutil
 import subprocess
 import sys
-import tempfile
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
+from app.cli.args import REPO, add_json
+from app.cli.output import write_json
+
 WEIGHTS = REPO / "models" / "weights"
 TRAIN_VENV_PYTHON = REPO / ".venv-train" / "bin" / "python"
 TRAIN_SETUP = (
@@ -29,6 +29,7 @@ TRAIN_SETUP = (
     ".venv-train/bin/pip install ultralytics==8.4.190 onnx onnxruntime scipy matplotlib"
 )
 TORCH_COMMANDS = {"info": "info", "train": "train", "export": "export", "eval": "evaluate"}
+"""``semmap model ACTION`` -> its module in ``models/``."""
 
 
 def _models_module(name: str) -> Any:
@@ -68,41 +69,26 @@ def _run_in_train_env(module: str, argv: list[str]) -> int:
     return subprocess.call([str(py), "-m", f"models.{module}", *argv], env=env)
 
 
-def argv_from_namespace(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
-    """The command line that gives ``parser`` these ``args`` back (to re-run it in another interpreter)."""
-    out: list[str] = []
-    for act in parser._actions:
-        if isinstance(act, argparse._HelpAction) or act.dest in ("func", "cmd_parser"):
-            continue
-        value = getattr(args, act.dest, None)
-        if not act.option_strings:
-            out.extend(map(str, value if isinstance(value, list) else [value]))
-            continue
-        flag = act.option_strings[0]
-        if isinstance(act, argparse.BooleanOptionalAction):
-            out.append(flag if value else f"--no-{flag[2:]}")
-        elif isinstance(act, argparse._StoreTrueAction):
-            if value:
-                out.append(flag)
-        elif value is not None and value != []:  # an empty list is the default of an nargs="+" option: leave it out
-            out.append(flag)
-            out.extend(map(str, value if isinstance(value, list) else [value]))
-    return out
+def handed_over(args: argparse.Namespace) -> list[str]:
+    """The arguments after ``model ACTION`` exactly as the user gave them (``main`` keeps the command line)."""
+    line = list(args.command_line)
+    return line[line.index(args.model_command, line.index("model") + 1) + 1 :]
 
 
 def _no_models_folder(args: argparse.Namespace) -> int:
     print(f"semmap: error: `semmap model {args.model_command}` needs the repository's models/ folder beside app/ "
-          f"(looked in {REPO / 'models'}); run it from a source checkout", file=sys.stderr)
+          f"(looked in {REPO / 'models'}); run it from a source checkout", file=sys.stderr)  # fmt: skip
     return 2
 
 
 def _torch_command(args: argparse.Namespace) -> int:
-    argv = argv_from_namespace(args.cmd_parser, args)
+    argv = handed_over(args)
     if args.model_command == "eval" and getattr(args, "by_size_only", False):
         return int(_models_module("evaluate").main(argv))  # semmap's own detector only: no torch, runs here
     return _run_in_train_env(TORCH_COMMANDS[args.model_command], argv)
 
 
+# ---------------------------------------------------------------------------------------------------- bench
 def default_bench_cases() -> list[tuple[str, Path]]:
     """The shipped ONNX files: MS-YOLO and YOLOv8n-seg, FP32 and INT8, at 320 and 640."""
     cases = []
@@ -119,7 +105,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     import cv2
     import numpy as np
 
-    from engine.detect.bench import BenchCase, bench_models
+    from engine.detect.bench import BenchCase, baselines_by_size, bench_models
+    from engine.detect.slicing import Slicing
     from engine.errors import InputError
 
     if args.models:
@@ -136,26 +123,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if bgr is None:
         raise InputError(f"--frame: expected a readable image, got {str(frame_path)!r}")
     frame = np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-    from engine.detect.slicing import Slicing
-
     cases = [BenchCase(n, p) for n, p in pairs]
     for spec in args.slices:
         sl = Slicing.parse(spec)
         if sl is not None:
             cases += [BenchCase(f"{n}+{sl.spec}", p, sl) for n, p in pairs]
-    baselines = {}
-    for n, _ in pairs:  # yolov8n-seg-320-fp32 (the default name) or -320 (a shipped file's stem): 320's baseline
-        m = re.fullmatch(r"yolov8n-seg-(\d+)(?:-fp32)?", n)
-        if m:
-            baselines[int(m[1])] = n
     if not 0 <= args.period_ms <= 10_000:
         raise InputError(f"--period-ms: expected 0 (back to back) or a period up to 10000 ms, got {args.period_ms:g}")
-    res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds, baselines=baselines,
-                       spin=args.spin, period_ms=args.period_ms)
+    res = bench_models(cases, frame, threads=args.threads, rounds=args.rounds,
+                       baselines=baselines_by_size([n for n, _ in pairs]), spin=args.spin,
+                       period_ms=args.period_ms)  # fmt: skip
     res["frame"] = {"path": str(frame_path), "width": frame.shape[1], "height": frame.shape[0]}
-    if args.json_path == "-":
-        print(json.dumps(res, indent=2))
-        return 0
     pace = f"paced at {args.period_ms:g} ms" if args.period_ms else "back to back"
     print(
         f"onnxruntime {args.threads} thread(s), {'spinning' if args.spin else 'no spinning'}, {pace}, "
@@ -172,13 +150,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"{n:<28} {r['imgsz']:>4} {r['median_ms']:10.2f} {r['p95_ms']:8.2f} {r['e2e_median_ms']:8.2f} "
             f"{ratio:>6} {r['detections_on_frame']:>5}"
         )
-    if args.json_path:
-        Path(args.json_path).write_text(json.dumps(res, indent=2) + "\n")
+    write_json(args.json, res)
     return 0
 
 
+# ---------------------------------------------------------------------------------------------------- metadata
 def cmd_set_conf(args: argparse.Namespace) -> int:
     """Write the tuned score threshold into the model's metadata (``semmap_conf``), in place."""
+    from engine.detect.metadata import parse_conf_spec, rewrite_metadata
     from engine.detect.onnx_detector import OnnxDetector
 
     path = Path(args.model)
@@ -186,7 +165,7 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
     # a model whose semmap_conf is broken can be repaired here.
     before = OnnxDetector(path, conf=0.25)
     old = before.info.metadata.get("semmap_conf", "none (0.25)")
-    after = _rewrite_metadata(path, "semmap_conf", parse_conf_spec(args.conf, before.class_names), args.note)
+    after = rewrite_metadata(path, {"semmap_conf": parse_conf_spec(args.conf, before.class_names)}, args.note)
     per = "".join(f", {c} {v:g}" for c, v in after.class_conf.items())
     print(f"{path}: semmap_conf {old} -> threshold {after.conf:g}{per}")
     return 0
@@ -194,138 +173,64 @@ def cmd_set_conf(args: argparse.Namespace) -> int:
 
 def cmd_set_confirm(args: argparse.Namespace) -> int:
     """Write the registrar's tuned per-class confirmation rules into the model's metadata (``semmap_confirm``)."""
+    from engine.detect.metadata import parse_confirm_spec, rewrite_metadata
     from engine.detect.onnx_detector import OnnxDetector
     from engine.errors import InputError
-    from engine.registration.config import parse_confirm_rule
 
     path = Path(args.model)
     # rules=False skips the stored semmap_confirm, so that a model whose rules are broken can be repaired here
     before = OnnxDetector(path, conf=0.25, rules=False)
     old = before.info.metadata.get("semmap_confirm", "none")
-    class_names = list(before.class_names)
-    rules: dict[str, str] = {}
     if args.rules.strip().lower() == "none" and args.note:
         raise InputError("--note describes rules; `none` removes them (and their note)")
-    if args.rules.strip().lower() != "none":
-        for part in (p.strip() for p in args.rules.split(",") if p.strip()):
-            k, sep, v = part.partition("=")
-            k = k.strip()
-            if not sep or k not in class_names or k in rules:
-                raise InputError(f"rules: expected CLASS=N/M, each class once, one of the model's classes "
-                                 f"({', '.join(class_names)}), got {part!r}")
-            try:
-                n, m = parse_confirm_rule(v.strip())
-            except ValueError as e:
-                raise InputError(f"rules: {k}: {e}") from None
-            rules[k] = f"{n}/{m}"
-        if not rules:
-            raise InputError("rules: expected CLASS=N/M,... or none")
-    after = _rewrite_metadata(path, "semmap_confirm", json.dumps(rules) if rules else None, args.note)
+    rules = parse_confirm_spec(args.rules, list(before.class_names))
+    after = rewrite_metadata(path, {"semmap_confirm": json.dumps(rules) if rules else None}, args.note)
     new = ", ".join(f"{c} {n}/{m}" for c, (n, m) in after.class_confirm.items()) or "none (the registrar's defaults)"
     print(f"{path}: semmap_confirm {old} -> {new}")
     return 0
 
 
-def parse_variant(name: str) -> dict[str, Any]:
-    """A sweep variant's name (``semmap@c0.55/3of5``, ``semmap@5of8``, ``semmap@default``) -> its settings."""
-    from engine.eval import Variant
-
-    v = Variant.from_name(name)
-    return {"conf": v.conf, "confirm": "{}/{}".format(*v.confirm) if v.confirm else None, "gate_m": v.gate_m,
-            "door_min_m": v.door_min_m, "bench_min_m": v.bench_min_m, "doorways": v.doorways,
-            "miss_view_cos": v.miss_view_cos, "weak_conf": v.weak_conf, "policy": v.policy}  # fmt: skip
-
-
 def cmd_apply_sweep(args: argparse.Namespace) -> int:
     """Store each class's best sweep setting (``semmap eval --sweep-* --json``) in ONNX models' metadata."""
+    from engine.detect.metadata import rewrite_metadata, tuned_metadata
     from engine.detect.onnx_detector import OnnxDetector
     from engine.errors import InputError
+    from engine.eval.tuning import choose_from_sweep
+    from engine.registration.config import WEAK_CONF
 
     try:
         report = json.loads(Path(args.sweep).read_text())
     except (OSError, ValueError) as e:
         raise InputError(f"{args.sweep}: not a readable JSON report: {e}") from None
-    if not isinstance(report, dict):
-        raise InputError(f"{args.sweep}: not a semmap eval report")
-    presets = [k for k, v in report.items() if isinstance(v, dict) and "_sweep_best_per_class" in v]
-    if "_sweep_best_per_class" not in report and presets:
-        raise InputError(f"{args.sweep}: a report of several --noise presets ({', '.join(presets)}); tune with one "
-                         "preset (the default) and apply that report")
-    # Each class's best is recomputed from the variants' scores (the eval's own rule, best_per_class), so an
-    # older report whose stored choice predates a tie-break change gives today's answer.
-    from app.cli import best_per_class
-    from engine.eval import Variant
-
-    variants = [Variant.from_name(k) for k in report if k.startswith("semmap@")]
-    best = {c: n for c, (n, _f1) in best_per_class(report, variants, args.select).items()} if variants else {}
-    if not best:
-        raise InputError(f"{args.sweep}: no sweep in it; run `semmap eval --sweep-conf ... --sweep-confirm ... "
-                         "--json FILE` with one --noise preset")
-    run = report.get("_run", {})
-    if run.get("detector", "oracle") == "oracle":
-        raise InputError(f"{args.sweep}: the sweep ran the oracle detector, whose scores say nothing about a "
-                         "model's; sweep with --detector MODEL.onnx")
-    # What a variant did not change ran with the run's settings: --conf / --confirm for every class if given,
-    # else the sweep detector's own per-class values (the registrar's defaults where it had none).
-    run_conf = {c: float(v) for c, v in (run.get("class_conf") or {}).items()}
-    run_rules: dict[str, str] = dict(run.get("class_confirm") or {})
-    if run.get("confirm"):
-        run_rules = {c: "{}/{}".format(*run["confirm"]) for c in best}
-    chosen = {}
-    for cls, name in best.items():
-        v = parse_variant(name)
-        door_rule = v["door_min_m"] is not None or v["doorways"] is not None
-        negative = v["miss_view_cos"] is not None or v["weak_conf"] is not None
-        if (v["gate_m"] is not None or negative or (cls == "door" and door_rule)
-                or (cls == "bench" and v["bench_min_m"] is not None)
-                or any(c in (cls, "all") for c, _f, _v in v["policy"])):
-            raise InputError(f"the best setting for {cls} ({name}) changes the association gate, the negative "
-                             "evidence, the doors' or benches' minimum length, the doors' placement at doorways or "
-                             "another registrar policy field, which a model file cannot store; sweep --sweep-conf "
-                             "and --sweep-confirm only")
-        chosen[cls] = {
-            "conf": v["conf"] if v["conf"] is not None else run_conf.get(cls, float(run.get("conf", 0.25))),
-            "confirm": v["confirm"] if v["confirm"] is not None else run_rules.get(cls),
-        }
+    choice = choose_from_sweep(report, args.select, source=args.sweep)
+    run = choice.run
     note = args.note or (
         f"per class, best {'F1' if args.select == 'peak' else 'F1 averaged with the neighbouring thresholds'} of "
         f"`semmap eval` sweep {Path(args.sweep).name} on buildings "
         f"{','.join(str(s) for s in run.get('seeds', []))} (detector {run.get('detector')})"
     )
     print(f"{args.sweep}: buildings {run.get('seeds')}, detector {run.get('detector')}; per class ({args.select}):")
-    for cls, name in best.items():
+    for cls, name in choice.best.items():
         f1 = report.get(name, {}).get("per_class", {}).get(cls, {}).get("f1")
         print(f"  {cls:<18} {name:<22} F1 {f1:.3f}" if f1 is not None else f"  {cls:<18} {name}")
     models = []
     for model in args.models:  # every file loads and has the sweep's classes before any is rewritten
         path = Path(model)
         before = OnnxDetector(path)
-        unknown = sorted(set(chosen) - set(before.class_names))
+        unknown = sorted(set(choice.settings) - set(before.class_names))
         if unknown:
             raise InputError(f"{path}: the sweep has classes the model lacks: {', '.join(unknown)}")
         if path.name != Path(str(run.get("detector"))).name:
             print(f"  note: {path} is not the sweep's detector file; its classes' settings are taken as they are")
         models.append((path, before))
-    from engine.registration.config import WEAK_CONF
-
     weak = run.get("weak_conf")  # absent in reports from before weak evidence: none
     if weak != WEAK_CONF:
         print(f"  note: the sweep ran with weak evidence from {weak if weak is not None else 'nowhere (none)'}; the "
               f"service and semmap eval use {WEAK_CONF:g} by default (SEMMAP_DETECTOR_WEAK_CONF, --weak-conf), so "
-              "these settings were tuned for other conditions")
+              "these settings were tuned for other conditions")  # fmt: skip
+    settings = {c: (s.conf, s.confirm) for c, s in choice.settings.items()}
     for path, before in models:
-        conf = {c: before.class_conf.get(c, before.conf) for c in before.class_names}
-        rules = {c: f"{n}/{m}" for c, (n, m) in before.class_confirm.items()}
-        for cls, v in chosen.items():
-            conf[cls] = v["conf"]
-            if v["confirm"] is None:
-                rules.pop(cls, None)  # the registrar's default rule, as in the sweep
-            else:
-                rules[cls] = v["confirm"]
-        after = _rewrite_metadata(path, {
-            "semmap_conf": json.dumps({**conf, "default": before.conf}),
-            "semmap_confirm": json.dumps(rules) if rules else None,
-        }, note=note)  # fmt: skip
+        after = rewrite_metadata(path, tuned_metadata(before, settings), note=note)
         per = ", ".join(f"{c} {after.class_conf.get(c, after.conf):g} {'/'.join(map(str, after.class_confirm[c]))}"
                         if c in after.class_confirm else f"{c} {after.class_conf.get(c, after.conf):g}"
                         for c in after.class_names)  # fmt: skip
@@ -333,75 +238,7 @@ def cmd_apply_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def _rewrite_metadata(
-    path: Path, key: str | dict[str, str | None], text: str | None = None, note: str | None = None
-) -> Any:
-    """Set (``text``) or remove (None) one metadata entry, and ``KEY_note`` (``key`` may instead map several
-    keys to their texts, all with one ``note``, in one rewrite); replaces the file only once the rewritten
-    model loads. Returns the rewritten model's OnnxDetector."""
-    from engine.detect.onnx_detector import OnnxDetector
-    from engine.errors import InputError
-
-    try:
-        import onnx
-    except ImportError:
-        raise InputError("rewriting model metadata needs the onnx package (pip install -e '.[dev]')") from None
-    model = onnx.load(str(path))
-    props = {p.key: p.value for p in model.metadata_props}
-    for k, t in (key if isinstance(key, dict) else {key: text}).items():
-        if t is None or (props.get(k) != t and not note):
-            props.pop(f"{k}_note", None)  # a note about other values would mislead
-        if t is None:
-            props.pop(k, None)
-        else:
-            props[k] = t
-            if note:
-                props[f"{k}_note"] = note
-    del model.metadata_props[:]
-    for k, v in props.items():
-        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        onnx.save(model, str(tmp))
-        shutil.copymode(path, tmp)
-        after = OnnxDetector(tmp)  # never replace a working model with one that does not load
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    tmp.replace(path)
-    return after
-
-
-def parse_conf_spec(spec: str, classes: Sequence[str]) -> str:
-    """``0.4`` or ``door=0.4,bench=0.3[,default=0.25]`` (``classes``: the model's) -> ``semmap_conf`` text."""
-    from engine.errors import InputError
-
-    def score(v: str) -> float:
-        try:
-            x = float(v)
-        except ValueError:
-            x = -1.0
-        if not 0.0 <= x <= 1.0:
-            raise InputError(f"conf must be a score in [0, 1], got {v!r}")
-        return x
-
-    if "=" not in spec:
-        return f"{score(spec):g}"
-    out: dict[str, float] = {}
-    for part in (p.strip() for p in spec.split(",") if p.strip()):
-        k, sep, v = part.partition("=")
-        k = k.strip()
-        if not sep or (k != "default" and k not in classes):
-            raise InputError(
-                f"conf: expected CLASS=SCORE with one of the model's classes ({', '.join(classes)}) or default, "
-                f"got {part!r}"
-            )
-        out[k] = score(v.strip())
-    return json.dumps(out)
-
-
+# ---------------------------------------------------------------------------------------------------- datasets
 def cmd_dataset_validate(args: argparse.Namespace) -> int:
     from engine.detect import validate_dataset
 
@@ -411,8 +248,7 @@ def cmd_dataset_validate(args: argparse.Namespace) -> int:
         print(f"  {e}")
     if len(r.errors) > args.max_errors:
         print(f"  ... and {len(r.errors) - args.max_errors} more")
-    if args.json_path:
-        Path(args.json_path).write_text(json.dumps(r.as_dict(), indent=2) + "\n")
+    write_json(args.json, r.as_dict())
     if r.ok:
         print("ok")
         return 0
@@ -435,12 +271,12 @@ def cmd_dataset_pack(args: argparse.Namespace) -> int:
     r = pack_dataset(args.src, args.out, args.imgsz, args.quality, progress=Progress("pack", 1))
     print(f"packed {r['images']['train']} train + {r['images']['val']} val images "
           f"({sum(r['instances'].values())} instances) into {r['out']}: {r['bytes'] / 1e6:.1f} MB at "
-          f"{r['imgsz']} px, JPEG quality {r['quality']}")
+          f"{r['imgsz']} px, JPEG quality {r['quality']}")  # fmt: skip
     return 0
 
 
-def add_model_commands(sub: Any) -> None:
-    """Register ``semmap model`` on the top-level subparsers."""
+# ---------------------------------------------------------------------------------------------------- parsers
+def register(sub: Any) -> None:
     model = sub.add_parser("model", help="the MS-YOLO detector: info, train, export, eval, bench, dataset")
     actions = model.add_subparsers(dest="model_command", required=True, metavar="ACTION")
     helps = {
@@ -453,7 +289,7 @@ def add_model_commands(sub: Any) -> None:
         p = actions.add_parser(action, help=helps[action], description=helps[action])
         if (REPO / "models" / f"{module}.py").is_file():
             _models_module(module).add_arguments(p)
-            p.set_defaults(func=_torch_command, cmd_parser=p)
+            p.set_defaults(func=_torch_command)
         else:  # an installed package without the checkout's models/: the rest of the CLI must still work
             p.set_defaults(func=_no_models_folder)
 
@@ -477,15 +313,7 @@ def add_model_commands(sub: Any) -> None:
     b.add_argument("--slices", nargs="+", default=[], metavar="GRIDxTILE",
                    help="also time each model run sliced (e.g. 2x0.6: the frame whole and in 2x2 tiles, 5 passes; "
                         "named NAME+2x0.6; its whole-detector time holds every pass)")
-    b.add_argument(
-        "--json",
-        dest="json_path",
-        nargs="?",
-        const="-",
-        default=None,
-        metavar="PATH",
-        help="JSON: printed instead of the table, or written to PATH",
-    )
+    add_json(b, "the timings")
     b.set_defaults(func=cmd_bench)
 
     sc = actions.add_parser(
@@ -538,7 +366,7 @@ def add_model_commands(sub: Any) -> None:
     dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
     v = dsub.add_parser("validate", help="bad polygons, class ids out of range, labels without images, class names")
     v.add_argument("dir", help="dataset folder holding data.yaml")
-    v.add_argument("--json", dest="json_path", default=None)
+    add_json(v, "the report")
     v.add_argument("--max-errors", type=int, default=50)
     v.set_defaults(func=cmd_dataset_validate)
     lm = dsub.add_parser("from-labelme", help="Labelme JSON polygons -> YOLO-seg label files")

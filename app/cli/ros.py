@@ -1,5 +1,5 @@
 """``semmap replay BAG``, ``semmap ros2 bridge`` and ``semmap export ros``: ROS 2 bags, the live bridge,
-ROS-native exports. Bags are read with rosbags (the ``ros`` extra); only the bridge needs ROS 2 itself."""
+ROS-native exports (``app.ros``). Bags are read with rosbags (the ``ros`` extra); only the bridge needs ROS 2 itself."""
 
 from __future__ import annotations
 
@@ -9,8 +9,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.progress import Progress
-from engine.errors import InputError
+from app.cli import args as types
+from app.cli.args import add_json
+from app.cli.output import write_json
 
 _EPILOG_TOPICS = (
     "Topics are found from the message types and camera naming (/camera/color/image_raw, "
@@ -20,18 +21,6 @@ _EPILOG_TOPICS = (
     '{"stamp_ns": image stamp, "detections": [...]} with each detection as in a protocol frame '
     "(class, score, box, rle or polygons)."
 )
-
-
-def _rate(text: str) -> float | None:
-    if text == "max":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--rate must be a positive number or 'max', got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"--rate must be positive, got {value}")
-    return value
 
 
 def _topic_args(p: argparse.ArgumentParser) -> None:
@@ -67,6 +56,8 @@ def _open_bag(args: argparse.Namespace) -> Any:
 
 
 def _require_rosbags() -> None:
+    from engine.errors import InputError
+
     try:
         import rosbags  # noqa: F401
     except ImportError:
@@ -76,7 +67,9 @@ def _require_rosbags() -> None:
 # --------------------------------------------------------------------------- replay
 def cmd_replay(args: argparse.Namespace) -> int:
     _require_rosbags()
+    from app.progress import Progress
     from app.ros import replay_offline, replay_online, write_offline
+    from engine.errors import InputError
 
     if args.offline == bool(args.url):
         raise InputError("replay needs exactly one of --url ws://HOST:PORT (online) or --offline --out DIR")
@@ -125,8 +118,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(line)
     for p in paths:
         print(f"wrote {p}")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"map": map_name, **summary.as_dict()}, indent=1) + "\n")
+    write_json(args.json, {"map": map_name, **summary.as_dict()})
     return 0
 
 
@@ -134,6 +126,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_export_ros(args: argparse.Namespace) -> int:
     _require_rosbags()
     from app.ros import load_records, write_exports
+    from engine.errors import InputError
 
     if bool(args.landmarks) == bool(args.url):
         raise InputError("export ros needs exactly one of --landmarks landmarks.json or --url URL --map NAME")
@@ -206,8 +199,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------- parsers
-def add_ros_commands(sub: Any) -> None:
-    """Register the ROS 2 commands on the top-level subparsers."""
+def register(sub: Any) -> None:
     rp = sub.add_parser(
         "replay",
         help="replay a ROS 2 bag (.db3 or MCAP) into a server or offline",
@@ -226,7 +218,7 @@ def add_ros_commands(sub: Any) -> None:
     mode.add_argument("--offline", action="store_true", help="map in-process instead")
     mode.add_argument("--out", default=None, metavar="DIR", help="offline: where to write the results")
     rp.add_argument("--map", default=None, metavar="NAME", help="map name (default: the bag's name)")
-    rp.add_argument("--rate", type=_rate, default=1.0, help="online: times the recorded frame rate, or 'max'")
+    rp.add_argument("--rate", type=types.rate, default=1.0, help="online: times the recorded frame rate, or 'max'")
     rp.add_argument("--window", type=int, default=8, help="online: unacknowledged frames in flight")
     rp.add_argument("--robot-id", default="bag-replay", help="online: the robot id to stream as")
     rp.add_argument("--api-key", default=None, help="online: a robot or admin key")
@@ -241,7 +233,7 @@ def add_ros_commands(sub: Any) -> None:
                     "world such as 7-Scenes'); a fixed frame that is not z-up is refused unless this says so")
     rp.add_argument("--no-occupancy", action="store_true",
                     help="skip the occupancy grid (offline: map.yaml/.pgm; online: the grid stored as the map's)")
-    rp.add_argument("--json", default=None, metavar="PATH", help="write the summary as JSON")
+    add_json(rp, "the summary")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
     _topic_args(rp)
     rp.set_defaults(func=cmd_replay)
