@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from app.protocol import (
+    IncomingFrame,
     ProtocolError,
     decode_frame,
     detections_fields,
@@ -85,11 +86,13 @@ def test_frame_carries_detections_tf_and_colour() -> None:
         1, 5, encode_depth_blob(_depth_mm()), encode_color_blob(color, "png"),
         [tf_fields("map", "odom", 4, np.eye(4))], None, detections_fields(det),
     )  # fmt: skip
-    f = decode_frame(unpack(pack(msg)), _hello())
+    incoming = IncomingFrame.from_json(unpack(pack(msg)))
+    assert incoming.seq == 1
+    assert incoming.tf[0].parent == "map" and np.allclose(incoming.tf[0].T, np.eye(4))
+    f = incoming.decode(_hello())  # type: ignore[arg-type]
     assert f.detections is not None and f.detections.class_names == ("bench",)
     assert np.array_equal(f.detections.masks[0], mask)
     assert f.color is not None and np.array_equal(f.color, color)
-    assert f.tf[0].parent == "map" and np.allclose(f.tf[0].T, np.eye(4))
 
 
 @pytest.mark.parametrize(
