@@ -6,7 +6,10 @@ Importable without a server and without FastAPI::
     async with RobotClient(url, "r1", hello) as client:
         await stream_frames(client, frames, rate_hz=15)
 
-``frames`` yields ``frame`` messages (:func:`app.protocol.frame_message`) with increasing ``seq``.
+``hello`` is a :class:`app.protocol.Hello` (or its map); ``frames`` yields ``frame`` messages
+(:class:`app.protocol.FrameMsg`, or their maps) with increasing ``seq``. The replies are read into the
+protocol's own types (:class:`~app.protocol.Welcome`, :class:`~app.protocol.Ack`,
+:class:`~app.protocol.ErrorMsg`).
 On a lost connection the client reconnects (with backoff), says hello again and continues after the
 server's ``last_seq``: a recorded sequence (``resend=True``) picks up with the first frame the server
 has not handled, a live robot just goes on with its newest frame. A frame the server answered with
@@ -24,15 +27,28 @@ import urllib.error
 import urllib.request
 import uuid
 from collections import deque
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import websockets
 from websockets.asyncio.client import ClientConnection
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 
-from app.protocol import pack, unpack
+from app.protocol import (
+    Ack,
+    AckEvent,
+    AckStatus,
+    Bye,
+    ErrorMsg,
+    FrameMsg,
+    Hello,
+    ProtocolError,
+    Welcome,
+    pack,
+    read_reply,
+    unpack,
+)
 
 log = logging.getLogger("semmap.client")
 
@@ -62,16 +78,23 @@ def ws_url(url: str) -> str:
 
 @dataclass
 class ClientStats:
+    """What the server answered, counted per frame outcome."""
+
     sent: int = 0
     accepted: int = 0
     dropped: int = 0
     rejected: int = 0
     duplicate: int = 0
     reconnects: int = 0
-    events: list[dict[str, Any]] = field(default_factory=list)
-    errors: list[dict[str, Any]] = field(default_factory=list)
+    events: list[AckEvent] = field(default_factory=list)
+    """the landmark changes of the accepted frames' acks"""
+    errors: list[ErrorMsg] = field(default_factory=list)
     latency_ms: list[float] = field(default_factory=list)
     rtt_ms: list[float] = field(default_factory=list)
+
+
+Outgoing = FrameMsg | Mapping[str, Any]
+"""A message to send: a frame, or any message's map."""
 
 
 class RobotClient:
@@ -79,10 +102,10 @@ class RobotClient:
         self,
         url: str,
         robot_id: str,
-        hello: dict[str, Any],
+        hello: Hello | Mapping[str, Any],
         api_key: str | None = None,
         max_message_bytes: int = 64 * 1024 * 1024,
-        on_ack: Callable[[dict[str, Any]], None] | None = None,
+        on_ack: Callable[[Ack], None] | None = None,
     ) -> None:
         base = ws_url(url).rstrip("/")
         self.url = base if "/api/v1/robots/" in base else f"{base}/api/v1/robots/{robot_id}/stream"
@@ -92,7 +115,8 @@ class RobotClient:
         self.max_message_bytes = max_message_bytes
         self.on_ack = on_ack
         self.ws: ClientConnection | None = None
-        self.welcome: dict[str, Any] = {}
+        self.session: Welcome | None = None
+        """The server's last welcome (None before the first)."""
         self.stats = ClientStats()
         self.in_flight: dict[int, float] = {}
         self._refused: set[int] = set()
@@ -110,8 +134,23 @@ class RobotClient:
         await self.close(bye=exc[0] is None)
 
     @property
+    def welcome(self) -> dict[str, Any]:
+        """The last welcome as a map (empty before the first)."""
+        return self.session.to_json() if self.session is not None else {}
+
+    @property
     def last_seq(self) -> int:
-        return int(self.welcome.get("last_seq", -1))
+        return self.session.last_seq if self.session is not None else -1
+
+    def _hello(self) -> dict[str, Any]:
+        """The hello to send: a reconnect continues its session."""
+        sid = self.session.session_id if self.session is not None else None
+        if isinstance(self.hello, Hello):
+            return (replace(self.hello, session_id=sid) if sid else self.hello).to_json()
+        hello = dict(self.hello)
+        if sid:
+            hello["session_id"] = sid
+        return hello
 
     async def connect(self) -> dict[str, Any]:
         """Open the websocket, send hello, wait for welcome (raises ClientError on refusal)."""
@@ -129,19 +168,18 @@ class RobotClient:
             raise ClientError(f"{self.url}: websocket handshake failed: {exc}") from exc
         except (OSError, TimeoutError, ValueError) as exc:
             raise ClientError(f"{self.url}: cannot connect: {exc}") from exc
-        hello = dict(self.hello)
-        if self.welcome.get("session_id"):
-            hello["session_id"] = self.welcome["session_id"]  # a reconnect continues its session
         try:
-            await self.ws.send(pack(hello))
+            await self.ws.send(pack(self._hello()))
             while True:
                 raw = await asyncio.wait_for(self.ws.recv(), 30)
-                msg = unpack(raw if isinstance(raw, bytes) else raw.encode())
-                if msg["type"] == "welcome":
-                    self.welcome = msg
+                reply = read_reply(unpack(raw if isinstance(raw, bytes) else raw.encode()))
+                if isinstance(reply, Welcome):
+                    self.session = reply
                     break
-                if msg["type"] == "error":
-                    raise ClientError(f"server refused hello: {msg.get('code')}: {msg.get('message')}")
+                if isinstance(reply, ErrorMsg):
+                    raise ClientError(f"server refused hello: {reply.code}: {reply.message}")
+        except ProtocolError as exc:
+            raise ClientError(f"the server's answer to hello is not one: {exc}") from exc
         except ConnectionClosed as exc:
             why = f"{exc.rcvd.code} {exc.rcvd.reason}" if exc.rcvd else "no close frame"
             raise ClientError(f"server closed the connection: {why}") from exc
@@ -158,23 +196,27 @@ class RobotClient:
             async for raw in self.ws:
                 if not isinstance(raw, bytes):
                     continue
-                msg = unpack(raw)
-                if msg["type"] == "ack":
-                    self._on_ack(msg)
-                elif msg["type"] == "error":
-                    self.stats.errors.append(msg)
-                    log.warning("server error for seq %s: %s: %s", msg.get("seq"), msg.get("code"), msg.get("message"))
-                    self._on_error(msg)
+                try:
+                    reply = read_reply(unpack(raw))
+                except ProtocolError as exc:
+                    log.warning("ignored a server message that is not one: %s", exc)
+                    continue
+                if isinstance(reply, Ack):
+                    self._on_ack(reply)
+                elif isinstance(reply, ErrorMsg):
+                    self.stats.errors.append(reply)
+                    log.warning("server error for seq %s: %s: %s", reply.seq, reply.code, reply.message)
+                    self._on_error(reply)
         except ConnectionClosed as exc:
             if exc.rcvd is not None:
                 self.closed_code, self.closed_reason = exc.rcvd.code, exc.rcvd.reason
         finally:
             self._acked.set()
 
-    def _on_error(self, err: dict[str, Any]) -> None:
+    def _on_error(self, err: ErrorMsg) -> None:
         """An error for a frame in flight: the server refused it, so it is done (never resent)."""
-        seq = err.get("seq")
-        if not isinstance(seq, int) or self.in_flight.pop(seq, None) is None:
+        seq = err.seq
+        if seq is None or self.in_flight.pop(seq, None) is None:
             return
         if len(self._refused) >= 1024:
             self._refused.clear()
@@ -182,25 +224,25 @@ class RobotClient:
         self.stats.rejected += 1
         self._acked.set()
 
-    def _on_ack(self, ack: dict[str, Any]) -> None:
-        seq = ack["seq"]
+    def _on_ack(self, ack: Ack) -> None:
+        seq = ack.seq
         sent = self.in_flight.pop(seq, None)
-        status = ack.get("status")
+        status = ack.status
         st = self.stats
         if seq in self._refused:
             self._refused.discard(seq)
-            if status == "rejected":
+            if status is AckStatus.REJECTED:
                 return  # counted with its error
-        if status == "accepted":
+        if status is AckStatus.ACCEPTED:
             st.accepted += 1
-            st.events.extend(ack.get("events") or [])
-            if ack.get("latency_ms") is not None:
-                st.latency_ms.append(float(ack["latency_ms"]))
-        elif status == "dropped":
+            st.events.extend(ack.events or [])
+            if ack.latency_ms is not None:
+                st.latency_ms.append(ack.latency_ms)
+        elif status is AckStatus.DROPPED:
             st.dropped += 1
-        elif status == "rejected":
+        elif status is AckStatus.REJECTED:
             st.rejected += 1
-        elif status == "duplicate":
+        elif status is AckStatus.DUPLICATE:
             st.duplicate += 1
         if sent is not None:
             st.rtt_ms.append((time.perf_counter() - sent) * 1000.0)
@@ -212,11 +254,14 @@ class RobotClient:
     def connected(self) -> bool:
         return self.ws is not None and self._receiver is not None and not self._receiver.done()
 
-    async def send(self, message: dict[str, Any] | bytes, seq: int | None = None) -> None:
+    async def send(self, message: Outgoing | bytes, seq: int | None = None) -> None:
+        """Send a message (its map, a :class:`FrameMsg`, or packed bytes: then ``seq`` names the frame)."""
         if self.ws is None:
             raise ClientError("not connected")
         data = message if isinstance(message, bytes) else pack(message)
-        if seq is None and isinstance(message, dict) and message.get("type") == "frame":
+        if seq is None and isinstance(message, FrameMsg):
+            seq = message.seq
+        elif seq is None and isinstance(message, Mapping) and message.get("type") == FrameMsg.TYPE:
             seq = int(message["seq"])
         if seq is not None:
             self.in_flight[seq] = time.perf_counter()
@@ -243,7 +288,7 @@ class RobotClient:
         with contextlib.suppress(Exception):
             if bye and self.connected:
                 await self.drain(30.0)
-                await self.ws.send(pack({"type": "bye", "v": 1}))
+                await self.ws.send(pack(Bye()))
         with contextlib.suppress(Exception):
             await self.ws.close()
         if self._receiver is not None:
@@ -252,27 +297,33 @@ class RobotClient:
         self.ws = None
 
 
+Sendable = Outgoing | tuple[int, bytes]
+"""A frame to stream: a :class:`FrameMsg`, its map, or ``(seq, packed bytes)``."""
+
+
 async def stream_frames(
     client: RobotClient,
-    frames: Iterable[dict[str, Any] | tuple[int, bytes]],
+    frames: Iterable[Sendable],
     rate_hz: float | None = None,
     window: int | None = 4,
     resend: bool = True,
     reconnect_s: float = 60.0,
     progress: Callable[[int], None] | None = None,
 ) -> ClientStats:
-    """Send every frame (a message, or ``(seq, packed bytes)``) at ``rate_hz`` (None: as fast as the
-    window allows), at most ``window`` unacknowledged (None: do not wait for acks, like a camera).
-    Reconnects for up to ``reconnect_s`` after a lost connection. Returns the client's stats."""
+    """Send every frame (:data:`Sendable`) at ``rate_hz`` (None: as fast as the window allows), at most
+    ``window`` unacknowledged (None: do not wait for acks, like a camera). Reconnects for up to
+    ``reconnect_s`` after a lost connection. Returns the client's stats."""
     period = 1.0 / rate_hz if rate_hz else 0.0
     next_t = time.perf_counter()
 
-    def seq_of(item: dict[str, Any] | tuple[int, bytes]) -> int:
-        return int(item[0]) if isinstance(item, tuple) else int(item["seq"])
+    def seq_of(item: Sendable) -> int:
+        if isinstance(item, tuple):
+            return int(item[0])
+        return item.seq if isinstance(item, FrameMsg) else int(item["seq"])
 
     source = iter(frames)
-    retry: deque[dict[str, Any] | tuple[int, bytes]] = deque()
-    unacked: dict[int, dict[str, Any] | tuple[int, bytes]] = {}  # sent, not yet acknowledged (for resend)
+    retry: deque[Sendable] = deque()
+    unacked: dict[int, Sendable] = {}  # sent, not yet acknowledged (for resend)
     done = 0
     while True:
         item = retry.popleft() if retry else next(source, None)
@@ -328,9 +379,8 @@ async def reconnect(client: RobotClient, within_s: float, cause: BaseException) 
         try:
             await client.connect()
             client.stats.reconnects += 1
-            log.warning(
-                "reconnected: session %s continues after seq %s", client.welcome.get("session_id"), client.last_seq
-            )
+            sid = client.session.session_id if client.session is not None else None
+            log.warning("reconnected: session %s continues after seq %s", sid, client.last_seq)
             return
         except ClientError as exc:
             if time.monotonic() + delay > deadline:

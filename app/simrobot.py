@@ -17,14 +17,7 @@ import cv2
 import numpy as np
 
 from app.client import ClientError, get_map, rest
-from app.protocol import (
-    detections_fields,
-    encode_color_blob,
-    encode_depth_blob,
-    frame_message,
-    hello_message,
-    tf_fields,
-)
+from app.protocol import FrameMsg, Hello, TFEdge, detections_fields, encode_color_blob, encode_depth_blob
 from engine.camera import CameraIntrinsics
 from engine.depth import encode_depth
 from engine.sim.noise import noise_preset, oracle_detect
@@ -54,13 +47,17 @@ class SimSource:
         return f"sim-building-{self.world.seed}"
 
     def hello(self, map_name: str | None = None) -> dict[str, Any]:
-        return hello_message(
+        """The robot's ``hello`` (:class:`app.protocol.Hello`) as a map: the tests change its fields."""
+        return Hello(
             map_name or self.map_name,
             self.intrinsics,
-            self.T_base_camera,
             camera_frame=CAMERA_FRAME,
+            base_frame="base_link",
+            fixed_frame="map",
+            T_base_camera=self.T_base_camera,
+            depth_encoding="16UC1",
             client="semmap-sim-robot (oracle detector)",
-        )
+        ).to_json()
 
 
 def live_source(
@@ -104,7 +101,7 @@ def frame_messages(
     rng = np.random.default_rng([src.seed, 2])
     for f in src.frames:
         det = oracle_detect(f.instance_ids, classes, noise.detector, rng, distractors) if detections else None
-        yield frame_message(
+        yield FrameMsg(
             f.index,
             f.stamp_ns,
             encode_depth_blob(encode_depth(f.depth_m, "16UC1"), depth_format),
@@ -112,10 +109,9 @@ def frame_messages(
             encode_color_blob(cv2.cvtColor(f.color, cv2.COLOR_RGB2BGR))
             if color and f.color is not None and f.color.size
             else None,
-            [tf_fields(e.parent, e.child, e.stamp_ns, e.T) for e in f.tf],
-            None,
-            detections_fields(det) if det is not None else None,
-        )
+            [TFEdge(e.parent, e.child, e.stamp_ns, e.T).to_json() for e in f.tf],
+            detections=detections_fields(det) if det is not None else None,
+        ).to_json()
 
 
 def ensure_map(url: str, src: SimSource, api_key: str | None = None, name: str | None = None) -> dict[str, Any]:

@@ -94,4 +94,4 @@ def test_a_frame_the_server_refused_is_never_resent() -> None:
     assert received.count(2) == 1, f"the refused frame was sent {received.count(2)} times: {received}"
     assert sorted(set(received)) == list(range(6))
     assert stats.rejected == 1 and stats.accepted == 5 and stats.reconnects == 1
-    assert [e["seq"] for e in stats.errors] == [2]
+    assert [e.seq for e in stats.errors] == [2]

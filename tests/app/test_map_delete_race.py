@@ -66,7 +66,7 @@ def test_hellos_racing_map_deletions(server_factory: Any, db_url: str, sequence_
             outcomes["refused"] += 1
             return
         stats = robot["stats"]
-        assert not [e for e in stats.errors if e.get("code") != "no_tf"], f"round {i}: {stats.errors}"
+        assert not [e for e in stats.errors if e.code != "no_tf"], f"round {i}: {stats.errors}"
         if status == 204:
             # Deleted only once the robot had stopped streaming (it said bye after its last ack).
             assert deleted_at >= robot["streaming_until"] or stats.accepted == 0, f"round {i}: deleted mid-stream"

@@ -13,7 +13,7 @@ import pytest
 import websockets
 
 from app.client import ClientError, RobotClient, rest, stream_frames
-from app.protocol import encode_depth_blob, pack, unpack
+from app.protocol import Ack, AckStatus, encode_depth_blob, pack, unpack
 from app.simrobot import ensure_map
 from tests.app.helpers import messages
 
@@ -128,7 +128,7 @@ def test_full_queue_drops_oldest_and_counts(server_factory: Any, tmp_path: Path,
     src, hello, frames = messages(sequence_dir, 60)
     ensure_map(server.ws, src)
     packed = [(f["seq"], pack(f)) for f in frames]
-    acks: list[dict[str, Any]] = []
+    acks: list[Ack] = []
 
     async def go() -> Any:
         async with RobotClient(server.ws, "r1", hello, on_ack=acks.append) as client:
@@ -136,8 +136,8 @@ def test_full_queue_drops_oldest_and_counts(server_factory: Any, tmp_path: Path,
 
     stats = asyncio.run(go())
     assert stats.dropped > 0, "the burst never filled the queue"
-    assert sorted(a["seq"] for a in acks) == list(range(60)), "every frame gets exactly one ack"
-    dropped = {a["seq"] for a in acks if a["status"] == "dropped"}
+    assert sorted(a.seq for a in acks) == list(range(60)), "every frame gets exactly one ack"
+    dropped = {a.seq for a in acks if a.status is AckStatus.DROPPED}
     assert frames[-1]["seq"] not in dropped, "latest wins: the newest frame is processed"
     robot = rest(server.http, "GET", "/api/v1/robots/r1")
     assert robot["frames_dropped"] == len(dropped) == stats.dropped
@@ -372,10 +372,10 @@ def test_bad_tf_edges_are_refused_and_the_robot_goes_on(
 
     stats = asyncio.run(go())
     assert stats.reconnects == 0 and stats.accepted == 11 and stats.rejected == 3, stats
-    errors = {e["seq"]: e for e in stats.errors}
+    errors = {e.seq: e for e in stats.errors}
     assert sorted(errors) == sorted(bad)
     for seq, (_, _, text) in bad.items():
-        assert errors[seq]["code"] == "bad_tf" and text in errors[seq]["message"], errors[seq]
+        assert errors[seq].code == "bad_tf" and text in errors[seq].message, errors[seq]
     robot = rest(server.http, "GET", "/api/v1/robots/r1")
     assert robot["frames_processed"] == 11 and robot["frames_rejected"] == 3
     sessions = rest(server.http, "GET", "/api/v1/sessions?robot=r1")
