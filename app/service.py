@@ -13,8 +13,9 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -27,15 +28,29 @@ from app.db.core import make_engine, prepare, session_factory
 from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.metrics import Metrics
-from app.protocol import Frame, Hello, Limits, ProtocolError, decode_frame
+from app.protocol import (
+    Ack,
+    ErrorMsg,
+    Frame,
+    Hello,
+    IncomingFrame,
+    Limits,
+    ProtocolError,
+    Reply,
+    TFEdge,
+    Welcome,
+    frame_seq,
+    parse_tf_edges,
+)
 from app.settings import Settings
 from engine.detections import Detections
 from engine.errors import ExtrapolationError, InputError, SemmapError, TransformLookupError
 from engine.occupancy import OccupancyMap
 from engine.pipeline import map_frame
-from engine.registration import LandmarkEvent, Registrar, RegistrarConfig
+from engine.registration import Landmark, LandmarkEvent, Registrar, RegistrarConfig
 from engine.registration.config import parse_confirm_rule, per_class_confirm, uniform_config
 from engine.registration.doorways import Doorways
+from engine.registration.serialize import landmark_core
 from engine.tf import TransformBuffer
 
 if TYPE_CHECKING:
@@ -51,12 +66,21 @@ class MapGone(LookupError):
     """The map a robot says hello to is no longer in the database (deleted meanwhile)."""
 
 
+Listener = Callable[[dict[str, Any]], None]
+
+
 class EventBus:
-    """Fan-out of map events to dashboard websockets (bounded per subscriber: slow ones miss events)."""
+    """Fan-out of map events: to dashboard websockets (JSON, bounded per subscriber: slow ones miss events)
+    and to in-process listeners such as the 3D view.
+
+    A listener is called in the publisher's thread (a robot's worker, a request's) right after the change
+    was committed, so it must be quick and thread-safe. Besides the JSON events it gets the in-process
+    ones (:meth:`publish_local`), which may hold arrays and never leave the process."""
 
     def __init__(self) -> None:
         self._subs: set[asyncio.Queue[dict[str, Any]]] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._listeners: list[Listener] = []
 
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
@@ -74,29 +98,52 @@ class EventBus:
             with contextlib.suppress(asyncio.QueueFull):
                 q.put_nowait(message)
 
+    def listen(self, listener: Listener) -> None:
+        self._listeners = [*self._listeners, listener]
+
+    def unlisten(self, listener: Listener) -> None:
+        self._listeners = [x for x in self._listeners if x != listener]  # bound methods: equal, not identical
+
+    @property
+    def has_listeners(self) -> bool:
+        """Whether an in-process listener is there (so the in-process events are worth making)."""
+        return bool(self._listeners)
+
     def publish(self, message: dict[str, Any]) -> None:
-        """Thread-safe."""
+        """A JSON event, to the websockets and the listeners. Thread-safe."""
+        self.publish_local(message)
         if self._loop is None or not self._subs:
             return
         with contextlib.suppress(RuntimeError):  # loop closed at shutdown
             self._loop.call_soon_threadsafe(self._deliver, message)
 
+    def publish_local(self, message: dict[str, Any]) -> None:
+        """An event for the in-process listeners only. Thread-safe."""
+        for listener in self._listeners:
+            try:
+                listener(message)
+            except Exception:  # a listener's failure must not fail the frame or the request that published
+                log.exception("event listener %r failed on a %r event", listener, message.get("type"))
+
 
 def event_json(e: LandmarkEvent, db_id: int | None, map_id: int) -> dict[str, Any]:
-    lm = e.landmark
-    fp = lm.footprint
+    """A ``landmark`` event as the events websocket, the 3D view and the acks take it: the shared landmark
+    JSON (:func:`engine.registration.serialize.landmark_core`) with the event's ``kind`` and ``reason``,
+    ``id`` the database's (``db_id``) and the registrar's as ``engine_id``, and the class under ``class``
+    only (the events' spelling)."""
+    core = landmark_core(e.landmark)
     return {
         "kind": e.kind.value,
         "id": db_id,
-        "engine_id": lm.id,
+        "engine_id": core["id"],
         "map_id": map_id,
-        "class": lm.class_name,
-        "state": lm.state.value,
+        "class": core["class"],
+        "state": core["state"],
         "reason": e.reason,
-        "footprint": {"cx": fp.cx, "cy": fp.cy, "length": fp.length, "width": fp.width, "yaw": fp.yaw},
-        "z_min": lm.z_min,
-        "z_max": lm.z_max,
-        "confidence": lm.confidence,
+        "footprint": core["footprint"],
+        "z_min": core["z_min"],
+        "z_max": core["z_max"],
+        "confidence": core["confidence"],
     }
 
 
@@ -188,13 +235,15 @@ class MapWorker:
                 raise
         for e in out:
             self.service.bus.publish({"type": "landmark", **e})
-        if self.service.viewer is not None:
-            self.service.viewer.notify()
         return out
 
 
 @dataclass
 class StreamStats:
+    """A robot's counters and timings: the one place its frames are counted. The session row keeps the
+    frame counters across reconnects and restarts (written with each processed or rejected frame, read
+    back when the session is resumed), and ``/metrics`` exports them (:meth:`Service.frame_counts`)."""
+
     received: int = 0
     processed: int = 0
     dropped: int = 0
@@ -212,6 +261,10 @@ class StreamStats:
 
     def stage(self, name: str, seconds: float) -> None:
         self.stage_ms.setdefault(name, deque(maxlen=2000)).append(seconds * 1000.0)
+
+    def frame_counts(self) -> dict[str, int]:
+        """Frames by outcome, as ``/metrics`` labels them."""
+        return {"processed": self.processed, "dropped": self.dropped, "rejected": self.rejected}
 
     def fps(self) -> float:
         t = self.processed_at
@@ -242,15 +295,30 @@ class StreamStats:
         }
 
 
+@dataclass(frozen=True)
+class _EndedStream:
+    """A disconnected robot's last session: where it was and its counters as they ended."""
+
+    map_id: int
+    session_id: int
+    stats: StreamStats
+
+    def summary(self) -> dict[str, Any]:
+        return {"map_id": self.map_id, "session_id": self.session_id, **self.stats.summary()}
+
+
 class _Abandoned(Exception):
     """A queued frame given up at disconnect, neither mapped nor rejected."""
 
 
 @dataclass
 class _Queued:
-    seq: int
-    msg: dict[str, Any]
+    frame: IncomingFrame
     t_recv: float
+
+    @property
+    def seq(self) -> int:
+        return self.frame.seq
 
 
 class RobotStream:
@@ -262,7 +330,7 @@ class RobotStream:
         robot_id: str,
         hello: Hello,
         session: SessionRow,
-        send: Callable[[dict[str, Any]], None],
+        send: Callable[[Reply], None],
     ) -> None:
         self.service = service
         self.robot_id = robot_id
@@ -285,8 +353,6 @@ class RobotStream:
         self.tf = TransformBuffer(cache_ns=30_000_000_000)
         self.tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
         self.tf_lock = threading.Lock()
-        self.last_view: tuple[np.ndarray, np.ndarray | None] | None = None
-        """(T_map_camera, small RGB image) of the last mapped frame, for the 3D view."""
         self._queue: deque[_Queued] = deque()
         self._cond = threading.Condition()
         self._stop = False
@@ -294,7 +360,7 @@ class RobotStream:
         self._thread.start()
 
     # ----------------------------------------------------------- event-loop side
-    def add_tf(self, edges: list[Any], seq: int | None = None) -> None:
+    def add_tf(self, edges: list[TFEdge], seq: int | None = None) -> None:
         """Add a message's TF edges, all or none: an edge the buffer refuses (a second parent, a cycle)
         is a ProtocolError for that message and changes nothing."""
         try:
@@ -314,26 +380,39 @@ class RobotStream:
             return f"seq <= {newest} (queued)"
         return None
 
+    def receive(self, msg: Mapping[str, Any], t_recv: float) -> Ack | None:
+        """A ``frame`` message on receipt: its sequence number and TF are checked (a ProtocolError for the
+        frame), a duplicate is counted and answered at once (the ack returned), any other frame has its TF
+        added and is queued (None: its ack comes from the worker). TF comes first, on receipt: a frame
+        dropped from the queue must not take its TF with it."""
+        seq = frame_seq(msg)
+        why = self.duplicate(seq)
+        if why is not None:
+            self.stats.duplicates += 1
+            return Ack.duplicate(seq, why)
+        frame = IncomingFrame(seq, parse_tf_edges(msg.get("tf"), seq), msg)
+        self.add_tf(frame.tf, seq)
+        self.submit(frame, t_recv)
+        return None
+
     def refused(self, seq: int) -> None:
         """Count a frame refused on receipt (before it was queued)."""
         self.stats.rejected += 1
-        self.service.metrics.frames.labels(self.robot_id, "rejected").inc()
 
-    def submit(self, seq: int, msg: dict[str, Any], t_recv: float) -> None:
-        """Queue a frame; a full queue drops its oldest frame (acked as dropped)."""
+    def submit(self, frame: IncomingFrame, t_recv: float) -> None:
+        """Queue a frame (its TF already added); a full queue drops its oldest frame (acked as dropped)."""
         self.stats.received += 1
         dropped = None
         with self._cond:
             if len(self._queue) >= self.service.settings.queue_frames:
                 dropped = self._queue.popleft()
                 self._unfinished.discard(dropped.seq)
-            self._queue.append(_Queued(seq, msg, t_recv))
-            self._unfinished.add(seq)
+            self._queue.append(_Queued(frame, t_recv))
+            self._unfinished.add(frame.seq)
             self._cond.notify()
         if dropped is not None:
             self.stats.dropped += 1
-            self.service.metrics.frames.labels(self.robot_id, "dropped").inc()
-            self._send({"type": "ack", "v": 1, "seq": dropped.seq, "status": "dropped", "reason": "queue_full"})
+            self._send(Ack.dropped(dropped.seq))
 
     @property
     def queued(self) -> int:
@@ -368,18 +447,17 @@ class RobotStream:
             finally:
                 with self._cond:
                     self._unfinished.discard(item.seq)
-            ack["latency_ms"] = round((time.perf_counter() - item.t_recv) * 1000.0, 3)
-            self.stats.latency_ms.append(ack["latency_ms"])
-            self.service.metrics.latency.observe(ack["latency_ms"] / 1000.0)
-            self._send(ack)
+            latency_ms = round((time.perf_counter() - item.t_recv) * 1000.0, 3)
+            self.stats.latency_ms.append(latency_ms)
+            self.service.metrics.latency.observe(latency_ms / 1000.0)
+            self._send(ack.timed(latency_ms))
 
-    def _reject(self, item: _Queued, code: str, message: str) -> dict[str, Any]:
+    def _reject(self, item: _Queued, code: str, message: str) -> Ack:
         self.stats.rejected += 1
-        self.service.metrics.frames.labels(self.robot_id, "rejected").inc()
-        self._send({"type": "error", "v": 1, "seq": item.seq, "code": code, "message": message})
+        self._send(ErrorMsg(code, message, item.seq))
         with contextlib.suppress(Exception), self.service.sessions.begin() as db:
             self._update_session(db, item.seq, rejected=True)
-        return {"type": "ack", "v": 1, "seq": item.seq, "status": "rejected", "reason": code}
+        return Ack.rejected(item.seq, code)
 
     def _pose(self, frame: Frame) -> np.ndarray:
         if frame.T_map_camera is not None:
@@ -399,11 +477,11 @@ class RobotStream:
                     raise
                 time.sleep(0.01)
 
-    def _process(self, item: _Queued) -> dict[str, Any]:
+    def _process(self, item: _Queued) -> Ack:
         st = self.stats
         t0 = time.perf_counter()
         try:
-            frame = decode_frame(item.msg, self.hello, self.service.limits)
+            frame = item.frame.decode(self.hello, self.service.limits)
         except ProtocolError as exc:
             return self._reject(item, exc.code, str(exc))
         t1 = time.perf_counter()
@@ -419,6 +497,7 @@ class RobotStream:
         t2 = time.perf_counter()
         st.stage("detect", t2 - t1)
         K = self.hello.intrinsics
+        bus = self.service.bus
         with self.map.lock:
             try:
                 result = map_frame(
@@ -426,6 +505,7 @@ class RobotStream:
                 )
             except SemmapError as exc:
                 return self._reject(item, "bad_frame", str(exc))
+            tentative = self.map.registrar.tentative() if bus.has_listeners else []
             t3 = time.perf_counter()
             st.stage("register", t3 - t2)
             try:
@@ -449,46 +529,43 @@ class RobotStream:
             st.landmark_events += len(events)
             t4 = time.perf_counter()
             st.stage("database", t4 - t3)
-        viewer = self.service.viewer
-        if viewer is not None:
-            from app.viewer import thumbnail
-
-            self.last_view = (T, thumbnail(frame.color))
-            if result.observations:
-                viewer.add_points(self.map_id, np.concatenate([o.points_map[::4] for o in result.observations]))
-            viewer.notify()
         st.processed_at.append(time.monotonic())
         st.last_frame_at = time.time()
         st.last_pose = [float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 2], T[0, 2]))]
         m = self.service.metrics
-        m.frames.labels(self.robot_id, "processed").inc()
         m.detections.inc(len(det))
         for name, dt in (("decode", t1 - t0), ("detect", t2 - t1), ("register", t3 - t2), ("database", t4 - t3)):
             m.stage.labels(name).observe(dt)
+        if bus.has_listeners:
+            self._publish_view(frame, T, [o.points_map for o in result.observations], tentative)
         for e in events:
-            self.service.bus.publish({"type": "landmark", **e})
-        self.service.bus.publish(
+            bus.publish({"type": "landmark", **e})
+        bus.publish(
             {"type": "robot", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose, **st.summary()}
             if st.processed % 10 == 1
             else {"type": "pose", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose}
         )
-        rej: dict[str, int] = {}
-        for r in result.rejections:
-            rej[r.reason] = rej.get(r.reason, 0) + 1
-        return {
-            "type": "ack",
-            "v": 1,
-            "seq": item.seq,
-            "status": "accepted",
-            "reason": "",
-            "detections": [
-                {"class": det.class_names[i], "score": round(float(det.scores[i]), 4), "box": det.xyxy[i].tolist()}
-                for i in range(len(det))
-            ],
-            "observations": len(result.observations),
-            "rejections": rej,
-            "events": [{"kind": e["kind"], "id": e["id"], "class": e["class"], "reason": e["reason"]} for e in events],
-        }
+        return Ack.accepted(item.seq, det, len(result.observations), (r.reason for r in result.rejections), events)
+
+    def _publish_view(
+        self, frame: Frame, T: np.ndarray, points: list[np.ndarray], tentative: list[Landmark]
+    ) -> None:
+        """The in-process ``view`` event of a mapped frame (for the 3D view): ``robot_id``, ``map_id``,
+        ``T_map_camera`` (4x4 float64, metres), ``intrinsics``, ``color`` ((H, W, 3) uint8 BGR or None),
+        ``points`` (the observations' (N, 3) float32 points, map frame) and ``tentative`` (the map's
+        tentative tracks just after this frame, snapshots)."""
+        self.service.bus.publish_local(
+            {
+                "type": "view",
+                "robot_id": self.robot_id,
+                "map_id": self.map_id,
+                "T_map_camera": T,
+                "intrinsics": self.hello.intrinsics,
+                "color": frame.color,
+                "points": points,
+                "tentative": tentative,
+            }
+        )
 
     def _detect(self, frame: Frame) -> tuple[Detections, Detections | None]:
         """(the frame's detections, the server detector's weak ones or None)."""
@@ -538,7 +615,7 @@ class Service:
         self.engine = make_engine(settings.database_url)
         self.schema = prepare(self.engine, upgrade=True)
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
-        self.metrics = Metrics()
+        self.metrics = Metrics(self.frame_counts, lambda: len(self._streams))
         self.bus = EventBus()
         self.detector = load_detector(settings)
         self.registrar_config = registrar_config(settings, self.detector.class_confirm if self.detector else None)
@@ -546,8 +623,9 @@ class Service:
         self._maps: dict[int, MapWorker] = {}
         self._maps_lock = threading.Lock()
         self._map_gates: dict[int, threading.Lock] = {}
-        self.streams: dict[str, RobotStream] = {}
-        self.last_stats: dict[str, dict[str, Any]] = {}
+        self._streams: dict[str, RobotStream] = {}
+        self._ended: dict[str, _EndedStream] = {}
+        self._streams_lock = threading.Lock()
         self.started_at = time.time()
         self.keys = Keys(self.sessions, settings.host, settings.allow_dev_mode)
         self.limits = Limits(
@@ -587,22 +665,67 @@ class Service:
         with self._maps_lock:
             return self._map_gates.setdefault(map_id, threading.Lock())
 
-    def open_stream(
-        self, robot_id: str, map_id: int, hello: Hello, send: Callable[[dict[str, Any]], None]
-    ) -> tuple[RobotStream, SessionRow, bool]:
-        """Open (or resume) the robot's session on the map and register its stream, under the map's gate.
-        Raises MapGone when the map was deleted meanwhile. Returns (stream, session, resumed)."""
+    # ----------------------------------------------------------- robot streams
+    @property
+    def streams(self) -> Mapping[str, RobotStream]:
+        """The connected robots' streams, by robot id (read-only: :meth:`attach_stream` and
+        :meth:`detach_stream` change it)."""
+        return MappingProxyType(self._streams)
+
+    @property
+    def last_stats(self) -> dict[str, dict[str, Any]]:
+        """The disconnected robots' last session numbers (``map_id``, ``session_id`` and the counters of
+        :meth:`StreamStats.summary`), by robot id; made on each read."""
+        with self._streams_lock:
+            ended = dict(self._ended)
+        return {rid: e.summary() for rid, e in ended.items()}
+
+    def attach_stream(
+        self, robot_id: str, map_id: int, hello: Hello, send: Callable[[Reply], None]
+    ) -> tuple[RobotStream, Welcome]:
+        """Open (or resume) the robot's session on the map and register its stream, under the map's gate;
+        returns the stream and the welcome for the robot. A stream of this robot still registered (a
+        reconnect that beat the old connection's timeout) is closed first: the new one wins. Raises
+        MapGone when the map was deleted meanwhile."""
+        old = self._streams.get(robot_id)
+        if old is not None:
+            old.close(True)
         with self.map_gate(map_id):
             session, resumed = self.open_session(robot_id, map_id, hello)
             stream = RobotStream(self, robot_id, hello, session, send)
-            self.streams[robot_id] = stream
-        return stream, session, resumed
+            with self._streams_lock:
+                self._streams[robot_id] = stream
+        welcome = Welcome(session.id, map_id, session.last_seq, resumed, self.settings.queue_frames, self.detector_name)
+        return stream, welcome
+
+    def detach_stream(self, stream: RobotStream, end_session: bool = False) -> None:
+        """The robot's connection is gone (or said bye: ``end_session``): finish what its stream has queued,
+        keep its numbers for ``/robots`` and ``/metrics``, and unregister it unless a newer connection of
+        the robot has replaced it."""
+        stream.close(True)
+        try:
+            if end_session:
+                self.end_session(stream.session_id)
+        finally:
+            with self._streams_lock:
+                self._ended[stream.robot_id] = _EndedStream(stream.map_id, stream.session_id, stream.stats)
+                if self._streams.get(stream.robot_id) is stream:
+                    del self._streams[stream.robot_id]
+
+    def frame_counts(self) -> Iterator[tuple[str, dict[str, int]]]:
+        """Each robot's frames by outcome (:meth:`StreamStats.frame_counts`): a connected robot's session
+        as it goes, a disconnected one's as it ended. ``/metrics`` exports them."""
+        with self._streams_lock:
+            live = {rid: s.stats for rid, s in self._streams.items()}
+            ended = {rid: e.stats for rid, e in self._ended.items() if rid not in live}
+        for rid, stats in {**ended, **live}.items():
+            yield rid, stats.frame_counts()
 
     def delete_map(self, map_id: int) -> list[str]:
         """Delete the map with everything on it, unless robots are streaming to it: then nothing is
         deleted and their ids are returned."""
         with self.map_gate(map_id):
-            busy = sorted(s.robot_id for s in list(self.streams.values()) if s.map_id == map_id)
+            busy = sorted(s.robot_id for s in list(self._streams.values()) if s.map_id == map_id)
             if busy:
                 return busy
             with self.sessions.begin() as db:
@@ -664,7 +787,9 @@ class Service:
             return db.scalars(select(MapRow).where(MapRow.name == name)).first()
 
     def robot_stats(self, robot_id: str) -> dict[str, Any] | None:
-        stream = self.streams.get(robot_id)
+        """A robot's session numbers: the live stream's, else the last one's (``connected`` says which);
+        None for a robot not seen since the service started."""
+        stream = self._streams.get(robot_id)
         if stream is not None:
             return {
                 "connected": True,
@@ -673,8 +798,8 @@ class Service:
                 "queued": stream.queued,
                 **stream.stats.summary(),
             }
-        last = self.last_stats.get(robot_id)
-        return {**last, "connected": False} if last else None
+        ended = self._ended.get(robot_id)
+        return {**ended.summary(), "connected": False} if ended is not None else None
 
     def start_viewer(self) -> None:
         if self.settings.viewer and self.viewer is None:
@@ -693,7 +818,7 @@ class Service:
         if self.viewer is not None:
             self.viewer.close()
             self.viewer = None
-        for stream in list(self.streams.values()):
+        for stream in list(self._streams.values()):
             stream.close(drain=False, timeout=5.0)
         with self._maps_lock:
             workers = list(self._maps.values())

@@ -1,14 +1,19 @@
-"""The viser 3D view: one scene per selected map, refreshed a few times a second from the engine.
+"""The viser 3D view: one scene per selected map, refreshed a few times a second from the service's events.
 
 viser (measured with 1.1.1) runs its own HTTP + websocket server in its own thread and event loop, so
 it is not mounted into FastAPI: it binds to the configured host on its own port (viser moves to the
 next free port when that one is taken, so the real port is read back and reported by
 ``/api/v1/viewer``), and the dashboard embeds it in an iframe. Its web client ships in the wheel.
 
-The scene is state, not a log of events: a daemon thread at ``rate_hz`` reads the selected map's
-landmarks (and tentative tracks) from its registrar and each robot's last view, and sends only what
-changed. A 30 Hz robot stream therefore costs browsers at most ``rate_hz`` updates per second, and
-the point cloud is capped at ``max_points``.
+What it draws comes from two places only, so it never reaches into the engines or creates one: the
+database (committed state: the maps, their grids, a map's landmarks when it is selected) and the
+service's event bus (:class:`app.service.EventBus`), which it listens to: ``landmark`` events (each
+committed change) keep the selected map's landmarks current, and the in-process ``view`` event of each
+mapped frame gives the robot's pose, image and points and the map's tentative tracks.
+
+The scene is state, not a log of events: the listener only records the latest of each, and a daemon
+thread at ``rate_hz`` draws it, sending only what changed. A 30 Hz robot stream therefore costs browsers
+at most ``rate_hz`` updates per second, and the point cloud is capped at ``max_points``.
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -28,6 +35,8 @@ from engine.occupancy.mapio import MapMode, cells_to_image
 
 if TYPE_CHECKING:
     from app.service import Service
+    from engine.camera import CameraIntrinsics
+    from engine.registration import Landmark
 
 log = logging.getLogger("semmap.viewer")
 
@@ -41,6 +50,47 @@ def _matrix_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
 
     x, y, z, w = (float(v) for v in matrix_to_quaternion(R))
     return (w, x, y, z)
+
+
+@dataclass(frozen=True)
+class _Box:
+    """A landmark or tentative track as drawn: its footprint (metres, radians, map frame), height range
+    (metres, map z) and class. ``key`` is the engine's id within the map; ``label_id`` the REST API's."""
+
+    key: int
+    class_name: str
+    cx: float
+    cy: float
+    length: float
+    width: float
+    yaw: float
+    z_min: float
+    z_max: float
+    label_id: int | None = None
+
+    @classmethod
+    def of_event(cls, e: Mapping[str, Any]) -> _Box:
+        """From a ``landmark`` event (:func:`app.service.event_json`)."""
+        fp = e["footprint"]
+        return cls(int(e["engine_id"]), e["class"], fp["cx"], fp["cy"], fp["length"], fp["width"], fp["yaw"],
+                   e["z_min"], e["z_max"], e["id"])  # fmt: skip
+
+    @classmethod
+    def of_track(cls, lm: Landmark) -> _Box:
+        """From a registrar snapshot (a tentative track)."""
+        fp = lm.footprint
+        return cls(abs(lm.id), lm.class_name, fp.cx, fp.cy, fp.length, fp.width, fp.yaw, lm.z_min, lm.z_max)
+
+
+@dataclass(frozen=True)
+class _RobotView:
+    """A robot's last mapped frame: where its camera was (T_map_camera, 4x4 metres), a small RGB copy of
+    its image, and the camera (for the frustum's field of view)."""
+
+    map_id: int
+    T_map_camera: np.ndarray
+    thumbnail: np.ndarray | None
+    intrinsics: CameraIntrinsics
 
 
 class Viewer:
@@ -57,6 +107,11 @@ class Viewer:
         self._shown: dict[int, tuple[Any, ...]] = {}
         self._handles: dict[str, Any] = {}
         self._trails: dict[str, deque[tuple[float, float, float]]] = {}
+        # What the bus told (guarded by _lock): the selected map's landmarks by engine id, each map's
+        # latest tentative tracks, each robot's last view, the selected map's latest points.
+        self._landmarks: dict[int, _Box] = {}
+        self._tentative: dict[int, list[_Box]] = {}
+        self._robots: dict[str, _RobotView] = {}
         self._points: deque[np.ndarray] = deque(maxlen=40)
         self._goal: dict[str, Any] | None = None
         self._goal_shown: Any = None
@@ -66,6 +121,7 @@ class Viewer:
         self._dirty = threading.Event()
         self._dirty.set()
         self._build_gui()
+        service.bus.listen(self._on_event)
         self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
         self._thread.start()
         log.info("viser 3D view on http://%s:%d", host, self.port)
@@ -77,7 +133,7 @@ class Viewer:
     # ------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
         gui = self.server.gui
-        names = self._map_names()
+        names = list(self._maps().values())
         self.gui_map = gui.add_dropdown("Map", options=tuple(names) or ("(no maps)",))
         self.gui_follow = gui.add_checkbox("Follow robot", initial_value=False)
         self.gui_points = gui.add_checkbox("Show points", initial_value=True)
@@ -100,13 +156,26 @@ class Viewer:
                 self._clear_landmarks()
                 self._dirty.set()
 
-    def _map_names(self) -> list[str]:
+    def _maps(self) -> dict[int, str]:
+        """The maps' names by id, from the database."""
         from sqlalchemy import select
 
         from app.db.models import MapRow
 
         with self.service.sessions() as db:
-            return list(db.scalars(select(MapRow.name).order_by(MapRow.id)))
+            return {int(i): str(n) for i, n in db.execute(select(MapRow.id, MapRow.name).order_by(MapRow.id))}
+
+    def _stored_landmarks(self, map_id: int) -> dict[int, _Box]:
+        """A map's confirmed landmarks as the database holds them."""
+        from sqlalchemy import select
+
+        from app.db.models import LandmarkRow as L
+
+        query = select(L.engine_id, L.class_name, L.cx, L.cy, L.length, L.width, L.yaw, L.z_min, L.z_max, L.id)
+        with self.service.sessions() as db:
+            rows = db.execute(query.where(L.map_id == map_id, L.state == "confirmed")).all()
+        boxes = [_Box(r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9]) for r in rows]
+        return {b.key: b for b in boxes}
 
     def _clear_landmarks(self) -> None:
         for key in [k for k in self._handles if k.startswith("/landmarks/") or k.startswith("/tentative/")]:
@@ -131,64 +200,100 @@ class Viewer:
 
     # ------------------------------------------------------------ inputs
     def notify(self) -> None:
-        """The engine changed something (a frame was mapped, an operator corrected): refresh soon."""
+        """Something changed: redraw soon (the bus's events do this by themselves)."""
         self._dirty.set()
+
     def set_goal(self, map_id: int, goal: dict[str, Any] | None, path: list[list[float]] | None) -> None:
         with self._lock:
             self._goal = {"map_id": map_id, "goal": goal, "path": path} if goal else None
         self._dirty.set()
 
-    def add_points(self, map_id: int, points: np.ndarray) -> None:
-        if self.map_id == map_id and len(points):
+    def _on_event(self, event: dict[str, Any]) -> None:
+        """The bus's listener (in the publisher's thread: it records, the loop draws)."""
+        kind = event.get("type")
+        if kind == "landmark":
             with self._lock:
-                self._points.append(points.astype(np.float32, copy=False))
+                if event["map_id"] != self.map_id:
+                    return
+                box = _Box.of_event(event)
+                if event["state"] == "confirmed":
+                    self._landmarks[box.key] = box
+                else:
+                    self._landmarks.pop(box.key, None)
+        elif kind == "view":
+            self._on_view(event)
+        else:
+            return
         self._dirty.set()
+
+    def _on_view(self, event: Mapping[str, Any]) -> None:
+        """A mapped frame's ``view`` event (:meth:`app.service.RobotStream._publish_view`)."""
+        map_id = event["map_id"]
+        view = _RobotView(map_id, event["T_map_camera"], thumbnail(event["color"]), event["intrinsics"])
+        tentative = [_Box.of_track(t) for t in event["tentative"]]
+        points = _sample(event["points"])
+        with self._lock:
+            self._robots[event["robot_id"]] = view
+            self._tentative[map_id] = tentative
+            if map_id == self.map_id and points is not None:
+                self._points.append(points)
 
     # ------------------------------------------------------------ loop
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
-        last_names: list[str] = []
+        last: dict[int, str] = {}
         checked = 0.0
         while not self._stop.wait(period):
             try:
-                names = last_names
+                maps = last
                 if time.monotonic() - checked > 2.0:
-                    names, checked = self._map_names(), time.monotonic()
-                if names != last_names:
+                    maps, checked = self._maps(), time.monotonic()
+                if maps != last:
+                    names = list(maps.values())
                     if names:
                         self.gui_map.options = tuple(names)
                         if self.gui_map.value not in names:
                             # Follow the map a robot streams to, else the first one.
-                            self.gui_map.value = self._active_map_name(names) or names[0]
+                            self.gui_map.value = self._active_map_name(maps) or names[0]
                     self._dirty.set()
-                    last_names = names
+                    last = maps
                 if self._dirty.is_set():
                     self._dirty.clear()
                     self._refresh()
             except Exception:
                 log.exception("viewer refresh failed")
 
-    def _active_map_name(self, names: list[str]) -> str | None:
-        for s in self.service.streams.values():
-            if s.hello.map_name in names:
-                return s.hello.map_name
-        return None
+    def _active_map_name(self, maps: dict[int, str]) -> str | None:
+        """The map of a robot's latest mapped frame (the first such robot's), if one has mapped any."""
+        with self._lock:
+            views = list(self._robots.values())
+        return next((maps[v.map_id] for v in views if v.map_id in maps), None)
+
+    def _select(self, map_id: int) -> None:
+        """Show another map: its landmarks as stored, kept current by the bus from then on."""
+        self._clear_scene()
+        with self._lock:
+            self.map_id = map_id
+            self._landmarks = {}
+            self._points.clear()
+        stored = self._stored_landmarks(map_id)
+        with self._lock:
+            if self.map_id == map_id:
+                self._landmarks = stored
 
     def _refresh(self) -> None:
         row = self.service.map_by_name(str(self.gui_map.value))
         if row is None:
             return
         if row.id != self.map_id:
-            self._clear_scene()
-            self.map_id = row.id
+            self._select(row.id)
         self._draw_grid(row)
-        worker = self.service.map_worker(row.id)
-        with worker.lock:
-            lms = worker.registrar.landmarks()
-            tentative = worker.registrar.tentative() if self.gui_tracks.value else []
-        db_ids = dict(worker.db_ids)
-        self._draw_landmarks(lms, tentative, db_ids)
-        self._draw_robots(row.id)
+        with self._lock:
+            lms = list(self._landmarks.values())
+            tentative = list(self._tentative.get(row.id, ())) if self.gui_tracks.value else []
+            robots = {rid: v for rid, v in self._robots.items() if v.map_id == row.id}
+        self._draw_landmarks(lms, tentative)
+        self._draw_robots(robots)
         self._draw_points()
         self._draw_goal(row.id)
 
@@ -220,7 +325,7 @@ class Viewer:
             client.camera.position = (cx, cy - 0.4 * span, 0.45 * span)
             client.camera.look_at = (cx, cy, 0.0)
 
-    def _draw_landmarks(self, lms: list[Any], tentative: list[Any], db_ids: dict[int, int]) -> None:
+    def _draw_landmarks(self, lms: Iterable[_Box], tentative: Iterable[_Box]) -> None:
         scene = self.server.scene
         wanted: dict[str, tuple[Any, ...]] = {}
         for lm, prefix, opacity in [(x, "/landmarks/", 0.55) for x in lms] + [
@@ -228,9 +333,8 @@ class Viewer:
         ]:
             if not self.gui_classes[lm.class_name].value:
                 continue
-            fp = lm.footprint
-            key = f"{prefix}{abs(lm.id)}"
-            sig = (round(fp.cx, 2), round(fp.cy, 2), round(fp.length, 2), round(fp.width, 2), round(fp.yaw, 2),
+            key = f"{prefix}{lm.key}"
+            sig = (round(lm.cx, 2), round(lm.cy, 2), round(lm.length, 2), round(lm.width, 2), round(lm.yaw, 2),
                    round(lm.z_min, 2), round(lm.z_max, 2), lm.class_name)  # fmt: skip
             wanted[key] = sig
             if self._shown.get(hash(key)) == sig:
@@ -241,30 +345,29 @@ class Viewer:
             self._handles[key] = scene.add_box(
                 key,
                 color=CLASS_COLORS[lm.class_name],
-                dimensions=(max(fp.length, 0.05), max(fp.width, 0.05), h),
+                dimensions=(max(lm.length, 0.05), max(lm.width, 0.05), h),
                 opacity=opacity,
-                wxyz=_yaw_wxyz(fp.yaw),
-                position=(fp.cx, fp.cy, lm.z_min + h / 2),
+                wxyz=_yaw_wxyz(lm.yaw),
+                position=(lm.cx, lm.cy, lm.z_min + h / 2),
             )
             if prefix == "/landmarks/":
-                label = f"{lm.class_name} #{db_ids.get(lm.id, lm.id)}"
+                label = f"{lm.class_name} #{lm.label_id if lm.label_id is not None else lm.key}"
                 self._handles[key + "/label"] = scene.add_label(
                     key + "/label", label, position=(0.0, 0.0, h / 2 + 0.15)
                 )
             self._shown[hash(key)] = sig
-        for key in [k for k in self._handles if (k.startswith("/landmarks/") or k.startswith("/tentative/"))]:
+        # Labels before their boxes: removing a box removes its label with it.
+        stale = [k for k in self._handles if k.startswith(("/landmarks/", "/tentative/"))]
+        for key in sorted(stale, reverse=True):
             base = key[: -len("/label")] if key.endswith("/label") else key
             if base not in wanted:
                 self._remove(key)
                 self._shown.pop(hash(base), None)
 
-    def _draw_robots(self, map_id: int) -> None:
+    def _draw_robots(self, robots: Mapping[str, _RobotView]) -> None:
         scene = self.server.scene
-        for rid, stream in list(self.service.streams.items()):
-            if stream.map_id != map_id or stream.last_view is None:
-                continue
-            T, thumb = stream.last_view
-            K = stream.hello.intrinsics
+        for rid, view in robots.items():
+            T, thumb, K = view.T_map_camera, view.thumbnail, view.intrinsics
             fov = 2 * math.atan(K.height / (2 * K.fy))
             key = f"/robots/{rid}"
             self._remove(key)
@@ -325,12 +428,19 @@ class Viewer:
             )
 
     def close(self) -> None:
+        self.service.bus.unlisten(self._on_event)
         self._stop.set()
         self._thread.join(5)
         try:
             self.server.stop()
         except Exception:
             log.debug("viser stop failed")
+
+
+def _sample(points: list[np.ndarray]) -> np.ndarray | None:
+    """Every 4th point of a frame's observations (N, 3) float32, map frame; None without any."""
+    chunks = [p[::4] for p in points if len(p)]
+    return np.concatenate(chunks).astype(np.float32, copy=False) if chunks else None
 
 
 def thumbnail(bgr: np.ndarray | None, width: int = 160) -> np.ndarray | None:
@@ -340,4 +450,3 @@ def thumbnail(bgr: np.ndarray | None, width: int = 160) -> np.ndarray | None:
     h = max(1, round(bgr.shape[0] * width / bgr.shape[1]))
     small = cv2.resize(bgr, (width, h), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(small[:, :, ::-1])
-

@@ -8,6 +8,7 @@ import contextlib
 import logging
 import re
 import time
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -19,13 +20,14 @@ from app.protocol import (
     CLOSE_FORBIDDEN,
     CLOSE_UNAUTHORIZED,
     CLOSE_UNSUPPORTED,
-    MAX_SEQ,
-    PROTOCOL_VERSION,
+    ROBOT_MESSAGES,
+    Ack,
+    ErrorMsg,
+    Hello,
     ProtocolError,
-    error_message,
+    Reply,
+    TfMsg,
     pack,
-    parse_hello,
-    parse_tf_edges,
     seq_of,
     unpack,
 )
@@ -60,9 +62,9 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
         return
     assert p is not None
     loop = asyncio.get_running_loop()
-    outbox: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue()
+    outbox: asyncio.Queue[Reply | None] = asyncio.Queue()
 
-    def send(msg: dict[str, Any]) -> None:  # thread-safe
+    def send(msg: Reply) -> None:  # thread-safe
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(outbox.put_nowait, msg)
 
@@ -71,19 +73,20 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
             msg = await outbox.get()
             if msg is None:
                 return
-            if msg.get("type") == "error":
-                svc.metrics.errors.labels(str(msg.get("code"))).inc()
+            if isinstance(msg, ErrorMsg):
+                svc.metrics.errors.labels(msg.code).inc()
             try:
                 await ws.send_bytes(pack(msg))
             except Exception:
                 return
 
-    def refuse(stream: RobotStream | None, code: str, message: str, seq: int | None) -> None:
+    def refuse(stream: RobotStream | None, error: ErrorMsg) -> None:
         """The error reply; a frame refused on receipt is then also acked as rejected (it is done)."""
-        send(error_message(code, message, seq))
+        send(error)
+        seq = error.seq
         if stream is not None and seq is not None and stream.duplicate(seq) is None:
             stream.refused(seq)
-            send({"type": "ack", "v": PROTOCOL_VERSION, "seq": seq, "status": "rejected", "reason": code})
+            send(Ack.rejected(seq, error.code))
 
     send_task = asyncio.create_task(sender())
     stream: RobotStream | None = None
@@ -108,52 +111,34 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
                         raise ProtocolError("hello_again", "hello was already accepted on this connection")
                     stream = await _hello(svc, ws, p, robot_id, msg, send)
                 elif stream is None:
+                    # The error echoes the message's seq field as sent, whatever it holds.
                     raise ProtocolError("hello_required", f"send 'hello' before {kind!r}", msg.get("seq"))
                 elif kind == "frame":
-                    seq = msg.get("seq")
-                    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < MAX_SEQ:
-                        raise ProtocolError(
-                            "bad_frame", f"frame.seq must be an integer in [0, 2^53), got {seq!r}", seq_hint
-                        )
-                    why = stream.duplicate(seq)
-                    if why is not None:
-                        stream.stats.duplicates += 1
-                        send({"type": "ack", "v": PROTOCOL_VERSION, "seq": seq, "status": "duplicate", "reason": why})
-                        continue
-                    # TF first, on receipt: a frame dropped from the queue must not take its TF with it.
-                    stream.add_tf(parse_tf_edges(msg.get("tf"), seq), seq)
-                    stream.submit(seq, msg, t_recv)
+                    ack = stream.receive(msg, t_recv)
+                    if ack is not None:
+                        send(ack)
                 elif kind == "tf":
-                    stream.add_tf(parse_tf_edges(msg.get("edges")))
+                    stream.add_tf(TfMsg.from_json(msg).edges)
                 elif kind == "bye":
-                    await run_in_threadpool(stream.close, True)
-                    await run_in_threadpool(svc.end_session, stream.session_id)
+                    detaching, stream = stream, None
+                    await run_in_threadpool(svc.detach_stream, detaching, True)
                     close_reason = "session ended"
                     break
                 else:
-                    raise ProtocolError(
-                        "unknown_type", f"message type {kind!r} unknown; expected hello, frame, tf, bye"
-                    )
+                    expected = ", ".join(ROBOT_MESSAGES)
+                    raise ProtocolError("unknown_type", f"message type {kind!r} unknown; expected {expected}")
             except ProtocolError as exc:
-                refuse(stream, exc.code, str(exc), exc.seq)
+                refuse(stream, ErrorMsg.of(exc))
             except SemmapError as exc:  # any other input problem: the message is refused, the stream goes on
-                refuse(stream, "bad_input", str(exc), seq_hint)
+                refuse(stream, ErrorMsg("bad_input", str(exc), seq_hint))
             except Exception as exc:
                 log.exception("robot %s: unexpected error on a %d-byte message", robot_id, len(data))
-                refuse(stream, "internal_error", f"the server failed on this message: {exc!r}", seq_hint)
+                refuse(stream, ErrorMsg("internal_error", f"the server failed on this message: {exc!r}", seq_hint))
     except WebSocketDisconnect:
         pass
     finally:
         if stream is not None:
-            await run_in_threadpool(stream.close, True)
-            svc.last_stats[robot_id] = {
-                "map_id": stream.map_id,
-                "session_id": stream.session_id,
-                **stream.stats.summary(),
-            }
-            if svc.streams.get(robot_id) is stream:
-                del svc.streams[robot_id]
-            svc.metrics.robots.set(len(svc.streams))
+            await run_in_threadpool(svc.detach_stream, stream)
         await outbox.put(None)
         with contextlib.suppress(Exception):
             await asyncio.wait_for(send_task, 5.0)
@@ -162,9 +147,9 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
 
 
 async def _hello(
-    svc: Service, ws: WebSocket, p: Principal, robot_id: str, msg: dict[str, Any], send: Any
+    svc: Service, ws: WebSocket, p: Principal, robot_id: str, msg: dict[str, Any], send: Callable[[Reply], None]
 ) -> RobotStream:
-    hello = parse_hello(msg, svc.limits)
+    hello = Hello.from_json(msg, svc.limits)
     row = await run_in_threadpool(svc.map_by_name, hello.map_name)
     if row is None:
         raise ProtocolError(
@@ -173,29 +158,15 @@ async def _hello(
         )
     if p.map_id is not None and p.map_id != row.id:
         raise ProtocolError("forbidden_map", f"this key may stream to map {p.map_id} only, not {row.id}")
-    old = svc.streams.get(robot_id)
-    if old is not None:  # a reconnect that beat the old connection's timeout: the new one wins
-        await run_in_threadpool(old.close, True)
     try:
-        stream, session, resumed = await run_in_threadpool(svc.open_stream, robot_id, row.id, hello, send)
+        stream, welcome = await run_in_threadpool(svc.attach_stream, robot_id, row.id, hello, send)
     except MapGone:
         raise ProtocolError(
             "unknown_map", f"map {hello.map_name!r} was deleted while this robot said hello; no session was opened"
         ) from None
-    svc.metrics.robots.set(len(svc.streams))
-    send(
-        {
-            "type": "welcome",
-            "v": PROTOCOL_VERSION,
-            "session_id": session.id,
-            "map_id": row.id,
-            "last_seq": session.last_seq,
-            "resumed": resumed,
-            "queue_frames": svc.settings.queue_frames,
-            "detector": svc.detector_name,
-        }
-    )
-    log.info("robot %s: %s session %d on map %r", robot_id, "resumed" if resumed else "new", session.id, hello.map_name)
+    send(welcome)
+    how = "resumed" if welcome.resumed else "new"
+    log.info("robot %s: %s session %d on map %r", robot_id, how, welcome.session_id, hello.map_name)
     return stream
 
 
