@@ -8,8 +8,9 @@ next free port when that one is taken, so the real port is read back and reporte
 What it draws comes from two places only, so it never reaches into the engines or creates one: the
 database (committed state: the maps, their grids, a map's landmarks when it is selected) and the
 service's event bus (:class:`app.service.EventBus`), which it listens to: ``landmark`` events (each
-committed change) keep the selected map's landmarks current, and the in-process ``view`` event of each
-mapped frame gives the robot's pose, image and points and the map's tentative tracks.
+committed change) keep the selected map's landmarks current, ``query`` events give the goal and path,
+and the in-process ``view`` event of each mapped frame gives the robot's pose, image and points and the
+map's tentative tracks.
 
 The scene is state, not a log of events: the listener only records the latest of each, and a daemon
 thread at ``rate_hz`` draws it, sending only what changed. A 30 Hz robot stream therefore costs browsers
@@ -204,6 +205,8 @@ class Viewer:
         self._dirty.set()
 
     def set_goal(self, map_id: int, goal: dict[str, Any] | None, path: list[list[float]] | None) -> None:
+        """Show a query's goal (a Nav2 goal pose, map frame) and path ([x, y] metres); the bus's ``query``
+        events call it too."""
         with self._lock:
             self._goal = {"map_id": map_id, "goal": goal, "path": path} if goal else None
         self._dirty.set()
@@ -222,6 +225,8 @@ class Viewer:
                     self._landmarks.pop(box.key, None)
         elif kind == "view":
             self._on_view(event)
+        elif kind == "query" and event.get("goal"):
+            self.set_goal(event["map_id"], event["goal"], event.get("path"))
         else:
             return
         self._dirty.set()

@@ -63,8 +63,11 @@ def test_the_view_draws_stored_landmarks_then_follows_the_bus_without_an_engine(
         svc.bus.publish({"type": "landmark", **event_json(LandmarkEvent(EventKind.RETIRED, retired, 6, 6), 1, map_id)})
         other_map = {"type": "landmark", **event_json(LandmarkEvent(EventKind.CREATED, created, 7, 7), 43, map_id + 1)}
         svc.bus.publish(other_map)
+        goal = {"pose": {"position": {"x": 5.0, "y": 1.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}
+        svc.bus.publish({"type": "query", "map_id": map_id, "query": "bench", "goal": goal, "path": [[0, 0], [5, 1]]})
         viewer._refresh()
         assert {k for k in _drawn(viewer) if k.startswith("/landmarks/")} == {"/landmarks/3"}
+        assert {"/goal", "/goal-path"} <= _drawn(viewer)
         assert svc._maps == {}, "the view made a map engine"
     finally:
         viewer.close()
