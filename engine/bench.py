@@ -23,7 +23,8 @@ import numpy as np
 
 from engine.camera import CameraIntrinsics
 from engine.detections import Detections
-from engine.observation import extract_observations
+from engine.classes import CLASSES
+from engine.observation import extract_observations, weak_detections
 from engine.occupancy import OccupancyMap
 from engine.registration import Registrar, View
 from engine.registration.doorways import Doorways
@@ -107,6 +108,48 @@ def make_frames(
     return K, frames
 
 
+WEAK_PER_FRAME = 25
+
+
+def clutter(det: Detections, n: int, rng: np.random.Generator) -> Detections:
+    """``n`` weak detections for a frame like ``det``'s: rectangles of 20-160 px anywhere in the image, of random
+    classes and scores below any threshold (what a detector reports in real clutter)."""
+    H, W = det.masks.shape[1:] if len(det) else (480, 640)
+    masks = np.zeros((n, H, W), bool)
+    boxes = np.zeros((n, 4), np.float32)
+    for i in range(n):
+        w, h = rng.integers(20, 160, 2)
+        x, y = int(rng.integers(0, W - w)), int(rng.integers(0, H - h))
+        masks[i, y:y + h, x:x + w] = True
+        boxes[i] = (x, y, x + w, y + h)
+    names = tuple(CLASSES[int(k)] for k in rng.integers(0, len(CLASSES), n))
+    return Detections(names, rng.uniform(0.1, 0.3, n).astype(np.float32), boxes, masks)
+
+
+def _weak_bench(K: CameraIntrinsics, frames: list[BenchFrame], rounds: int) -> dict[str, float]:
+    """Per-frame cost of ``WEAK_PER_FRAME`` weak detections: extracted first (every one an observation), or as
+    :class:`WeakDetection` extracted only near a track; both against registering the frame without them."""
+    rng = np.random.default_rng(0)
+    weak = [clutter(f.detections, WEAK_PER_FRAME, rng) for f in frames]
+    eager_ms, lazy_ms = [], []
+    for _ in range(rounds):
+        plain, eager, lazy = Registrar(), Registrar(), Registrar()
+        for f, w in zip(frames, weak, strict=True):
+            obs, _rej = extract_observations(f.detections, f.depth_m, K, f.T_map_camera, f.stamp_ns)
+            view = View(K, f.T_map_camera, f.depth_m)
+            t0 = time.perf_counter()
+            plain.step(f.stamp_ns, obs, view)
+            t1 = time.perf_counter()
+            eager.step(f.stamp_ns, obs, view, extract_observations(w, f.depth_m, K, f.T_map_camera, f.stamp_ns)[0])
+            t2 = time.perf_counter()
+            lazy.step(f.stamp_ns, obs, view, weak_detections(w, f.depth_m, K, f.T_map_camera, f.stamp_ns))
+            t3 = time.perf_counter()
+            eager_ms.append((t2 - t1 - (t1 - t0)) * 1e3)
+            lazy_ms.append((t3 - t2 - (t1 - t0)) * 1e3)
+    return {"weak_per_frame": WEAK_PER_FRAME, "weak_extract_all_median_ms": statistics.median(eager_ms),
+            "weak_median_ms": statistics.median(lazy_ms), "weak_target_ms": 2.0}  # fmt: skip
+
+
 def _pctl(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
@@ -153,6 +196,7 @@ def run_engine_bench(
         ]
     median = statistics.median(per_frame)
     base = statistics.median(baseline_ms)
+    weak = _weak_bench(K, frames, max(1, rounds // 2))
     return {
         "bench": "engine",
         "frames_per_s": 1e3 / median,
@@ -170,6 +214,7 @@ def run_engine_bench(
         "target_frames_per_s": 200.0,
         "meets_target": 1e3 / median >= 200.0,
         "frames_timed": len(per_frame),
+        **weak,
         "instances_per_frame_median": statistics.median(instances),
         "landmarks": landmarks,
         "image": [K.width, K.height],

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -263,6 +264,29 @@ def _observation(
     )
 
 
+def _grid(
+    mask: NDArray[np.bool_], box_xyxy: ArrayLike | None, H: int, W: int, config: ObservationConfig
+) -> tuple[int, int, int, int, int]:
+    """``(step, x0, y0, x1, y1)``: the pixel grid an instance is read on.
+
+    Large instances are sampled on a regular pixel grid (stride ``step``) so that every stage of extraction
+    costs O(max_pixels), not O(mask area); one grid cell of context around the box lets the flying-pixel test
+    see the neighbours outside it."""
+    if mask.shape != (H, W):
+        raise InputError(f"mask shape {mask.shape} differs from depth shape {(H, W)}")
+    if box_xyxy is None:
+        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+        x0, y0, x1, y1 = x, y, x + w, y + h
+    else:
+        b = np.asarray(box_xyxy, dtype=np.float64).reshape(4)
+        x0, y0 = max(math.floor(b[0]), 0), max(math.floor(b[1]), 0)
+        x1, y1 = min(math.ceil(b[2]), W), min(math.ceil(b[3]), H)
+    if x1 <= x0 or y1 <= y0:
+        raise ObservationRejected(RejectReason.EMPTY_MASK, "empty box")
+    step = max(1, math.isqrt(((x1 - x0) * (y1 - y0)) // (2 * config.max_pixels)))
+    return step, max(x0 - step, 0), max(y0 - step, 0), min(x1 + step, W), min(y1 + step, H)
+
+
 def observe_instance(
     mask: NDArray[np.bool_],
     box_xyxy: ArrayLike | None,
@@ -280,23 +304,7 @@ def observe_instance(
     ``depth_m`` is decoded float32 metres (0 = no reading); ``T_map_camera`` a validated 4x4.
     """
     H, W = depth_m.shape
-    if mask.shape != (H, W):
-        raise InputError(f"mask shape {mask.shape} differs from depth shape {(H, W)}")
-    if box_xyxy is None:
-        x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
-        x0, y0, x1, y1 = x, y, x + w, y + h
-    else:
-        b = np.asarray(box_xyxy, dtype=np.float64).reshape(4)
-        x0, y0 = max(math.floor(b[0]), 0), max(math.floor(b[1]), 0)
-        x1, y1 = min(math.ceil(b[2]), W), min(math.ceil(b[3]), H)
-    if x1 <= x0 or y1 <= y0:
-        raise ObservationRejected(RejectReason.EMPTY_MASK, "empty box")
-    # Large instances are sampled on a regular pixel grid (stride ``step``) so that every stage
-    # below costs O(max_pixels), not O(mask area); one grid cell of context around the box lets the
-    # flying-pixel test see the neighbours outside it.
-    step = max(1, math.isqrt(((x1 - x0) * (y1 - y0)) // (2 * config.max_pixels)))
-    cx0, cy0 = max(x0 - step, 0), max(y0 - step, 0)
-    cx1, cy1 = min(x1 + step, W), min(y1 + step, H)
+    step, cx0, cy0, cx1, cy1 = _grid(mask, box_xyxy, H, W, config)
     m = mask[cy0:cy1:step, cx0:cx1:step]
     n_mask = int(np.count_nonzero(m))
     if n_mask == 0:
@@ -372,3 +380,104 @@ def extract_observations(
         except ObservationRejected as exc:
             rejections.append(Rejection(i, name, exc.reason, exc.detail))
     return observations, rejections
+
+
+class WeakDetection:
+    """A detection below its class's threshold (the registrar's weak evidence), its observation extracted only
+    when asked.
+
+    ``centre_xy`` and ``radius_m`` bound, in the map's x-y, every point its observation can hold: the points come
+    from the instance's grid pixels that have depth, so they lie in the frustum slab spanned by the grid's rays and
+    those pixels' depth range, whose eight corners the disc contains. The registrar extracts the observation only for a
+    detection whose disc comes near a track of its class, and most weak detections in clutter come near none.
+    """
+
+    __slots__ = ("_done", "_make", "_obs", "centre_xy", "class_name", "radius_m", "score")
+
+    def __init__(
+        self,
+        class_name: str,
+        score: float,
+        centre_xy: tuple[float, float],
+        radius_m: float,
+        make: Callable[[], Observation],
+    ) -> None:
+        self.class_name = class_name
+        self.score = score
+        self.centre_xy = centre_xy
+        self.radius_m = radius_m
+        self._make: Callable[[], Observation] | None = make
+        self._obs: Observation | None = None
+        self._done = False
+
+    def observation(self) -> Observation | None:
+        """The observation (extracted once), or None where extraction rejects the instance."""
+        if not self._done:
+            self._done = True
+            make, self._make = self._make, None
+            try:
+                self._obs = make() if make is not None else None
+            except ObservationRejected:
+                self._obs = None
+        return self._obs
+
+
+def weak_detections(
+    detections: Detections,
+    depth_m: F32,
+    intrinsics: CameraIntrinsics,
+    T_map_camera: ArrayLike,
+    stamp_ns: int,
+    config: ObservationConfig = ObservationConfig(),
+) -> list[WeakDetection]:
+    """Every detection of one frame as a :class:`WeakDetection` (those without a pixel with depth dropped: their
+    extraction would reject them)."""
+    T = _check_frame(depth_m, intrinsics, T_map_camera)
+    if len(detections) and detections.masks.shape[1:] != depth_m.shape:
+        raise InputError(f"masks are {detections.masks.shape[1:]} but depth is {depth_m.shape}")
+    H, W = depth_m.shape
+    xn, yn = intrinsics.ray_maps()
+    found: list[tuple[int, int, int, int, int, int, float, float]] = []  # i, step, grid corners, depth range
+    for i in range(len(detections)):
+        mask = detections.masks[i]
+        try:
+            step, cx0, cy0, cx1, cy1 = _grid(mask, detections.xyxy[i], H, W, config)
+        except ObservationRejected:
+            continue
+        d = depth_m[cy0:cy1:step, cx0:cx1:step]
+        z = d[mask[cy0:cy1:step, cx0:cx1:step] & (d > 0)]
+        if z.size:
+            last_x, last_y = cx0 + (cx1 - 1 - cx0) // step * step, cy0 + (cy1 - 1 - cy0) // step * step
+            found.append((i, step, cx0, cy0, last_x, last_y, float(z.min()), float(z.max())))
+    if not found:
+        return []
+    g = np.asarray(found, np.float64)
+    idx, u0, v0, u1, v1 = (g[:, k].astype(np.intp) for k in (0, 2, 3, 4, 5))
+    if intrinsics.has_distortion:  # the grid's own rays (distortion bends them)
+        ranges = []
+        for _i, step, x0, y0, x1, y1, _zlo, _zhi in found:
+            x, y = xn[y0:y1 + 1:step, x0:x1 + 1:step], yn[y0:y1 + 1:step, x0:x1 + 1:step]
+            ranges.append((x.min(), x.max(), y.min(), y.max()))
+        xa, xb, ya, yb = np.asarray(ranges, np.float64).T
+    else:  # a pinhole's x/z depends on the column only, y/z on the row: the grid's corner pixels bound it
+        xa, xb = xn[0, u0].astype(np.float64), xn[0, u1].astype(np.float64)
+        ya, yb = yn[v0, 0].astype(np.float64), yn[v1, 0].astype(np.float64)
+    # the frustum slab's 8 corners per detection: (x/z, y/z) at the grid's corners, at the nearest and farthest depth
+    ray = np.stack([np.stack([xa, ya]), np.stack([xb, ya]), np.stack([xa, yb]), np.stack([xb, yb])])  # (4, 2, N)
+    rays = np.concatenate([ray, np.ones((4, 1, len(found)))], axis=1)  # (4, 3, N)
+    corners = np.concatenate([rays * g[:, 6], rays * g[:, 7]])  # (8, 3, N)
+    pts = np.einsum("ij,kjn->kin", T[:3, :3], corners) + T[:3, 3][None, :, None]
+    xy = pts[:, :2, :]
+    c = xy.mean(axis=0)  # (2, N)
+    r = np.sqrt(((xy - c[None]) ** 2).sum(axis=1)).max(axis=0)
+    out: list[WeakDetection] = []
+    for k, i in enumerate(idx.tolist()):
+        mask, box = detections.masks[i], detections.xyxy[i]
+        name, score = detections.class_names[i], float(detections.scores[i])
+
+        def make(mask: NDArray[np.bool_] = mask, box: Any = box, name: str = name, score: float = score,
+                 i: int = i) -> Observation:  # fmt: skip
+            return observe_instance(mask, box, name, score, depth_m, intrinsics, T, stamp_ns, config, i)
+
+        out.append(WeakDetection(name, score, (float(c[0, k]), float(c[1, k])), float(r[k]), make))
+    return out

@@ -13,7 +13,14 @@ from numpy.typing import NDArray
 
 from engine.camera import CameraIntrinsics
 from engine.detections import Detections
-from engine.observation import Observation, ObservationConfig, Rejection, extract_observations
+from engine.observation import (
+    Observation,
+    ObservationConfig,
+    Rejection,
+    WeakDetection,
+    extract_observations,
+    weak_detections,
+)
 from engine.registration import LandmarkEvent, Registrar, View
 from engine.transforms import F64
 
@@ -41,8 +48,8 @@ def map_frame(
     confirmed landmark of its class within the class's gate of one is not counted as missed in this frame.
     ``source``: the robot (camera) that took the frame, when several map one registrar (``Registrar.step``)."""
     obs, rejections = extract_observations(detections, depth_m, intrinsics, T_map_camera, stamp_ns, config)
-    faint: list[Observation] = []
+    faint: list[WeakDetection] = []
     if weak is not None and len(weak):
-        faint, _rej = extract_observations(weak, depth_m, intrinsics, T_map_camera, stamp_ns, config)
+        faint = weak_detections(weak, depth_m, intrinsics, T_map_camera, stamp_ns, config)
     events = registrar.step(stamp_ns, obs, View(intrinsics, T_map_camera, depth_m), faint, source)
     return FrameResult(obs, rejections, events)

@@ -35,7 +35,7 @@ from engine.errors import InputError
 from engine.eval.cache import CACHE_CONF, DetectionCache, FrameCache, ensure_cache_dir
 from engine.eval.methods import METHODS, Method, SemmapMethod, make_method
 from engine.eval.metrics import error_causes, explain_errors, pool, public, score, score_by_class
-from engine.observation import Observation, extract_observations
+from engine.observation import Observation, WeakDetection, extract_observations, weak_detections
 from engine.registration import RegistrarConfig, View
 from engine.registration.config import WEAK_CONF, per_class_confirm, uniform_config
 from engine.registration.doorways import Doorways
@@ -406,7 +406,7 @@ def map_and_score(
         t_map = time.perf_counter()
         T = buf.lookup("map", "camera_optical", frame.stamp_ns)
         by_key: dict[Any, list[Observation]] = {}
-        weak_by: dict[tuple[Any, float], list[Observation]] = {}
+        weak_by: dict[tuple[Any, float], list[WeakDetection]] = {}
         for key in dict.fromkeys(keys):
             if key == "own" and own is not None:
                 strong = own.passes(det)  # the model's per-class thresholds, as the service applies them
@@ -417,7 +417,7 @@ def map_and_score(
             for wc in {w for k, w in zip(keys, weak_confs, strict=True) if k == key and w is not None}:
                 faint = np.flatnonzero(~strong & (det.scores >= wc))
                 weak_by[key, wc] = (
-                    extract_observations(det[faint], frame.depth_m, K, T, frame.stamp_ns)[0] if len(faint) else []
+                    weak_detections(det[faint], frame.depth_m, K, T, frame.stamp_ns) if len(faint) else []
                 )
             tally = raw_by_class[key]
             for name in kept.class_names:

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from engine.errors import InputError
 from engine.footprint import Footprint
-from engine.observation import Observation
+from engine.observation import Observation, WeakDetection
 from engine.registration import Landmark, LandmarkState, Registrar, RegistrarConfig, View
 from engine.registration.doorways import Doorways
 
@@ -53,7 +53,7 @@ class SemmapMethod:
         stamp_ns: int,
         observations: Sequence[Observation],
         view: View | None,
-        weak: Sequence[Observation] = (),
+        weak: Sequence[Observation | WeakDetection] = (),
         source: str = "",
     ) -> None:
         self.registrar.step(stamp_ns, observations, view, weak, source)

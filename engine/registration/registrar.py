@@ -31,7 +31,7 @@ from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
 from engine.errors import InputError
 from engine.footprint import MIN_SIDE_FOR_OVERLAP_M, Footprint
-from engine.observation import Observation, voxel_keys
+from engine.observation import Observation, WeakDetection, voxel_keys
 from engine.registration.config import APART_FRAMES, ClassPolicy, RegistrarConfig
 from engine.registration.doorways import Doorways
 from engine.registration.landmark import EventKind, Landmark, LandmarkEvent, LandmarkState, Track
@@ -72,6 +72,29 @@ def _gate_distance(obs: Observation, track: Track) -> float:
         _distance_to_rect(float(obs.centroid[0]), float(obs.centroid[1]), track.gate_fp),
         _distance_to_rect(float(track.centroid[0]), float(track.centroid[1]), obs.footprint),
     )
+
+
+def _may_reach(w: WeakDetection, track: Track, gate: float) -> bool:
+    """Whether a weak detection's observation can lie within ``gate`` of ``track`` (:func:`_gate_distance`), from
+    its bounding disc (centre c, radius r) alone. Its centroid lies in the disc, so it is no nearer the track's gate
+    footprint than the disc's centre less r. Its footprint (the minimum-area rectangle of points in the disc,
+    widened to ``MIN_SIDE_FOR_OVERLAP_M``) reaches at most the disc's diameter plus that side beyond the disc, so
+    the track's centroid must be within ``gate + 3 r`` and that side of the centre. False means no match."""
+    (cx, cy), r = w.centre_xy, w.radius_m
+    slack = 1e-3
+    if _distance_to_rect(cx, cy, track.gate_fp) <= gate + r + slack:
+        return True
+    tc = track.centroid
+    return math.hypot(float(tc[0]) - cx, float(tc[1]) - cy) <= gate + 3 * r + MIN_SIDE_FOR_OVERLAP_M + slack
+
+
+def _extracted(obs: Observation | WeakDetection) -> Observation:
+    """The observation behind a weak sighting that matched a track (so its extraction succeeded)."""
+    if isinstance(obs, WeakDetection):
+        real = obs.observation()
+        assert real is not None  # a WeakDetection matches no track unless it was extracted
+        return real
+    return obs
 
 
 def _close(a: Footprint, b: Footprint, tol_m: float = 0.05) -> bool:
@@ -161,14 +184,15 @@ class Registrar:
         stamp_ns: int,
         observations: Sequence[Observation],
         view: View | None = None,
-        weak: Sequence[Observation] = (),
+        weak: Sequence[Observation | WeakDetection] = (),
         source: str = "",
     ) -> list[LandmarkEvent]:
         """Register one frame's observations; ``view`` enables negative evidence. Returns the events.
 
         ``weak``: the frame's detections below their class's threshold (but above a floor, see
         ``semmap eval --weak-conf``). They never start, confirm or move a landmark; a confirmed landmark that
-        one of its own class lies on (within the class's gate) was seen, if faintly, so the frame is no miss.
+        one of its own class lies on (within the class's gate) was seen, if faintly, so the frame is no miss. A
+        :class:`WeakDetection` is extracted only where a track of its class is near enough to match it.
         ``source``: the robot (camera) that took the frame; confirmation and expiry count each source's own
         frames."""
         for obs in [*observations, *weak]:
@@ -253,7 +277,7 @@ class Registrar:
             if sparse or standpoints:
                 for t in self._weakly_seen(obs, LandmarkState.TENTATIVE):
                     if standpoints:
-                        t.note_viewpoint(obs)
+                        t.note_viewpoint(_extracted(obs))
                     if sparse:
                         t.last_weak[source] = mine
                         t.last_global = frame
@@ -422,15 +446,23 @@ class Registrar:
             events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(leaf), stamp_ns, frame, "door_leaf"))
         return events
 
-    def _weakly_seen(self, obs: Observation, state: LandmarkState = LandmarkState.CONFIRMED) -> list[Track]:
+    def _weakly_seen(
+        self, obs: Observation | WeakDetection, state: LandmarkState = LandmarkState.CONFIRMED
+    ) -> list[Track]:
         """Tracks in ``state`` (default: confirmed landmarks) of ``obs``'s class within the class's gate of it
-        (either centroid in the other's footprint's gate, as in association)."""
+        (either centroid in the other's footprint's gate, as in association). A weak detection is extracted only
+        when its bounding disc comes near such a track (:func:`_may_reach`)."""
         gate = self.config.policy(obs.class_name).gate_m
-        return [
-            t
-            for t in self._tracks
-            if t.state is state and t.class_name == obs.class_name and _gate_distance(obs, t) <= gate
-        ]
+        near = [t for t in self._tracks if t.state is state and t.class_name == obs.class_name]
+        if isinstance(obs, WeakDetection):
+            near = [t for t in near if _may_reach(obs, t, gate)]
+            if not near:
+                return []
+            real = obs.observation()
+            if real is None:
+                return []
+            return [t for t in near if _gate_distance(real, t) <= gate]
+        return [t for t in near if _gate_distance(obs, t) <= gate]
 
     def _confirm(self, track: Track, stamp_ns: int, frame: int) -> LandmarkEvent | None:
         cfg = self.config
