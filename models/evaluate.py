@@ -196,6 +196,66 @@ def evaluate_by_size(weights: Path, data: Path, split: str = "val", conf: float 
     return result
 
 
+NEGATIVES_TARGET = 0.1
+"""False objects per image allowed on images without any of our classes, at the tuned thresholds."""
+
+
+def evaluate_negatives(weights: Path, folder: Path, threads: int = 2) -> dict[str, Any]:
+    """False objects per image on ``folder``'s images (``.jpg``, ``.jpeg``, ``.png``, searched recursively), which
+    hold none of our classes: every detection at the model's tuned per-class thresholds is a false object."""
+    import cv2
+
+    from engine.detect.onnx_detector import OnnxDetector
+
+    if weights.suffix != ".onnx":
+        raise SystemExit(f"semmap: error: --negatives needs an .onnx file (semmap's own detector), got {weights}")
+    if not folder.is_dir():
+        raise SystemExit(f"semmap: error: --negatives: {folder} is not a folder")
+    images = sorted(p for p in folder.rglob("*") if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    if not images:
+        raise SystemExit(f"semmap: error: --negatives: no .jpg/.jpeg/.png images under {folder}")
+    det = OnnxDetector(weights, threads=threads)
+    per_class = {c: 0 for c in det.class_names}
+    worst: list[tuple[int, str, list[tuple[str, float]]]] = []
+    t0 = time.perf_counter()
+    for img_path in images:
+        bgr = cv2.imread(str(img_path))
+        if bgr is None:
+            raise SystemExit(f"semmap: error: cannot read {img_path}")
+        out = det(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        for name in out.class_names:
+            per_class[name] += 1
+        if len(out):
+            found = [(n, round(float(s), 3)) for n, s in zip(out.class_names, out.scores, strict=True)]
+            worst.append((len(out), str(img_path.relative_to(folder)), found))
+    total = sum(per_class.values())
+    worst.sort(key=lambda w: -w[0])
+    return {
+        "weights": str(weights),
+        "negatives": str(folder),
+        "images": len(images),
+        "thresholds": {c: det.threshold(c) for c in det.class_names},
+        "false_objects": total,
+        "false_objects_per_image": total / len(images),
+        "per_class_per_image": {c: n / len(images) for c, n in per_class.items()},
+        "images_with_false_objects": len(worst),
+        "worst": [{"image": name, "detections": found} for _n, name, found in worst[:10]],
+        "target_per_image": NEGATIVES_TARGET,
+        "meets_target": total / len(images) <= NEGATIVES_TARGET,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
+
+
+def _negatives_table(results: list[dict[str, Any]]) -> str:
+    lines = [f"false objects per image on images without our classes (tuned thresholds; target <= {NEGATIVES_TARGET})",
+             f"{'weights':<34} {'images':>6} {'all':>7} " + " ".join(f"{c[:12]:>12}" for c in
+                                                                      results[0]["per_class_per_image"])]  # fmt: skip
+    for r in results:
+        lines.append(f"{Path(r['weights']).name:<34} {r['images']:>6} {r['false_objects_per_image']:>7.3f} "
+                     + " ".join(f"{v:>12.3f}" for v in r["per_class_per_image"].values()))
+    return "\n".join(lines)
+
+
 def _size_table(results: list[dict[str, Any]]) -> str:
     def label(r: dict[str, Any]) -> str:
         return Path(r["weights"]).name + (f" sliced {r['slicing']}" if r.get("slicing") else "")
@@ -235,7 +295,10 @@ def _table(results: list[dict[str, Any]]) -> str:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", nargs="+", required=True, help="one or more .pt or .onnx files")
-    p.add_argument("--data", required=True, help="dataset folder holding data.yaml")
+    p.add_argument("--data", help="dataset folder holding data.yaml (needed unless --negatives is given)")
+    p.add_argument("--negatives", metavar="DIR",
+                   help="also (or only, without --data) count false objects per image on DIR's images, which hold "
+                        "none of our classes, at the tuned thresholds; semmap's own detector (.onnx), no torch needed")
     p.add_argument("--imgsz", type=int, default=320)
     p.add_argument("--split", default="val")
     p.add_argument("--by-size", action="store_true",
@@ -254,6 +317,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="semmap model eval", description=__doc__.split("\n")[0])
     add_arguments(p)
     a = p.parse_args(argv)
+    if a.data is None and a.negatives is None:
+        p.error("give --data DIR (a YOLO dataset), --negatives DIR (images without our classes), or both")
+    for w in a.weights:
+        if not Path(w).is_file():
+            raise SystemExit(f"semmap: error: weights {w!r} do not exist")
+    text = sys.stderr if a.json_path == "-" else sys.stdout  # --json -: the JSON alone on stdout
+    negatives: list[dict[str, Any]] = []
+    if a.negatives is not None:
+        negatives = [evaluate_negatives(Path(w), Path(a.negatives)) for w in a.weights]
+        print(_negatives_table(negatives), file=text)
+        if a.data is None:
+            _write(negatives if len(negatives) > 1 else negatives[0], a.json_path)
+            return 0
     data = Path(a.data)
     data_yaml = data / "data.yaml" if data.is_dir() else data
     if not data_yaml.is_file():
@@ -268,11 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"semmap: error: --slices: {e}") from None
     if a.by_size and any(Path(w).suffix != ".onnx" for w in a.weights):
         raise SystemExit("semmap: error: --by-size needs .onnx weights (it runs semmap's own detector)")
-    for w in a.weights:
-        if not Path(w).is_file():
-            raise SystemExit(f"semmap: error: weights {w!r} do not exist")
     results: list[dict[str, Any]] = []
-    text = sys.stderr if a.json_path == "-" else sys.stdout  # --json -: the JSON alone on stdout
     if not a.by_size_only:
         results = [evaluate(Path(w), data_yaml, a.imgsz, a.split) for w in a.weights]
         print(_table(results), file=text)
@@ -287,12 +359,18 @@ def main(argv: list[str] | None = None) -> int:
             r["mask_ap50_by_size"] = zs[0]
             if len(zs) > 1:
                 r["mask_ap50_by_size_sliced"] = zs[1:]
-    payload = json.dumps(results if len(results) > 1 else results[0], indent=2) + "\n"
-    if a.json_path == "-":
-        print(payload, end="")
-    elif a.json_path:
-        Path(a.json_path).write_text(payload)
+    for r, n in zip(results, negatives, strict=False):
+        r["negatives"] = n
+    _write(results if len(results) > 1 else results[0], a.json_path)
     return 0
+
+
+def _write(result: Any, json_path: str | None) -> None:
+    payload = json.dumps(result, indent=2) + "\n"
+    if json_path == "-":
+        print(payload, end="")
+    elif json_path:
+        Path(json_path).write_text(payload)
 
 
 if __name__ == "__main__":

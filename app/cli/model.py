@@ -83,8 +83,9 @@ def _no_models_folder(args: argparse.Namespace) -> int:
 
 def _torch_command(args: argparse.Namespace) -> int:
     argv = handed_over(args)
-    if args.model_command == "eval" and getattr(args, "by_size_only", False):
-        return int(_models_module("evaluate").main(argv))  # semmap's own detector only: no torch, runs here
+    if args.model_command == "eval" and (getattr(args, "by_size_only", False) or getattr(args, "data", None) is None):
+        # semmap's own detector only (--by-size-only, --negatives without --data): no torch, runs here
+        return int(_models_module("evaluate").main(argv))
     return _run_in_train_env(TORCH_COMMANDS[args.model_command], argv)
 
 
