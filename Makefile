@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 FIXTURES ?= ../shared/fixtures
 
-.PHONY: setup demo offline test lint bench clean
+.PHONY: setup demo offline test test-fast lint bench clean
 
 $(BIN)/semmap: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,11 @@ test: setup
 	$(BIN)/ruff check engine app tests
 	$(BIN)/mypy
 	$(BIN)/pytest
+
+# Everything not marked slow: the quick check while working.
+test-fast: setup
+	$(BIN)/ruff check engine app tests
+	$(BIN)/pytest -m "not slow" -q
 
 bench: setup
 	$(BIN)/semmap bench engine --json out/bench-engine.json
