@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 
 from engine.camera import CameraIntrinsics
-from engine.detections import Detections
 from engine.classes import CLASSES
+from engine.detections import Detections
 from engine.observation import extract_observations, weak_detections
 from engine.occupancy import OccupancyMap
 from engine.registration import Registrar, View

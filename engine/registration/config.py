@@ -52,7 +52,15 @@ class ClassPolicy:
     spans from the floor to above a person's head; a fridge front, a panel or a cupboard door below a worktop is no
     doorway (``MOUNTING``)."""
 
+    max_wall_m: float = 0.0
+    """Hangs on a wall (0: no condition): where the registrar knows the building's occupancy map, a tentative track
+    is confirmed only once its footprint comes within this distance of an occupied cell. A hydrant cabinet or an
+    evacuation box hangs on a wall; a cabinet front in the middle of a room, a poster on a free-standing display
+    does not (``MOUNTING``)."""
+
     def __post_init__(self) -> None:
+        if not 0 <= self.max_wall_m <= 3:
+            raise InputError(f"need max_wall_m in [0, 3] m, got {self.max_wall_m}")
         if not 0 <= self.max_bottom_m <= 3 or not 0 <= self.min_top_m <= 3:
             raise InputError(f"need max_bottom_m and min_top_m in [0, 3] m, got {self.max_bottom_m}, {self.min_top_m}")
         if not (1 <= self.confirm_hits <= self.confirm_window):
@@ -127,12 +135,20 @@ buildings 6-15 with the 7-bit INT8 MS-YOLO (F1 0.946 -> 0.956 on 6-10 and 0.947 
 0.25-0.4 as good or up to 0.004 worse, 0.5 worse), never on the reported buildings 1-5 (whose error listing,
 objects "mapped, then retired", prompted it)."""
 
-MOUNTING: Mapping[str, tuple[float, float]] = MappingProxyType(
-    {"bench": (0.30, 0.0), "rubbish_bin": (0.30, 0.0), "door": (0.30, 1.50)}
+MOUNTING: Mapping[str, tuple[float, float, float]] = MappingProxyType(
+    {
+        "bench": (0.30, 0.0, 0.0),
+        "rubbish_bin": (0.30, 0.0, 0.0),
+        "door": (0.30, 1.50, 0.0),
+        "fire_hydrant": (0.0, 0.0, 0.30),
+        "evacuation_box": (0.0, 0.0, 0.30),
+    }
 )
-"""(``max_bottom_m``, ``min_top_m``) per class: where an object of the class stands, in height. Benches and bins
-stand on the floor; a door reaches from the floor to above 1.5 m. Extinguishers stand on the floor or hang on a
-wall, hydrant cabinets and evacuation boxes hang at any height: no rule. Margins: on simulated building 1 the
+"""(``max_bottom_m``, ``min_top_m``, ``max_wall_m``) per class: where an object of the class stands. Benches and
+bins stand on the floor; a door reaches from the floor to above 1.5 m. Hydrant cabinets and evacuation boxes hang
+on a wall, at any height: their footprint comes within 0.3 m of an occupied cell of the occupancy map (a cabinet's
+back is on the wall; the margin covers a map's wall thickness and registration error). Extinguishers stand on the
+floor or hang on a wall, in a room or a corridor: no rule. Margins: on simulated building 1 the
 fused points of the true benches, bins and doors reach down to 0.03-0.22 m (mask erosion keeps the lowest
 centimetres of thin legs out), the doors up to 1.93-2.10 m; the false benches of a real kitchen (stands and racks on
 a worktop, a magazine on a table, the table top) lie at 0.72 m and above."""
@@ -145,8 +161,9 @@ DEFAULT_POLICIES: Mapping[str, ClassPolicy] = MappingProxyType(
             gate_m=_GATE.get(name, 0.30),
             min_length_m=_MIN_LENGTH.get(name, 0.0),
             apart_m=_APART.get(name, 0.0),
-            max_bottom_m=MOUNTING.get(name, (0.0, 0.0))[0],
-            min_top_m=MOUNTING.get(name, (0.0, 0.0))[1],
+            max_bottom_m=MOUNTING.get(name, (0.0, 0.0, 0.0))[0],
+            min_top_m=MOUNTING.get(name, (0.0, 0.0, 0.0))[1],
+            max_wall_m=MOUNTING.get(name, (0.0, 0.0, 0.0))[2],
         )
         for name in CLASSES
     }

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -87,6 +88,26 @@ class Doorways:
         reach = cfg.max_shift_m + cfg.max_width_m / 2 + cfg.flank_m + res
         self._s = np.arange(-reach, reach + 1e-9, self._step)
         self._flank_n = max(1, round(cfg.flank_m / self._step))
+        self._wall_dist: NDArray[np.float32] | None = None
+
+    def wall_distance(self, fp: Footprint) -> float:
+        """Metres from the footprint (its centre and corners) to the nearest occupied cell of the map; infinite
+        where the map has none, and where the footprint lies wholly outside the map."""
+        if self._wall_dist is None:
+            free = (~self._occupied).astype(np.uint8)
+            if free.all():
+                self._wall_dist = np.full(free.shape, np.inf, np.float32)
+            else:
+                self._wall_dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * np.float32(
+                    self.grid.resolution
+                )
+        pts = np.vstack([fp.corners(), fp.centre[None]])
+        cols, rows = self.grid.world_to_cell(pts)
+        h, w = self._wall_dist.shape
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+        if not inside.any():
+            return math.inf
+        return float(self._wall_dist[rows[inside], cols[inside]].min())
 
     def doorway(self, fp: Footprint) -> Footprint | None:
         """The doorway the footprint ``fp`` touches, as a footprint along the wall (length: the clear

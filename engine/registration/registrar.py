@@ -157,6 +157,7 @@ class Registrar:
             "held_off_floor": 0,
             "held_too_low": 0,
             "held_one_standpoint": 0,
+            "held_off_wall": 0,
         }
 
     # ---------------------------------------------------------------- queries
@@ -363,14 +364,19 @@ class Registrar:
     def _plausible(self, track: Track, pol: ClassPolicy) -> bool:
         """The 3D rules a detector's appearance cannot fake, checked before a track is confirmed (each failure counted
         in ``stats["held_<rule>"]``; the track stays tentative and is checked again when next seen): it stands where
-        its class stands (``ClassPolicy.max_bottom_m``, ``min_top_m``) and was seen from more than one standpoint
-        (``RegistrarConfig.min_baseline_m``, ``min_bearing_deg``)."""
+        its class stands (``ClassPolicy.max_bottom_m``, ``min_top_m``; ``max_wall_m`` where the registrar has the
+        building's map) and was seen from more than one standpoint (``RegistrarConfig.min_baseline_m``,
+        ``min_bearing_deg``)."""
         cfg = self.config
         rule = ""
         if pol.max_bottom_m > 0 and track.z_min > pol.max_bottom_m:
             rule = "held_off_floor"
         elif pol.min_top_m > 0 and track.z_max < pol.min_top_m:
             rule = "held_too_low"
+        elif pol.max_wall_m > 0 and self.doorways is not None and (
+            self.doorways.wall_distance(track.footprint) > pol.max_wall_m
+        ):
+            rule = "held_off_wall"
         elif cfg.min_baseline_m > 0:
             far, cos = track.spread
             if far < cfg.min_baseline_m and cos > math.cos(math.radians(cfg.min_bearing_deg)):

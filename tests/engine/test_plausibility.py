@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 
 from engine import EventKind, InputError, Registrar, RegistrarConfig, observation_from_points
+from engine.footprint import Footprint
+from engine.occupancy import OccupancyMap
 from engine.registration import LandmarkEvent
 from engine.registration.config import MOUNTING
+from engine.registration.doorways import Doorways
 from engine.synthetic import Box, camera_pose
 from tests.engine.scene import WALL, bin_at, view_frame
 
@@ -134,3 +137,43 @@ def test_a_real_living_room_gives_no_landmark_even_at_a_low_threshold(fixtures: 
     assert len(plain.landmarks()) >= 1, "the model no longer errs on these frames: pick a lower score"
     assert ruled.landmarks() == []
     assert ruled.stats["held_too_low"] + ruled.stats["held_one_standpoint"] + ruled.stats["held_off_floor"] > 0
+
+
+def _wall_grid() -> OccupancyMap:
+    """The scene's map: x -1..7 m, y -5..5 m at 5 cm, the wall at x = 6 m (0.1 m thick) occupied."""
+    res = 0.05
+    data = np.zeros((200, 160), np.int8)
+    data[round((-4.0 + 5) / res):round((4.0 + 5) / res), round((5.95 + 1) / res):round((6.05 + 1) / res)] = 100
+    return OccupancyMap(data, res, (-1.0, -5.0, 0.0))
+
+
+@pytest.mark.parametrize("kind", ["fire_hydrant", "evacuation_box"])
+def test_a_cabinet_hangs_on_a_wall(kind: str) -> None:
+    """A hydrant cabinet (or an evacuation box) on the wall is mapped; the same 2.3 m out in the room (a cabinet
+    front, a display) is held off the map where the registrar knows the building's map, and mapped where it does
+    not (no map, or the rule off)."""
+    on_wall = Box((5.85, 0.3, 1.1), (0.2, 0.7, 0.8), 0.0, kind, 1)
+    in_room = Box((3.6, 0.3, 1.1), (0.2, 0.7, 0.8), 0.0, kind, 1)
+    doorways = Doorways(_wall_grid())
+    assert doorways.wall_distance(Footprint(5.85, 0.3, 0.7, 0.2, math.pi / 2)) <= 0.15
+    assert doorways.wall_distance(Footprint(3.6, 0.3, 0.7, 0.2, math.pi / 2)) > 2.0
+    walls, room = Registrar(None, doorways), Registrar(None, doorways)
+    _drive(walls, [WALL, on_wall], _passing())
+    _drive(room, [WALL, in_room], _passing())
+    assert [lm.class_name for lm in walls.landmarks()] == [kind] and walls.stats["held_off_wall"] == 0
+    assert room.landmarks() == [] and room.stats["held_off_wall"] > 0
+    blind = Registrar()  # no occupancy map: no wall to check against
+    _drive(blind, [WALL, in_room], _passing())
+    assert [lm.class_name for lm in blind.landmarks()] == [kind]
+    off = Registrar(RegistrarConfig().with_policy(kind, max_wall_m=0.0), doorways)
+    _drive(off, [WALL, in_room], _passing())
+    assert [lm.class_name for lm in off.landmarks()] == [kind]
+    assert MOUNTING[kind][2] == RegistrarConfig().policy(kind).max_wall_m > 0
+
+
+def test_wall_distance_of_a_map_without_walls_is_infinite() -> None:
+    empty = Doorways(OccupancyMap(np.zeros((20, 20), np.int8), 0.05, (0.0, 0.0, 0.0)))
+    assert math.isinf(empty.wall_distance(Footprint(0.5, 0.5, 0.2, 0.2, 0.0)))
+    assert math.isinf(Doorways(_wall_grid()).wall_distance(Footprint(50.0, 50.0, 0.2, 0.2, 0.0)))  # off the map
+    with pytest.raises(InputError, match="max_wall_m"):
+        RegistrarConfig().with_policy("fire_hydrant", max_wall_m=-1.0)

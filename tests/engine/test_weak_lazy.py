@@ -12,7 +12,7 @@ import pytest
 from engine import extract_observations
 from engine.classes import CLASSES
 from engine.footprint import Footprint
-from engine.observation import WeakDetection, weak_detections
+from engine.observation import weak_detections
 from engine.registration import Registrar, RegistrarConfig, View
 from engine.registration.registrar import _gate_distance, _may_reach
 from engine.sim import RobotConfig, generate_world, make_run, noise_preset
@@ -34,7 +34,8 @@ def _frames(n: int):  # type: ignore[no-untyped-def]
         for e in f.tf:
             buf.add(e.parent, e.child, e.stamp_ns, e.T)
         T = buf.lookup("map", "camera_optical", f.stamp_ns)
-        yield run.intrinsics, oracle_detect(f.instance_ids, classes, noise.detector, rng, distractors), f.depth_m, T, f.stamp_ns
+        det = oracle_detect(f.instance_ids, classes, noise.detector, rng, distractors)
+        yield run.intrinsics, det, f.depth_m, T, f.stamp_ns
 
 
 def _state(reg: Registrar) -> list[tuple[object, ...]]:
