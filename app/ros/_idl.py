@@ -22,10 +22,6 @@ from cyclonedds.idl import IdlStruct
 from cyclonedds.idl._machinery import PlainCdrV2SequenceOfPrimitiveMachine
 
 
-def _zeros(n: int) -> Any:
-    return field(default_factory=lambda: [0.0] * n)
-
-
 # --------------------------------------------------------------------------- builtin_interfaces, std_msgs
 @dataclass
 @annotate.final
@@ -107,7 +103,7 @@ class PoseStamped_(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_")
 @annotate.final
 class PoseWithCovariance_(IdlStruct, typename="geometry_msgs::msg::dds_::PoseWithCovariance_"):
     pose: Pose_ = field(default_factory=Pose_)
-    covariance: t.array[t.float64, 36] = _zeros(36)
+    covariance: t.array[t.float64, 36] = field(default_factory=lambda: [0.0] * 36)
 
 
 @dataclass
@@ -170,9 +166,9 @@ class CameraInfo_(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
     width: t.uint32 = 0
     distortion_model: str = ""
     d: t.sequence[t.float64] = field(default_factory=list)
-    k: t.array[t.float64, 9] = _zeros(9)
-    r: t.array[t.float64, 9] = _zeros(9)
-    p: t.array[t.float64, 12] = _zeros(12)
+    k: t.array[t.float64, 9] = field(default_factory=lambda: [0.0] * 9)
+    r: t.array[t.float64, 9] = field(default_factory=lambda: [0.0] * 9)
+    p: t.array[t.float64, 12] = field(default_factory=lambda: [0.0] * 12)
     binning_x: t.uint32 = 0
     binning_y: t.uint32 = 0
     roi: RegionOfInterest_ = field(default_factory=RegionOfInterest_)

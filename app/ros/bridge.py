@@ -49,8 +49,10 @@ class BridgeCore:
         wait_s: float = 0.1,
         use_detections: bool = False,
         depth_encoding: str | None = None,
+        client: str = "semmap ros2 bridge",
     ) -> None:
         self.map_name = map_name
+        self.client = client
         self.fixed_frame = fixed_frame
         self.slop_ns, self.wait_ns = int(slop_s * 1e9), int(wait_s * 1e9)
         self.use_detections = use_detections
@@ -94,7 +96,7 @@ class BridgeCore:
             base_frame=cam.base,
             fixed_frame=self.fixed_frame,
             depth_encoding=self.depth_encoding,
-            client="semmap ros2 bridge",
+            client=self.client,
         )
 
     def _ready(self) -> FrameAssembler | None:
@@ -149,8 +151,8 @@ class BridgeCore:
         return out
 
 
-def navigate_goal_fields(answer: Mapping[str, Any]) -> dict[str, Any] | None:
-    """``nav2_msgs/action/NavigateToPose`` goal fields from a query answer's PoseStamped-shaped ``goal``."""
+def goal_pose_fields(answer: Mapping[str, Any]) -> dict[str, Any] | None:
+    """``geometry_msgs/PoseStamped`` fields (no stamp) of a query answer's PoseStamped-shaped ``goal``."""
     goal = answer.get("goal")
     if not isinstance(goal, Mapping) or "pose" not in goal:
         return None
@@ -158,15 +160,44 @@ def navigate_goal_fields(answer: Mapping[str, Any]) -> dict[str, Any] | None:
     header.setdefault("frame_id", "map")
     pose = goal["pose"]
     return {
+        "header": {"frame_id": str(header["frame_id"])},
         "pose": {
-            "header": {"frame_id": str(header["frame_id"])},
-            "pose": {
-                "position": {k: float(pose["position"].get(k, 0.0)) for k in ("x", "y", "z")},
-                "orientation": {k: float(pose["orientation"][k]) for k in ("x", "y", "z", "w")},
-            },
+            "position": {k: float(pose["position"].get(k, 0.0)) for k in ("x", "y", "z")},
+            "orientation": {k: float(pose["orientation"][k]) for k in ("x", "y", "z", "w")},
         },
-        "behavior_tree": "",
     }
+
+
+def navigate_goal_fields(answer: Mapping[str, Any]) -> dict[str, Any] | None:
+    """``nav2_msgs/action/NavigateToPose`` goal fields from a query answer's PoseStamped-shaped ``goal``."""
+    pose = goal_pose_fields(answer)
+    return None if pose is None else {"pose": pose, "behavior_tree": ""}
+
+
+def query_answer(url: str, map_name: str, query: str, robot_id: str, api_key: str | None) -> dict[str, Any]:
+    """The service's answer to ``query``, starting at ``robot_id``'s live pose."""
+    import urllib.parse
+
+    from app.client import rest
+
+    q = urllib.parse.urlencode({"q": query, "robot_id": robot_id})
+    answer: dict[str, Any] = rest(url, "GET", f"/api/v1/maps/{map_name}/query?{q}", api_key)
+    return answer
+
+
+def landmark_messages(
+    url: str, map_name: str, api_key: str | None, frame_id: str, stamp_ns: int
+) -> tuple[list[dict[str, Any]], dict[str, Any], dict[str, Any]]:
+    """The map's landmark records and, made from them, the ``MarkerArray`` (a DELETEALL first: the whole set
+    is republished) and ``Detection3DArray`` field dicts both bridges publish."""
+    from app.client import rest
+
+    records: list[dict[str, Any]] = rest(url, "GET", f"/api/v1/maps/{map_name}/landmarks", api_key)
+    return (
+        records,
+        marker_array(records, frame_id, stamp_ns, clear=True),
+        detection3d_array(records, frame_id, stamp_ns),
+    )
 
 
 class _Sender:
@@ -179,7 +210,18 @@ class _Sender:
         self.hello: dict[str, Any] | None = None
         self.dropped = 0
         self.stop = threading.Event()
+        self.closing = threading.Event()
+        self.client: Any = None
+        """The :class:`app.client.RobotClient` once connected (its ``stats``: sent, accepted, dropped...)."""
         self.thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True, name="semmap-sender")
+
+    def finish(self, timeout: float = 60.0) -> None:
+        """Send what is queued, wait for its acks, say bye (``stop`` instead drops the queue)."""
+        self.closing.set()
+        self.thread.join(timeout)
+        if self.thread.is_alive():
+            self.stop.set()
+            self.thread.join(10.0)
 
     def put(self, frame: dict[str, Any]) -> None:
         while True:
@@ -194,17 +236,20 @@ class _Sender:
     async def _run(self) -> None:
         from app.client import ClientError, RobotClient, reconnect
 
-        while self.hello is None and not self.stop.is_set():
+        while self.hello is None and not self.stop.is_set() and not self.closing.is_set():
             await asyncio.sleep(0.1)
         if self.hello is None:
             return
         client = RobotClient(self.url, self.robot_id, self.hello, self.api_key)
+        self.client = client
         await reconnect(client, 3600.0, RuntimeError("starting"))
         loop = asyncio.get_running_loop()
         while not self.stop.is_set():
             try:
                 frame = await loop.run_in_executor(None, lambda: self.frames.get(timeout=0.5))
             except queue.Empty:
+                if self.closing.is_set():
+                    break
                 continue
             try:
                 await client.wait_window(self.window)
@@ -227,7 +272,7 @@ def run_bridge(args: Any) -> int:  # pragma: no cover - needs a ROS 2 installati
     from tf2_msgs.msg import TFMessage
     from visualization_msgs.msg import MarkerArray
 
-    from app.client import ClientError, rest
+    from app.client import ClientError
     from app.ros._replay import ensure_server_map
 
     try:
@@ -282,17 +327,18 @@ def run_bridge(args: Any) -> int:  # pragma: no cover - needs a ROS 2 installati
         goal_sent = False
         while not sender.stop.is_set():
             try:
-                records = rest(args.url, "GET", f"/api/v1/maps/{args.map}/landmarks", args.api_key)
-                stamp = time.time_ns()
+                records, markers, dets = landmark_messages(
+                    args.url, args.map, args.api_key, args.fixed_frame, time.time_ns()
+                )
                 m = MarkerArray()
-                set_message_fields(m, marker_array(records, args.fixed_frame, stamp, clear=True))
+                set_message_fields(m, markers)
                 pub_markers.publish(m)
                 if pub_dets is not None:
                     d = Detection3DArray()
-                    set_message_fields(d, detection3d_array(records, args.fixed_frame, stamp))
+                    set_message_fields(d, dets)
                     pub_dets.publish(d)
                 if args.goal_query and not goal_sent and records:
-                    goal_sent = _send_goal(node, args, rest)
+                    goal_sent = _send_goal(node, args)
             except (ClientError, OSError) as exc:
                 node.get_logger().warning(f"landmarks: {exc}")
             sender.stop.wait(args.publish_period)
@@ -310,16 +356,13 @@ def run_bridge(args: Any) -> int:  # pragma: no cover - needs a ROS 2 installati
     return 0
 
 
-def _send_goal(node: Any, args: Any, rest: Any) -> bool:  # pragma: no cover - needs a ROS 2 installation
+def _send_goal(node: Any, args: Any) -> bool:  # pragma: no cover - needs a ROS 2 installation
     """Ask the service ``--goal-query`` and send the goal to Nav2 (once)."""
-    import urllib.parse
-
     from nav2_msgs.action import NavigateToPose
     from rclpy.action import ActionClient
     from rosidl_runtime_py.set_message import set_message_fields
 
-    q = urllib.parse.urlencode({"q": args.goal_query, "robot": args.robot_id})
-    answer = rest(args.url, "GET", f"/api/v1/maps/{args.map}/query?{q}", args.api_key)
+    answer = query_answer(args.url, args.map, args.goal_query, args.robot_id, args.api_key)
     fields = navigate_goal_fields(answer)
     if fields is None:
         node.get_logger().warning(f"query {args.goal_query!r} gave no goal: {answer.get('message', answer)}")
