@@ -1,5 +1,6 @@
-"""``semmap replay BAG``, ``semmap ros2 bridge`` and ``semmap export ros``: ROS 2 bags, the live bridge,
-ROS-native exports (``app.ros``). Bags are read with rosbags (the ``ros`` extra); only the bridge needs ROS 2 itself."""
+"""``semmap replay BAG``, ``semmap ros2 bridge|dds-bridge`` and ``semmap export ros``: ROS 2 bags, the live bridge,
+ROS-native exports (``app.ros``). Bags are read with rosbags and the DDS bridge runs on cyclonedds (the ``ros``
+extra); only the rclpy bridge needs ROS 2 itself."""
 
 from __future__ import annotations
 
@@ -198,6 +199,31 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     return run_bridge(args)
 
 
+def cmd_dds_bridge(args: argparse.Namespace) -> int:
+    try:
+        import cyclonedds  # noqa: F401
+    except ImportError:
+        print(
+            "semmap: error: the DDS bridge needs the cyclonedds package: pip install 'semmap[ros]'",
+            file=sys.stderr,
+        )
+        return 2
+    import os
+
+    from app.client import ClientError
+    from app.ros.dds import run_dds_bridge
+    from engine.errors import InputError
+
+    if args.domain is None:
+        args.domain = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    try:
+        summary = run_dds_bridge(args)
+    except ClientError as exc:
+        raise InputError(f"service at {args.url}: {exc}") from exc
+    write_json(args.json, summary)
+    return 0
+
+
 # --------------------------------------------------------------------------- parsers
 def register(sub: Any) -> None:
     rp = sub.add_parser(
@@ -238,7 +264,7 @@ def register(sub: Any) -> None:
     _topic_args(rp)
     rp.set_defaults(func=cmd_replay)
 
-    ros2 = sub.add_parser("ros2", help="run on a ROS 2 robot: the live bridge")
+    ros2 = sub.add_parser("ros2", help="run on a ROS 2 robot: the live bridge (rclpy or DDS)")
     ros2_sub = ros2.add_subparsers(dest="ros2_command", required=True, metavar="ACTION")
     br = ros2_sub.add_parser(
         "bridge",
@@ -268,6 +294,49 @@ def register(sub: Any) -> None:
     br.add_argument("--goal-query", default=None, help='e.g. "nearest fire extinguisher": send its goal to Nav2')
     br.add_argument("--nav2-action", default="navigate_to_pose")
     br.set_defaults(func=cmd_bridge)
+
+    db = ros2_sub.add_parser(
+        "dds-bridge",
+        help="the bridge on DDS itself (Cyclone DDS from PyPI): no ROS installation needed",
+        description="The live bridge as a plain DDS participant (the cyclonedds package, no ROS installation): "
+        "subscribes to the ROS 2 topics (rt/... names, ROS 2's DDS type names, CDR) of the depth and colour "
+        "images and both camera_infos with sensor-data QoS, /tf reliable and /tf_static transient-local, and the "
+        "edge detections; streams frames to the service as `ros2 bridge` does; republishes the map's landmarks "
+        "as visualization_msgs/MarkerArray (/semmap/landmarks/markers) and vision_msgs/Detection3DArray "
+        "(/semmap/landmarks/detections), and with --goal-query the answer's goal as geometry_msgs/PoseStamped on "
+        "--goal-topic. Runs until Ctrl-C, then sends the frames still waiting for TF and prints a summary. "
+        "Cyclone DDS reads CYCLONEDDS_URI; the domain is --domain or ROS_DOMAIN_ID.",
+    )
+    db.add_argument("--url", required=True, help="the service (ws://HOST:PORT)")
+    db.add_argument("--map", required=True, metavar="NAME", help="map name (created when missing)")
+    db.add_argument("--robot-id", default="ros2-bridge")
+    db.add_argument("--api-key", default=None)
+    db.add_argument("--domain", type=int, default=None, help="DDS domain (default ROS_DOMAIN_ID, else 0)")
+    db.add_argument("--loopback", action="store_true", help="this host only: loopback, no multicast")
+    db.add_argument("--depth-topic", default="/camera/aligned_depth_to_color/image_raw")
+    db.add_argument("--depth-compressed", action="store_true", help="the depth topic is a compressedDepth transport")
+    db.add_argument("--color-topic", default="/camera/color/image_raw")
+    db.add_argument("--color-compressed", action="store_true", help="the colour topic is a CompressedImage")
+    db.add_argument("--no-color", action="store_true")
+    db.add_argument("--camera-info-topic", default="/camera/color/camera_info")
+    db.add_argument("--depth-camera-info-topic", default="/camera/aligned_depth_to_color/camera_info",
+                    help="the depth's own camera_info (the first of the two to arrive is used)")
+    db.add_argument("--detections-topic", default=None, help="edge detections (std_msgs/String JSON)")
+    db.add_argument("--fixed-frame", default="map")
+    db.add_argument("--slop", type=float, default=0.02, metavar="S")
+    db.add_argument("--tf-wait", type=float, default=0.1, metavar="S",
+                    help="how far TF must run past an image before it is posed")
+    db.add_argument("--history", type=int, default=5, metavar="N",
+                    help="images and camera infos each reader keeps until taken (sensor-data QoS: 5)")
+    db.add_argument("--queue", type=int, default=4, metavar="N",
+                    help="frames waiting for the link; the oldest is dropped when full")
+    db.add_argument("--window", type=int, default=4, help="unacknowledged frames in flight")
+    db.add_argument("--publish-period", type=float, default=2.0, metavar="S")
+    db.add_argument("--goal-query", default=None, help='e.g. "nearest fire extinguisher": publish its goal')
+    db.add_argument("--goal-topic", default="/semmap/goal", help="geometry_msgs/PoseStamped topic for the goal")
+    db.add_argument("--status-period", type=float, default=1.0, metavar="S", help="status line at most this often")
+    add_json(db, "the summary")
+    db.set_defaults(func=cmd_dds_bridge)
 
     ex = sub.add_parser("export", help="export landmarks in other systems' formats")
     ex_sub = ex.add_subparsers(dest="export_command", required=True, metavar="FORMAT")
