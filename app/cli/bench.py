@@ -1,4 +1,4 @@
-"""``semmap bench engine|ingest|query``: benchmarks that print medians and ratios against a baseline run in the
+"""``semmap bench engine|ingest|query|sim``: benchmarks that print medians and ratios against a baseline run in the
 same process, and write a JSON report (``--json``)."""
 
 from __future__ import annotations
@@ -28,9 +28,29 @@ def cmd_bench_engine(args: argparse.Namespace) -> int:
         f"(p95 {result['register_p95_ms']:.2f}); register with the corridor's map (doors at its doorways) "
         f"{result['register_with_doorways_median_ms']:.2f} ms (p95 {result['register_with_doorways_p95_ms']:.2f})\n"
         f"  baseline ({result['baseline']}): median {result['baseline_median_ms']:.2f} ms; "
-        f"ratio engine/baseline {result['ratio_to_baseline']:.2f}"
+        f"ratio engine/baseline {result['ratio_to_baseline']:.2f}\n"
+        f"  {result['weak_per_frame']} weak detections a frame (clutter below the thresholds): "
+        f"{result['weak_median_ms']:.2f} ms extracted near tracks only, {result['weak_extract_all_median_ms']:.2f} ms "
+        f"all extracted (target <= {result['weak_target_ms']:.0f} ms)"
     )
     write_json(args.json, result)
+    return 0
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from engine.sim.bench import run_sim_bench
+
+    r = run_sim_bench(args.frames, args.seed)
+    print(
+        f"simulator, building {r['building']}, {r['image'][0]}x{r['image'][1]} shaded, {r['frames_timed']} frames "
+        f"(load {r['machine']['load_1m']:.1f} on {r['machine']['cpus']} CPUs)\n"
+        f"  render median {r['render_median_ms']:.1f} ms ({r['render_frames_per_s']:.1f} frames/s); a robot's frame "
+        f"(render, depth noise, 16UC1, TF) {r['robot_frame_median_ms']:.1f} ms -> {r['robot_frames_per_s']:.1f} "
+        f"frames/s (target >= {r['target_frames_per_s']:.0f}: {'met' if r['meets_target'] else 'NOT met'})\n"
+        f"  baseline ({r['baseline']}): median {r['baseline_median_ms']:.2f} ms; "
+        f"ratio robot frame/baseline {r['ratio_to_baseline']:.2f}"
+    )
+    write_json(args.json, r)
     return 0
 
 
@@ -147,3 +167,9 @@ def register(sub: Any) -> None:
     bq.add_argument("--seed", type=int, default=0)
     add_json(bq)
     bq.set_defaults(func=cmd_bench_query)
+
+    bs = bench_sub.add_parser("sim", help="the simulator's frame rate at 640x480 with shading (render, robot frame)")
+    bs.add_argument("--frames", type=int, default=60, help="views along the patrol (default 60)")
+    bs.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
+    add_json(bs)
+    bs.set_defaults(func=cmd_bench_sim)

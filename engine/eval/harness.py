@@ -142,6 +142,7 @@ class Variant:
 
 POLICY_FIELDS = (
     "gate_m", "max_length_m", "depth_prior_m", "min_length_m", "confirm_total", "apart_m", "max_bottom_m", "min_top_m",
+    "max_wall_m",
 )  # fmt: skip
 """The :class:`ClassPolicy` fields ``--sweep-policy`` may change (confirmation rules have ``--sweep-confirm``)."""
 REGISTRAR_FIELDS = (
