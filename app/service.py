@@ -1,8 +1,12 @@
 """The service's state: the database, one engine worker per map, one stream per connected robot.
 
-Threads: the event loop only receives, unpacks headers and queues; each connected robot has a
-worker thread that decodes, detects and registers its frames (registration holds the map's lock, so
-several robots can map one floor), writes the database and hands the ack back to the loop.
+Threads: the event loop only receives, unpacks headers and queues; each connected robot has a pipeline
+of worker threads in two stages. The first (``Settings.detect_workers`` threads) decodes frames, looks up
+their poses and runs the detector, several frames at once (onnxruntime and the image codecs release the
+GIL); the second (one thread) takes them in frame order, registers each (holding the map's lock, so
+several robots can map one floor), writes the database and hands the ack back to the loop. While frame
+k is registered, frames k+1 and k+2 are detected: both cores for one robot. Frames and their acks keep
+their order.
 """
 
 from __future__ import annotations
@@ -321,6 +325,27 @@ class _Queued:
         return self.frame.seq
 
 
+@dataclass
+class _Prepared:
+    """A frame through the pipeline's first stage: decoded, posed and detected, or refused (``error``)."""
+
+    item: _Queued
+    frame: Frame | None = None
+    T: np.ndarray | None = None
+    det: Detections | None = None
+    weak: Detections | None = None
+    error: tuple[str, str] | None = None
+    """(code, message) of a frame the first stage refused."""
+    abandoned: bool = False
+    """Given up at disconnect while waiting for TF: neither mapped nor rejected (the robot resends it)."""
+    t_decode: float = 0.0
+    t_detect: float = 0.0
+
+
+PIPELINE_AHEAD = 1
+"""Frames the first stage may finish ahead of the second, beyond one per worker (more only adds latency)."""
+
+
 class RobotStream:
     """One connected robot: its bounded frame queue (latest wins), TF buffer and worker thread."""
 
@@ -354,9 +379,23 @@ class RobotStream:
         self.tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
         self.tf_lock = threading.Lock()
         self._queue: deque[_Queued] = deque()
+        # The pipeline: a frame taken from the queue gets the next ticket; the first stage files it under its
+        # ticket when done, the second takes tickets in order.
+        self._tickets = 0
+        self._next = 0
+        self._ready: dict[int, _Prepared] = {}
+        self._workers = max(1, service.settings.detect_workers)
+        self._workers_left = self._workers
+        self._discard = False
         self._cond = threading.Condition()
         self._stop = False
+        self._prep_threads = [
+            threading.Thread(target=self._prepare_loop, name=f"robot-{robot_id}-detect-{k}", daemon=True)
+            for k in range(self._workers)
+        ]
         self._thread = threading.Thread(target=self._run, name=f"robot-{robot_id}", daemon=True)
+        for t in self._prep_threads:
+            t.start()
         self._thread.start()
 
     # ----------------------------------------------------------- event-loop side
@@ -409,7 +448,7 @@ class RobotStream:
                 self._unfinished.discard(dropped.seq)
             self._queue.append(_Queued(frame, t_recv))
             self._unfinished.add(frame.seq)
-            self._cond.notify()
+            self._cond.notify_all()  # the first-stage workers and the second stage share the condition
         if dropped is not None:
             self.stats.dropped += 1
             self._send(Ack.dropped(dropped.seq))
@@ -419,28 +458,67 @@ class RobotStream:
         return len(self._queue)
 
     def close(self, drain: bool = True, timeout: float = 30.0) -> None:
-        """Stop the worker; ``drain`` first processes what is queued (acks go nowhere)."""
+        """Stop the workers; ``drain`` first processes what is queued (acks go nowhere)."""
         with self._cond:
             if not drain:
                 self._unfinished.difference_update(item.seq for item in self._queue)
                 self._queue.clear()
+                self._discard = True  # frames already taken are passed over, not processed
             self._stop = True
-            self._cond.notify()
-        self._thread.join(timeout)
+            self._cond.notify_all()
+        deadline = time.monotonic() + timeout
+        for t in [*self._prep_threads, self._thread]:
+            t.join(max(0.0, deadline - time.monotonic()))
 
     # ----------------------------------------------------------- worker side
+    def _prepare_loop(self) -> None:
+        """A first-stage worker: the next queued frame -> decoded, posed and detected, filed under its ticket."""
+        try:
+            while True:
+                with self._cond:
+                    while not self._queue and not self._stop:
+                        self._cond.wait()
+                    if not self._queue:
+                        return
+                    item = self._queue.popleft()
+                    ticket = self._tickets
+                    self._tickets += 1
+                try:
+                    prepared = self._prepare(item)
+                except _Abandoned:
+                    prepared = _Prepared(item, abandoned=True)
+                except Exception as exc:  # never let one frame kill the robot's worker
+                    log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
+                    prepared = _Prepared(item, error=("internal_error", f"the server failed on this frame: {exc!r}"))
+                with self._cond:
+                    while ticket - self._next > PIPELINE_AHEAD + self._workers and not self._discard:
+                        self._cond.wait(0.5)
+                    self._ready[ticket] = prepared
+                    self._cond.notify_all()
+        finally:
+            with self._cond:
+                self._workers_left -= 1
+                self._cond.notify_all()
+
     def _run(self) -> None:
+        """The second stage: prepared frames, in ticket (= frame) order -> registered, stored, acked."""
         while True:
             with self._cond:
-                while not self._queue and not self._stop:
+                while self._next not in self._ready and not (self._workers_left == 0 and self._next >= self._tickets):
                     self._cond.wait()
-                if not self._queue:
+                if self._next not in self._ready:
                     return
-                item = self._queue.popleft()
-            try:
-                ack = self._process(item)
-            except _Abandoned:
+                prepared = self._ready.pop(self._next)
+                self._next += 1
+                discard = self._discard
+                self._cond.notify_all()
+            item = prepared.item
+            if prepared.abandoned or discard:
+                with self._cond:
+                    self._unfinished.discard(item.seq)
                 continue  # left unhandled: the robot resends it after reconnecting
+            try:
+                ack = self._process(prepared)
             except Exception as exc:  # never let one frame kill the robot's worker
                 log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
                 ack = self._reject(item, "internal_error", f"the server failed on this frame: {exc!r}")
@@ -477,25 +555,38 @@ class RobotStream:
                     raise
                 time.sleep(0.01)
 
-    def _process(self, item: _Queued) -> Ack:
-        st = self.stats
+    def _prepare(self, item: _Queued) -> _Prepared:
+        """Decode, pose and detect one frame (the pipeline's first stage); a refusal is returned, not sent, so
+        that acks leave in frame order."""
         t0 = time.perf_counter()
         try:
             frame = item.frame.decode(self.hello, self.service.limits)
         except ProtocolError as exc:
-            return self._reject(item, exc.code, str(exc))
+            return _Prepared(item, error=(exc.code, str(exc)))
         t1 = time.perf_counter()
-        st.stage("decode", t1 - t0)
         try:
             T = self._pose(frame)
         except TransformLookupError as exc:
-            return self._reject(item, "no_tf", f"no pose for the image stamp {frame.stamp_ns}: {exc}")
+            return _Prepared(item, error=("no_tf", f"no pose for the image stamp {frame.stamp_ns}: {exc}"))
+        t2 = time.perf_counter()
         try:
             det, weak = self._detect(frame)
         except ProtocolError as exc:
-            return self._reject(item, exc.code, str(exc))
+            return _Prepared(item, error=(exc.code, str(exc)))
+        t3 = time.perf_counter()
+        return _Prepared(item, frame, T, det, weak, t_decode=t1 - t0, t_detect=t3 - t2)
+
+    def _process(self, prepared: _Prepared) -> Ack:
+        """Register, store and publish one prepared frame (the pipeline's second stage)."""
+        item = prepared.item
+        if prepared.error is not None:
+            return self._reject(item, *prepared.error)
+        frame, T, det, weak = prepared.frame, prepared.T, prepared.det, prepared.weak
+        assert frame is not None and T is not None and det is not None
+        st = self.stats
+        st.stage("decode", prepared.t_decode)
+        st.stage("detect", prepared.t_detect)
         t2 = time.perf_counter()
-        st.stage("detect", t2 - t1)
         K = self.hello.intrinsics
         bus = self.service.bus
         with self.map.lock:
@@ -534,7 +625,9 @@ class RobotStream:
         st.last_pose = [float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 2], T[0, 2]))]
         m = self.service.metrics
         m.detections.inc(len(det))
-        for name, dt in (("decode", t1 - t0), ("detect", t2 - t1), ("register", t3 - t2), ("database", t4 - t3)):
+        for name, dt in (
+            ("decode", prepared.t_decode), ("detect", prepared.t_detect), ("register", t3 - t2), ("database", t4 - t3)
+        ):  # fmt: skip
             m.stage.labels(name).observe(dt)
         if bus.has_listeners:
             self._publish_view(frame, T, [o.points_map for o in result.observations], tentative)

@@ -34,6 +34,13 @@ class Settings(BaseSettings):
         "of an MS-YOLO ONNX model run by the server",
     )
     detector_threads: int = Field(default=1, ge=1, le=64, description="onnxruntime threads of the server's detector")
+    detect_workers: int = Field(
+        default=2,
+        ge=1,
+        le=16,
+        description="frames of one robot decoded and detected at once (each on its own thread, with detector_threads "
+        "onnxruntime threads); registration takes them in order. 2 uses both cores of a 2-core machine",
+    )
     detector_spin: bool = Field(
         default=False,
         description="let the detector's onnxruntime threads busy-wait while a frame is detected (they stop when it "

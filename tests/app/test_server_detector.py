@@ -56,3 +56,42 @@ def test_server_side_detection_maps_what_the_engine_maps_offline(
     assert shipped in server.log() and f"door {door_conf:g}" in server.log()
     (cls, (n, m)), *_ = detect.class_confirm.items()
     assert f"tuned confirmation rules, {cls} {n}/{m}" in server.log()
+
+
+def test_frames_detected_at_once_are_registered_and_acked_in_order(
+    server_factory: Any, sequence_dir: Path, tmp_path: Path
+) -> None:
+    """The server detects several of a robot's frames at once (SEMMAP_DETECT_WORKERS) and registers them in frame
+    order: with three workers and eight frames in flight, every ack comes in sequence order and the map equals the
+    one-worker server's, landmark for landmark."""
+    import asyncio
+
+    from app.client import RobotClient, stream_frames
+    from app.protocol import Ack, AckStatus
+    from app.simrobot import ensure_map
+
+    src = recorded_source(sequence_dir)
+    hello = src.hello()
+    frames = list(frame_messages(src, detections=False))
+    maps: dict[str, list[tuple[int, str, float, float, int]]] = {}
+    for workers in ("1", "3"):
+        server = server_factory(
+            f"sqlite:///{tmp_path / f'w{workers}.db'}", SEMMAP_DETECTOR="model", SEMMAP_DETECT_WORKERS=workers
+        ).start()
+        acks: list[Ack] = []
+
+        async def go(url: str = server.ws, into: list[Ack] = acks) -> Any:
+            async with RobotClient(url, "r1", hello, on_ack=into.append) as client:
+                return await stream_frames(client, frames, window=8)
+
+        ensure_map(server.ws, src)
+        stats = asyncio.run(go())
+        assert stats.accepted == len(frames) and stats.rejected == 0, stats
+        seqs = [a.seq for a in acks if a.status is AckStatus.ACCEPTED]
+        assert seqs == sorted(seqs) == [f["seq"] for f in frames]
+        with urllib.request.urlopen(f"{server.http}/api/v1/maps/{src.map_name}/landmarks", timeout=30) as r:
+            served = json.loads(r.read())
+        maps[workers] = [(lm["engine_id"], lm["class_name"], round(lm["footprint"]["cx"], 6),
+                          round(lm["footprint"]["cy"], 6), lm["n_observations"]) for lm in served]  # fmt: skip
+        server.stop()
+    assert maps["1"] and maps["3"] == maps["1"]
