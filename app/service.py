@@ -31,6 +31,7 @@ from app.auth import Keys
 from app.db.core import make_engine, prepare, session_factory
 from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
+from app.evidence import Evidence
 from app.metrics import Metrics
 from app.protocol import (
     Ack,
@@ -597,6 +598,7 @@ class RobotStream:
             except SemmapError as exc:
                 return self._reject(item, "bad_frame", str(exc))
             tentative = self.map.registrar.tentative() if bus.has_listeners else []
+            sightings = dict(self.map.registrar.sightings) if frame.color is not None else {}
             t3 = time.perf_counter()
             st.stage("register", t3 - t2)
             try:
@@ -614,6 +616,7 @@ class RobotStream:
                 self.map.reload()
                 return self._reject(item, "database_error", f"the frame could not be stored: {exc.__class__.__name__}")
             self.last_seq = max(self.last_seq, item.seq)
+            evidence_ids = {k: self.map.db_ids[k] for k in sightings if k in self.map.db_ids}
             st.processed += 1
             st.detections += len(det)
             st.observations += len(result.observations)
@@ -638,6 +641,10 @@ class RobotStream:
             if st.processed % 10 == 1
             else {"type": "pose", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose}
         )
+        if evidence_ids:  # camera crops for the landmarks whose evidence they improve (encoded elsewhere)
+            self.service.evidence.offer(
+                frame.color, det, result.observations, sightings, evidence_ids, frame.stamp_ns, self.robot_id
+            )
         return Ack.accepted(item.seq, det, len(result.observations), (r.reason for r in result.rejections), events)
 
     def _publish_view(
@@ -710,6 +717,7 @@ class Service:
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self.metrics = Metrics(self.frame_counts, lambda: len(self._streams))
         self.bus = EventBus()
+        self.evidence = Evidence(self.sessions)
         self.detector = load_detector(settings)
         self.registrar_config = registrar_config(settings, self.detector.class_confirm if self.detector else None)
         self.detector_name = "edge" if self.detector is None else settings.detector
@@ -913,6 +921,7 @@ class Service:
             self.viewer = None
         for stream in list(self._streams.values()):
             stream.close(drain=False, timeout=5.0)
+        self.evidence.close()
         with self._maps_lock:
             workers = list(self._maps.values())
         for w in workers:

@@ -131,6 +131,20 @@ class LandmarkDetail(LandmarkOut):
     history: list[HistoryOut]
 
 
+class EvidenceOut(BaseModel):
+    """A camera crop of one of the landmark's best observations (best first)."""
+
+    n: int = Field(description="the crop's id: its JPEG is at ``url``")
+    stamp_ns: int = Field(description="the frame's stamp (ns)")
+    robot_id: str = Field(description="the robot that took the frame")
+    score: float = Field(description="the detection's score")
+    weight: float = Field(description="the observation's quality weight, what ranks the crops")
+    width: int
+    height: int
+    created_at: UtcDatetime
+    url: str = Field(description="the JPEG (image/jpeg), with the same read access as the landmark")
+
+
 class LandmarkPatch(BaseModel):
     model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
 

@@ -172,6 +172,27 @@ class HistoryRow(Base):
     __table_args__ = (Index(None, "landmark_id", "id"),)
 
 
+class EvidenceRow(Base):
+    """A camera crop of one of a landmark's best observations: the frame region around the instance's mask,
+    the mask's outline drawn, as a JPEG (longest side at most ``app.evidence.MAX_SIDE`` px). A landmark keeps
+    at most ``app.evidence.KEEP`` of them, the best by ``weight``; they go with the landmark."""
+
+    __tablename__ = "landmark_evidence"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    landmark_id: Mapped[int] = mapped_column(ForeignKey("landmarks.id", ondelete="CASCADE"))
+    stamp_ns: Mapped[int] = mapped_column(BigInteger)
+    robot_id: Mapped[str] = mapped_column(String(64), default="")
+    score: Mapped[float] = mapped_column(Float)
+    """The detection's score."""
+    weight: Mapped[float] = mapped_column(Float)
+    """The observation's quality weight (score decayed with distance and off-axis angle): what ranks crops."""
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    jpeg: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    __table_args__ = (Index(None, "landmark_id", "weight"), {"sqlite_autoincrement": True})
+
+
 class ApiKeyRow(Base):
     """An API key (only its SHA-256 is stored). ``robot`` keys are bound to a robot id and a map."""
 

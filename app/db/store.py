@@ -9,10 +9,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session, defer
 
-from app.db.models import ApiKeyRow, HistoryRow, LandmarkRow, MapRow, RobotRow, SessionRow, utcnow
+from app.db.models import ApiKeyRow, EvidenceRow, HistoryRow, LandmarkRow, MapRow, RobotRow, SessionRow, utcnow
 from engine.occupancy.mapio import OccupancyMap
 from engine.registration import Landmark, LandmarkState
 from engine.registration.registrar import STATE_VERSION
@@ -211,6 +211,8 @@ def persist_events(
         else:
             before = {**_row_fp(row), "class": row.class_name, "state": row.state}
         apply_snapshot(row, lm)
+        if before is not None and row.state == "deleted" and before["state"] != "deleted":
+            delete_evidence(db, row.id)  # a false positive's pictures go with it
         if w.record is not None:
             apply_record(row, w.record, w.points)
         row.updated_at = utcnow()
@@ -352,6 +354,32 @@ def set_landmark_notes(row: LandmarkRow, notes: str, actor: str) -> None:
     detail = {"before": {"notes": row.notes}, "after": {"notes": notes}}
     row.history.append(HistoryRow(kind="notes", actor=actor[:120], detail=detail))
     row.notes = notes
+
+
+# ------------------------------------------------------------------ evidence (camera crops)
+def list_evidence(db: Session, landmark_id: int) -> list[EvidenceRow]:
+    """A landmark's crops, best (highest weight) first, without loading their JPEG bytes."""
+    q = select(EvidenceRow).options(defer(EvidenceRow.jpeg)).where(EvidenceRow.landmark_id == landmark_id)
+    return list(db.scalars(q.order_by(EvidenceRow.weight.desc(), EvidenceRow.id)))
+
+
+def delete_evidence(db: Session, landmark_id: int) -> None:
+    db.execute(delete(EvidenceRow).where(EvidenceRow.landmark_id == landmark_id))
+
+
+def evidence_json(row: EvidenceRow) -> dict[str, Any]:
+    """One crop as ``GET /landmarks/{id}/evidence`` lists it (``url``: the JPEG, on this service)."""
+    return {
+        "n": row.id,
+        "stamp_ns": row.stamp_ns,
+        "robot_id": row.robot_id,
+        "score": round(row.score, 4),
+        "weight": round(row.weight, 4),
+        "width": row.width,
+        "height": row.height,
+        "created_at": row.created_at,
+        "url": f"/api/v1/landmarks/{row.landmark_id}/evidence/{row.id}.jpg",
+    }
 
 
 # ------------------------------------------------------------------ robots, sessions, keys

@@ -145,6 +145,9 @@ class Registrar:
         """Frames stepped, from every source."""
         self._clocks: dict[str, int] = {}
         """Per source (robot, camera): its frames stepped."""
+        self.sightings: dict[int, int] = {}
+        """After :meth:`step`: confirmed landmark id -> index of the frame's observation that landmark was
+        matched to (or confirmed by) in that frame; what a caller needs to find the pixels of a landmark."""
         self.stats = {
             "frames": 0,
             "observations": 0,
@@ -211,6 +214,7 @@ class Registrar:
         cfg = self.config
 
         pairs = self._associate(observations)
+        hits = [(self._tracks[j], i) for i, j in pairs]
         apart = any(cfg.policy(o.class_name).apart_m > 0 for o in observations)
         sightings = [(self._tracks[j], observations[i]) for i, j in pairs] if apart else []
         if apart:  # before any is confirmed: this frame's sightings count already
@@ -301,6 +305,12 @@ class Registrar:
             for obs in weak:
                 matched_tracks.update(id(t) for t in self._weakly_seen(obs))
             events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
+        index = {id(o): i for i, o in enumerate(observations)}
+        self.sightings = {
+            t.landmark_id: i
+            for t, i in [*hits, *((t, index[id(o)]) for t, o in started)]
+            if t.state is LandmarkState.CONFIRMED and t.landmark_id > 0
+        }
         return events
 
     def _note_apart(self, sightings: Sequence[tuple[Track, Observation]], first_new: int = 0) -> None:

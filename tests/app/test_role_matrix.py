@@ -34,6 +34,8 @@ ROUTES = {
     ("get", "/api/v1/maps/{map_ref}/landmarks.geojson"): READ,
     ("get", "/api/v1/maps/{map_ref}/query"): READ,
     ("get", "/api/v1/landmarks/{landmark_id}"): READ,
+    ("get", "/api/v1/landmarks/{landmark_id}/evidence"): READ,
+    ("get", "/api/v1/landmarks/{landmark_id}/evidence/{n}.jpg"): READ,
     ("patch", "/api/v1/landmarks/{landmark_id}"): OPERATOR,
     ("delete", "/api/v1/landmarks/{landmark_id}"): OPERATOR,
     ("post", "/api/v1/landmarks/{landmark_id}/merge"): OPERATOR,
@@ -127,6 +129,7 @@ def test_every_route_for_every_kind_of_key(server_factory: Any, tmp_path: Path) 
                     .replace("{robot_id}", "nobody")
                     .replace("{session_id}", "999999")
                     .replace("{key_id}", "999999")
+                    .replace("{n}", "999999")
                 )
                 if template.endswith("/query"):
                     path += "?q=nearest+door"

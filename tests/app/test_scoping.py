@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,18 @@ def _refused(url: str, method: str, path: str, key: str, body: Any = None) -> tu
 async def _stream(url: str, robot: str, hello: dict[str, Any], frames: list[dict[str, Any]], key: str) -> ClientStats:
     async with RobotClient(url, robot, hello, key) as client:
         return await stream_frames(client, frames)
+
+
+def _wait_evidence(url: str, landmark_ids: list[int], key: str, timeout: float = 60.0) -> tuple[int, str]:
+    """(a landmark among ``landmark_ids`` that has a crop, that crop's URL), waiting for the writer."""
+    deadline = time.monotonic() + timeout
+    while True:
+        for lid in landmark_ids:
+            crops = rest(url, "GET", f"/api/v1/landmarks/{lid}/evidence", key)
+            if crops:
+                return lid, str(crops[0]["url"])
+        assert time.monotonic() < deadline, f"no evidence crop for any of landmarks {landmark_ids}"
+        time.sleep(0.2)
 
 
 def test_a_map_scoped_key_sees_nothing_of_another_map(server_factory: Any, tmp_path: Path, sequence_dir: Path) -> None:
@@ -57,6 +70,15 @@ def test_a_map_scoped_key_sees_nothing_of_another_map(server_factory: Any, tmp_p
     ours = rest(server.http, "GET", "/api/v1/maps/ground-floor/landmarks", scoped)
     assert theirs and ours, "the patrol should confirm landmarks on both floors"
     assert _refused(server.http, "GET", f"/api/v1/landmarks/{theirs[0]['id']}", scoped)[0] == 403
+    # Their landmarks' pictures too: the list and each JPEG (the admin sees them; the crops are written
+    # behind the frames, so wait for one).
+    evidence = _wait_evidence(server.http, [lm["id"] for lm in theirs], admin)
+    lid = theirs[[lm["id"] for lm in theirs].index(evidence[0])]["id"]
+    assert _refused(server.http, "GET", f"/api/v1/landmarks/{lid}/evidence", scoped)[0] == 403
+    assert _refused(server.http, "GET", evidence[1], scoped)[0] == 403
+    assert rest(server.http, "GET", evidence[1], admin)[:2] == b"\xff\xd8"
+    ours_ev = _wait_evidence(server.http, [lm["id"] for lm in ours], scoped)
+    assert rest(server.http, "GET", ours_ev[1], scoped)[:2] == b"\xff\xd8"
     # Merging a landmark of another map into one of ours: told only that it does not exist.
     status, text = _refused(
         server.http, "POST", f"/api/v1/landmarks/{ours[0]['id']}/merge", scoped, {"other": theirs[0]["id"]}

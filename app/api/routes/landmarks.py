@@ -21,6 +21,7 @@ from app.api.common import (
     CLASS_LIST_PATTERN,
     STATE_PATTERN,
     ApiError,
+    EvidenceOut,
     LandmarkDetail,
     LandmarkOut,
     LandmarkPatch,
@@ -41,7 +42,7 @@ from app.api.deps import (
     may_see_map,
 )
 from app.db import store
-from app.db.models import LandmarkRow
+from app.db.models import EvidenceRow, LandmarkRow
 from app.service import Service
 from engine.classes import CLASSES
 from engine.errors import SemmapError
@@ -162,6 +163,34 @@ def get_landmark(landmark_id: Id, db: SessionDep, p: Reader) -> dict[str, Any]:
     row = find_landmark(db, landmark_id)
     check_map_access(p, row.map_id)
     return store.landmark_detail_json(row)
+
+
+@router.get(
+    "/landmarks/{landmark_id}/evidence",
+    response_model=list[EvidenceOut],
+    responses=error_responses(404),
+    summary="Camera crops of the landmark's best observations (best first), each with the URL of its JPEG",
+)
+def list_evidence(landmark_id: Id, db: SessionDep, p: Reader) -> list[dict[str, Any]]:
+    row = find_landmark(db, landmark_id)
+    check_map_access(p, row.map_id)
+    return [store.evidence_json(e) for e in store.list_evidence(db, landmark_id)]
+
+
+@router.get(
+    "/landmarks/{landmark_id}/evidence/{n}.jpg",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}, "description": "the crop, JPEG"}, **error_responses(404)},
+    summary="One camera crop of the landmark (JPEG; n from its evidence list)",
+)
+def get_evidence(landmark_id: Id, n: Id, db: SessionDep, p: Reader) -> Response:
+    row = find_landmark(db, landmark_id)
+    check_map_access(p, row.map_id)
+    ev = db.get(EvidenceRow, n)
+    if ev is None or ev.landmark_id != landmark_id:
+        raise ApiError(404, "not_found", f"landmark {landmark_id} has no evidence {n}")
+    # A crop never changes once stored (a better one gets a new id), so the browser may keep it.
+    return Response(ev.jpeg, media_type="image/jpeg", headers={"Cache-Control": "private, max-age=3600"})
 
 
 # ------------------------------------------------------------------ corrections
