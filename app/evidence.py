@@ -42,6 +42,9 @@ MIN_GAP_NS = 1_000_000_000
 """A landmark keeps at most one crop per slot of this many nanoseconds of stamps (the best of it)."""
 PAD = 0.2
 """The crop's margin around the detection's box, as a fraction of the box's side on each edge."""
+MIN_CONTEXT = 64
+"""The crop spans at least this many pixels each way (where the frame has them): a thin or distant object
+is shown with what is around it."""
 JPEG_QUALITY = 80
 QUEUE = 32
 """Crops waiting for the writer; beyond, a new one is dropped."""
@@ -83,11 +86,13 @@ class Crop:
 def cut(color: NDArray[np.uint8], mask: NDArray[np.bool_], box: Sequence[float], pad: float = PAD) -> tuple[
     NDArray[np.uint8], NDArray[np.bool_]
 ]:  # fmt: skip
-    """The box (x0, y0, x1, y1 pixels, x1/y1 exclusive) grown by ``pad`` of its size on each side and
-    clipped to the image: copies of the colour and mask there."""
+    """The box (x0, y0, x1, y1 pixels, x1/y1 exclusive) grown by ``pad`` of its size on each side (to at
+    least ``MIN_CONTEXT`` pixels each way) and clipped to the image: copies of the colour and mask there."""
     h, w = color.shape[:2]
     x0, y0, x1, y1 = (float(v) for v in box)
     px, py = pad * max(x1 - x0, 1.0), pad * max(y1 - y0, 1.0)
+    px = max(px, (MIN_CONTEXT - (x1 - x0)) / 2)
+    py = max(py, (MIN_CONTEXT - (y1 - y0)) / 2)
     a, b = max(0, int(x0 - px)), max(0, int(y0 - py))
     c, d = min(w, int(np.ceil(x1 + px))), min(h, int(np.ceil(y1 + py)))
     if c <= a or d <= b:

@@ -148,6 +148,57 @@ async function select(id) {
   $("#history").innerHTML = l.history.map((h) => `<li>${h.at.slice(0, 19).replace("T", " ")} · ${h.kind} · ${h.actor}${h.detail && h.detail.reason ? " · " + h.detail.reason : ""}</li>`).join("");
   const sel = $("#relabel");
   sel.innerHTML = state.classes.map((c) => `<option ${c.name === l.class_name ? "selected" : ""}>${c.name}</option>`).join("");
+  await loadEvidence(id);
+}
+
+// What the robot saw: the landmark's best camera crops (fetched with the key, shown as object URLs).
+const evidenceUrls = new Map();  // crop id -> object URL of its JPEG
+let evidenceFor = null;
+async function loadEvidence(id) {
+  const box = $("#evidence");
+  if (evidenceFor !== id) {
+    for (const u of evidenceUrls.values()) URL.revokeObjectURL(u);
+    evidenceUrls.clear();
+    box.innerHTML = "";
+    evidenceFor = id;
+  }
+  const crops = await api(`/api/v1/landmarks/${id}/evidence`);
+  const want = new Set(crops.map((c) => c.n));
+  for (const [n, u] of evidenceUrls) if (!want.has(n)) { URL.revokeObjectURL(u); evidenceUrls.delete(n); }
+  for (const c of crops) {
+    if (!evidenceUrls.has(c.n)) evidenceUrls.set(c.n, URL.createObjectURL(await api(c.url)));
+  }
+  if (state.selected !== id || evidenceFor !== id) return;  // another landmark was selected meanwhile
+  box.dataset.count = crops.length;
+  box.innerHTML = "";
+  if (!crops.length) { box.innerHTML = `<span class="none">no pictures yet (they come with colour frames)</span>`; return; }
+  for (const c of crops) {
+    const fig = document.createElement("figure");
+    const img = Object.assign(document.createElement("img"), { src: evidenceUrls.get(c.n), alt: `crop ${c.n}` });
+    img.dataset.n = c.n;
+    const t = new Date(c.stamp_ns / 1e6).toISOString().slice(11, 19);
+    img.title = `${c.robot_id} at ${t}, score ${c.score.toFixed(2)}, weight ${c.weight.toFixed(2)}`;
+    const cap = Object.assign(document.createElement("figcaption"), { textContent: `${c.robot_id} · ${c.score.toFixed(2)}` });
+    fig.append(img, cap);
+    box.appendChild(fig);
+  }
+}
+
+let evidenceTimer = null;
+function scheduleEvidence() {
+  if (evidenceTimer || !state.selected) return;
+  evidenceTimer = setTimeout(() => {
+    evidenceTimer = null;
+    if (state.selected) loadEvidence(state.selected).catch(notify);
+  }, 1000);
+}
+
+// Review by keyboard: the confirmed, unverified landmarks one by one.
+function nextUnverified(from = state.selected) {
+  const todo = visible().filter((l) => !l.verified && l.state === "confirmed" && l.id !== from);
+  const after = todo.find((l) => l.id > (from || 0)) || todo[0];
+  if (after) select(after.id).catch(notify);
+  return after || null;
 }
 
 async function correct(kind) {
@@ -159,7 +210,22 @@ async function correct(kind) {
     if (kind === "delete") { await api(`/api/v1/landmarks/${id}`, { method: "DELETE" }); state.selected = null; $("#details").hidden = true; }
     await refreshLandmarks();
     if (state.selected) await select(state.selected);
-  } catch (e) { notify(e); alert(`correction failed: ${e.message}`); }
+    return true;
+  } catch (e) { notify(e); alert(`correction failed: ${e.message}`); return false; }
+}
+
+function onKey(ev) {
+  if (ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  const t = ev.target;
+  if (t === $("#relabel") && ev.key === "Enter") { ev.preventDefault(); correct("relabel").catch(notify); return; }
+  if (t && (t.tagName === "INPUT" || t.tagName === "SELECT" || t.tagName === "TEXTAREA")) return;
+  const key = ev.key.toLowerCase();
+  if (key === "n") { ev.preventDefault(); nextUnverified(); return; }
+  if (!state.selected) return;
+  const id = state.selected;
+  if (key === "v") { ev.preventDefault(); correct("verify").then((ok) => { if (ok && state.selected === id) nextUnverified(id); }); }
+  if (key === "d") { ev.preventDefault(); correct("delete").then((ok) => { if (ok) nextUnverified(id); }); }
+  if (key === "r") { ev.preventDefault(); $("#relabel").focus(); }
 }
 
 // ------------------------------------------------------------------ 2D map
@@ -413,6 +479,7 @@ function connectEvents() {
   ws.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
     if (msg.type === "landmark" && state.map && msg.map_id === state.map.id) scheduleRefresh();
+    if (msg.type === "landmark" && msg.id === state.selected) scheduleEvidence();
     if (msg.type === "landmark" && state.map && msg.map_id !== state.map.id) loadMaps().catch(notify);
     if (msg.type === "query" && state.map && msg.map_id === state.map.id) {
       state.goal = msg.goal; state.path = msg.path; draw();
@@ -448,6 +515,8 @@ async function main() {
   $("#btn-relabel").onclick = () => correct("relabel");
   $("#btn-verify").onclick = () => correct("verify");
   $("#btn-delete").onclick = () => correct("delete");
+  $("#btn-next").onclick = () => { nextUnverified(); };
+  document.addEventListener("keydown", onKey);
   $("#query-form").onsubmit = (ev) => { ev.preventDefault(); ask($("#query").value.trim()); };
   await loadMaps();
   await setupViewer();

@@ -155,6 +155,94 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     page.close()
 
 
+def test_details_show_what_the_robot_saw_and_keys_walk_the_unverified(
+    server_factory: Any, tmp_path: Path, sequence_dir: Path, browser: Any
+) -> None:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
+    src, hello, frames = messages(sequence_dir)
+    ensure_map(server.ws, src)
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    release = threading.Event()
+    done = threading.Event()
+
+    def robot() -> None:
+        async def go() -> None:
+            async with RobotClient(server.ws, "r1", hello) as client:
+                await stream_frames(client, frames, rate_hz=20, window=4)
+                done.set()
+                while not release.is_set():
+                    await asyncio.sleep(0.05)
+
+        asyncio.run(go())
+
+    t = threading.Thread(target=robot)
+    t.start()
+    try:
+        # A landmark confirmed while the robot streams gets its pictures, in REST and on the page.
+        page.wait_for_function("document.querySelectorAll('#landmarks tbody tr').length >= 1", timeout=120000)
+        lid = int(page.locator("#landmarks tbody tr").first.get_attribute("data-id") or 0)
+        page.locator(f"#landmarks tbody tr[data-id='{lid}']").click()
+        page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{lid}')")
+        page.wait_for_function(
+            "[...document.querySelectorAll('#evidence img')].filter((i) => i.complete && i.naturalWidth > 0)"
+            ".length >= 1",
+            timeout=120000,
+        )
+        assert not done.is_set() or rest(server.http, "GET", f"/api/v1/landmarks/{lid}/evidence")
+        done.wait(600)
+    finally:
+        release.set()
+        t.join(timeout=600)
+    crops = rest(server.http, "GET", f"/api/v1/landmarks/{lid}/evidence")
+    assert 1 <= len(crops) <= 3
+    page.locator(f"#landmarks tbody tr[data-id='{lid}']").click()  # shows the final set
+    page.wait_for_function(
+        f"[...document.querySelectorAll('#evidence img')].filter((i) => i.complete && i.naturalWidth > 0)"
+        f".length === {len(crops)}",
+        timeout=30000,
+    )
+    shown = [int(n) for n in page.eval_on_selector_all("#evidence img", "els => els.map((e) => e.dataset.n)")]
+    assert shown == [c["n"] for c in crops]
+    # The corrections sit right under the pictures.
+    pics, actions = page.locator("#evidence").bounding_box(), page.locator("#btn-verify").bounding_box()
+    assert pics is not None and actions is not None and 0 <= actions["y"] - (pics["y"] + pics["height"]) < 40
+    page.screenshot(path=str(ARTIFACTS / "dashboard-evidence.png"), full_page=True)
+
+    # v verifies and moves to the next unverified one, n skips one, d deletes (pictures and all).
+    api = rest(server.http, "GET", f"/api/v1/maps/{src.map_name}/landmarks")
+    assert len(api) >= 3, "the patrol should confirm three landmarks"
+    page.wait_for_function(f"document.querySelectorAll('#landmarks tbody tr').length === {len(api)}", timeout=20000)
+    walked = [lid]
+
+    def moved_on() -> int:
+        page.wait_for_function(
+            "(w) => { const s = document.querySelector('#landmarks tbody tr.selected');"
+            " return s && !w.includes(Number(s.dataset.id)); }",
+            arg=walked,
+            timeout=20000,
+        )
+        now = int(page.locator("#landmarks tbody tr.selected").get_attribute("data-id") or 0)
+        page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{now}')")
+        walked.append(now)
+        return now
+
+    page.keyboard.press("v")
+    second = moved_on()
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{lid}")["verified"] is True
+    page.keyboard.press("n")
+    third = moved_on()
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{second}")["verified"] is False
+    page.keyboard.press("d")
+    page.wait_for_function(f"!document.querySelector(\"#landmarks tbody tr[data-id='{third}']\")", timeout=20000)
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{third}")["state"] == "deleted"
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{third}/evidence") == []
+    _no_js_errors(errors)
+    page.close()
+
+
 def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixtures: Path, browser: Any) -> None:
     from tests.app.test_query_api import _cli
 

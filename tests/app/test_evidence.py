@@ -17,7 +17,7 @@ from sqlalchemy import create_engine, func, select
 
 from app.client import ClientError, RobotClient, rest, stream_frames
 from app.db.models import EvidenceRow
-from app.evidence import KEEP, MAX_SIDE, MIN_GAP_NS, Kept, cut, encode, keep, render
+from app.evidence import KEEP, MAX_SIDE, MIN_CONTEXT, MIN_GAP_NS, Kept, cut, encode, keep, render
 from app.simrobot import ensure_map, frame_messages, recorded_source
 from tests.app.helpers import messages, stream
 
@@ -52,6 +52,9 @@ def test_crop_is_bounded_and_outlined() -> None:
     assert data[:2] == JPEG and len(data) < 100_000
     small = render(*cut(color[:50, :60], mask[:50, :60], (0, 0, 60, 50)))
     assert small.shape[:2] == (50, 60)  # never enlarged
+    # A thin, distant object comes with what is around it.
+    thin, _ = cut(color, mask, (600, 400, 604, 420))
+    assert thin.shape[:2] == (MIN_CONTEXT, MIN_CONTEXT)
     # A box outside the image (bad detector output) gives the whole frame, never an empty picture.
     whole, _ = cut(color, mask, (5000, 5000, 6000, 6000))
     assert whole.shape == color.shape
