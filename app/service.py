@@ -344,7 +344,8 @@ class _Prepared:
 
 
 PIPELINE_AHEAD = 1
-"""Frames the first stage may finish ahead of the second, beyond one per worker (more only adds latency)."""
+"""Frames taken from a robot's queue and not yet registered, beyond one per first-stage worker (more only adds
+latency and holds decoded frames in memory)."""
 
 
 class RobotStream:
@@ -477,13 +478,18 @@ class RobotStream:
         try:
             while True:
                 with self._cond:
-                    while not self._queue and not self._stop:
+                    # Back-pressure before a frame leaves the queue: while the pipeline is full, new frames stay
+                    # where a full queue can drop them (latest wins).
+                    while not (self._stop and not self._queue) and (
+                        not self._queue or self._tickets - self._next >= PIPELINE_AHEAD + self._workers
+                    ):
                         self._cond.wait()
                     if not self._queue:
                         return
                     item = self._queue.popleft()
                     ticket = self._tickets
                     self._tickets += 1
+                prepared = _Prepared(item, error=("internal_error", "the server failed on this frame"))
                 try:
                     prepared = self._prepare(item)
                 except _Abandoned:
@@ -491,11 +497,10 @@ class RobotStream:
                 except Exception as exc:  # never let one frame kill the robot's worker
                     log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
                     prepared = _Prepared(item, error=("internal_error", f"the server failed on this frame: {exc!r}"))
-                with self._cond:
-                    while ticket - self._next > PIPELINE_AHEAD + self._workers and not self._discard:
-                        self._cond.wait(0.5)
-                    self._ready[ticket] = prepared
-                    self._cond.notify_all()
+                finally:  # every ticket is filed, whatever escapes, or the second stage would wait for it forever
+                    with self._cond:
+                        self._ready[ticket] = prepared
+                        self._cond.notify_all()
         finally:
             with self._cond:
                 self._workers_left -= 1

@@ -470,6 +470,9 @@ def weak_detections(
     xy = pts[:, :2, :]
     c = xy.mean(axis=0)  # (2, N)
     r = np.sqrt(((xy - c[None]) ** 2).sum(axis=1)).max(axis=0)
+    bad = ~(np.isfinite(r) & np.isfinite(c).all(axis=0))
+    r[bad] = np.inf  # no bound (a ray or depth not finite): such a detection is always extracted
+    c[:, bad] = 0.0
     out: list[WeakDetection] = []
     for k, i in enumerate(idx.tolist()):
         mask, box = detections.masks[i], detections.xyxy[i]

@@ -89,24 +89,25 @@ class Doorways:
         self._s = np.arange(-reach, reach + 1e-9, self._step)
         self._flank_n = max(1, round(cfg.flank_m / self._step))
         self._wall_dist: NDArray[np.float32] | None = None
+        self._has_walls = False
 
-    def wall_distance(self, fp: Footprint) -> float:
-        """Metres from the footprint (its centre and corners) to the nearest occupied cell of the map; infinite
-        where the map has none, and where the footprint lies wholly outside the map."""
+    def wall_distance(self, fp: Footprint) -> float | None:
+        """Metres from the footprint (its centre and corners) to the nearest occupied cell of the map; None where
+        the map cannot tell: it has no occupied cell, or the footprint lies wholly outside it (a partial map)."""
         if self._wall_dist is None:
             free = (~self._occupied).astype(np.uint8)
-            if free.all():
-                self._wall_dist = np.full(free.shape, np.inf, np.float32)
-            else:
-                self._wall_dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * np.float32(
-                    self.grid.resolution
-                )
+            self._has_walls = not free.all()
+            self._wall_dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * np.float32(
+                self.grid.resolution
+            )
+        if not self._has_walls:
+            return None
         pts = np.vstack([fp.corners(), fp.centre[None]])
         cols, rows = self.grid.world_to_cell(pts)
         h, w = self._wall_dist.shape
         inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
         if not inside.any():
-            return math.inf
+            return None
         return float(self._wall_dist[rows[inside], cols[inside]].min())
 
     def doorway(self, fp: Footprint) -> Footprint | None:

@@ -384,7 +384,7 @@ class Registrar:
         elif pol.min_top_m > 0 and track.z_max < pol.min_top_m:
             rule = "held_too_low"
         elif pol.max_wall_m > 0 and self.doorways is not None and (
-            self.doorways.wall_distance(track.footprint) > pol.max_wall_m
+            (self.doorways.wall_distance(track.footprint) or 0.0) > pol.max_wall_m  # None: the map cannot tell
         ):
             rule = "held_off_wall"
         elif cfg.min_baseline_m > 0:

@@ -67,8 +67,10 @@ class Renderer:
         front = self.ambient + (np.clip(lit, 0.0, 1.0) * np.float32(0.5) + tilt)  # seen from the side n points to
         back = self.ambient + (np.clip(-lit, 0.0, 1.0) * np.float32(0.5) + tilt)
         self._lit = np.stack([front, back]).astype(np.float32)
-        threads = min(2, os.cpu_count() or 1)
-        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="embree") if threads > 1 else None
+        self._threads = min(2, os.cpu_count() or 1)
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid = -1
+        self._scene.run(np.zeros((1, 3), np.float32), np.array([[0.0, 0.0, 1.0]], np.float32), output=1)  # build it now
 
     def _camera_rays(self, K: CameraIntrinsics) -> NDArray[np.float32]:
         key = (K.width, K.height, K.fx, K.cx)
@@ -81,9 +83,12 @@ class Renderer:
 
     def _cast(self, origins: NDArray[np.float32], dirs: NDArray[np.float32]) -> tuple[NDArray[Any], NDArray[Any]]:
         """(primID, tfar) per ray: two halves on two threads where there are two cores."""
-        if self._pool is None or len(dirs) < 2:
+        if self._threads < 2 or len(dirs) < 2:
             hit = self._scene.run(origins, dirs, output=1)
             return hit["primID"], hit["tfar"]
+        if self._pool is None or self._pool_pid != os.getpid():  # a forked child gets a pool of its own
+            self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="embree")
+            self._pool_pid = os.getpid()
         h = len(dirs) // 2
         parts = [
             self._pool.submit(self._scene.run, origins[a:b], dirs[a:b], None, "INTERSECT", 1)

@@ -171,9 +171,18 @@ def test_a_cabinet_hangs_on_a_wall(kind: str) -> None:
     assert MOUNTING[kind][2] == RegistrarConfig().policy(kind).max_wall_m > 0
 
 
-def test_wall_distance_of_a_map_without_walls_is_infinite() -> None:
+def test_where_the_map_cannot_tell_no_cabinet_is_held() -> None:
+    """A map without walls, or a cabinet beyond the map's edge (a partial map): no wall distance, and the cabinet
+    is mapped as without a map."""
     empty = Doorways(OccupancyMap(np.zeros((20, 20), np.int8), 0.05, (0.0, 0.0, 0.0)))
-    assert math.isinf(empty.wall_distance(Footprint(0.5, 0.5, 0.2, 0.2, 0.0)))
-    assert math.isinf(Doorways(_wall_grid()).wall_distance(Footprint(50.0, 50.0, 0.2, 0.2, 0.0)))  # off the map
+    assert empty.wall_distance(Footprint(0.5, 0.5, 0.2, 0.2, 0.0)) is None
+    assert Doorways(_wall_grid()).wall_distance(Footprint(50.0, 50.0, 0.2, 0.2, 0.0)) is None  # off the map
+    data = _wall_grid().data[:, :60].copy()  # x -1..2 m: the room's far end not mapped yet
+    data[:4, :] = 100  # a wall along y = -5 m that it did map
+    partial = OccupancyMap(data, 0.05, (-1.0, -5.0, 0.0))
+    in_room = Box((3.6, 0.3, 1.1), (0.2, 0.7, 0.8), 0.0, "fire_hydrant", 1)
+    reg = Registrar(None, Doorways(partial))
+    _drive(reg, [WALL, in_room], _passing())
+    assert [lm.class_name for lm in reg.landmarks()] == ["fire_hydrant"] and reg.stats["held_off_wall"] == 0
     with pytest.raises(InputError, match="max_wall_m"):
         RegistrarConfig().with_policy("fire_hydrant", max_wall_m=-1.0)
