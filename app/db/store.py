@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session, defer
 from app.db.models import ApiKeyRow, EvidenceRow, HistoryRow, LandmarkRow, MapRow, RobotRow, SessionRow, utcnow
 from engine.occupancy.mapio import OccupancyMap
 from engine.registration import Landmark, LandmarkState
-from engine.registration.registrar import STATE_VERSION
+from engine.registration.persistence import STATE_VERSION
 from engine.registration.serialize import landmark_core
 
 # A landmark's history gets an "updated" row only when it moved or changed size this much, or this

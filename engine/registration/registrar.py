@@ -19,7 +19,7 @@ is shared, so two robots seeing one object make one landmark.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -31,13 +31,14 @@ from engine.camera import CameraIntrinsics
 from engine.classes import CLASSES
 from engine.errors import InputError
 from engine.footprint import MIN_SIDE_FOR_OVERLAP_M, Footprint
-from engine.observation import Observation, WeakDetection, voxel_keys
+from engine.observation import Observation, WeakDetection
 from engine.registration.config import APART_FRAMES, ClassPolicy, RegistrarConfig
+from engine.registration.corrections import Corrections
 from engine.registration.doorways import Doorways
 from engine.registration.landmark import EventKind, Landmark, LandmarkEvent, LandmarkState, Track
+from engine.registration.persistence import STATE_VERSION, Persistence
 from engine.transforms import F64, as_transform, invert_transform
 
-STATE_VERSION = 1
 _GATED = 1e6
 HELD_WINDOWS = 4
 """A tentative track that met its confirmation rule but was held back by a 3D rule (``Registrar._plausible``)
@@ -125,7 +126,7 @@ def _union_length(a: Footprint, b: Footprint) -> float:
     return float(max(w, h))
 
 
-class Registrar:
+class Registrar(Corrections, Persistence):
     """Turns a stream of per-frame observations into unique, persistent landmarks."""
 
     def __init__(self, config: RegistrarConfig | None = None, doorways: Doorways | None = None) -> None:
@@ -274,10 +275,29 @@ class Registrar:
         if cfg.door_leaf_gap_m > 0 and self.doorways is not None:
             events += self._door_leaves(seen, stamp_ns, frame)
 
+        self._weak_sightings(weak, source, mine, frame)
+        self._expire(clocks, frame)
+
+        if view is not None:
+            for obs in weak:
+                matched_tracks.update(id(t) for t in self._weakly_seen(obs))
+            events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
+        index = {id(o): i for i, o in enumerate(observations)}
+        self.sightings = {
+            t.landmark_id: i
+            for t, i in [*hits, *((t, index[id(o)]) for t, o in started)]
+            if t.state is LandmarkState.CONFIRMED and t.landmark_id > 0
+        }
+        return events
+
+    def _weak_sightings(
+        self, weak: Sequence[Observation | WeakDetection], source: str, mine: int, frame: int
+    ) -> None:
+        """Weak sightings of tentative tracks: under sparse confirmation a weakly seen track lives on, and a weak
+        sighting is also a standpoint the object was seen from (``min_baseline_m``)."""
+        cfg = self.config
         standpoints = cfg.min_baseline_m > 0
         for obs in weak:
-            # Sparse confirmation: a weakly seen tentative track lives on. A weak sighting is also a standpoint the
-            # object was seen from (``min_baseline_m``).
             sparse = cfg.policy(obs.class_name).confirm_total > 0
             if sparse or standpoints:
                 for t in self._weakly_seen(obs, LandmarkState.TENTATIVE):
@@ -286,6 +306,11 @@ class Registrar:
                     if sparse:
                         t.last_weak[source] = mine
                         t.last_global = frame
+
+    def _expire(self, clocks: dict[str, int], frame: int) -> None:
+        """Drop tentative tracks unmatched for their window (counted in the frames of the robots that saw them, or
+        ``STALE_WINDOWS`` windows per source over all frames) and retired ones from the live list."""
+        cfg = self.config
         alive: list[Track] = []
         stale = STALE_WINDOWS * len(clocks)
         for track in self._tracks:
@@ -300,18 +325,6 @@ class Registrar:
                 continue
             alive.append(track)
         self._tracks = alive
-
-        if view is not None:
-            for obs in weak:
-                matched_tracks.update(id(t) for t in self._weakly_seen(obs))
-            events += self._negative_evidence(view, matched_tracks, stamp_ns, frame)
-        index = {id(o): i for i, o in enumerate(observations)}
-        self.sightings = {
-            t.landmark_id: i
-            for t, i in [*hits, *((t, index[id(o)]) for t, o in started)]
-            if t.state is LandmarkState.CONFIRMED and t.landmark_id > 0
-        }
-        return events
 
     def _note_apart(self, sightings: Sequence[tuple[Track, Observation]], first_new: int = 0) -> None:
         """Count the pairs of tracks matched in this frame to observations of their class at least the class's
@@ -652,38 +665,6 @@ class Registrar:
                 events.append(LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, frame, "missed"))
         return events
 
-    # ---------------------------------------------------------------- persistence
-    def landmark_record(self, landmark_id: int) -> dict[str, Any]:
-        """One landmark's full state as :meth:`from_state` reads it, with numpy arrays (for a database)."""
-        t = self._find(landmark_id, deleted=True)
-        return {
-            "id": t.landmark_id,
-            "class_name": t.class_name,
-            "state": t.state.value,
-            "logodds": t.logodds,
-            "n_observations": t.n_observations,
-            "n_missed": t.n_missed,
-            "first_seen_ns": t.first_seen_ns,
-            "last_seen_ns": t.last_seen_ns,
-            "score_sum": t.score_sum,
-            "view_sum": t.view_sum.copy(),
-            "points": t.points(),
-            "weights": t.counts.copy(),
-            "label": t.label,
-            "pinned": t.pinned,
-        }
-
-    def export_state(self) -> dict[str, Any]:
-        """JSON-serialisable state: confirmed and retired landmarks with their fused points, id counter."""
-        return {
-            "version": STATE_VERSION,
-            "next_landmark_id": self._next_landmark_id,
-            "frame_index": self.frame_index,
-            "landmarks": [t.to_state() for t in self._tracks if t.state is LandmarkState.CONFIRMED]
-            + [t.to_state() for t in self._retired]
-            + [t.to_state() for t in self._deleted],
-        }
-
     @classmethod
     def from_state(
         cls, state: dict[str, Any], config: RegistrarConfig | None = None, doorways: Doorways | None = None
@@ -704,172 +685,3 @@ class Registrar:
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"registrar state is malformed: {exc!r}") from exc
         return reg
-
-    def _restore_track(self, item: dict[str, Any]) -> None:
-        pts = np.asarray(item["points"], dtype=np.float64).reshape(-1, 3)
-        raw_weights = item.get("weights")
-        weights = np.asarray(np.ones(len(pts)) if raw_weights is None else raw_weights, dtype=np.float64).reshape(-1)
-        if len(pts) == 0 or len(weights) != len(pts) or not np.all(np.isfinite(pts)):
-            raise InputError(f"landmark {item.get('id')}: needs finite points with one weight each")
-        name = str(item["class_name"])
-        if name not in CLASSES:
-            raise InputError(f"landmark {item.get('id')}: unknown class {name!r}")
-        track = Track(self._next_track_id, name, self.frame_index, int(item["first_seen_ns"]))
-        self._next_track_id += 1
-        track.landmark_id = int(item["id"])
-        track.state = LandmarkState(item.get("state", "confirmed"))
-        track.logodds = float(item.get("logodds", self.config.max_logodds))
-        track.n_observations = int(item.get("n_observations", 1))
-        track.n_missed = int(item.get("n_missed", 0))
-        track.last_seen_ns = int(item.get("last_seen_ns", track.first_seen_ns))
-        track.score_sum = float(item.get("score_sum", track.n_observations))
-        track.view_sum = np.asarray(item.get("view_sum", (0.0, 0.0)), dtype=np.float64).reshape(2)
-        track.min_width = self.config.policy(name).depth_prior_m
-        label = item.get("label")
-        if label is not None and label not in CLASSES:
-            raise InputError(f"landmark {item.get('id')}: unknown label {label!r}")
-        track.label = label
-        track.pinned = bool(item.get("pinned", False))
-        keys = voxel_keys(pts, self.config.voxel_m)
-        uniq, inverse = np.unique(keys, return_inverse=True)
-        track.keys = uniq.astype(np.int64)
-        track.counts = np.bincount(inverse, weights=weights, minlength=len(uniq)).astype(np.float64)
-        track.sums = np.stack(
-            [np.bincount(inverse, weights=pts[:, a] * weights, minlength=len(uniq)) for a in range(3)], axis=1
-        )
-        track.refit(full=True)
-        self._list_for(track.state).append(track)
-
-    def _list_for(self, state: LandmarkState) -> list[Track]:
-        if state is LandmarkState.RETIRED:
-            return self._retired
-        if state is LandmarkState.DELETED:
-            return self._deleted
-        return self._tracks
-
-    def seed(self, landmarks: Iterable[Landmark]) -> None:
-        """Add confirmed landmarks known only by their box (e.g. imported): their ids are kept."""
-        for lm in landmarks:
-            if any(t.landmark_id == lm.id for t in self._tracks + self._retired + self._deleted):
-                raise InputError(f"landmark id {lm.id} already present")
-            corners = lm.footprint.corners()
-            pts = np.concatenate(
-                [np.column_stack([corners, np.full(4, lm.z_min)]), np.column_stack([corners, np.full(4, lm.z_max)])]
-            )
-            self._restore_track(
-                {
-                    "id": lm.id,
-                    "class_name": lm.class_name,
-                    "state": "confirmed",
-                    "logodds": self.config.max_logodds,
-                    "n_observations": lm.n_observations,
-                    "first_seen_ns": lm.first_seen_ns,
-                    "last_seen_ns": lm.last_seen_ns,
-                    "points": pts.tolist(),
-                }
-            )
-            self._next_landmark_id = max(self._next_landmark_id, lm.id + 1)
-
-    # ---------------------------------------------------------------- operator corrections
-    def _find(self, landmark_id: int, *, deleted: bool = False) -> Track:
-        pool = self._tracks + self._retired + (self._deleted if deleted else [])
-        for t in pool:
-            if t.landmark_id == landmark_id and t.state is not LandmarkState.TENTATIVE:
-                return t
-        raise InputError(f"landmark {landmark_id} is not on this map")
-
-    def relabel(self, landmark_id: int, class_name: str, stamp_ns: int = 0) -> LandmarkEvent:
-        """The operator says what it is. Association keeps using the detector's class (the detector
-        will go on calling it that), the map shows the label."""
-        if class_name not in CLASSES:
-            raise InputError(f"unknown class {class_name!r}; known classes: {', '.join(CLASSES)}")
-        track = self._find(landmark_id)
-        track.label = None if class_name == track.class_name else class_name
-        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "relabelled")
-
-    def verify(self, landmark_id: int, verified: bool = True, stamp_ns: int = 0) -> LandmarkEvent:
-        """Pin (or unpin) a landmark: pinned ones are never retired by negative evidence. Verifying
-        a retired landmark puts it back on the map."""
-        track = self._find(landmark_id)
-        track.pinned = verified
-        if verified and track.state is LandmarkState.RETIRED:
-            self._retired.remove(track)
-            track.state = LandmarkState.CONFIRMED
-            track.logodds = self.config.max_logodds
-            track.n_missed = 0
-            self._tracks.append(track)
-        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "verified")
-
-    def delete(self, landmark_id: int, stamp_ns: int = 0) -> LandmarkEvent:
-        """Remove a landmark (a false positive). Its points stay, so re-detections of the same object
-        are absorbed instead of registered again."""
-        track = self._find(landmark_id)
-        self._list_for(track.state).remove(track)
-        track.state = LandmarkState.DELETED
-        self._deleted.append(track)
-        return LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "deleted")
-
-    def merge(self, keep_id: int, other_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
-        """Two landmarks are one object: ``other`` is fused into ``keep`` and leaves the map."""
-        if keep_id == other_id:
-            raise InputError(f"cannot merge landmark {keep_id} with itself")
-        keep, other = self._find(keep_id), self._find(other_id)
-        cfg = self.config
-        keep.add_points(other.points(), float(other.counts.mean()), cfg.voxel_m, cfg.max_points)
-        keep.n_observations += other.n_observations
-        keep.score_sum += other.score_sum
-        keep.first_seen_ns = min(keep.first_seen_ns, other.first_seen_ns)
-        keep.last_seen_ns = max(keep.last_seen_ns, other.last_seen_ns)
-        keep.view_sum += other.view_sum
-        keep.refit(full=True)
-        self._list_for(other.state).remove(other)
-        other.state = LandmarkState.RETIRED
-        self._retired.append(other)
-        self.stats["merged"] += 1
-        return [
-            LandmarkEvent(EventKind.UPDATED, self._snapshot(keep), stamp_ns, self.frame_index, f"merged:{other_id}"),
-            LandmarkEvent(
-                EventKind.RETIRED, self._snapshot(other), stamp_ns, self.frame_index, f"merged_into:{keep_id}"
-            ),
-        ]
-
-    def split(self, landmark_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
-        """One landmark is two objects side by side: its points are split in two along the footprint's
-        long axis (two-means on the projection); both halves become landmarks with new ids."""
-        track = self._find(landmark_id)
-        pts, w = track.points(), track.counts
-        fp = track.footprint
-        axis = np.array([math.cos(fp.yaw), math.sin(fp.yaw)])
-        proj = pts[:, :2] @ axis
-        lo, hi = float(np.quantile(proj, 0.25)), float(np.quantile(proj, 0.75))
-        for _ in range(20):
-            side = np.abs(proj - lo) > np.abs(proj - hi)
-            if side.all() or not side.any():
-                break
-            lo, hi = float(proj[~side].mean()), float(proj[side].mean())
-        if int(side.sum()) < 4 or int((~side).sum()) < 4:
-            raise InputError(f"landmark {landmark_id} has too few points ({len(pts)}) to split")
-        events: list[LandmarkEvent] = []
-        for part in (~side, side):
-            new = Track(self._next_track_id, track.class_name, self.frame_index, track.first_seen_ns)
-            self._next_track_id += 1
-            new.label, new.pinned = track.label, track.pinned
-            new.min_width = track.min_width
-            new.state = LandmarkState.CONFIRMED
-            new.landmark_id = self._next_landmark_id
-            self._next_landmark_id += 1
-            new.logodds = track.logodds
-            new.n_observations = track.n_observations
-            new.score_sum = track.score_sum
-            new.last_seen_ns = track.last_seen_ns
-            new.view_sum = track.view_sum.copy()
-            # The voxel store is sorted by key, so any subset of it still is.
-            new.keys, new.sums, new.counts = track.keys[part].copy(), track.sums[part].copy(), w[part].copy()
-            new.refit(full=True)
-            self._tracks.append(new)
-            events.append(LandmarkEvent(EventKind.CREATED, self._snapshot(new), stamp_ns, self.frame_index, "split"))
-        self._list_for(track.state).remove(track)
-        track.state = LandmarkState.RETIRED
-        self._retired.append(track)
-        events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "split"))
-        return events

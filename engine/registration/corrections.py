@@ -1,0 +1,112 @@
+"""Operator corrections: relabel, verify, delete, merge and split; the registrar respects them afterwards."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from engine.classes import CLASSES
+from engine.errors import InputError
+from engine.registration.base import TrackLists
+from engine.registration.landmark import EventKind, LandmarkEvent, LandmarkState, Track
+
+
+class Corrections(TrackLists):
+    """What an operator may tell the registrar about its landmarks."""
+
+    def relabel(self, landmark_id: int, class_name: str, stamp_ns: int = 0) -> LandmarkEvent:
+        """The operator says what it is. Association keeps using the detector's class (the detector
+        will go on calling it that), the map shows the label."""
+        if class_name not in CLASSES:
+            raise InputError(f"unknown class {class_name!r}; known classes: {', '.join(CLASSES)}")
+        track = self._find(landmark_id)
+        track.label = None if class_name == track.class_name else class_name
+        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "relabelled")
+
+    def verify(self, landmark_id: int, verified: bool = True, stamp_ns: int = 0) -> LandmarkEvent:
+        """Pin (or unpin) a landmark: pinned ones are never retired by negative evidence. Verifying
+        a retired landmark puts it back on the map."""
+        track = self._find(landmark_id)
+        track.pinned = verified
+        if verified and track.state is LandmarkState.RETIRED:
+            self._retired.remove(track)
+            track.state = LandmarkState.CONFIRMED
+            track.logodds = self.config.max_logodds
+            track.n_missed = 0
+            self._tracks.append(track)
+        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "verified")
+
+    def delete(self, landmark_id: int, stamp_ns: int = 0) -> LandmarkEvent:
+        """Remove a landmark (a false positive). Its points stay, so re-detections of the same object
+        are absorbed instead of registered again."""
+        track = self._find(landmark_id)
+        self._list_for(track.state).remove(track)
+        track.state = LandmarkState.DELETED
+        self._deleted.append(track)
+        return LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "deleted")
+
+    def merge(self, keep_id: int, other_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
+        """Two landmarks are one object: ``other`` is fused into ``keep`` and leaves the map."""
+        if keep_id == other_id:
+            raise InputError(f"cannot merge landmark {keep_id} with itself")
+        keep, other = self._find(keep_id), self._find(other_id)
+        cfg = self.config
+        keep.add_points(other.points(), float(other.counts.mean()), cfg.voxel_m, cfg.max_points)
+        keep.n_observations += other.n_observations
+        keep.score_sum += other.score_sum
+        keep.first_seen_ns = min(keep.first_seen_ns, other.first_seen_ns)
+        keep.last_seen_ns = max(keep.last_seen_ns, other.last_seen_ns)
+        keep.view_sum += other.view_sum
+        keep.refit(full=True)
+        self._list_for(other.state).remove(other)
+        other.state = LandmarkState.RETIRED
+        self._retired.append(other)
+        self.stats["merged"] += 1
+        return [
+            LandmarkEvent(EventKind.UPDATED, self._snapshot(keep), stamp_ns, self.frame_index, f"merged:{other_id}"),
+            LandmarkEvent(
+                EventKind.RETIRED, self._snapshot(other), stamp_ns, self.frame_index, f"merged_into:{keep_id}"
+            ),
+        ]
+
+    def split(self, landmark_id: int, stamp_ns: int = 0) -> list[LandmarkEvent]:
+        """One landmark is two objects side by side: its points are split in two along the footprint's
+        long axis (two-means on the projection); both halves become landmarks with new ids."""
+        track = self._find(landmark_id)
+        pts, w = track.points(), track.counts
+        fp = track.footprint
+        axis = np.array([math.cos(fp.yaw), math.sin(fp.yaw)])
+        proj = pts[:, :2] @ axis
+        lo, hi = float(np.quantile(proj, 0.25)), float(np.quantile(proj, 0.75))
+        for _ in range(20):
+            side = np.abs(proj - lo) > np.abs(proj - hi)
+            if side.all() or not side.any():
+                break
+            lo, hi = float(proj[~side].mean()), float(proj[side].mean())
+        if int(side.sum()) < 4 or int((~side).sum()) < 4:
+            raise InputError(f"landmark {landmark_id} has too few points ({len(pts)}) to split")
+        events: list[LandmarkEvent] = []
+        for part in (~side, side):
+            new = Track(self._next_track_id, track.class_name, self.frame_index, track.first_seen_ns)
+            self._next_track_id += 1
+            new.label, new.pinned = track.label, track.pinned
+            new.min_width = track.min_width
+            new.state = LandmarkState.CONFIRMED
+            new.landmark_id = self._next_landmark_id
+            self._next_landmark_id += 1
+            new.logodds = track.logodds
+            new.n_observations = track.n_observations
+            new.score_sum = track.score_sum
+            new.last_seen_ns = track.last_seen_ns
+            new.view_sum = track.view_sum.copy()
+            # The voxel store is sorted by key, so any subset of it still is.
+            new.keys, new.sums, new.counts = track.keys[part].copy(), track.sums[part].copy(), w[part].copy()
+            new.refit(full=True)
+            self._tracks.append(new)
+            events.append(LandmarkEvent(EventKind.CREATED, self._snapshot(new), stamp_ns, self.frame_index, "split"))
+        self._list_for(track.state).remove(track)
+        track.state = LandmarkState.RETIRED
+        self._retired.append(track)
+        events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "split"))
+        return events
