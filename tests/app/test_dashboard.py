@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import os
-import shutil
 import threading
 from pathlib import Path
 from typing import Any
@@ -290,7 +289,20 @@ def test_js_errors_fail_the_test_with_a_readable_message(server_factory: Any, tm
 
 
 def test_readme_screenshot_is_current() -> None:
-    """The README shows frontend/screenshot.png; the browser test writes a fresh one to out/."""
-    shot = ROOT / "frontend" / "screenshot.png"
-    assert shot.exists() and shot.stat().st_size > 20_000
-    _ = shutil
+    """The README shows frontend/screenshot.png, a copy of the evidence test's screenshot
+    (out/test-artifacts/dashboard-evidence.png): the dashboard at the tests' 1400-pixel viewport, whose fixed top bar
+    (title, map picker, counters, query box) matches this run's to within a few grey levels (the counters differ), so
+    a changed layout fails until the screenshot is taken again."""
+    import cv2
+    import numpy as np
+
+    shot = cv2.imread(str(ROOT / "frontend" / "screenshot.png"))
+    assert shot is not None, "frontend/screenshot.png is not a readable image"
+    assert shot.shape[1] == 1400 and shot.shape[0] >= 1000 and shot.std() > 20
+    fresh = cv2.imread(str(ARTIFACTS / "dashboard-evidence.png"))
+    if fresh is None:
+        pytest.skip("no fresh screenshot in out/test-artifacts (the evidence test did not run)")
+    assert fresh.shape[1] == shot.shape[1]
+    bar = slice(0, 40)
+    diff = np.abs(shot[bar].astype(np.int16) - fresh[bar].astype(np.int16)).mean()
+    assert diff < 6.0, f"the dashboard's top bar changed (mean difference {diff:.1f}): copy {ARTIFACTS} again"
