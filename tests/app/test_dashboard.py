@@ -291,8 +291,8 @@ def test_js_errors_fail_the_test_with_a_readable_message(server_factory: Any, tm
 def test_readme_screenshot_is_current() -> None:
     """The README shows frontend/screenshot.png, a copy of the evidence test's screenshot
     (out/test-artifacts/dashboard-evidence.png): the dashboard at the tests' 1400-pixel viewport, whose fixed top bar
-    (title, map picker, counters, query box) matches this run's to within a few grey levels (the counters differ), so
-    a changed layout fails until the screenshot is taken again."""
+    (title and map picker on the left, query box on the right; the live counters between them are left out) matches
+    this run's, so a changed layout fails until the screenshot is taken again."""
     import cv2
     import numpy as np
 
@@ -303,6 +303,6 @@ def test_readme_screenshot_is_current() -> None:
     if fresh is None:
         pytest.skip("no fresh screenshot in out/test-artifacts (the evidence test did not run)")
     assert fresh.shape[1] == shot.shape[1]
-    bar = slice(0, 40)
-    diff = np.abs(shot[bar].astype(np.int16) - fresh[bar].astype(np.int16)).mean()
-    assert diff < 6.0, f"the dashboard's top bar changed (mean difference {diff:.1f}): copy {ARTIFACTS} again"
+    cols = np.r_[0:300, 990:1400]
+    diff = np.abs(shot[:40][:, cols].astype(np.int16) - fresh[:40][:, cols].astype(np.int16)).mean()
+    assert diff < 3.0, f"the dashboard's top bar changed (mean difference {diff:.1f}): copy {ARTIFACTS} again"
