@@ -1,8 +1,11 @@
-"""Shared by the service tests: the offline reference and a small synchronous streaming helper."""
+"""Shared by the service tests: the offline reference, a small synchronous streaming helper and the CLI runner."""
 
 from __future__ import annotations
 
 import asyncio
+import os
+import subprocess
+import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -17,6 +20,7 @@ from engine.pipeline import map_frame
 from engine.registration import Registrar, RegistrarConfig
 from engine.registration.doorways import Doorways
 from engine.tf import TransformBuffer
+from tests.app.conftest import ROOT
 
 
 def messages(sequence: Path, max_frames: int | None = None) -> tuple[SimSource, dict[str, Any], list[dict[str, Any]]]:
@@ -78,3 +82,11 @@ def stream(
 
     ensure_map(url, src, api_key)
     return asyncio.run(go())
+
+
+def cli(db: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """``python -m app.cli *args`` in the repository root against database ``db``, output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", *args], cwd=ROOT, env={**os.environ, "SEMMAP_DATABASE_URL": db},
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip

@@ -14,7 +14,7 @@ import pytest
 from app.client import RobotClient, rest, stream_frames
 from app.simrobot import ensure_map
 from tests.app.conftest import ROOT, free_port
-from tests.app.helpers import messages
+from tests.app.helpers import cli, messages
 
 pytestmark = pytest.mark.slow
 
@@ -243,12 +243,10 @@ def test_details_show_what_the_robot_saw_and_keys_walk_the_unverified(
 
 
 def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixtures: Path, browser: Any) -> None:
-    from tests.app.test_query_api import _cli
-
     db = f"sqlite:///{tmp_path / 'db.sqlite'}"
     paper = fixtures / "paper-map1"
-    r = _cli(db, "map", "import", str(paper / "map.yaml"), "--landmarks", str(paper / "semantic_rectangles.yaml"),
-             "--name", "paper")  # fmt: skip
+    r = cli(db, "map", "import", str(paper / "map.yaml"), "--landmarks", str(paper / "semantic_rectangles.yaml"),
+            "--name", "paper")  # fmt: skip
     assert r.returncode == 0, r.stderr
     server = server_factory(db).start()
     page, errors = _page(browser)

@@ -9,14 +9,14 @@ from app.db.store import set_map_grid
 from app.service import Service
 from app.settings import Settings
 from engine.occupancy import OccupancyMap
-from tests.engine.test_doorways import _jamb, _map
+from tests.engine.helpers import door_jamb, doorway_map
 
 
 def _service(tmp_path: Path, **kw: object) -> tuple[Service, int]:
     svc = Service(Settings(database_url=f"sqlite:///{tmp_path / 'semmap.db'}", viewer=False, **kw))  # type: ignore[arg-type]
     with svc.sessions.begin() as db:
         row = MapRow(name="floor", description="")
-        set_map_grid(row, _map())
+        set_map_grid(row, doorway_map())
         db.add(row)
         db.flush()
         map_id = row.id
@@ -28,11 +28,11 @@ def test_a_map_worker_places_doors_on_its_grid_and_follows_a_new_one(tmp_path: P
     worker = svc.map_worker(map_id)
     assert worker.registrar.doorways is not None
     for k in range(6):  # only the west jamb of the 1 m doorway at x 3.0-4.0 is seen
-        worker.registrar.step(k, [_jamb(2.95, k)])
+        worker.registrar.step(k, [door_jamb(2.95, k)])
     (door,) = worker.registrar.landmarks()
     assert abs(door.footprint.cx - 3.5) < 0.08
     # The grid is replaced by one without the doorway (the wall closed): the door stays where it was seen.
-    closed = _map()
+    closed = doorway_map()
     rows = slice(round((2 - 0.075) / 0.05), round((2 + 0.075) / 0.05))
     closed.data[rows, 60:80] = 100
     svc.map_grid_changed(map_id, OccupancyMap(closed.data, 0.05, (0.0, -2.0, 0.0)))

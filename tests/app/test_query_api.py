@@ -4,38 +4,28 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from app.client import ClientError, rest
-from tests.app.conftest import ROOT
-
-
-def _cli(db: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "app.cli", *args], cwd=ROOT, env={**os.environ, "SEMMAP_DATABASE_URL": db},
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+from tests.app.helpers import cli
 
 
 @pytest.fixture
 def paper_db(tmp_path: Path, fixtures: Path) -> str:
     db = f"sqlite:///{tmp_path / 'q.db'}"
     paper = fixtures / "paper-map1"
-    r = _cli(db, "map", "import", str(paper / "map.yaml"), "--landmarks", str(paper / "semantic_rectangles.yaml"),
-             "--name", "paper")  # fmt: skip
+    r = cli(db, "map", "import", str(paper / "map.yaml"), "--landmarks", str(paper / "semantic_rectangles.yaml"),
+            "--name", "paper")  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "6 landmarks imported" in r.stdout
     return db
 
 
 def test_cli_query_json(paper_db: str) -> None:
-    r = _cli(paper_db, "query", "nearest fire extinguisher", "--map", "paper", "--at", "0,0", "--json", "-")
+    r = cli(paper_db, "query", "nearest fire extinguisher", "--map", "paper", "--at", "0,0", "--json", "-")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["parse"]["intent"] == "nearest" and out["parse"]["class"] == "fire_extinguisher"
@@ -47,14 +37,14 @@ def test_cli_query_json(paper_db: str) -> None:
     assert out["travel_m"] >= out["straight_line_m"] - 0.5 * 0.05 * math.sqrt(2)
     assert out["path"]["points"][0] == pytest.approx([0.0, 0.0], abs=0.05)
     # A re-import replaces the grid and does not duplicate the landmarks.
-    r2 = _cli(paper_db, "query", "how many doors", "--map", "paper")
+    r2 = cli(paper_db, "query", "how many doors", "--map", "paper")
     assert r2.returncode == 0 and "2 doors" in r2.stdout
 
 
 def test_cli_query_errors(paper_db: str) -> None:
-    r = _cli(paper_db, "query", "nearest sofa", "--map", "paper", "--at", "0,0")
+    r = cli(paper_db, "query", "nearest sofa", "--map", "paper", "--at", "0,0")
     assert r.returncode == 2 and "known classes: door, rubbish_bin" in r.stderr
-    r = _cli(paper_db, "query", "nearest door", "--map", "nowhere", "--at", "0,0")
+    r = cli(paper_db, "query", "nearest door", "--map", "nowhere", "--at", "0,0")
     assert r.returncode == 2 and "no map 'nowhere' in " in r.stderr and "maps there: paper" in r.stderr
 
 

@@ -15,25 +15,14 @@ import numpy as np
 import pytest
 
 from engine.detect.onnx_detector import OnnxDetector, cpu_has_vnni, saturation_risk
-from engine.sim.render import Renderer
-from engine.sim.robot import RobotConfig, T_from_xyyaw, patrol
-from engine.sim.world import generate_world
+from tests.engine.helpers import validation_frames
 
 WEIGHTS = Path(__file__).parents[2] / "models" / "weights"
 
 
 @pytest.fixture(scope="module")
 def frames() -> list[np.ndarray]:
-    return _frames()
-
-
-def _frames(n: int = 40, step: int = 100) -> list[np.ndarray]:
-    world = generate_world(1034)
-    robot = RobotConfig(width=640, height=480)
-    _, poses = patrol(world, robot)
-    renderer, K, T_bc = Renderer(world), robot.intrinsics(), robot.T_base_camera()
-    picks = poses[:: step][:n]
-    return [renderer.render(K, T_from_xyyaw(*map(float, p)) @ T_bc, True).color for p in picks]
+    return validation_frames()
 
 
 def _matched(ref: OnnxDetector, other: OnnxDetector, frames: list[np.ndarray]) -> tuple[int, int]:

@@ -10,35 +10,13 @@ import pytest
 
 from engine import InputError, Registrar, RegistrarConfig, observation_from_points
 from engine.footprint import Footprint
-from engine.occupancy import OccupancyMap
 from engine.registration.doorways import DoorwayConfig, Doorways
-
-RES = 0.05
-
-
-def _map() -> OccupancyMap:
-    """8 m x 4 m, origin (0, -2). A wall on y = 0 (0.15 m thick) from x = 0 to 8 with an open 1 m doorway at
-    x 3.0-4.0, and a closed one at x 6.0-7.0 (its leaf fills the opening). A row of bins stands 0.5 m in front
-    of the wall with a 1 m gap between two of them (x 0.6-1.0 and 2.0-2.4)."""
-    data = np.zeros((80, 160), np.int8)
-
-    def fill(x0: float, x1: float, y0: float, y1: float) -> None:
-        c0, c1 = round(x0 / RES), round(x1 / RES)
-        r0, r1 = round((y0 + 2) / RES), round((y1 + 2) / RES)
-        data[r0:r1, c0:c1] = 100
-
-    fill(0.0, 3.0, -0.075, 0.075)
-    fill(4.0, 6.0, -0.075, 0.075)
-    fill(7.0, 8.0, -0.075, 0.075)
-    fill(6.0, 7.0, -0.03, 0.03)  # the closed door's leaf: the wall's core, a recess in both faces
-    fill(0.6, 1.0, 0.45, 0.85)
-    fill(2.0, 2.4, 0.45, 0.85)
-    return OccupancyMap(data, RES, (0.0, -2.0, 0.0))
+from tests.engine.helpers import door_jamb, doorway_map
 
 
 @pytest.fixture(scope="module")
 def doorways() -> Doorways:
-    return Doorways(_map())
+    return Doorways(doorway_map())
 
 
 def _near(fp: Footprint | None, x: float, y: float, tol: float = 0.08) -> bool:
@@ -58,9 +36,10 @@ def test_a_jamb_a_swung_leaf_and_a_frame_with_wall_all_go_to_the_doorway(doorway
 
 def test_no_doorway_at_a_closed_door_a_plain_wall_or_a_gap_between_bins(doorways: Doorways) -> None:
     assert doorways.doorway(Footprint(6.5, 0.0, 1.0, 0.1, 0.0)) is None  # the closed door itself
-    assert _map().data[38:42, 130].tolist() == [0, 100, 100, 0]  # (its leaf is thinner than the wall)
+    assert doorway_map().data[38:42, 130].tolist() == [0, 100, 100, 0]  # (its leaf is thinner than the wall)
     # with lines along the wall's faces allowed, its recess would pass for a doorway
-    assert _near(Doorways(_map(), DoorwayConfig(wall_fraction=0.5)).doorway(Footprint(6.5, 0.0, 1.0, 0.1, 0.0)), 6.5, 0)
+    faces = Doorways(doorway_map(), DoorwayConfig(wall_fraction=0.5))
+    assert _near(faces.doorway(Footprint(6.5, 0.0, 1.0, 0.1, 0.0)), 6.5, 0)
     assert doorways.doorway(Footprint(5.0, 0.0, 0.3, 0.15, 0.0)) is None  # wall, the doorways > 0.9 m away
     # 0.5 m in front of the wall, between two bins 1 m apart: the wall line is the more occupied one
     assert doorways.doorway(Footprint(1.5, 0.65, 0.3, 0.2, 0.0)) is None
@@ -71,7 +50,7 @@ def test_no_doorway_at_a_closed_door_a_plain_wall_or_a_gap_between_bins(doorways
 def test_a_doorway_further_than_the_limit_is_another_door(doorways: Doorways) -> None:
     fp = Footprint(2.3, 0.0, 0.2, 0.15, 0.0)  # wall, 1.2 m from the doorway's centre
     assert doorways.doorway(fp) is None
-    assert _near(Doorways(_map(), DoorwayConfig(max_shift_m=1.3, touch_m=0.8)).doorway(fp), 3.5, 0.0)
+    assert _near(Doorways(doorway_map(), DoorwayConfig(max_shift_m=1.3, touch_m=0.8)).doorway(fp), 3.5, 0.0)
 
 
 def test_bad_config_is_refused() -> None:
@@ -79,13 +58,6 @@ def test_bad_config_is_refused() -> None:
         DoorwayConfig(min_width_m=2.5, max_width_m=2.0)
     with pytest.raises(InputError):
         DoorwayConfig(flank_fraction=0.0)
-
-
-def _jamb(x: float, stamp: int):  # type: ignore[no-untyped-def]
-    """A door jamb on the wall y = 0: 0.1 m along it, through its depth, 2 m high."""
-    rng = np.random.default_rng(stamp)
-    pts = np.column_stack([rng.uniform(-0.05, 0.05, 300) + x, rng.uniform(-0.09, 0.09, 300), rng.uniform(0, 2, 300)])
-    return observation_from_points("door", pts, stamp)
 
 
 def test_the_registrar_places_doors_at_the_doorway_and_joins_its_two_jambs(doorways: Doorways) -> None:
@@ -96,13 +68,13 @@ def test_the_registrar_places_doors_at_the_doorway_and_joins_its_two_jambs(doorw
     placed = Registrar(cfg, doorways)
     created = []
     for k in range(6):
-        plain.step(k, [_jamb(2.95, k)])
-        waiting.step(k, [_jamb(2.95, k)])
-        created += [e for e in placed.step(k, [_jamb(2.95, k)]) if e.kind.value == "created"]
+        plain.step(k, [door_jamb(2.95, k)])
+        waiting.step(k, [door_jamb(2.95, k)])
+        created += [e for e in placed.step(k, [door_jamb(2.95, k)]) if e.kind.value == "created"]
     for k in range(6, 12):
-        plain.step(k, [_jamb(4.05, k)])
-        waiting.step(k, [_jamb(4.05, k)])
-        placed.step(k, [_jamb(4.05, k)])
+        plain.step(k, [door_jamb(4.05, k)])
+        waiting.step(k, [door_jamb(4.05, k)])
+        placed.step(k, [door_jamb(4.05, k)])
     assert np.allclose(sorted(lm.footprint.cx for lm in plain.landmarks()), [2.95, 4.05], atol=0.03)
     assert waiting.landmarks() == []
     (door,) = placed.landmarks()
@@ -129,11 +101,11 @@ def test_a_deleted_false_door_does_not_suppress_the_real_one_at_its_doorway(door
     cfg = RegistrarConfig().with_policy("door", gate_m=0.3)
     reg = Registrar(cfg, doorways)
     for k in range(6):
-        reg.step(k, [_jamb(2.95, k)])
+        reg.step(k, [door_jamb(2.95, k)])
     (first,) = reg.landmarks()
     reg.delete(first.id)  # the operator calls it a false door
     for k in range(6, 12):  # the east jamb, 1.1 m away: placed at the same doorway, but another track's points
-        reg.step(k, [_jamb(4.05, k)])
+        reg.step(k, [door_jamb(4.05, k)])
     (door,) = reg.landmarks()
     assert door.id != first.id and _near(door.footprint, 3.5, 0.0)
 
@@ -141,7 +113,7 @@ def test_a_deleted_false_door_does_not_suppress_the_real_one_at_its_doorway(door
 def test_placement_follows_the_operators_label(doorways: Doorways) -> None:
     reg = Registrar(RegistrarConfig().with_policy("door", gate_m=0.3), doorways)
     for k in range(6):
-        jamb = _jamb(2.95, k)
+        jamb = door_jamb(2.95, k)
         reg.step(k, [observation_from_points("fire_hydrant", jamb.points_map, k)])
     assert not _near(reg.landmarks()[0].footprint, 3.5, 0.0)
     reg.relabel(1, "door")
@@ -176,13 +148,13 @@ def test_a_door_at_no_doorway_beside_a_placed_door_is_its_leaf(doorways: Doorway
 
     for k in range(6):  # the door: its west jamb, placed at the doorway
         for reg in (off, leaf_last, far):
-            feed(reg, k, [_jamb(2.95, k)])
+            feed(reg, k, [door_jamb(2.95, k)])
         feed(leaf_first, k, [_panel(1.7, 2.6, k)])
     for k in range(6, 12):
         for reg in (off, leaf_last):
-            feed(reg, k, [_jamb(2.95, k), _panel(1.7, 2.6, k)])
-        feed(far, k, [_jamb(2.95, k), _panel(0.6, 1.5, k)])
-        feed(leaf_first, k, [_jamb(2.95, k)])
+            feed(reg, k, [door_jamb(2.95, k), _panel(1.7, 2.6, k)])
+        feed(far, k, [door_jamb(2.95, k), _panel(0.6, 1.5, k)])
+        feed(leaf_first, k, [door_jamb(2.95, k)])
     assert len(off.landmarks()) == 2 and retired[id(off)] == []
     for reg in (leaf_last, leaf_first):
         (door,) = reg.landmarks()

@@ -18,7 +18,7 @@ from engine.io import load_paper_rectangles
 from engine.occupancy.mapio import OccupancyMap
 from engine.query import DEFAULT_STANDOFFS, PlannerConfig, QueryEngine, StartError, goal_candidates
 from engine.registration import Landmark
-from tests.engine.test_query_routes import reference_distances, reference_traversable
+from tests.engine.helpers import reference_distances, reference_traversable
 
 RADIUS_M = 0.25
 

@@ -1,63 +1,25 @@
 """Nearest by route, checked against an independent shortest-path search over the true grid.
 
-The reference here shares no code with engine.query's planner: its own inflation (a disc dilation of
-occupied and unknown cells), its own 8-connected Dijkstra (heapq, no corner cutting), its own distances.
+The reference (tests/engine/helpers.py) shares no code with engine.query's planner: its own inflation (a disc
+dilation of occupied and unknown cells), its own 8-connected Dijkstra (heapq, no corner cutting), its own distances.
 """
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from numpy.typing import NDArray
-from scipy import ndimage
 
 from engine.footprint import Footprint
 from engine.occupancy.mapio import OccupancyMap
 from engine.query import DEFAULT_STANDOFFS, PlannerConfig, QueryEngine, goal_candidates
 from engine.sim.world import generate_world
+from tests.engine.helpers import reference_distances, reference_traversable
 
 RADIUS_M = 0.25
 RES = 0.1
-
-
-def reference_traversable(grid: OccupancyMap, radius: float) -> NDArray[np.bool_]:
-    d = grid.data.astype(int)
-    free = (d >= 0) & (d <= round(grid.free_thresh * 100))
-    lethal = ~free & ~((d > round(grid.free_thresh * 100)) & (d < round(grid.occupied_thresh * 100)))
-    lethal |= d < 0
-    r = math.ceil(radius / grid.resolution)
-    dr, dc = np.mgrid[-r : r + 1, -r : r + 1]
-    disc = np.hypot(dr, dc) * grid.resolution <= radius
-    return free & ~ndimage.binary_dilation(lethal, structure=disc)
-
-
-def reference_distances(trav: NDArray[np.bool_], start: tuple[int, int], res: float) -> NDArray[np.float64]:
-    """Plain Dijkstra from cell ``start`` (col, row): metres to every cell, inf where unreachable."""
-    H, W = trav.shape
-    dist = np.full((H, W), np.inf)
-    c0, r0 = start
-    dist[r0, c0] = 0.0
-    heap = [(0.0, r0, c0)]
-    steps = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
-    while heap:
-        d, r, c = heapq.heappop(heap)
-        if d > dist[r, c]:
-            continue
-        for dr, dc in steps:
-            rr, cc = r + dr, c + dc
-            if not (0 <= rr < H and 0 <= cc < W) or not trav[rr, cc]:
-                continue
-            if dr and dc and not (trav[r + dr, c] and trav[r, c + dc]):
-                continue
-            nd = d + res * (math.sqrt(2) if dr and dc else 1.0)
-            if nd < dist[rr, cc]:
-                dist[rr, cc] = nd
-                heapq.heappush(heap, (nd, rr, cc))
-    return dist
 
 
 @dataclass(frozen=True)

@@ -104,9 +104,9 @@ def test_merge_of_nothing_is_empty_and_wrong_tile_masks_are_refused() -> None:
 
 @pytest.fixture(scope="module")
 def frames() -> list[np.ndarray]:
-    from tests.engine.test_detector_int8 import _frames
+    from tests.engine.helpers import validation_frames
 
-    return _frames(n=6, step=300)
+    return validation_frames(n=6, step=300)
 
 
 def test_the_shipped_model_run_sliced_finds_more_and_keeps_frame_masks(frames: list[np.ndarray]) -> None:

@@ -12,11 +12,8 @@ from rosbags.highlevel import AnyReader
 from app.ros import frame_messages, typestore
 from app.ros._bag import RosBag
 from app.ros.bridge import BridgeCore, navigate_goal_fields
-from tests.ros.bags import CAMERA_INFO, COLOR_COMPRESSED, DEPTH_COMPRESSED, DETECTIONS, BagSpec, write_sequence_bag
-from tests.ros.test_replay import engine_direct, map_messages
-
-TOPICS = {"/tf": "tf", "/tf_static": "tf_static", CAMERA_INFO: "camera_info", DEPTH_COMPRESSED: "depth",
-          COLOR_COMPRESSED: "color", DETECTIONS: "detections"}  # fmt: skip
+from tests.ros.bags import BagSpec, write_sequence_bag
+from tests.ros.helpers import TOPICS, engine_direct, map_messages
 
 
 def test_bridge_core_frames_map_to_the_engine_direct_landmarks(ros_sequence: Path, tmp_path: Path) -> None:

@@ -34,7 +34,7 @@ from app.ros.bridge import goal_pose_fields, query_answer
 from app.ros.dds import GOAL_TOPIC, loopback_config, qos, to_idl
 from app.simrobot import ensure_map, recorded_source
 from tests.ros.bags import BagSpec, write_sequence_bag
-from tests.ros.test_online import ROOT, _same, _serve
+from tests.ros.helpers import ROOT, same_landmarks, serve
 
 TIMEOUT = 180.0
 """Every wait below is for a condition; this is how long before it counts as never (a loaded machine is slow)."""
@@ -42,7 +42,7 @@ TIMEOUT = 180.0
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[str]:
-    yield from _serve(tmp_path)
+    yield from serve(tmp_path)
 
 
 @pytest.fixture
@@ -181,7 +181,7 @@ def test_a_bag_played_over_dds_maps_through_the_bridge_as_the_offline_replay(
     assert (s["depth_images"], s["frames_posed"], s["sent"], s["accepted"]) == (60, 60, 60, 60), s
     assert (s["dropped_on_robot"], s["dropped_by_server"], s["waiting_for_camera"], s["unusable_messages"]) == (0,) * 4
     online = rest(server, "GET", "/api/v1/maps/dds/landmarks")
-    _same(online, offline)
+    same_landmarks(online, offline)
 
     # What the subscriber got last: the final landmarks as the export functions make them, and the query's goal.
     answer = goal_pose_fields(query_answer(server, "dds", "nearest bin", "ros2-bridge", None))

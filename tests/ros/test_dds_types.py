@@ -24,7 +24,7 @@ from app.ros._types import to_ros
 from app.ros.bridge import BridgeCore
 from app.ros.dds import to_idl
 from tests.ros.bags import BagSpec, write_sequence_bag
-from tests.ros.test_bridge_core import TOPICS
+from tests.ros.helpers import TOPICS
 
 RECORDS = [
     {"id": 3, "class_name": "bin", "footprint": {"cx": 1.0, "cy": -2.0, "length": 0.5, "width": 0.4, "yaw": 0.3},

@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import socket
 import subprocess
 import sys
 import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -21,56 +17,19 @@ from app.ros import RosBag, landmark_record, replay_offline, replay_online
 from app.simrobot import ensure_map, recorded_source
 from engine.occupancy import OccupancyMap
 from tests.ros.bags import BagSpec, write_sequence_bag
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.ros.helpers import ROOT, same_landmarks, serve
 
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[str]:
     """``semmap serve`` on loopback with a fresh SQLite database (as tests/app's server_factory starts it)."""
-    yield from _serve(tmp_path)
+    yield from serve(tmp_path)
 
 
 @pytest.fixture
 def model_server(tmp_path: Path) -> Iterator[str]:
     """The same, running the shipped detector on the colour it is sent."""
-    yield from _serve(tmp_path, SEMMAP_DETECTOR="model")
-
-
-def _serve(tmp_path: Path, **extra: str) -> Iterator[str]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    env = {
-        **os.environ, "SEMMAP_DATABASE_URL": f"sqlite:///{tmp_path / 'semmap.db'}", "SEMMAP_VIEWER": "0", **extra
-    }
-    log = (tmp_path / "server.log").open("ab")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError((tmp_path / "server.log").read_text()[-3000:])
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/health", timeout=1) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                time.sleep(0.1)
-        yield f"ws://127.0.0.1:{port}"
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+    yield from serve(tmp_path, SEMMAP_DETECTOR="model")
 
 
 def test_online_replay_gives_the_offline_landmarks(ros_sequence: Path, tmp_path: Path, server: str) -> None:
@@ -82,7 +41,7 @@ def test_online_replay_gives_the_offline_landmarks(ros_sequence: Path, tmp_path:
         summary, online = replay_online(bag, server, "ros-bag", rate=None, window=4)
     assert summary.frames_used == 60
     assert (summary.extra["sent"], summary.extra["accepted"], summary.extra["dropped_by_server"]) == (60, 60, 0)
-    _same(online, offline)
+    same_landmarks(online, offline)
     # The server holds the offline replay's occupancy grid for the map, cell for cell.
     assert summary.extra["occupancy_grid"].startswith("stored")
     assert rest(server, "GET", "/api/v1/maps/ros-bag")["has_grid"] is True
@@ -121,7 +80,7 @@ def test_raw_colour_reaches_the_servers_detector_as_the_offline_replay_sees_it(
         summary, online = replay_online(bag, model_server, "raw", rate=None, window=4, color_format=color_format)
     assert summary.extra["accepted"] == 60
     if color_format == "png":
-        _same(online, offline)
+        same_landmarks(online, offline)
     else:
         keys = ("class_name", "n_observations", "z_min", "z_max")
         pairs = zip(sorted(online, key=lambda r: r["engine_id"]), offline, strict=False)
@@ -149,7 +108,7 @@ def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
     assert wall > 2.5  # --rate 1.0 (the default): 30 frames at the recorded 10 Hz take about 3 s
     assert "replay [" in r.stderr and "ETA" in r.stderr  # the progress bar
     online = rest(server, "GET", "/api/v1/maps/floor-2/landmarks")
-    _same(online, offline)
+    same_landmarks(online, offline)
     assert s["occupancy_grid"] == "kept the map's own grid"  # an imported map's grid is never replaced
     r = subprocess.run(
         [*run, "export", "ros", "--url", server, "--map", "floor-2", "--out", str(tmp_path / "exp")],
@@ -161,12 +120,3 @@ def test_cli_replay_online_at_the_recorded_rate_then_export_from_the_service(
     assert grid.counts() == src.world.occupancy().counts()
     dets = json.loads((tmp_path / "exp" / "detections3d.json").read_text())["message"]["detections"]
     assert sorted(d["results"][0]["hypothesis"]["class_id"] for d in dets) == sorted(r["class_name"] for r in offline)
-
-
-def _same(online: list[dict[str, Any]], offline: list[dict[str, Any]]) -> None:
-    assert len(online) == len(offline) >= 1
-    keys = ("class_name", "n_observations", "z_min", "z_max")
-    for a, b in zip(sorted(online, key=lambda r: r["engine_id"]), offline, strict=True):
-        assert a["engine_id"] == b["id"]
-        assert {k: a[k] for k in keys} == pytest.approx({k: b[k] for k in keys}, abs=1e-9)
-        assert a["footprint"] == pytest.approx(b["footprint"], abs=1e-9)

@@ -9,38 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.protocol import decode_frame, pack, parse_hello, parse_tf_edges, unpack
 from app.ros import RosBag, replay_offline
-from engine.pipeline import map_frame
-from engine.registration import Registrar
-from engine.tf import TransformBuffer
-from tests.ros.bags import BagSpec, sequence_messages, write_sequence_bag
-
-
-def engine_direct(sequence: Path, first: int = 0) -> Registrar:
-    """The sequence mapped in-process from its protocol messages (the service's decode path, TF
-    looked up at each image stamp) from frame ``first`` on: the reference every replay must reproduce."""
-    _, hello_msg, frames = sequence_messages(sequence)
-    return map_messages(hello_msg, frames, first)
-
-
-def map_messages(hello_msg: dict[str, Any], frames: list[dict[str, Any]], first: int = 0) -> Registrar:
-    """``hello`` + ``frame`` messages through the service's decode path into a fresh registrar."""
-    hello = parse_hello(unpack(pack(hello_msg)))
-    tf = TransformBuffer(cache_ns=30_000_000_000)
-    tf.add(hello.base_frame, hello.camera_frame, 0, hello.T_base_camera, static=True)
-    reg = Registrar()
-    for k, raw in enumerate(frames):
-        msg = unpack(pack(raw))
-        for e in parse_tf_edges(msg.get("tf")):
-            tf.add(e.parent, e.child, e.stamp_ns, e.T)
-        if k < first:
-            continue
-        f = decode_frame(msg, hello)
-        assert f.detections is not None
-        T = tf.lookup(hello.fixed_frame, hello.camera_frame, f.stamp_ns)
-        map_frame(reg, f.detections, f.depth_m, hello.intrinsics, T, f.stamp_ns)
-    return reg
+from tests.ros.bags import BagSpec, write_sequence_bag
+from tests.ros.helpers import engine_direct
 
 
 @pytest.fixture(scope="module")

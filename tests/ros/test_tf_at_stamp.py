@@ -20,7 +20,7 @@ from engine.registration import Landmark, Registrar
 from engine.sim.sequence import replay
 from engine.transforms import F64
 from tests.ros.bags import DEPTH_RAW, BagSpec, write_sequence_bag
-from tests.ros.test_replay import engine_direct
+from tests.ros.helpers import engine_direct
 
 MS = 1_000_000
 SPEC = BagSpec(tf_offset_ns=5 * MS, image_delay_ns=80 * MS)
