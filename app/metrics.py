@@ -1,7 +1,7 @@
 """Prometheus metrics (served at ``/metrics``), one registry per service instance.
 
 Frame counts and the number of connected robots are not kept here: they are read, on each scrape, from
-the service that owns them (each robot's :class:`app.service.StreamStats`), so there is one count to trust.
+the service that owns them (each robot's :class:`app.robot_stream.StreamStats`), so there is one count to trust.
 """
 
 from __future__ import annotations

@@ -868,7 +868,7 @@ class Ack:
         events: Iterable[Mapping[str, Any]],
     ) -> Ack:
         """A mapped frame's ack: its ``detections``, the number of ``observations`` they gave, the reason of
-        each detection rejected, and its landmark ``events`` (as :func:`app.service.event_json` makes them)."""
+        each detection rejected, and its landmark ``events`` (as :func:`app.events.event_json` makes them)."""
         counts: dict[str, int] = {}
         for reason in rejections:
             counts[reason] = counts.get(reason, 0) + 1

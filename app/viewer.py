@@ -7,7 +7,7 @@ next free port when that one is taken, so the real port is read back and reporte
 
 What it draws comes from two places only, so it never reaches into the engines or creates one: the
 database (committed state: the maps, their grids, a map's landmarks when it is selected) and the
-service's event bus (:class:`app.service.EventBus`), which it listens to: ``landmark`` events (each
+service's event bus (:class:`app.events.EventBus`), which it listens to: ``landmark`` events (each
 committed change) keep the selected map's landmarks current, ``query`` events give the goal and path,
 and the in-process ``view`` event of each mapped frame gives the robot's pose, image and points and the
 map's tentative tracks.
@@ -71,7 +71,7 @@ class _Box:
 
     @classmethod
     def of_event(cls, e: Mapping[str, Any]) -> _Box:
-        """From a ``landmark`` event (:func:`app.service.event_json`)."""
+        """From a ``landmark`` event (:func:`app.events.event_json`)."""
         fp = e["footprint"]
         return cls(int(e["engine_id"]), e["class"], fp["cx"], fp["cy"], fp["length"], fp["width"], fp["yaw"],
                    e["z_min"], e["z_max"], e["id"])  # fmt: skip
@@ -232,7 +232,7 @@ class Viewer:
         self._dirty.set()
 
     def _on_view(self, event: Mapping[str, Any]) -> None:
-        """A mapped frame's ``view`` event (:meth:`app.service.RobotStream._publish_view`)."""
+        """A mapped frame's ``view`` event (:meth:`app.robot_stream.RobotStream._publish_view`)."""
         map_id = event["map_id"]
         view = _RobotView(map_id, event["T_map_camera"], thumbnail(event["color"]), event["intrinsics"])
         tentative = [_Box.of_track(t) for t in event["tentative"]]

@@ -31,7 +31,8 @@ from app.protocol import (
     seq_of,
     unpack,
 )
-from app.service import MapGone, RobotStream, Service
+from app.robot_stream import RobotStream
+from app.service import MapGone, Service
 from engine.errors import SemmapError
 
 log = logging.getLogger("semmap.stream")
