@@ -345,8 +345,8 @@ class Viewer:
             if self._shown.get(hash(key)) == sig:
                 continue
             h = max(lm.z_max - lm.z_min, 0.05)
+            self._remove(key + "/label")  # the label first: removing the box removes its label with it
             self._remove(key)
-            self._remove(key + "/label")
             self._handles[key] = scene.add_box(
                 key,
                 color=CLASS_COLORS[lm.class_name],
