@@ -87,7 +87,8 @@ def cut(color: NDArray[np.uint8], mask: NDArray[np.bool_], box: Sequence[float],
     NDArray[np.uint8], NDArray[np.bool_]
 ]:  # fmt: skip
     """The box (x0, y0, x1, y1 pixels, x1/y1 exclusive) grown by ``pad`` of its size on each side (to at
-    least ``MIN_CONTEXT`` pixels each way) and clipped to the image: copies of the colour and mask there."""
+    least ``MIN_CONTEXT`` pixels each way) and clipped to the image: copies of the colour and mask there, scaled
+    down to ``MAX_SIDE`` pixels on the longest side where larger."""
     h, w = color.shape[:2]
     x0, y0, x1, y1 = (float(v) for v in box)
     px, py = pad * max(x1 - x0, 1.0), pad * max(y1 - y0, 1.0)
@@ -97,7 +98,13 @@ def cut(color: NDArray[np.uint8], mask: NDArray[np.bool_], box: Sequence[float],
     c, d = min(w, int(np.ceil(x1 + px))), min(h, int(np.ceil(y1 + py)))
     if c <= a or d <= b:
         a, b, c, d = 0, 0, w, h
-    return color[b:d, a:c].copy(), mask[b:d, a:c].copy()
+    crop, m = color[b:d, a:c], mask[b:d, a:c]
+    s = MAX_SIDE / max(d - b, c - a)
+    if s < 1.0:  # scaled here, so a queued crop of a large object in a large image stays small
+        size = (max(1, round((c - a) * s)), max(1, round((d - b) * s)))
+        return (cv2.resize(crop, size, interpolation=cv2.INTER_AREA),
+                cv2.resize(m.view(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool))  # fmt: skip
+    return crop.copy(), m.copy()
 
 
 def render(bgr: NDArray[np.uint8], mask: NDArray[np.bool_], max_side: int = MAX_SIDE) -> NDArray[np.uint8]:

@@ -457,9 +457,12 @@ class RobotStream:
             else {"type": "pose", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose}
         )
         if evidence_ids:  # camera crops for the landmarks whose evidence they improve (encoded elsewhere)
-            self.service.evidence.offer(
-                frame.color, det, result.observations, sightings, evidence_ids, frame.stamp_ns, self.robot_id
-            )
+            try:
+                self.service.evidence.offer(
+                    frame.color, det, result.observations, sightings, evidence_ids, frame.stamp_ns, self.robot_id
+                )
+            except Exception:  # evidence is optional: the frame is mapped and stored, whatever happens here
+                log.exception("robot %s frame %d: camera crops not taken", self.robot_id, item.seq)
         return Ack.accepted(item.seq, det, len(result.observations), (r.reason for r in result.rejections), events)
 
     def _publish_view(

@@ -131,6 +131,9 @@ function renderTable() {
   $("#status [data-k=landmarks] b").textContent = state.landmarks.length;
 }
 
+// Text from the server (notes, actors, reasons) goes into HTML only escaped.
+const esc = (v) => String(v).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+
 async function select(id) {
   state.selected = id;
   renderTable(); draw();
@@ -144,8 +147,8 @@ async function select(id) {
     height: `${l.z_min.toFixed(2)} – ${l.z_max.toFixed(2)} m`, confidence: l.confidence.toFixed(3),
     observations: l.n_observations, "mean score": l.mean_score.toFixed(2), notes: l.notes || "–",
   };
-  $("#details-fields").innerHTML = Object.entries(fields).map(([k, v]) => `<dt>${k}</dt><dd data-field="${k}">${v}</dd>`).join("");
-  $("#history").innerHTML = l.history.map((h) => `<li>${h.at.slice(0, 19).replace("T", " ")} · ${h.kind} · ${h.actor}${h.detail && h.detail.reason ? " · " + h.detail.reason : ""}</li>`).join("");
+  $("#details-fields").innerHTML = Object.entries(fields).map(([k, v]) => `<dt>${k}</dt><dd data-field="${k}">${esc(v)}</dd>`).join("");
+  $("#history").innerHTML = l.history.map((h) => `<li>${esc(h.at.slice(0, 19).replace("T", " "))} · ${esc(h.kind)} · ${esc(h.actor)}${h.detail && h.detail.reason ? " · " + esc(h.detail.reason) : ""}</li>`).join("");
   const sel = $("#relabel");
   sel.innerHTML = state.classes.map((c) => `<option ${c.name === l.class_name ? "selected" : ""}>${c.name}</option>`).join("");
   await loadEvidence(id);
@@ -214,17 +217,27 @@ async function correct(kind) {
   } catch (e) { notify(e); alert(`correction failed: ${e.message}`); return false; }
 }
 
+let reviewBusy = false;  // one keyboard correction at a time: a held or doubled key must not act on the next one
 function onKey(ev) {
-  if (ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  if (ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat) return;
   const t = ev.target;
-  if (t === $("#relabel") && ev.key === "Enter") { ev.preventDefault(); correct("relabel").catch(notify); return; }
+  if (t === $("#relabel") && ev.key === "Enter") {
+    ev.preventDefault(); $("#relabel").blur(); correct("relabel").catch(notify); return;
+  }
   if (t && (t.tagName === "INPUT" || t.tagName === "SELECT" || t.tagName === "TEXTAREA")) return;
   const key = ev.key.toLowerCase();
   if (key === "n") { ev.preventDefault(); nextUnverified(); return; }
   if (!state.selected) return;
   const id = state.selected;
-  if (key === "v") { ev.preventDefault(); correct("verify").then((ok) => { if (ok && state.selected === id) nextUnverified(id); }); }
-  if (key === "d") { ev.preventDefault(); correct("delete").then((ok) => { if (ok) nextUnverified(id); }); }
+  if ((key === "v" || key === "d") && reviewBusy) { ev.preventDefault(); return; }
+  if (key === "v") {
+    ev.preventDefault(); reviewBusy = true;
+    correct("verify").then((ok) => { if (ok && state.selected === id) nextUnverified(id); }).finally(() => { reviewBusy = false; });
+  }
+  if (key === "d") {
+    ev.preventDefault(); reviewBusy = true;
+    correct("delete").then((ok) => { if (ok) nextUnverified(id); }).finally(() => { reviewBusy = false; });
+  }
   if (key === "r") { ev.preventDefault(); $("#relabel").focus(); }
 }
 

@@ -150,6 +150,17 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     row = page.locator(f"#landmarks tbody tr[data-id='{target['id']}']")
     assert new_class in (row.text_content() or "")
     assert rest(server.http, "GET", f"/api/v1/landmarks/{target['id']}")["class_name"] == new_class
+    # Notes are an operator's free text: shown as text, never run as HTML.
+    hostile = '<img src=x onerror="window.__injected = 1"><b>bold</b>'
+    rest(server.http, "PATCH", f"/api/v1/landmarks/{target['id']}", body={"notes": hostile})
+    page.reload()  # a fresh page, so the click below never meets the table being redrawn by the PATCH's event
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    page.locator(f"#landmarks tbody tr[data-id='{target['id']}']").click()
+    page.wait_for_function(
+        "(t) => document.querySelector('#details-fields [data-field=notes]').textContent === t", arg=hostile
+    )
+    assert page.locator("#details-fields [data-field=notes] img").count() == 0
+    assert page.evaluate("window.__injected === undefined")
     _no_js_errors(errors)
     page.close()
 

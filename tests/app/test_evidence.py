@@ -43,7 +43,8 @@ def test_crop_is_bounded_and_outlined() -> None:
     mask = np.zeros((960, 1280), bool)
     mask[100:900, 200:1100] = True
     bgr, m = cut(color, mask, (200, 100, 1100, 900))
-    assert bgr.shape[:2] == m.shape and bgr.shape[1] > 900  # the box and a margin
+    # the box and a margin (1260 x 960 px), scaled down when cut so a queued crop stays small
+    assert bgr.shape[:2] == m.shape == (round(960 * MAX_SIDE / 1260), MAX_SIDE)
     img = render(bgr, m)
     assert max(img.shape[:2]) == MAX_SIDE
     green = (img[:, :, 1] > 150) & (img[:, :, 2] < 100)
@@ -57,7 +58,7 @@ def test_crop_is_bounded_and_outlined() -> None:
     assert thin.shape[:2] == (MIN_CONTEXT, MIN_CONTEXT)
     # A box outside the image (bad detector output) gives the whole frame, never an empty picture.
     whole, _ = cut(color, mask, (5000, 5000, 6000, 6000))
-    assert whole.shape == color.shape
+    assert whole.shape == (MAX_SIDE * 3 // 4, MAX_SIDE, 3)  # the whole 4:3 frame, scaled
 
 
 # ------------------------------------------------------------------ the service
