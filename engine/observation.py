@@ -110,10 +110,14 @@ class Rejection:
     detail: str
 
 
-def _check_frame(depth_m: F32, intrinsics: CameraIntrinsics, T_map_camera: ArrayLike) -> F64:
+def _check_frame(
+    depth_m: F32, intrinsics: CameraIntrinsics, T_map_camera: ArrayLike, detections: Detections | None = None
+) -> F64:
     if not isinstance(depth_m, np.ndarray) or depth_m.dtype != np.float32:
         raise InputError(f"depth_m must be decoded float32 metres (see engine.depth.decode_depth), got {type(depth_m)}")
     check_depth_shape(depth_m, intrinsics)
+    if detections is not None and len(detections) and detections.masks.shape[1:] != depth_m.shape:
+        raise InputError(f"masks are {detections.masks.shape[1:]} but depth is {depth_m.shape}")
     return as_transform(T_map_camera, "T_map_camera")
 
 
@@ -355,9 +359,7 @@ def extract_observations(
     config: ObservationConfig = ObservationConfig(),
 ) -> tuple[list[Observation], list[Rejection]]:
     """Every detection of one frame -> observations, plus a counted reason for each rejected one."""
-    T = _check_frame(depth_m, intrinsics, T_map_camera)
-    if len(detections) and detections.masks.shape[1:] != depth_m.shape:
-        raise InputError(f"masks are {detections.masks.shape[1:]} but depth is {depth_m.shape}")
+    T = _check_frame(depth_m, intrinsics, T_map_camera, detections)
     observations: list[Observation] = []
     rejections: list[Rejection] = []
     for i in range(len(detections)):
@@ -432,9 +434,7 @@ def weak_detections(
 ) -> list[WeakDetection]:
     """Every detection of one frame as a :class:`WeakDetection` (those without a pixel with depth dropped: their
     extraction would reject them)."""
-    T = _check_frame(depth_m, intrinsics, T_map_camera)
-    if len(detections) and detections.masks.shape[1:] != depth_m.shape:
-        raise InputError(f"masks are {detections.masks.shape[1:]} but depth is {depth_m.shape}")
+    T = _check_frame(depth_m, intrinsics, T_map_camera, detections)
     H, W = depth_m.shape
     xn, yn = intrinsics.ray_maps()
     found: list[tuple[int, int, int, int, int, int, float, float]] = []  # i, step, grid corners, depth range
