@@ -27,7 +27,7 @@ import urllib.error
 import urllib.request
 import uuid
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -36,6 +36,7 @@ from websockets.asyncio.client import ClientConnection
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
 
 from app.protocol import (
+    CLOSE_REDIRECT,
     Ack,
     AckEvent,
     AckStatus,
@@ -86,6 +87,8 @@ class ClientStats:
     rejected: int = 0
     duplicate: int = 0
     reconnects: int = 0
+    redirects: int = 0
+    """hellos a replica answered with the map's owner (close 4307), followed"""
     events: list[AckEvent] = field(default_factory=list)
     """the landmark changes of the accepted frames' acks"""
     errors: list[ErrorMsg] = field(default_factory=list)
@@ -97,19 +100,36 @@ Outgoing = FrameMsg | Mapping[str, Any]
 """A message to send: a frame, or any message's map."""
 
 
+class _Redirect(Exception):
+    def __init__(self, url: str) -> None:
+        super().__init__(url)
+        self.url = url
+
+
+MAX_REDIRECTS = 4
+"""Redirects (close 4307) one connect follows before giving up: a map's owner changing hands meanwhile."""
+
+
 class RobotClient:
+    """A robot's connection. ``url`` is a server's address, or several replicas' (tried in turn when one cannot
+    be reached); a replica that does not own the robot's map sends the client to the one that does."""
+
     def __init__(
         self,
-        url: str,
+        url: str | Sequence[str],
         robot_id: str,
         hello: Hello | Mapping[str, Any],
         api_key: str | None = None,
         max_message_bytes: int = 64 * 1024 * 1024,
         on_ack: Callable[[Ack], None] | None = None,
     ) -> None:
-        base = ws_url(url).rstrip("/")
-        self.url = base if "/api/v1/robots/" in base else f"{base}/api/v1/robots/{robot_id}/stream"
         self.robot_id = robot_id
+        self.urls = [self._stream_url(u) for u in ([url] if isinstance(url, str) else url)]
+        if not self.urls:
+            raise ClientError("no server address given")
+        self._home = 0
+        self.url = self.urls[0]
+        """The address connected to (or tried next): one of ``urls``, or the owner a replica redirected to."""
         self.hello = hello
         self.api_key = api_key
         self.max_message_bytes = max_message_bytes
@@ -152,8 +172,29 @@ class RobotClient:
             hello["session_id"] = sid
         return hello
 
+    def _stream_url(self, url: str) -> str:
+        base = ws_url(url).rstrip("/")
+        return base if "/api/v1/robots/" in base else f"{base}/api/v1/robots/{self.robot_id}/stream"
+
+    def next_url(self) -> str:
+        """Move on to the next of ``urls`` (after a failed connect): with several replicas, another one."""
+        self._home = (self._home + 1) % len(self.urls)
+        self.url = self.urls[self._home]
+        return self.url
+
     async def connect(self) -> dict[str, Any]:
-        """Open the websocket, send hello, wait for welcome (raises ClientError on refusal)."""
+        """Open the websocket, send hello, wait for welcome (raises ClientError on refusal). A replica that
+        does not own the map closes with 4307 and the owner's URL: the hello goes there."""
+        for _ in range(MAX_REDIRECTS + 1):
+            try:
+                return await self._connect_once()
+            except _Redirect as r:
+                log.info("the map is served at %s: following", r.url)
+                self.stats.redirects += 1
+                self.url = self._stream_url(r.url)
+        raise ClientError(f"more than {MAX_REDIRECTS} redirects (close {CLOSE_REDIRECT}); last to {self.url}")
+
+    async def _connect_once(self) -> dict[str, Any]:
         headers = {"Authorization": f"Bearer {self.api_key}"} if self.api_key else None
         try:
             self.ws = await websockets.connect(
@@ -176,11 +217,15 @@ class RobotClient:
                 if isinstance(reply, Welcome):
                     self.session = reply
                     break
-                if isinstance(reply, ErrorMsg):
+                if isinstance(reply, ErrorMsg) and reply.code != "not_owner":  # not_owner: the close follows
                     raise ClientError(f"server refused hello: {reply.code}: {reply.message}")
         except ProtocolError as exc:
             raise ClientError(f"the server's answer to hello is not one: {exc}") from exc
         except ConnectionClosed as exc:
+            if exc.rcvd is not None and exc.rcvd.code == CLOSE_REDIRECT and exc.rcvd.reason:
+                with contextlib.suppress(Exception):
+                    await self.ws.close()
+                raise _Redirect(exc.rcvd.reason) from None
             why = f"{exc.rcvd.code} {exc.rcvd.reason}" if exc.rcvd else "no close frame"
             raise ClientError(f"server closed the connection: {why}") from exc
         except TimeoutError as exc:
@@ -385,6 +430,7 @@ async def reconnect(client: RobotClient, within_s: float, cause: BaseException) 
         except ClientError as exc:
             if time.monotonic() + delay > deadline:
                 raise ClientError(f"could not reconnect within {within_s:.0f} s: {exc}") from exc
+            client.next_url()  # with several replicas: try the next (one alone: the same again)
             await asyncio.sleep(delay)
             delay = min(delay * 2, 2.0)
 

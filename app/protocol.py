@@ -58,6 +58,21 @@ CLOSE_UNSUPPORTED = 1003
 CLOSE_TOO_BIG = 1009
 CLOSE_UNAUTHORIZED = 4401
 CLOSE_FORBIDDEN = 4403
+CLOSE_REDIRECT = 4307
+"""Several replicas: another server owns the map the hello names; the close reason is its URL
+(``http(s)://HOST:PORT``). The robot says hello there (:class:`app.client.RobotClient` follows it)."""
+CLOSE_MOVED = 4409
+"""Several replicas: this server lost the map's lease to another (it was paused or cut off past the lease).
+Frames not acked were not mapped: the robot reconnects (to any replica, which sends it to the owner) and
+sends them again."""
+
+
+@dataclass(frozen=True)
+class Close:
+    """Not a message: the server closes the robot's connection with ``code`` and ``reason``."""
+
+    code: int
+    reason: str
 
 
 class ProtocolError(SemmapError):

@@ -26,8 +26,10 @@ from sqlalchemy import case, update
 from sqlalchemy.orm import Session
 
 from app.db.models import SessionRow
+from app.leases import LeaseLost
 from app.protocol import (
     Ack,
+    Close,
     ErrorMsg,
     Frame,
     Hello,
@@ -167,7 +169,7 @@ class RobotStream:
         robot_id: str,
         hello: Hello,
         session: SessionRow,
-        send: Callable[[Reply], None],
+        send: Callable[[Reply | Close], None],
     ) -> None:
         self.service = service
         self.robot_id = robot_id
@@ -245,6 +247,14 @@ class RobotStream:
         self.add_tf(frame.tf, seq)
         self.submit(frame, t_recv)
         return None
+
+    def close_connection(self, close: Close) -> None:
+        """Close the robot's connection (the map moved to another replica): frames not yet mapped are passed
+        over unacked, for the robot to send again where it reconnects."""
+        with self._cond:
+            self._discard = True
+            self._cond.notify_all()
+        self._send(close)
 
     def refused(self, seq: int) -> None:
         """Count a frame refused on receipt (before it was queued)."""
@@ -335,6 +345,8 @@ class RobotStream:
                 continue  # left unhandled: the robot resends it after reconnecting
             try:
                 ack = self._process(prepared)
+            except _Abandoned:
+                continue  # not mapped and not acked: the robot sends it again where it reconnects
             except Exception as exc:  # never let one frame kill the robot's worker
                 log.exception("robot %s frame %d: unexpected error", self.robot_id, item.seq)
                 ack = self._reject(item, "internal_error", f"the server failed on this frame: {exc!r}")
@@ -426,6 +438,10 @@ class RobotStream:
                         detections=len(det),
                         created=sum(e["kind"] == "created" for e in events),
                     )
+            except LeaseLost:
+                log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
+                self.service.lease_lost(self.map_id)
+                raise _Abandoned() from None
             except Exception as exc:
                 log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
                 self.map.reload()
@@ -465,9 +481,7 @@ class RobotStream:
                 log.exception("robot %s frame %d: camera crops not taken", self.robot_id, item.seq)
         return Ack.accepted(item.seq, det, len(result.observations), (r.reason for r in result.rejections), events)
 
-    def _publish_view(
-        self, frame: Frame, T: np.ndarray, points: list[np.ndarray], tentative: list[Landmark]
-    ) -> None:
+    def _publish_view(self, frame: Frame, T: np.ndarray, points: list[np.ndarray], tentative: list[Landmark]) -> None:
         """The in-process ``view`` event of a mapped frame (for the 3D view): ``robot_id``, ``map_id``,
         ``T_map_camera`` (4x4 float64, metres), ``intrinsics``, ``color`` ((H, W, 3) uint8 BGR or None),
         ``points`` (the observations' (N, 3) float32 points, map frame) and ``tentative`` (the map's

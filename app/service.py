@@ -22,8 +22,10 @@ from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.events import EventBus, event_json
 from app.evidence import Evidence
+from app.leases import Lease, Leases, MapMissing, SqliteLock
 from app.metrics import Metrics
-from app.protocol import Hello, Limits, Reply, Welcome
+from app.protocol import CLOSE_MOVED, Close, Hello, Limits, Reply, Welcome
+from app.relay import PgRelay
 from app.robot_stream import RobotStream, _EndedStream
 from app.settings import Settings
 from engine.occupancy import OccupancyMap
@@ -44,9 +46,10 @@ class MapGone(LookupError):
 class MapWorker:
     """One map's registrar, loaded from the database, and the lock that serialises it."""
 
-    def __init__(self, service: Service, map_id: int) -> None:
+    def __init__(self, service: Service, map_id: int, lease: Lease) -> None:
         self.service = service
         self.map_id = map_id
+        self.lease = lease
         self.lock = threading.RLock()
         self._load()
         log.info("map %d: engine loaded %d stored landmarks", map_id, len(self.db_ids))
@@ -96,7 +99,9 @@ class MapWorker:
         actor: str = "engine",
     ) -> list[dict[str, Any]]:
         """Persist events (caller holds the lock and commits; on a failed commit it calls :meth:`reload`);
-        returns them as JSON with database ids."""
+        returns them as JSON with database ids. Raises LeaseLost, writing nothing, when another replica
+        has taken the map over."""
+        self.service.leases.fence(db, self.map_id)
         rows = persist_events(db, self.map_id, session_id, self._writes(events), actor)
         db.flush()
         for engine_id, row in rows.items():
@@ -107,6 +112,7 @@ class MapWorker:
     def flush_all(self) -> None:
         """Save every landmark's current fused points (at shutdown)."""
         with self.lock, self.service.sessions.begin() as db:
+            self.service.leases.fence(db, self.map_id)
             lms = self.registrar.landmarks(include_retired=True)
             writes = [
                 EventWrite("updated", lm, "flush", lm.last_seen_ns, self.registrar.landmark_record(lm.id)) for lm in lms
@@ -138,6 +144,8 @@ class Service:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.engine = make_engine(settings.database_url)
+        sqlite_file = settings.sqlite_path()
+        self._sqlite_lock = SqliteLock(sqlite_file) if sqlite_file is not None else None
         self.schema = prepare(self.engine, upgrade=True)
         self.sessions: sessionmaker[Session] = session_factory(self.engine)
         self.metrics = Metrics(self.frame_counts, lambda: len(self._streams))
@@ -153,6 +161,12 @@ class Service:
         self._ended: dict[str, _EndedStream] = {}
         self._streams_lock = threading.Lock()
         self.started_at = time.time()
+        self.leases = Leases(self.engine, settings.public_url(), settings.lease_s, self._lease_lost)
+        self.relay: PgRelay | None = None
+        if self.engine.dialect.name == "postgresql":  # events of robots on other replicas (app.relay)
+            self.relay = PgRelay(self.engine, self.bus, self.leases.replica_id)
+            if not self.relay.wait_listening(10.0):
+                log.warning("not yet listening for other replicas' events (still trying)")
         self.keys = Keys(self.sessions, settings.host, settings.allow_dev_mode)
         self.limits = Limits(
             settings.max_detections, settings.max_mask_megapixels, settings.max_camera_width, settings.max_camera_height
@@ -163,11 +177,41 @@ class Service:
         self.queries = MapQueries()
 
     def map_worker(self, map_id: int) -> MapWorker:
+        """The map's engine, loaded here once this replica holds the map's lease (taken now if free).
+        Raises NotOwner (another live replica owns it) or MapGone (no such map)."""
         with self._maps_lock:
             worker = self._maps.get(map_id)
             if worker is None:
-                worker = self._maps[map_id] = MapWorker(self, map_id)
+                try:
+                    lease = self.leases.acquire(map_id)
+                except MapMissing:
+                    raise MapGone(map_id) from None
+                try:
+                    worker = self._maps[map_id] = MapWorker(self, map_id, lease)
+                except Exception:
+                    self.leases.release(map_id)
+                    raise
             return worker
+
+    def _lease_lost(self, map_id: int) -> None:
+        """Another replica took the map over: forget its engine here and send its robots away (4409)."""
+        with self._maps_lock:
+            worker = self._maps.get(map_id)
+            if worker is None:
+                return
+            del self._maps[map_id]
+        self.leases.drop(map_id)
+        with self._streams_lock:
+            moved = [s for s in self._streams.values() if s.map_id == map_id]
+        log.warning(
+            "map %d: lease lost; closing %d robot connection(s) so they reconnect to its owner", map_id, len(moved)
+        )
+        for stream in moved:
+            stream.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
+
+    def lease_lost(self, map_id: int) -> None:
+        """A write found the map's lease gone (:class:`app.leases.LeaseLost`)."""
+        self._lease_lost(map_id)
 
     def doorways(self, grid: OccupancyMap | None) -> Doorways | None:
         """Door placement on a map's grid (None without a grid, or with ``registrar_doorways`` off)."""
@@ -184,6 +228,7 @@ class Service:
     def forget_map(self, map_id: int) -> None:
         with self._maps_lock:
             self._maps.pop(map_id, None)
+        self.leases.drop(map_id)
 
     def map_gate(self, map_id: int) -> threading.Lock:
         """The lock that makes a robot's hello on a map and the map's deletion exclusive: a hello either
@@ -207,16 +252,17 @@ class Service:
         return {rid: e.summary() for rid, e in ended.items()}
 
     def attach_stream(
-        self, robot_id: str, map_id: int, hello: Hello, send: Callable[[Reply], None]
+        self, robot_id: str, map_id: int, hello: Hello, send: Callable[[Reply | Close], None]
     ) -> tuple[RobotStream, Welcome]:
         """Open (or resume) the robot's session on the map and register its stream, under the map's gate;
         returns the stream and the welcome for the robot. A stream of this robot still registered (a
         reconnect that beat the old connection's timeout) is closed first: the new one wins. Raises
-        MapGone when the map was deleted meanwhile."""
+        MapGone when the map was deleted meanwhile, NotOwner when another replica owns the map."""
         old = self._streams.get(robot_id)
         if old is not None:
             old.close(True)
         with self.map_gate(map_id):
+            self.map_worker(map_id)  # the lease first: a robot of a map owned elsewhere opens no session here
             session, resumed = self.open_session(robot_id, map_id, hello)
             stream = RobotStream(self, robot_id, hello, session, send)
             with self._streams_lock:
@@ -254,6 +300,9 @@ class Service:
             busy = sorted(s.robot_id for s in list(self._streams.values()) if s.map_id == map_id)
             if busy:
                 return busy
+            owner = self.leases.owner_url(map_id)
+            if owner is not None:
+                return [f"(robots of the replica at {owner})"]
             with self.sessions.begin() as db:
                 row = db.get(MapRow, map_id)
                 if row is not None:
@@ -354,12 +403,16 @@ class Service:
                 w.flush_all()
             except Exception:
                 log.exception("map %d: could not save landmarks at shutdown", w.map_id)
+        if self.relay is not None:
+            self.relay.close()
+        self.leases.close()
         self.engine.dispose()
+        if self._sqlite_lock is not None:
+            self._sqlite_lock.close()
+            self._sqlite_lock = None
 
 
-def registrar_config(
-    settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None
-) -> RegistrarConfig | None:
+def registrar_config(settings: Settings, tuned: Mapping[str, tuple[int, int]] | None = None) -> RegistrarConfig | None:
     """The registrar settings SEMMAP_REGISTRAR_CONFIRM / SEMMAP_REGISTRAR_GATE_M ask for; without a rule, the
     server detector's ``tuned`` per-class rules (its model's semmap_confirm); None: the defaults."""
     if settings.registrar_confirm:
@@ -374,5 +427,10 @@ def load_detector(settings: Settings) -> ServerDetector | None:
     from app.detector import load
     from engine.detect.slicing import Slicing
 
-    return load(settings.detector, settings.detector_threads, settings.detector_conf, settings.detector_spin,
-                Slicing.parse(settings.detector_slices))
+    return load(
+        settings.detector,
+        settings.detector_threads,
+        settings.detector_conf,
+        settings.detector_spin,
+        Slicing.parse(settings.detector_slices),
+    )

@@ -113,6 +113,20 @@ class Settings(BaseSettings):
         "`semmap keys create` makes a key. A database that never held a key runs in development mode on loopback "
         "either way",
     )
+    advertise_url: str | None = Field(
+        default=None,
+        description="where robots and other replicas reach this server (http(s)://HOST:PORT): a replica that "
+        "does not own a map sends robots there, and forwards operator corrections there (default: "
+        "http://HOST:PORT from host and port, with this machine's name for 0.0.0.0)",
+    )
+    lease_s: float = Field(
+        default=10.0,
+        gt=0.5,
+        le=600,
+        description="PostgreSQL with several replicas: how long a map's lease outlives its owner's last "
+        "heartbeat (renewed every third of it); after a replica dies, another takes its maps over this long "
+        "after its last renewal at most",
+    )
     log_level: str = "info"
 
     @field_validator("registrar_confirm")
@@ -120,6 +134,17 @@ class Settings(BaseSettings):
     def _confirm_n_of_m(cls, v: str | None) -> str | None:
         if v is not None:
             parse_confirm_rule(v)  # ValueError: pydantic reports it against the field
+        return v
+
+    @field_validator("advertise_url")
+    @classmethod
+    def _advertise(cls, v: str | None) -> str | None:
+        if v is not None:
+            scheme, sep, rest = v.partition("://")
+            if scheme not in ("http", "https") or not sep or not rest.strip("/"):
+                raise ValueError(f"{v!r}: give http://HOST:PORT or https://HOST:PORT")
+            if len(v.encode()) > 120:  # it travels as a websocket close reason (at most 123 bytes)
+                raise ValueError("at most 120 bytes")
         return v
 
     @field_validator("detector_slices")
@@ -133,6 +158,16 @@ class Settings(BaseSettings):
     def viewer_bind_host(self) -> str:
         """Where viser's own port listens: ``viewer_host``, else loopback (the app serves it under /viewer/)."""
         return self.viewer_host or "127.0.0.1"
+
+    def public_url(self) -> str:
+        """``advertise_url``, else http://HOST:PORT (this machine's name for a wildcard host)."""
+        if self.advertise_url:
+            return self.advertise_url.rstrip("/")
+        import socket
+
+        host = socket.gethostname() if self.host in ("0.0.0.0", "::", "") else self.host
+        host = f"[{host}]" if ":" in host else host
+        return f"http://{host}:{self.port}"
 
     def sqlite_path(self) -> Path | None:
         prefix = "sqlite:///"

@@ -16,12 +16,15 @@ from fastapi.concurrency import run_in_threadpool
 
 from app.api.common import api_key_of
 from app.auth import Principal
+from app.leases import NotOwner
 from app.protocol import (
     CLOSE_FORBIDDEN,
+    CLOSE_REDIRECT,
     CLOSE_UNAUTHORIZED,
     CLOSE_UNSUPPORTED,
     ROBOT_MESSAGES,
     Ack,
+    Close,
     ErrorMsg,
     Hello,
     ProtocolError,
@@ -63,9 +66,9 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
         return
     assert p is not None
     loop = asyncio.get_running_loop()
-    outbox: asyncio.Queue[Reply | None] = asyncio.Queue()
+    outbox: asyncio.Queue[Reply | Close | None] = asyncio.Queue()
 
-    def send(msg: Reply) -> None:  # thread-safe
+    def send(msg: Reply | Close) -> None:  # thread-safe
         with contextlib.suppress(RuntimeError):
             loop.call_soon_threadsafe(outbox.put_nowait, msg)
 
@@ -73,6 +76,10 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
         while True:
             msg = await outbox.get()
             if msg is None:
+                return
+            if isinstance(msg, Close):
+                with contextlib.suppress(Exception):
+                    await ws.close(msg.code, msg.reason)
                 return
             if isinstance(msg, ErrorMsg):
                 svc.metrics.errors.labels(msg.code).inc()
@@ -110,7 +117,12 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
                 if kind == "hello":
                     if stream is not None:
                         raise ProtocolError("hello_again", "hello was already accepted on this connection")
-                    stream = await _hello(svc, ws, p, robot_id, msg, send)
+                    try:
+                        stream = await _hello(svc, ws, p, robot_id, msg, send)
+                    except NotOwner as exc:
+                        send(ErrorMsg("not_owner", f"{exc}: say hello there (close code {CLOSE_REDIRECT})"))
+                        close_code, close_reason = CLOSE_REDIRECT, exc.url
+                        break
                 elif stream is None:
                     # The error echoes the message's seq field as sent, whatever it holds.
                     raise ProtocolError("hello_required", f"send 'hello' before {kind!r}", msg.get("seq"))
@@ -148,7 +160,7 @@ async def robot_stream(ws: WebSocket, robot_id: str) -> None:
 
 
 async def _hello(
-    svc: Service, ws: WebSocket, p: Principal, robot_id: str, msg: dict[str, Any], send: Callable[[Reply], None]
+    svc: Service, ws: WebSocket, p: Principal, robot_id: str, msg: dict[str, Any], send: Callable[[Reply | Close], None]
 ) -> RobotStream:
     hello = Hello.from_json(msg, svc.limits)
     row = await run_in_threadpool(svc.map_by_name, hello.map_name)

@@ -217,3 +217,17 @@ class ServiceStateRow(Base):
     name: Mapped[str] = mapped_column(String(64), primary_key=True)
     value: Mapped[str] = mapped_column(Text, default="")
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+class MapLeaseRow(Base):
+    """Which replica owns a map's engine (PostgreSQL deployments with several servers; :mod:`app.leases`).
+    ``token`` grows by one at every change of owner: the owner checks it in every write, so a replica that
+    lost the lease can never write. ``expires_at`` is the database's clock (seconds since the epoch); the
+    owner moves it forward while it lives."""
+
+    __tablename__ = "map_leases"
+    map_id: Mapped[int] = mapped_column(ForeignKey("maps.id", ondelete="CASCADE"), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(64))
+    url: Mapped[str] = mapped_column(String(512))
+    token: Mapped[int] = mapped_column(BigInteger)
+    expires_at: Mapped[float] = mapped_column(Float)

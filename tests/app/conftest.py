@@ -50,6 +50,18 @@ def db_url(request: pytest.FixtureRequest, tmp_path: Path, pg_available: bool) -
         return
     if not pg_available:
         pytest.skip("SEMMAP_TEST_NO_POSTGRES=1")
+    yield from _pg_database()
+
+
+@pytest.fixture
+def pg_url(pg_available: bool) -> Iterator[str]:
+    """A fresh PostgreSQL database, dropped afterwards (tests of several servers on one database)."""
+    if not pg_available:
+        pytest.skip("SEMMAP_TEST_NO_POSTGRES=1")
+    yield from _pg_database()
+
+
+def _pg_database() -> Iterator[str]:
     from sqlalchemy import text
 
     name = f"semmap_test_{uuid.uuid4().hex[:12]}"

@@ -13,8 +13,7 @@ import math
 from collections.abc import Callable
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response
-from fastapi.concurrency import run_in_threadpool
+from fastapi import APIRouter, Query, Request, Response
 from sqlalchemy.orm import Session
 
 from app.api.common import (
@@ -41,6 +40,7 @@ from app.api.deps import (
     find_map,
     may_see_map,
 )
+from app.api.forward import owned
 from app.db import store
 from app.db.models import EvidenceRow, LandmarkRow
 from app.service import Service
@@ -262,7 +262,9 @@ def _map_and_state(svc: Service, landmark_id: int) -> tuple[int, str]:
     responses=error_responses(400, 404, 409),
     summary="Operator corrections: relabel, pin as verified, notes",
 )
-async def patch_landmark(landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, p: Operator) -> dict[str, Any]:
+async def patch_landmark(
+    landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, p: Operator, request: Request
+) -> dict[str, Any]:
     """The fields given are applied together, in one transaction: all of them or, on any failure, none."""
 
     def work() -> dict[str, Any]:
@@ -290,7 +292,8 @@ async def patch_landmark(landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, 
                 store.set_landmark_notes(find_landmark(db, landmark_id), body.notes, actor)
         return _detail(svc, landmark_id)
 
-    return await run_in_threadpool(work)
+    result: dict[str, Any] = await owned(request, work)
+    return result
 
 
 @router.delete(
@@ -299,15 +302,15 @@ async def patch_landmark(landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, 
     responses=error_responses(404),
     summary="Delete a false positive (the same object is not registered again)",
 )
-async def delete_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> Response:
+async def delete_landmark(landmark_id: Id, svc: ServiceDep, p: Operator, request: Request) -> Response:
     def work() -> None:
         map_id, state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
         if state != "deleted":
             _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: [reg.delete(eid)])
 
-    await run_in_threadpool(work)
-    return Response(status_code=204)
+    forwarded = await owned(request, work)
+    return forwarded if isinstance(forwarded, Response) else Response(status_code=204)
 
 
 @router.post(
@@ -316,7 +319,9 @@ async def delete_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> Resp
     responses=error_responses(400, 404),
     summary="Merge another landmark into this one (two registrations of one object)",
 )
-async def merge_landmarks(landmark_id: Id, body: MergeIn, svc: ServiceDep, p: Operator) -> dict[str, Any]:
+async def merge_landmarks(
+    landmark_id: Id, body: MergeIn, svc: ServiceDep, p: Operator, request: Request
+) -> dict[str, Any]:
     def work() -> dict[str, Any]:
         with svc.sessions() as db:
             a = find_landmark(db, landmark_id)
@@ -331,7 +336,8 @@ async def merge_landmarks(landmark_id: Id, body: MergeIn, svc: ServiceDep, p: Op
         _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other))
         return _detail(svc, landmark_id)
 
-    return await run_in_threadpool(work)
+    merged: dict[str, Any] = await owned(request, work)
+    return merged
 
 
 @router.post(
@@ -340,7 +346,7 @@ async def merge_landmarks(landmark_id: Id, body: MergeIn, svc: ServiceDep, p: Op
     responses=error_responses(400, 404),
     summary="Split a landmark that is two objects side by side (along its long side); returns the two new ones",
 )
-async def split_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> list[dict[str, Any]]:
+async def split_landmark(landmark_id: Id, svc: ServiceDep, p: Operator, request: Request) -> list[dict[str, Any]]:
     def work() -> list[dict[str, Any]]:
         map_id, _state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
@@ -349,4 +355,5 @@ async def split_landmark(landmark_id: Id, svc: ServiceDep, p: Operator) -> list[
         with svc.sessions() as db:
             return [store.landmark_json(find_landmark(db, i)) for i in ids]
 
-    return await run_in_threadpool(work)
+    parts: list[dict[str, Any]] = await owned(request, work)
+    return parts
