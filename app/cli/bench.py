@@ -1,5 +1,5 @@
-"""``semmap bench engine|ingest|query|sim``: benchmarks that print medians and ratios against a baseline run in the
-same process, and write a JSON report (``--json``)."""
+"""``semmap bench engine|ingest|query|sim|fleet``: benchmarks that print medians and ratios against a baseline run
+in the same invocation, and write a JSON report (``--json``)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from app.cli import args as types
 from app.cli.args import add_json
 from app.cli.output import write_json
 
@@ -34,6 +35,31 @@ def cmd_bench_engine(args: argparse.Namespace) -> int:
         f"all extracted (target <= {result['weak_target_ms']:.0f} ms)"
     )
     write_json(args.json, result)
+    return 0
+
+
+def cmd_bench_fleet(args: argparse.Namespace) -> int:
+    from app import bench_fleet
+
+    counts = list(args.replicas)
+    if counts[0] != 1:
+        counts = [1, *counts]  # the one-replica run is the baseline, measured in the same invocation
+    try:
+        report = bench_fleet.measure(
+            counts, args.robots, args.maps, args.frames, args.seed, args.postgres, args.window, args.rate
+        )
+    except Exception as exc:  # no PostgreSQL, a replica that would not start
+        raise SystemExit(f"semmap: error: bench fleet: {exc}") from exc
+    for r in report["runs"]:
+        lat = r["latency_ms"]
+        print(
+            f"{r['replicas']} replica(s), {r['robots']} robots on {r['maps']} map(s), {r['frames_per_robot']} frames "
+            f"each: {r['aggregate_fps']:.1f} frames/s aggregate (ratio to 1 replica {r['ratio_to_baseline']:.2f}); "
+            f"server latency p50 {lat['p50']:.1f} ms p95 {lat['p95']:.1f} ms p99 {lat['p99']:.1f} ms; "
+            f"dropped {r['dropped']}, rejected {r['rejected']}"
+        )
+    report["machine"] = {"cpus": os.cpu_count(), "load_1m": os.getloadavg()[0]}
+    write_json(args.json, report)
     return 0
 
 
@@ -167,6 +193,34 @@ def register(sub: Any) -> None:
     bq.add_argument("--seed", type=int, default=0)
     add_json(bq)
     bq.set_defaults(func=cmd_bench_query)
+
+    bf = bench_sub.add_parser(
+        "fleet",
+        help="replicas on one PostgreSQL database: frames/s, latency p50/p95/p99, drops (1 replica: baseline)",
+        description="Start real `semmap serve` replicas on loopback against a fresh PostgreSQL database per run and "
+        "stream recorded 640x480 frames (edge detections) from M robots to K maps, robot i through replica i mod N. "
+        "Each replica count in --replicas is one run; a one-replica run comes first as the baseline.",
+    )
+    bf.add_argument(
+        "--replicas",
+        type=types.robot_counts,
+        default=(1, 2),
+        metavar="N[,N...]",
+        help="replica counts, comma-separated (default 1,2)",
+    )
+    bf.add_argument("--robots", type=int, default=4, help="robots streaming at once (default 4)")
+    bf.add_argument("--maps", type=int, default=1, help="maps the robots are spread over (default 1)")
+    bf.add_argument("--frames", type=int, default=100, help="frames each robot streams (default 100)")
+    bf.add_argument("--rate", type=float, default=None, help="frames/s per robot (default: as fast as acks allow)")
+    bf.add_argument("--window", type=int, default=4, help="unacknowledged frames per robot (default 4)")
+    bf.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
+    bf.add_argument(
+        "--postgres",
+        default=os.environ.get("SEMMAP_BENCH_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"),
+        help="a PostgreSQL URL whose user may create databases (each run gets a fresh one, dropped after)",
+    )
+    add_json(bf)
+    bf.set_defaults(func=cmd_bench_fleet)
 
     bs = bench_sub.add_parser("sim", help="the simulator's frame rate at 640x480 with shading (render, robot frame)")
     bs.add_argument("--frames", type=int, default=60, help="views along the patrol (default 60)")
