@@ -71,6 +71,21 @@ def _start(db_url: str, log_dir: Path, k: int) -> tuple[subprocess.Popen[bytes],
             time.sleep(0.1)
 
 
+def _slow_writes(db_url: str, ms: float) -> None:
+    from sqlalchemy import create_engine, text
+
+    engine = create_engine(db_url)
+    with engine.begin() as c:
+        c.execute(
+            text(
+                "CREATE FUNCTION semmap_bench_latency() RETURNS trigger AS $$ BEGIN PERFORM pg_sleep("
+                f"{ms / 1000.0:.6f}); RETURN NEW; END $$ LANGUAGE plpgsql; CREATE TRIGGER semmap_bench_latency "
+                "BEFORE UPDATE ON mapping_sessions FOR EACH ROW EXECUTE FUNCTION semmap_bench_latency()"
+            )
+        )
+    engine.dispose()
+
+
 def run(
     replicas: int,
     robots: int,
@@ -81,8 +96,11 @@ def run(
     admin_url: str,
     window: int,
     rate_hz: float | None,
+    db_latency_ms: float = 0.0,
 ) -> dict[str, Any]:
-    """One fleet run on a fresh database: aggregate frames/s, latency percentiles, drops."""
+    """One fleet run on a fresh database: aggregate frames/s, latency percentiles, drops. ``db_latency_ms``
+    adds that long to each frame's write (a trigger sleeping in its transaction), as a database across a
+    network would."""
     from app.client import RobotClient, stream_frames
     from app.simrobot import ensure_map
 
@@ -95,6 +113,8 @@ def run(
                 proc, base = _start(db_url, Path(tmp), k)
                 procs.append(proc)
                 bases.append(base)
+            if db_latency_ms > 0:
+                _slow_writes(db_url, db_latency_ms)
             names = [f"bench-floor-{j}" for j in range(maps)]
             for name in names:
                 ensure_map(bases[0], src, name=name)
@@ -164,6 +184,7 @@ def measure(
     admin_url: str,
     window: int,
     rate_hz: float | None,
+    db_latency_ms: float = 0.0,
     progress: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     from app.protocol import pack
@@ -176,8 +197,8 @@ def measure(
     runs = []
     for n in replica_counts:
         progress(f"{n} replica(s), {robots} robots on {maps} map(s) ...")
-        runs.append(run(n, robots, maps, src, src.hello(), packed, admin_url, window, rate_hz))
+        runs.append(run(n, robots, maps, src, src.hello(), packed, admin_url, window, rate_hz, db_latency_ms))
     base = runs[0]["aggregate_fps"]
     for r in runs:
         r["ratio_to_baseline"] = r["aggregate_fps"] / base if base else None
-    return {"baseline_replicas": replica_counts[0], "runs": runs}
+    return {"baseline_replicas": replica_counts[0], "db_latency_ms": db_latency_ms, "runs": runs}

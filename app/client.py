@@ -276,8 +276,11 @@ class RobotClient:
         st = self.stats
         if seq in self._refused:
             self._refused.discard(seq)
-            if status is AckStatus.REJECTED:
-                return  # counted with its error
+            if status is AckStatus.REJECTED:  # counted with its error
+                if self.on_ack is not None:
+                    self.on_ack(ack)
+                self._acked.set()
+                return
         if status is AckStatus.ACCEPTED:
             st.accepted += 1
             st.events.extend(ack.events or [])
@@ -371,12 +374,13 @@ async def stream_frames(
     unacked: dict[int, Sendable] = {}  # sent, not yet acknowledged (for resend)
     done = 0
     while True:
+        resent = bool(retry)
         item = retry.popleft() if retry else next(source, None)
         if item is None:
             break
         seq = seq_of(item)
-        if seq <= client.last_seq:
-            continue
+        if seq <= client.last_seq and not resent:
+            continue  # mapped in an earlier connection of this session
         try:
             if window is not None:
                 await client.wait_window(window)
@@ -400,9 +404,10 @@ async def stream_frames(
             lost = {k: v for k, v in unacked.items() if k in client.in_flight}
             await reconnect(client, reconnect_s, exc)
             if resend:
-                # Frames the server had not handled when the connection went (this one included).
+                # Frames not acked when the connection went (this one included), sent again: those the server
+                # had mapped (up to the welcome's last_seq) are acked as duplicates, so each frame gets its ack.
                 lost[seq] = item
-                retry = deque(v for k, v in sorted(lost.items()) if k > client.last_seq)
+                retry = deque(v for _, v in sorted(lost.items()))
                 unacked.clear()
             continue
         done += 1

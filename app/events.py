@@ -30,6 +30,7 @@ class EventBus:
         self._subs: set[asyncio.Queue[dict[str, Any]]] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._listeners: list[Listener] = []
+        self._taps: list[Listener] = []
 
     def bind(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
@@ -53,6 +54,14 @@ class EventBus:
     def unlisten(self, listener: Listener) -> None:
         self._listeners = [x for x in self._listeners if x != listener]  # bound methods: equal, not identical
 
+    def tap(self, listener: Listener) -> None:
+        """Also call ``listener`` with every JSON event (not the in-process ones; it does not count as a
+        listener for :attr:`has_listeners`): how the events reach other replicas (:mod:`app.relay`)."""
+        self._taps = [*self._taps, listener]
+
+    def untap(self, listener: Listener) -> None:
+        self._taps = [x for x in self._taps if x != listener]
+
     @property
     def has_listeners(self) -> bool:
         """Whether an in-process listener is there (so the in-process events are worth making)."""
@@ -61,6 +70,11 @@ class EventBus:
     def publish(self, message: dict[str, Any]) -> None:
         """A JSON event, to the websockets and the listeners. Thread-safe."""
         self.publish_local(message)
+        for tap in self._taps:
+            try:
+                tap(message)
+            except Exception:
+                log.exception("event tap %r failed on a %r event", tap, message.get("type"))
         if self._loop is None or not self._subs:
             return
         with contextlib.suppress(RuntimeError):  # loop closed at shutdown

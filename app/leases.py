@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import Engine, text
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from app.db.core import DatabaseError
@@ -44,29 +44,32 @@ class NotOwner(LookupError):
         self.map_id, self.owner, self.url = map_id, owner, url
 
 
+@dataclass(frozen=True)
+class Lease:
+    """A lease this replica took: the map and the fencing token it took it with."""
+
+    map_id: int
+    token: int
+
+
 class LeaseLost(RuntimeError):
     """This replica's lease on a map was taken over (or the map deleted): it must not write the map."""
 
-    def __init__(self, map_id: int) -> None:
-        super().__init__(f"this server no longer owns map {map_id} (its lease was taken over or the map deleted)")
-        self.map_id = map_id
+    def __init__(self, lease: Lease) -> None:
+        super().__init__(f"this server no longer owns map {lease.map_id} (its lease was taken over or the map deleted)")
+        self.lease = lease
+        self.map_id = lease.map_id
 
 
 class MapMissing(LookupError):
     """The map of a lease to take is not in the database."""
 
 
-@dataclass(frozen=True)
-class Lease:
-    map_id: int
-    token: int
-
-
 class Leases:
     """This replica's map leases (``enabled`` on PostgreSQL only; otherwise every map is owned here)."""
 
     def __init__(
-        self, engine: Engine, url: str, ttl_s: float, on_lost: Callable[[int], None], replica_id: str | None = None
+        self, engine: Engine, url: str, ttl_s: float, on_lost: Callable[[Lease], None], replica_id: str | None = None
     ) -> None:
         self.engine = engine
         self.url = url
@@ -85,10 +88,17 @@ class Leases:
 
     # ------------------------------------------------------------------ taking and giving back
     def _sweep_own_url(self) -> None:
-        """Leases left by an earlier process at this replica's own address are free: that process is gone,
-        since this one now serves there (a restart need not wait for them to expire)."""
+        """Leases left by an earlier process on this machine at this replica's own address are free: that
+        process is gone, since this one now serves there (a restart need not wait for them to expire)."""
+        host = self.replica_id.rsplit("-", 2)[0]
         with self.engine.begin() as c:
-            n = c.execute(text("UPDATE map_leases SET expires_at = 0 WHERE url = :u"), {"u": self.url}).rowcount
+            n = c.execute(
+                text(
+                    "UPDATE map_leases SET expires_at = 0 "
+                    "WHERE url = :u AND left(owner, length(:h)) = :h AND owner <> :o"
+                ),
+                {"u": self.url, "h": host + "-", "o": self.replica_id},
+            ).rowcount
         if n:
             log.info("%d map lease(s) of an earlier server at %s released", n, self.url)
 
@@ -106,6 +116,10 @@ class Leases:
                 if "map_leases_map_id_maps" in str(exc.orig):
                     raise MapMissing(map_id) from None
                 continue
+            except OperationalError as exc:
+                if "lock timeout" not in str(exc.orig):
+                    raise
+                raise NotOwner(map_id, "(busy)", self._url_of(map_id) or self.url) from None
             with self._lock:
                 self._held[map_id] = lease
             log.info("map %d: lease taken by %s (token %d)", map_id, self.replica_id, lease.token)
@@ -114,7 +128,16 @@ class Leases:
 
     def _take(self, map_id: int) -> Lease:
         p = {"m": map_id, "o": self.replica_id, "u": self.url, "ttl": self.ttl_s}
+        with self.engine.connect() as c:  # unlocked first: a live owner is the common case, and it may be mid-write
+            live = c.execute(
+                text(f"SELECT owner, url FROM map_leases WHERE map_id = :m AND expires_at > {_NOW}"), p
+            ).first()
+        if live is not None and live.owner != self.replica_id:
+            raise NotOwner(map_id, live.owner, live.url)
         with self.engine.begin() as c:
+            # An owner mid-write holds the row; wait for it a little only (a paused owner's transaction is ended
+            # by the server after idle_in_transaction_session_timeout, see app.db.core.make_engine).
+            c.execute(text("SET LOCAL lock_timeout = '2s'"))
             row = c.execute(
                 text(
                     f"SELECT owner, url, token, expires_at > {_NOW} AS live FROM map_leases "
@@ -142,6 +165,11 @@ class Leases:
             ).scalar_one()
             return Lease(map_id, int(token))
 
+    def _url_of(self, map_id: int) -> str | None:
+        with self.engine.connect() as c:
+            url = c.execute(text("SELECT url FROM map_leases WHERE map_id = :m"), {"m": map_id}).scalar()
+        return None if url is None else str(url)
+
     def owner_url(self, map_id: int) -> str | None:
         """The URL of the live replica that owns the map, if another one does."""
         if not self.enabled or map_id in self._held:
@@ -152,25 +180,27 @@ class Leases:
             ).first()
         return None if row is None or row.owner == self.replica_id else str(row.url)
 
-    def fence(self, db: Session, map_id: int) -> None:
-        """In a transaction that writes the map: renew the lease if it is still this replica's (row-locking
-        it until the commit), else raise LeaseLost and write nothing."""
+    def fence(self, db: Session, lease: Lease) -> None:
+        """In a transaction that writes the map: renew ``lease`` if it is still this replica's, with the same
+        token (row-locking it until the commit), else raise LeaseLost and write nothing."""
         if not self.enabled:
             return
         with self._lock:
-            lease = self._held.get(map_id)
-        if lease is None or not self._renew(db, lease):
-            raise LeaseLost(map_id)
+            current = self._held.get(lease.map_id)
+        if current != lease or not self._renew(db, lease):
+            raise LeaseLost(lease)
 
     def _renew(self, conn: Session | object, lease: Lease) -> bool:
         p = {"m": lease.map_id, "o": self.replica_id, "t": lease.token, "ttl": self.ttl_s}
         sql = text(f"UPDATE map_leases SET expires_at = {_NOW} + :ttl WHERE map_id = :m AND owner = :o AND token = :t")
         return bool(conn.execute(sql, p).rowcount)  # type: ignore[attr-defined]
 
-    def drop(self, map_id: int) -> None:
-        """Forget the lease (lost, or its map deleted); nothing is written."""
+    def drop(self, map_id: int, lease: Lease | None = None) -> None:
+        """Forget the map's lease (``lease`` only: not a newer one taken since) when lost or its map deleted;
+        nothing is written."""
         with self._lock:
-            self._held.pop(map_id, None)
+            if lease is None or self._held.get(map_id) == lease:
+                self._held.pop(map_id, None)
 
     def release(self, map_id: int) -> None:
         """Give the lease back (the map is free for any replica at once)."""
@@ -204,9 +234,9 @@ class Leases:
                     continue
                 if not ok:
                     log.warning("map %d: lease lost (another replica took it over)", map_id)
-                    self.drop(map_id)
+                    self.drop(map_id, lease)
                     try:
-                        self.on_lost(map_id)
+                        self.on_lost(lease)
                     except Exception:
                         log.exception("map %d: handling the lost lease failed", map_id)
 

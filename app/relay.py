@@ -10,6 +10,7 @@ reconnects and misses what was sent meanwhile (dashboards reload the map from th
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
@@ -37,7 +38,7 @@ class PgRelay:
         self._ready = threading.Event()
         self._sender = threading.Thread(target=self._send_loop, name="semmap-relay-send", daemon=True)
         self._listener = threading.Thread(target=self._listen_loop, name="semmap-relay-listen", daemon=True)
-        bus.listen(self._on_event)
+        bus.tap(self._on_event)
         self._sender.start()
         self._listener.start()
 
@@ -76,7 +77,7 @@ class PgRelay:
                 for attempt in range(2):
                     try:
                         if conn is None or conn.closed:
-                            conn = psycopg.connect(self.conninfo, autocommit=True)
+                            conn = psycopg.connect(self.conninfo, autocommit=True, connect_timeout=10)
                         conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, payload))
                         break
                     except Exception as exc:
@@ -93,7 +94,7 @@ class PgRelay:
         delay = 0.5
         while not self._stop.is_set():
             try:
-                with psycopg.connect(self.conninfo, autocommit=True) as conn:
+                with psycopg.connect(self.conninfo, autocommit=True, connect_timeout=10) as conn:
                     conn.execute(f"LISTEN {CHANNEL}")
                     self._ready.set()
                     delay = 0.5
@@ -120,8 +121,9 @@ class PgRelay:
 
     def close(self) -> None:
         self._stop.set()
-        self.bus.unlisten(self._on_event)
-        self._out.put(None)
+        self.bus.untap(self._on_event)
+        with contextlib.suppress(queue.Full):
+            self._out.put_nowait(None)
         self._sender.join(timeout=5)
         self._listener.join(timeout=5)
 

@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 from app.db.models import SessionRow
 from app.leases import LeaseLost
 from app.protocol import (
+    CLOSE_MOVED,
     Ack,
     Close,
     ErrorMsg,
@@ -361,8 +362,9 @@ class RobotStream:
     def _reject(self, item: _Queued, code: str, message: str) -> Ack:
         self.stats.rejected += 1
         self._send(ErrorMsg(code, message, item.seq))
-        with contextlib.suppress(Exception), self.service.sessions.begin() as db:
-            self._update_session(db, item.seq, rejected=True)
+        if not self._discard:  # a stream sent away (lease lost) leaves the session to the map's new owner
+            with contextlib.suppress(Exception), self.service.sessions.begin() as db:
+                self._update_session(db, item.seq, rejected=True)
         return Ack.rejected(item.seq, code)
 
     def _pose(self, frame: Frame) -> np.ndarray:
@@ -417,20 +419,32 @@ class RobotStream:
         t2 = time.perf_counter()
         K = self.hello.intrinsics
         bus = self.service.bus
-        with self.map.lock:
+        worker = self.map
+        with worker.lock:
+            worker.reload_if_stale()
             try:
                 result = map_frame(
-                    self.map.registrar, det, frame.depth_m, K, T, frame.stamp_ns, weak=weak, source=self.robot_id
+                    worker.registrar, det, frame.depth_m, K, T, frame.stamp_ns, weak=weak, source=self.robot_id
                 )
             except SemmapError as exc:
                 return self._reject(item, "bad_frame", str(exc))
-            tentative = self.map.registrar.tentative() if bus.has_listeners else []
-            sightings = dict(self.map.registrar.sightings) if frame.color is not None else {}
+            tentative = worker.registrar.tentative() if bus.has_listeners else []
+            sightings = dict(worker.registrar.sightings) if frame.color is not None else {}
+            writes = worker.prepare_writes(result.events)
+            generation = worker.generation
+            # Taken before the registrar is let go: writes commit in registration order, and the next frame (of
+            # any robot on this map) is registered while this one is stored.
+            worker.commit_lock.acquire()
+        try:
             t3 = time.perf_counter()
             st.stage("register", t3 - t2)
+            if worker.generation != generation:
+                return self._reject(
+                    item, "database_error", "the frame could not be stored: an earlier frame's write failed"
+                )
             try:
                 with self.service.sessions.begin() as db:
-                    events = self.map.commit_events(db, result.events, self.session_id)
+                    events = worker.commit_writes(db, result.events, writes, self.session_id)
                     self._update_session(
                         db,
                         item.seq,
@@ -438,22 +452,27 @@ class RobotStream:
                         detections=len(det),
                         created=sum(e["kind"] == "created" for e in events),
                     )
-            except LeaseLost:
+            except LeaseLost as lost:
                 log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
-                self.service.lease_lost(self.map_id)
+                self.service.lease_lost(lost.lease)
+                self.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
                 raise _Abandoned() from None
             except Exception as exc:
                 log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
-                self.map.reload()
+                worker.invalidate()
                 return self._reject(item, "database_error", f"the frame could not be stored: {exc.__class__.__name__}")
-            self.last_seq = max(self.last_seq, item.seq)
-            evidence_ids = {k: self.map.db_ids[k] for k in sightings if k in self.map.db_ids}
-            st.processed += 1
-            st.detections += len(det)
-            st.observations += len(result.observations)
-            st.landmark_events += len(events)
-            t4 = time.perf_counter()
-            st.stage("database", t4 - t3)
+            for e in events:  # in commit order
+                bus.publish({"type": "landmark", **e})
+        finally:
+            worker.commit_lock.release()
+        self.last_seq = max(self.last_seq, item.seq)
+        evidence_ids = {k: worker.db_ids[k] for k in sightings if k in worker.db_ids}
+        st.processed += 1
+        st.detections += len(det)
+        st.observations += len(result.observations)
+        st.landmark_events += len(events)
+        t4 = time.perf_counter()
+        st.stage("database", t4 - t3)
         st.processed_at.append(time.monotonic())
         st.last_frame_at = time.time()
         st.last_pose = [float(T[0, 3]), float(T[1, 3]), float(np.arctan2(T[1, 2], T[0, 2]))]
@@ -465,8 +484,6 @@ class RobotStream:
             m.stage.labels(name).observe(dt)
         if bus.has_listeners:
             self._publish_view(frame, T, [o.points_map for o in result.observations], tentative)
-        for e in events:
-            bus.publish({"type": "landmark", **e})
         bus.publish(
             {"type": "robot", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose, **st.summary()}
             if st.processed % 10 == 1

@@ -22,7 +22,7 @@ from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.events import EventBus, event_json
 from app.evidence import Evidence
-from app.leases import Lease, Leases, MapMissing, SqliteLock
+from app.leases import Lease, LeaseLost, Leases, MapMissing, SqliteLock
 from app.metrics import Metrics
 from app.protocol import CLOSE_MOVED, Close, Hello, Limits, Reply, Welcome
 from app.relay import PgRelay
@@ -44,13 +44,24 @@ class MapGone(LookupError):
 
 
 class MapWorker:
-    """One map's registrar, loaded from the database, and the lock that serialises it."""
+    """One map's registrar, loaded from the database, and the two locks that order its work.
+
+    ``lock`` serialises the registrar: a frame is registered, or a correction applied, under it. ``commit_lock``
+    orders the database writes: it is taken while ``lock`` is still held and kept through the commit, so writes
+    commit in the order the registrar made them while the next frame is already registered (robots on one map do
+    not wait on the database's latency for each other's registration). A failed write marks the engine stale: the
+    frames registered after it are refused unwritten, and the next registration first reloads the registrar from
+    the database, so the two never disagree."""
 
     def __init__(self, service: Service, map_id: int, lease: Lease) -> None:
         self.service = service
         self.map_id = map_id
         self.lease = lease
         self.lock = threading.RLock()
+        self.commit_lock = threading.Lock()
+        self.generation = 0
+        """Grows at each failed write: a frame registered in an older generation is not written."""
+        self._stale = False
         self._load()
         log.info("map %d: engine loaded %d stored landmarks", map_id, len(self.db_ids))
 
@@ -66,14 +77,22 @@ class MapWorker:
             self.db_ids: dict[int, int] = {r.engine_id: r.id for r in rows}
             self._engine_ids = {v: k for k, v in self.db_ids.items()}
         self._flushed: dict[int, float] = {}
+        self._stale = False
 
-    def reload(self) -> None:
-        """Back to what the database holds (after a failed commit, so the two never disagree)."""
-        with self.lock:
+    def invalidate(self) -> None:
+        """A write failed: frames registered so far are not written, and the registrar is reloaded from the
+        database before the next registration (caller holds ``commit_lock``)."""
+        self.generation += 1
+        self._stale = True
+
+    def reload_if_stale(self) -> None:
+        """Back to what the database holds after a failed write (caller holds ``lock``)."""
+        if self._stale:
             log.warning("map %d: reloading the engine from the database after a failed write", self.map_id)
             self._load()
 
-    def _writes(self, events: list[LandmarkEvent]) -> list[EventWrite]:
+    def prepare_writes(self, events: list[LandmarkEvent]) -> list[EventWrite]:
+        """What ``events`` write, with the registrar's records as they are now (caller holds ``lock``)."""
         now = time.monotonic()
         every = self.service.settings.landmark_flush_s
         writes = []
@@ -91,18 +110,19 @@ class MapWorker:
             writes.append(EventWrite(e.kind.value, e.landmark, e.reason, e.stamp_ns, record, points=due))
         return writes
 
-    def commit_events(
+    def commit_writes(
         self,
         db: Session,
         events: list[LandmarkEvent],
+        writes: list[EventWrite],
         session_id: int | None,
         actor: str = "engine",
     ) -> list[dict[str, Any]]:
-        """Persist events (caller holds the lock and commits; on a failed commit it calls :meth:`reload`);
-        returns them as JSON with database ids. Raises LeaseLost, writing nothing, when another replica
-        has taken the map over."""
-        self.service.leases.fence(db, self.map_id)
-        rows = persist_events(db, self.map_id, session_id, self._writes(events), actor)
+        """Persist prepared writes (caller holds ``commit_lock`` and commits; on a failed commit it calls
+        :meth:`invalidate`); returns the events as JSON with database ids. Raises LeaseLost, writing nothing,
+        when another replica has taken the map over."""
+        self.service.leases.fence(db, self.lease)
+        rows = persist_events(db, self.map_id, session_id, writes, actor)
         db.flush()
         for engine_id, row in rows.items():
             self.db_ids[engine_id] = row.id
@@ -111,8 +131,8 @@ class MapWorker:
 
     def flush_all(self) -> None:
         """Save every landmark's current fused points (at shutdown)."""
-        with self.lock, self.service.sessions.begin() as db:
-            self.service.leases.fence(db, self.map_id)
+        with self.lock, self.commit_lock, self.service.sessions.begin() as db:
+            self.service.leases.fence(db, self.lease)
             lms = self.registrar.landmarks(include_retired=True)
             writes = [
                 EventWrite("updated", lm, "flush", lm.last_seen_ns, self.registrar.landmark_record(lm.id)) for lm in lms
@@ -123,18 +143,31 @@ class MapWorker:
         with self.lock:
             return self._engine_ids[db_id]
 
-    def correct(self, action: Callable[[Registrar], list[LandmarkEvent]], actor: str) -> list[dict[str, Any]]:
-        """Apply an operator correction to the registrar and the database, atomically for both views."""
+    def correct(
+        self,
+        action: Callable[[Registrar], list[LandmarkEvent]],
+        actor: str,
+        also: Callable[[Session], None] | None = None,
+    ) -> list[dict[str, Any]]:
+        """Apply an operator correction to the registrar and the database, atomically for both views; ``also``
+        writes more in the same transaction (the operator's notes). An ``action`` that raises has changed
+        nothing (corrections find their landmark before they change it)."""
         with self.lock:
+            self.reload_if_stale()
             events = action(self.registrar)
-            try:
-                with self.service.sessions.begin() as db:
-                    out = self.commit_events(db, events, None, actor)
-            except Exception:
-                self.reload()
-                raise
-        for e in out:
-            self.service.bus.publish({"type": "landmark", **e})
+            writes = self.prepare_writes(events)
+            with self.commit_lock:
+                try:
+                    with self.service.sessions.begin() as db:
+                        out = self.commit_writes(db, events, writes, None, actor)
+                        if also is not None:
+                            also(db)
+                except Exception:
+                    self.invalidate()
+                    self.reload_if_stale()
+                    raise
+                for e in out:
+                    self.service.bus.publish({"type": "landmark", **e})
         return out
 
 
@@ -143,7 +176,7 @@ class Service:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.engine = make_engine(settings.database_url)
+        self.engine = make_engine(settings.database_url, idle_transaction_s=settings.lease_s)
         sqlite_file = settings.sqlite_path()
         self._sqlite_lock = SqliteLock(sqlite_file) if sqlite_file is not None else None
         self.schema = prepare(self.engine, upgrade=True)
@@ -157,11 +190,12 @@ class Service:
         self._maps: dict[int, MapWorker] = {}
         self._maps_lock = threading.Lock()
         self._map_gates: dict[int, threading.Lock] = {}
+        self._map_loading: dict[int, threading.Lock] = {}
         self._streams: dict[str, RobotStream] = {}
         self._ended: dict[str, _EndedStream] = {}
         self._streams_lock = threading.Lock()
         self.started_at = time.time()
-        self.leases = Leases(self.engine, settings.public_url(), settings.lease_s, self._lease_lost)
+        self.leases = Leases(self.engine, settings.public_url(), settings.lease_s, self.lease_lost)
         self.relay: PgRelay | None = None
         if self.engine.dialect.name == "postgresql":  # events of robots on other replicas (app.relay)
             self.relay = PgRelay(self.engine, self.bus, self.leases.replica_id)
@@ -181,37 +215,41 @@ class Service:
         Raises NotOwner (another live replica owns it) or MapGone (no such map)."""
         with self._maps_lock:
             worker = self._maps.get(map_id)
-            if worker is None:
-                try:
-                    lease = self.leases.acquire(map_id)
-                except MapMissing:
-                    raise MapGone(map_id) from None
-                try:
-                    worker = self._maps[map_id] = MapWorker(self, map_id, lease)
-                except Exception:
-                    self.leases.release(map_id)
-                    raise
+            if worker is not None:
+                return worker
+            loading = self._map_loading.setdefault(map_id, threading.Lock())
+        with loading:  # one load per map; other maps (and hellos on them) do not wait for it
+            with self._maps_lock:
+                worker = self._maps.get(map_id)
+            if worker is not None:
+                return worker
+            try:
+                lease = self.leases.acquire(map_id)
+            except MapMissing:
+                raise MapGone(map_id) from None
+            try:
+                worker = MapWorker(self, map_id, lease)
+            except Exception:
+                self.leases.release(map_id)
+                raise
+            with self._maps_lock:
+                self._maps[map_id] = worker
             return worker
 
-    def _lease_lost(self, map_id: int) -> None:
-        """Another replica took the map over: forget its engine here and send its robots away (4409)."""
+    def lease_lost(self, lease: Lease) -> None:
+        """Another replica took the map over (the heartbeat or a write found out, :class:`app.leases.LeaseLost`):
+        forget the engine loaded with ``lease`` and send its robots away (4409)."""
         with self._maps_lock:
-            worker = self._maps.get(map_id)
-            if worker is None:
-                return
-            del self._maps[map_id]
-        self.leases.drop(map_id)
+            worker = self._maps.get(lease.map_id)
+            if worker is not None and worker.lease == lease:
+                del self._maps[lease.map_id]
+        self.leases.drop(lease.map_id, lease)
         with self._streams_lock:
-            moved = [s for s in self._streams.values() if s.map_id == map_id]
-        log.warning(
-            "map %d: lease lost; closing %d robot connection(s) so they reconnect to its owner", map_id, len(moved)
-        )
+            moved = [s for s in self._streams.values() if s.map.lease == lease]
+        if moved:
+            log.warning("map %d: lease lost; closing %d robot connection(s)", lease.map_id, len(moved))
         for stream in moved:
             stream.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
-
-    def lease_lost(self, map_id: int) -> None:
-        """A write found the map's lease gone (:class:`app.leases.LeaseLost`)."""
-        self._lease_lost(map_id)
 
     def doorways(self, grid: OccupancyMap | None) -> Doorways | None:
         """Door placement on a map's grid (None without a grid, or with ``registrar_doorways`` off)."""
@@ -263,7 +301,11 @@ class Service:
             old.close(True)
         with self.map_gate(map_id):
             self.map_worker(map_id)  # the lease first: a robot of a map owned elsewhere opens no session here
-            session, resumed = self.open_session(robot_id, map_id, hello)
+            try:
+                session, resumed = self.open_session(robot_id, map_id, hello)
+            except MapGone:
+                self.forget_map(map_id)
+                raise
             stream = RobotStream(self, robot_id, hello, session, send)
             with self._streams_lock:
                 self._streams[robot_id] = stream
@@ -401,6 +443,8 @@ class Service:
         for w in workers:
             try:
                 w.flush_all()
+            except LeaseLost:
+                log.info("map %d: not saved at shutdown, another replica owns it now", w.map_id)
             except Exception:
                 log.exception("map %d: could not save landmarks at shutdown", w.map_id)
         if self.relay is not None:

@@ -14,7 +14,7 @@ from fastapi import Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from app.api.common import ApiError
-from app.leases import NotOwner
+from app.leases import LeaseLost, NotOwner
 
 log = logging.getLogger("semmap.forward")
 FORWARDED = "X-Semmap-Forwarded"
@@ -27,6 +27,9 @@ async def owned(request: Request, work: Callable[[], Any]) -> Any:
     else forward the request to the owner and return the owner's answer."""
     try:
         return await run_in_threadpool(work)
+    except LeaseLost as lost:  # taken over meanwhile: nothing was written; the next try goes to the new owner
+        request.app.state.service.lease_lost(lost.lease)
+        raise ApiError(503, "map_moving", f"map {lost.map_id} moved to another replica: try again") from None
     except NotOwner as exc:
         if request.headers.get(FORWARDED):
             raise ApiError(

@@ -46,8 +46,9 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
         counts = [1, *counts]  # the one-replica run is the baseline, measured in the same invocation
     try:
         report = bench_fleet.measure(
-            counts, args.robots, args.maps, args.frames, args.seed, args.postgres, args.window, args.rate
-        )
+            counts, args.robots, args.maps, args.frames, args.seed, args.postgres, args.window, args.rate,
+            args.db_latency_ms,
+        )  # fmt: skip
     except Exception as exc:  # no PostgreSQL, a replica that would not start
         raise SystemExit(f"semmap: error: bench fleet: {exc}") from exc
     for r in report["runs"]:
@@ -214,6 +215,12 @@ def register(sub: Any) -> None:
     bf.add_argument("--rate", type=float, default=None, help="frames/s per robot (default: as fast as acks allow)")
     bf.add_argument("--window", type=int, default=4, help="unacknowledged frames per robot (default 4)")
     bf.add_argument("--seed", type=int, default=1, help="building seed (default 1)")
+    bf.add_argument(
+        "--db-latency-ms",
+        type=float,
+        default=0.0,
+        help="add this long to each frame's database write, as a database across a network would (default 0)",
+    )
     bf.add_argument(
         "--postgres",
         default=os.environ.get("SEMMAP_BENCH_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"),

@@ -32,8 +32,10 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
     cur.close()
 
 
-def make_engine(url: str) -> Engine:
-    """An engine for ``url``; SQLite files get WAL mode, foreign keys and a busy timeout."""
+def make_engine(url: str, idle_transaction_s: float | None = None) -> Engine:
+    """An engine for ``url``; SQLite files get WAL mode, foreign keys and a busy timeout. On PostgreSQL,
+    ``idle_transaction_s`` has the server end a session whose transaction idles that long (a paused replica's
+    open write must not hold a map's lease row for ever: :mod:`app.leases`)."""
     try:
         parsed = make_url(url)
     except ArgumentError as exc:
@@ -45,7 +47,10 @@ def make_engine(url: str) -> Engine:
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 10})
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=10)
+    connect_args: dict[str, Any] = {}
+    if idle_transaction_s and parsed.get_backend_name() == "postgresql":
+        connect_args["options"] = f"-c idle_in_transaction_session_timeout={int(idle_transaction_s * 1000)}"
+    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=10, connect_args=connect_args)
 
 
 def alembic_config(url: str) -> Config:
@@ -106,9 +111,15 @@ def prepare(engine: Engine, upgrade: bool = True) -> str:
             f"database schema is at {current!r}, this code needs {head!r}: run `alembic upgrade head` "
             "(or start the service without --no-migrate)"
         )
-    log.info("migrating database %s from %s to %s", engine.url.render_as_string(), current, head)
     cfg = alembic_config(url)
     with engine.begin() as conn:
+        if engine.dialect.name == "postgresql":
+            # Replicas starting together: one migrates, the others wait here and find the schema done.
+            conn.execute(text("SELECT pg_advisory_xact_lock(7361001)"))
+            current = MigrationContext.configure(conn).get_current_revision()
+            if current == head:
+                return str(head)
+        log.info("migrating database %s from %s to %s", engine.url.render_as_string(), current, head)
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, "head")
     return str(head)

@@ -41,10 +41,12 @@ def _patch(url: str, body: dict[str, Any]) -> int:
         url, data=json.dumps(body).encode(), method="PATCH", headers={"Content-Type": "application/json"}
     )
     try:
-        with urllib.request.urlopen(req, timeout=30) as r:
+        with urllib.request.urlopen(req, timeout=60) as r:
             return int(r.status)
     except urllib.error.HTTPError as err:
         return int(err.code)
+    except OSError:  # a replica killed or paused meanwhile
+        return 0
 
 
 def _wait(cond: Any, timeout: float, what: str) -> Any:
@@ -154,6 +156,52 @@ def test_a_second_server_on_one_sqlite_file_is_refused(tmp_path: Path, server_fa
 
 
 # ---------------------------------------------------------------------------------------------------- PostgreSQL
+def test_a_lease_taken_over_fences_its_old_owner(pg_url: str) -> None:
+    """Two services in this process on one database: the owner's lease expires (as when it is paused), the
+    other takes the map, and every write through the old owner's engine is refused before it writes."""
+    from sqlalchemy import create_engine, text
+
+    from app.db.models import MapRow
+    from app.leases import LeaseLost, NotOwner
+    from app.service import Service
+    from app.settings import Settings
+
+    a = Service(Settings(database_url=pg_url, viewer=False, advertise_url="http://127.0.0.1:1", lease_s=30))
+    b = Service(Settings(database_url=pg_url, viewer=False, advertise_url="http://127.0.0.1:2", lease_s=30))
+    try:
+        with a.sessions.begin() as db:
+            row = MapRow(name="floor")
+            db.add(row)
+            db.flush()
+            map_id = row.id
+        old = a.map_worker(map_id)
+        with pytest.raises(NotOwner) as refused:
+            b.map_worker(map_id)
+        assert refused.value.url == "http://127.0.0.1:1"
+        assert old.correct(lambda reg: [], "test") == []  # the owner writes
+
+        engine = create_engine(pg_url)
+        with engine.begin() as c:  # a's lease runs out (a paused past it)
+            c.execute(text("UPDATE map_leases SET expires_at = 0 WHERE map_id = :m"), {"m": map_id})
+        new = b.map_worker(map_id)
+        assert new.lease.token == old.lease.token + 1
+        with pytest.raises(LeaseLost):
+            old.correct(lambda reg: [], "test")
+        with pytest.raises(LeaseLost), a.sessions.begin() as db:
+            old.commit_writes(db, [], [], None)
+        with engine.connect() as c:
+            owner, token = c.execute(text("SELECT url, token FROM map_leases WHERE map_id = :m"), {"m": map_id}).one()
+        engine.dispose()
+        assert (owner, token) == ("http://127.0.0.1:2", new.lease.token)  # the refused writes renewed nothing
+        a.lease_lost(old.lease)
+        with pytest.raises(NotOwner):
+            a.map_worker(map_id)  # a sends robots and corrections to b now
+        assert new.correct(lambda reg: [], "test") == []
+    finally:
+        a.close()
+        b.close()
+
+
 @pytest.mark.slow
 def test_a_robot_is_sent_to_the_owner_and_events_reach_every_replica(
     pg_url: str, server_factory: Any, sequence_dir: Path
@@ -309,7 +357,9 @@ def test_a_paused_owner_cannot_write_after_its_lease_was_taken(
             time.sleep(float(LEASE_S) * 2)  # past a's lease (the database's clock decides, not this sleep)
             # b takes the expired lease to apply the operator's correction.
             status = _wait(
-                lambda: _patch(f"{b.http}/api/v1/landmarks/{lm['id']}", {"verified": True}) == 200, 60, "b's correction"
+                lambda: _patch(f"{b.http}/api/v1/landmarks/{lm['id']}", {"verified": True}) == 200,
+                150,
+                "b's correction",
             )
             assert status
             taken.append(lm["id"])
@@ -331,3 +381,51 @@ def test_a_paused_owner_cannot_write_after_its_lease_was_taken(
     sessions = _get(f"{b.http}/api/v1/sessions?robot_id=r1")
     assert sessions[0]["last_seq"] == frames[-1]["seq"]
     _clean_logs([a, b])
+
+
+@pytest.mark.slow
+def test_a_failed_write_drops_the_frames_registered_on_it_and_reloads(
+    pg_url: str, server_factory: Any, sequence_dir: Path
+) -> None:
+    """The database refuses landmark writes for a while (a trigger, as a full disk would): those frames are
+    rejected as database_error, the frames registered on top of a failed one are not written either, the
+    engine reloads from the database, and what the server shows afterwards is what a restart reads back."""
+    from sqlalchemy import create_engine, text
+
+    (server,) = _replicas(server_factory, pg_url, 1)
+    src, hello, frames = messages(sequence_dir, 120)
+    ensure_map(server.http, src)
+    engine = create_engine(pg_url)
+    fail = text(
+        "CREATE FUNCTION semmap_test_fail() RETURNS trigger AS $$ BEGIN RAISE EXCEPTION 'disk full'; END $$ "
+        "LANGUAGE plpgsql; CREATE TRIGGER semmap_test_fail BEFORE INSERT OR UPDATE ON landmarks "
+        "FOR EACH ROW EXECUTE FUNCTION semmap_test_fail()"
+    )
+    robots = [Robot([server.ws], f"r{i}", hello, frames) for i in (1, 2)]
+
+    def outage() -> None:
+        _wait(lambda: robots[0].progress >= 30, 120, "the robots under way")
+        with engine.begin() as c:
+            c.execute(fail)
+        _wait(lambda: robots[0].progress >= 60, 120, "frames during the outage")
+        with engine.begin() as c:
+            c.execute(text("DROP TRIGGER semmap_test_fail ON landmarks; DROP FUNCTION semmap_test_fail()"))
+
+    t = threading.Thread(target=outage, daemon=True)
+    t.start()
+    _run_fleet(robots, 20)
+    t.join(60)
+    engine.dispose()
+    for r in robots:
+        r.check_exactly_once()
+    rejected = sum(r.stats.rejected for r in robots if r.stats)
+    assert rejected >= 1, "no frame met the outage"
+    assert "reloading the engine from the database" in server.log()
+    assert "internal_error" not in server.log() and "Traceback (most recent" not in server.log().split("disk full")[-1]
+    served = _landmark_set(server, src.map_name)
+    assert served, "nothing was mapped after the outage"
+    server.stop()
+    server.start()
+    # Memory and database agreed: a restart reads back the same landmarks (fused points are saved every
+    # SEMMAP_LANDMARK_FLUSH_S and at shutdown, so positions may have moved by a few centimetres since).
+    _same_objects(_landmark_set(server, src.map_name), served, tol=0.1)

@@ -222,23 +222,17 @@ def _correct_with_notes(
     are stored or neither is (``MapWorker.correct`` commits on its own, so the steps are spelled out here)."""
     worker = svc.map_worker(map_id)
     eid = _engine_id(svc, map_id, landmark_id)
-    with worker.lock:
-        try:
-            # Relabel and verify find the landmark before they change it, so an edit that raises has changed
-            # nothing: the second step cannot fail where the first found the landmark.
-            events = edit(worker.registrar, eid)
-        except SemmapError as exc:
-            raise ApiError(400, "invalid_input", str(exc)) from exc
-        try:
-            with svc.sessions.begin() as db:
-                out = worker.commit_events(db, events, None, actor)
-                if notes is not None:
-                    store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
-        except Exception:
-            worker.reload()
-            raise
-    for e in out:
-        svc.bus.publish({"type": "landmark", **e})
+
+    def also(db: Session) -> None:
+        if notes is not None:
+            store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
+
+    try:
+        # Relabel and verify find the landmark before they change it, so an edit that raises has changed
+        # nothing: the second step cannot fail where the first found the landmark.
+        out = worker.correct(lambda reg: edit(reg, eid), actor, also)
+    except SemmapError as exc:
+        raise ApiError(400, "invalid_input", str(exc)) from exc
     if svc.viewer is not None:
         svc.viewer.notify()
     return out
