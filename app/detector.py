@@ -38,9 +38,8 @@ class ServerDetector:
         return self.model.detect_split(np.ascontiguousarray(bgr[..., ::-1]), floor)
 
 
-def load(
-    path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False, slicing: Slicing | None = None
-) -> ServerDetector:
+def load(path: str | Path, threads: int = 1, conf: float | None = None, spin: bool = False,
+         slicing: Slicing | None = None) -> ServerDetector:
     """The detector ``path`` names ("model" = the shipped MS-YOLO for this CPU, or an .onnx file), logged."""
     from engine.detect.onnx_detector import load_detector
 
@@ -49,14 +48,9 @@ def load(
     rules = "".join(f", {c} {n}/{m}" for c, (n, m) in model.class_confirm.items())
     logging.getLogger("semmap.detector").info(
         "server-side detector %s: %d classes at %d px%s, %d thread(s)%s, score threshold %g%s%s",
-        model.info.path,
-        len(model.class_names),
-        model.input_size,
-        f", sliced {slicing.spec} ({slicing.passes} passes per frame)" if slicing else "",
-        threads,
+        model.info.path, len(model.class_names), model.input_size,
+        f", sliced {slicing.spec} ({slicing.passes} passes per frame)" if slicing else "", threads,
         " spinning" if spin else "",
-        model.conf,
-        per,
-        f"; tuned confirmation rules{rules}" if rules else "",
+        model.conf, per, f"; tuned confirmation rules{rules}" if rules else "",
     )
     return ServerDetector(model)

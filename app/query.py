@@ -69,7 +69,10 @@ class MapQueries:
             db.scalars(select(LandmarkRow).where(LandmarkRow.map_id == row.id, LandmarkRow.state == "confirmed"))
         )
         version = db.scalar(select(func.max(LandmarkRow.updated_at)).where(LandmarkRow.map_id == row.id))
-        lms = [StoredLandmark(r.id, r.class_name, r.footprint, r.z_min, r.z_max, confidence=r.confidence) for r in rows]
+        lms = [
+            StoredLandmark(r.id, r.class_name, r.footprint, r.z_min, r.z_max, confidence=r.confidence)
+            for r in rows
+        ]
         out = self.engine.answer(
             text, lms, grid, start_xy, robot_id, robots, count, landmarks_version=f"{row.id}:{len(rows)}:{version}"
         )

@@ -150,10 +150,7 @@ async def viewer_ws(ws: WebSocket) -> None:
     protocols = list(ws.scope.get("subprotocols") or [])
     try:
         upstream = await websockets.connect(
-            f"ws://{host}:{port}",
-            subprotocols=protocols or None,
-            max_size=None,
-            open_timeout=10,  # type: ignore[arg-type]
+            f"ws://{host}:{port}", subprotocols=protocols or None, max_size=None, open_timeout=10  # type: ignore[arg-type]
         )
     except (TimeoutError, OSError, websockets.WebSocketException):
         await ws.close(code=1011, reason="the 3D view is not answering")

@@ -156,162 +156,76 @@ def register(sub: Any) -> None:
     )
     ev.add_argument("--method", default="semmap,paper,naive,distance", help="comma list of semmap,paper,naive,distance")
     ev.add_argument("--noise", default="default", help="preset(s): none, default, harsh (comma list = sweep)")
-    ev.add_argument(
-        "--resolution", type=types.resolution, default=(320, 240), metavar="WxH", help="render size (default 320x240)"
-    )
+    ev.add_argument("--resolution", type=types.resolution, default=(320, 240), metavar="WxH",
+                    help="render size (default 320x240)")
     ev.add_argument("--frames", type=int, default=None, help="at most this many frames per building")
-    ev.add_argument(
-        "--robots",
-        type=types.robot_counts,
-        default=(1,),
-        metavar="K[,K...]",
-        help="K robots map each building at once: the patrol is cut into K stretches driven together, "
-        "their frames interleaved by stamp into one map (default 1; a list runs each, e.g. 1,2,4)",
-    )
-    ev.add_argument(
-        "--every",
-        type=types.frame_steps,
-        default=(1,),
-        metavar="K[,K...]",
-        help="keep every K-th frame: the 10 Hz camera at 10/K Hz (default 1; a list runs each, "
-        "e.g. 1,2,5 for 10, 5 and 2 Hz)",
-    )
+    ev.add_argument("--robots", type=types.robot_counts, default=(1,), metavar="K[,K...]",
+                    help="K robots map each building at once: the patrol is cut into K stretches driven together, "
+                    "their frames interleaved by stamp into one map (default 1; a list runs each, e.g. 1,2,4)")
+    ev.add_argument("--every", type=types.frame_steps, default=(1,), metavar="K[,K...]",
+                    help="keep every K-th frame: the 10 Hz camera at 10/K Hz (default 1; a list runs each, "
+                    "e.g. 1,2,5 for 10, 5 and 2 Hz)")
     ev.add_argument("--workers", type=int, default=2, help="buildings mapped in parallel (default 2)")
-    ev.add_argument(
-        "--conf",
-        type=float,
-        default=None,
-        help="detector confidence threshold for every class (default: the model's tuned "
-        "semmap_conf, else 0.25; the oracle's detections are all kept)",
-    )
-    ev.add_argument(
-        "--confirm",
-        type=types.confirm,
-        default=None,
-        metavar="N/M",
-        help="semmap's confirmation rule for every class: matched in N of the last M frames "
-        "(default: the model's tuned semmap_confirm rules, else the per-class defaults, 3/5)",
-    )
-    ev.add_argument(
-        "--sweep-conf",
-        type=types.score_list,
-        default=None,
-        metavar="C1,C2,...",
-        help="also run semmap at each of these thresholds on the same frames (a tuning sweep)",
-    )
-    ev.add_argument(
-        "--sweep-confirm",
-        type=types.confirm_list,
-        default=None,
-        metavar="N/M,...",
-        help="also run semmap with each of these confirmation rules (crossed with --sweep-conf)",
-    )
-    ev.add_argument(
-        "--sweep-gate",
-        type=types.positive_list,
-        default=None,
-        metavar="M1,M2,...",
-        help="also run semmap with each of these association gates in metres (crossed with the others)",
-    )
-    ev.add_argument(
-        "--sweep-door-min",
-        type=types.nonneg_list,
-        default=None,
-        metavar="M1,M2,...",
-        help="also run semmap with doors confirmed only once their points span at least this many "
-        "metres (0: no condition; crossed with the others)",
-    )
-    ev.add_argument(
-        "--sweep-bench-min",
-        type=types.nonneg_list,
-        default=None,
-        metavar="M1,M2,...",
-        help="also run semmap with benches confirmed only once their points span at least this many "
-        "metres (a chair is not a bench; 0: no condition; crossed with the others)",
-    )
-    ev.add_argument(
-        "--sweep-doorways",
-        type=types.on_off_list,
-        default=None,
-        metavar="on,off",
-        help="also run semmap with door landmarks placed at the occupancy map's doorways (on) or "
-        "where their points are (off), crossed with the others",
-    )
-    ev.add_argument(
-        "--sweep-miss-view-cos",
-        type=types.cos_list,
-        default=None,
-        metavar="C1,C2,...",
-        help="also run semmap counting a miss (negative evidence) only when the landmark is seen from "
-        "within this cosine of the mean direction it was detected from (default 0.7; -1: from "
-        "anywhere; write --sweep-miss-view-cos=-1,0.7 when a list starts with a negative "
-        "value), crossed with the others",
-    )
-    ev.add_argument(
-        "--weak-conf",
-        type=types.score,
-        default=None,
-        metavar="C",
-        help="semmap is given each frame's detections from this score up to their class's threshold "
-        "as weak evidence: a confirmed landmark one lies on is not counted as missed (default: "
-        "engine.registration.config.WEAK_CONF, 0.2; 1: none)",
-    )
-    ev.add_argument(
-        "--sweep-weak-conf",
-        type=types.score_list,
-        default=None,
-        metavar="C1,C2,...",
-        help="also run semmap with each of these weak-evidence floors (1: none), crossed with the others",
-    )
-    ev.add_argument(
-        "--sweep-policy",
-        type=types.policy_change,
-        action="append",
-        default=None,
-        metavar="CLASS.FIELD=V1,V2,...",
-        help="also run semmap with one class's registrar policy field at each of these values, e.g. "
-        "rubbish_bin.max_length_m=0.6,0.9 or all.confirm_total=0,8 (all: every class; fields: "
-        "gate_m, max_length_m, depth_prior_m, min_length_m, confirm_total, apart_m), or "
-        "FIELD=V1,V2,... for a registrar field (class_conflict_overlap, class_conflict_ratio, "
-        "merge_overlap, miss_logodds, retire_logodds, min_visible_fraction); repeat the option to "
-        "cross several, crossed with the others",
-    )
-    ev.add_argument(
-        "--no-doorways",
-        action="store_true",
-        help="semmap places door landmarks where their points are, not at the doorway the "
-        "building's occupancy map shows (default: at the doorway)",
-    )
-    ev.add_argument(
-        "--slices",
-        default="off",
-        metavar="GRIDxTILE",
-        help="the model also runs on GRIDxGRID overlapping tiles of TILE of each frame's side (e.g. 2x0.6, "
-        "1 + GRID^2 passes per frame; engine.detect.slicing), as SEMMAP_DETECTOR_SLICES does in the "
-        "service; default off",
-    )
-    ev.add_argument(
-        "--overlapping-masks",
-        action="store_true",
-        help="the model's masks of one class may share pixels, as ultralytics' do (default: each pixel "
-        "goes to the detection with the highest mask logit there, so two objects side by side "
-        "are not each seen with part of the other)",
-    )
-    ev.add_argument(
-        "--errors",
-        action="store_true",
-        help="list semmap's wrong landmarks and missed objects with their likeliest causes "
-        "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "
-        "each one with positions in the --json report under _errors",
-    )
-    ev.add_argument(
-        "--cache",
-        metavar="DIR",
-        help="keep each building's rendered frames and the model's detections here: the first run "
-        "writes them, later runs of the same buildings, noise, resolution and --frames read "
-        "them back and only map and score (a registrar change or sweep in a minute instead of "
-        "render + detect; about 0.13 MB per frame)",
-    )
+    ev.add_argument("--conf", type=float, default=None,
+                    help="detector confidence threshold for every class (default: the model's tuned "
+                         "semmap_conf, else 0.25; the oracle's detections are all kept)")
+    ev.add_argument("--confirm", type=types.confirm, default=None, metavar="N/M",
+                    help="semmap's confirmation rule for every class: matched in N of the last M frames "
+                         "(default: the model's tuned semmap_confirm rules, else the per-class defaults, 3/5)")
+    ev.add_argument("--sweep-conf", type=types.score_list, default=None, metavar="C1,C2,...",
+                    help="also run semmap at each of these thresholds on the same frames (a tuning sweep)")
+    ev.add_argument("--sweep-confirm", type=types.confirm_list, default=None, metavar="N/M,...",
+                    help="also run semmap with each of these confirmation rules (crossed with --sweep-conf)")
+    ev.add_argument("--sweep-gate", type=types.positive_list, default=None, metavar="M1,M2,...",
+                    help="also run semmap with each of these association gates in metres (crossed with the others)")
+    ev.add_argument("--sweep-door-min", type=types.nonneg_list, default=None, metavar="M1,M2,...",
+                    help="also run semmap with doors confirmed only once their points span at least this many "
+                         "metres (0: no condition; crossed with the others)")
+    ev.add_argument("--sweep-bench-min", type=types.nonneg_list, default=None, metavar="M1,M2,...",
+                    help="also run semmap with benches confirmed only once their points span at least this many "
+                         "metres (a chair is not a bench; 0: no condition; crossed with the others)")
+    ev.add_argument("--sweep-doorways", type=types.on_off_list, default=None, metavar="on,off",
+                    help="also run semmap with door landmarks placed at the occupancy map's doorways (on) or "
+                         "where their points are (off), crossed with the others")
+    ev.add_argument("--sweep-miss-view-cos", type=types.cos_list, default=None, metavar="C1,C2,...",
+                    help="also run semmap counting a miss (negative evidence) only when the landmark is seen from "
+                         "within this cosine of the mean direction it was detected from (default 0.7; -1: from "
+                         "anywhere; write --sweep-miss-view-cos=-1,0.7 when a list starts with a negative "
+                         "value), crossed with the others")
+    ev.add_argument("--weak-conf", type=types.score, default=None, metavar="C",
+                    help="semmap is given each frame's detections from this score up to their class's threshold "
+                         "as weak evidence: a confirmed landmark one lies on is not counted as missed (default: "
+                         "engine.registration.config.WEAK_CONF, 0.2; 1: none)")
+    ev.add_argument("--sweep-weak-conf", type=types.score_list, default=None, metavar="C1,C2,...",
+                    help="also run semmap with each of these weak-evidence floors (1: none), crossed with the others")
+    ev.add_argument("--sweep-policy", type=types.policy_change, action="append", default=None,
+                    metavar="CLASS.FIELD=V1,V2,...",
+                    help="also run semmap with one class's registrar policy field at each of these values, e.g. "
+                         "rubbish_bin.max_length_m=0.6,0.9 or all.confirm_total=0,8 (all: every class; fields: "
+                         "gate_m, max_length_m, depth_prior_m, min_length_m, confirm_total, apart_m), or "
+                         "FIELD=V1,V2,... for a registrar field (class_conflict_overlap, class_conflict_ratio, "
+                         "merge_overlap, miss_logodds, retire_logodds, min_visible_fraction); repeat the option to "
+                         "cross several, crossed with the others")
+    ev.add_argument("--no-doorways", action="store_true",
+                    help="semmap places door landmarks where their points are, not at the doorway the "
+                         "building's occupancy map shows (default: at the doorway)")
+    ev.add_argument("--slices", default="off", metavar="GRIDxTILE",
+                    help="the model also runs on GRIDxGRID overlapping tiles of TILE of each frame's side (e.g. 2x0.6, "
+                         "1 + GRID^2 passes per frame; engine.detect.slicing), as SEMMAP_DETECTOR_SLICES does in the "
+                         "service; default off")
+    ev.add_argument("--overlapping-masks", action="store_true",
+                    help="the model's masks of one class may share pixels, as ultralytics' do (default: each pixel "
+                         "goes to the detection with the highest mask logit there, so two objects side by side "
+                         "are not each seen with part of the other)")
+    ev.add_argument("--errors", action="store_true",
+                    help="list semmap's wrong landmarks and missed objects with their likeliest causes "
+                         "(duplicate, misplaced, wrong class, a distractor, nothing there): counts printed, "
+                         "each one with positions in the --json report under _errors")
+    ev.add_argument("--cache", metavar="DIR",
+                    help="keep each building's rendered frames and the model's detections here: the first run "
+                         "writes them, later runs of the same buildings, noise, resolution and --frames read "
+                         "them back and only map and score (a registrar change or sweep in a minute instead of "
+                         "render + detect; about 0.13 MB per frame)")
     add_json(ev, "the report")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)

@@ -108,16 +108,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
             try:
                 summary, _ = replay_online(
-                    bag,
-                    args.url,
-                    map_name,
-                    args.robot_id,
-                    args.api_key,
-                    args.rate,
-                    args.window,
-                    progress,
-                    color_format=args.color_format,
-                    occupancy=not args.no_occupancy,
+                    bag, args.url, map_name, args.robot_id, args.api_key, args.rate, args.window, progress,
+                    color_format=args.color_format, occupancy=not args.no_occupancy,
                 )
             except ClientError as exc:
                 raise InputError(f"service at {args.url}: {exc}") from exc
@@ -256,32 +248,17 @@ def register(sub: Any) -> None:
     rp.add_argument("--window", type=int, default=8, help="online: unacknowledged frames in flight")
     rp.add_argument("--robot-id", default="bag-replay", help="online: the robot id to stream as")
     rp.add_argument("--api-key", default=None, help="online: a robot or admin key")
-    rp.add_argument(
-        "--detector",
-        default=None,
-        metavar="model|MODEL.onnx",
-        help="offline: detect on the colour images (model: the shipped MS-YOLO)",
-    )
-    rp.add_argument(
-        "--color-format",
-        choices=("png", "jpeg"),
-        default="png",
-        help="online: how raw colour images travel to the server's detector: png (lossless, the "
-        "pixels an offline replay sees; default) or jpeg (quality 85, smaller, other pixels); "
-        "compressed images travel as recorded",
-    )
-    rp.add_argument(
-        "--up",
-        choices=("z", "y", "-y"),
-        default="z",
-        help="offline: the --fixed-frame's up axis (default z, as ROS maps; y or -y for a vision-style "
-        "world such as 7-Scenes'); a fixed frame that is not z-up is refused unless this says so",
-    )
-    rp.add_argument(
-        "--no-occupancy",
-        action="store_true",
-        help="skip the occupancy grid (offline: map.yaml/.pgm; online: the grid stored as the map's)",
-    )
+    rp.add_argument("--detector", default=None, metavar="model|MODEL.onnx",
+                    help="offline: detect on the colour images (model: the shipped MS-YOLO)")
+    rp.add_argument("--color-format", choices=("png", "jpeg"), default="png",
+                    help="online: how raw colour images travel to the server's detector: png (lossless, the "
+                    "pixels an offline replay sees; default) or jpeg (quality 85, smaller, other pixels); "
+                    "compressed images travel as recorded")
+    rp.add_argument("--up", choices=("z", "y", "-y"), default="z",
+                    help="offline: the --fixed-frame's up axis (default z, as ROS maps; y or -y for a vision-style "
+                    "world such as 7-Scenes'); a fixed frame that is not z-up is refused unless this says so")
+    rp.add_argument("--no-occupancy", action="store_true",
+                    help="skip the occupancy grid (offline: map.yaml/.pgm; online: the grid stored as the map's)")
     add_json(rp, "the summary")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
     _topic_args(rp)
@@ -342,27 +319,17 @@ def register(sub: Any) -> None:
     db.add_argument("--color-compressed", action="store_true", help="the colour topic is a CompressedImage")
     db.add_argument("--no-color", action="store_true")
     db.add_argument("--camera-info-topic", default="/camera/color/camera_info")
-    db.add_argument(
-        "--depth-camera-info-topic",
-        default="/camera/aligned_depth_to_color/camera_info",
-        help="the depth's own camera_info (the first of the two to arrive is used)",
-    )
+    db.add_argument("--depth-camera-info-topic", default="/camera/aligned_depth_to_color/camera_info",
+                    help="the depth's own camera_info (the first of the two to arrive is used)")
     db.add_argument("--detections-topic", default=None, help="edge detections (std_msgs/String JSON)")
     db.add_argument("--fixed-frame", default="map")
     db.add_argument("--slop", type=float, default=0.02, metavar="S")
-    db.add_argument(
-        "--tf-wait", type=float, default=0.1, metavar="S", help="how far TF must run past an image before it is posed"
-    )
-    db.add_argument(
-        "--history",
-        type=int,
-        default=5,
-        metavar="N",
-        help="images and camera infos each reader keeps until taken (sensor-data QoS: 5)",
-    )
-    db.add_argument(
-        "--queue", type=int, default=4, metavar="N", help="frames waiting for the link; the oldest is dropped when full"
-    )
+    db.add_argument("--tf-wait", type=float, default=0.1, metavar="S",
+                    help="how far TF must run past an image before it is posed")
+    db.add_argument("--history", type=int, default=5, metavar="N",
+                    help="images and camera infos each reader keeps until taken (sensor-data QoS: 5)")
+    db.add_argument("--queue", type=int, default=4, metavar="N",
+                    help="frames waiting for the link; the oldest is dropped when full")
     db.add_argument("--window", type=int, default=4, help="unacknowledged frames in flight")
     db.add_argument("--publish-period", type=float, default=2.0, metavar="S")
     db.add_argument("--goal-query", default=None, help='e.g. "nearest fire extinguisher": publish its goal')

@@ -246,7 +246,9 @@ COLOR_FORMATS = ("png", "jpeg")
 offline replay sees) or JPEG (quality 85, a third of the bytes, other pixels)."""
 
 
-def frame_messages(bag: RosBag, color_format: str = "png", grid: LogOddsGrid | None = None) -> Iterator[dict[str, Any]]:
+def frame_messages(
+    bag: RosBag, color_format: str = "png", grid: LogOddsGrid | None = None
+) -> Iterator[dict[str, Any]]:
     """The bag's posed frames as protocol ``frame`` messages (TF edges since the previous one sent;
     edge detections when the bag has them, else the colour for the server's detector, raw colour encoded as
     ``color_format``). ``grid``: each posed frame's depth is also integrated into it, as the offline replay does."""
