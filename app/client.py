@@ -402,6 +402,7 @@ async def stream_frames(
                         del unacked[k]
         except (ConnectionError, ConnectionClosed, ClientError, OSError) as exc:
             lost = {k: v for k, v in unacked.items() if k in client.in_flight}
+            lost.update((seq_of(v), v) for v in retry)  # frames still waiting from an earlier reconnect
             await reconnect(client, reconnect_s, exc)
             if resend:
                 # Frames not acked when the connection went (this one included), sent again: those the server

@@ -117,7 +117,7 @@ class Leases:
                     raise MapMissing(map_id) from None
                 continue
             except OperationalError as exc:
-                if "lock timeout" not in str(exc.orig):
+                if getattr(exc.orig, "sqlstate", None) != "55P03":  # lock_not_available: lock_timeout ran out
                     raise
                 raise NotOwner(map_id, "(busy)", self._url_of(map_id) or self.url) from None
             with self._lock:

@@ -421,52 +421,59 @@ class RobotStream:
         bus = self.service.bus
         worker = self.map
         with worker.lock:
-            worker.reload_if_stale()
+            generation = worker.begin()
             try:
                 result = map_frame(
                     worker.registrar, det, frame.depth_m, K, T, frame.stamp_ns, weak=weak, source=self.robot_id
                 )
             except SemmapError as exc:
                 return self._reject(item, "bad_frame", str(exc))
-            tentative = worker.registrar.tentative() if bus.has_listeners else []
-            sightings = dict(worker.registrar.sightings) if frame.color is not None else {}
-            writes = worker.prepare_writes(result.events)
-            generation = worker.generation
+            try:
+                tentative = worker.registrar.tentative() if bus.has_listeners else []
+                sightings = dict(worker.registrar.sightings) if frame.color is not None else {}
+                writes = worker.prepare_writes(result.events)
+            except Exception:
+                with worker.commit_lock:  # the registrar moved on without its writes: back to the database
+                    worker.invalidate()
+                raise
             # Taken before the registrar is let go: writes commit in registration order, and the next frame (of
             # any robot on this map) is registered while this one is stored.
             worker.commit_lock.acquire()
+        failure: tuple[str, str] | None = None
         try:
             t3 = time.perf_counter()
             st.stage("register", t3 - t2)
             if worker.generation != generation:
-                return self._reject(
-                    item, "database_error", "the frame could not be stored: an earlier frame's write failed"
-                )
-            try:
-                with self.service.sessions.begin() as db:
-                    events = worker.commit_writes(db, result.events, writes, self.session_id)
-                    self._update_session(
-                        db,
-                        item.seq,
-                        processed=1,
-                        detections=len(det),
-                        created=sum(e["kind"] == "created" for e in events),
-                    )
-            except LeaseLost as lost:
-                log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
-                self.service.lease_lost(lost.lease)
-                self.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
-                raise _Abandoned() from None
-            except Exception as exc:
-                log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
-                worker.invalidate()
-                return self._reject(item, "database_error", f"the frame could not be stored: {exc.__class__.__name__}")
-            for e in events:  # in commit order
-                bus.publish({"type": "landmark", **e})
+                failure = ("database_error", "the frame could not be stored: an earlier frame's write failed")
+            else:
+                try:
+                    with self.service.sessions.begin() as db:
+                        events = worker.commit_writes(db, result.events, writes, self.session_id)
+                        self._update_session(
+                            db,
+                            item.seq,
+                            processed=1,
+                            detections=len(det),
+                            created=sum(e["kind"] == "created" for e in events),
+                        )
+                except LeaseLost as lost:
+                    log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
+                    self.service.lease_lost(lost.lease)
+                    self.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
+                    raise _Abandoned() from None
+                except Exception as exc:
+                    log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
+                    worker.invalidate()
+                    failure = ("database_error", f"the frame could not be stored: {exc.__class__.__name__}")
+                else:
+                    for e in events:  # in commit order
+                        bus.publish({"type": "landmark", **e})
+                    evidence_ids = {k: worker.db_ids[k] for k in sightings if k in worker.db_ids}
         finally:
             worker.commit_lock.release()
+        if failure is not None:  # answered with the map let go: the session write must not hold the others up
+            return self._reject(item, *failure)
         self.last_seq = max(self.last_seq, item.seq)
-        evidence_ids = {k: worker.db_ids[k] for k in sightings if k in worker.db_ids}
         st.processed += 1
         st.detections += len(det)
         st.observations += len(result.observations)

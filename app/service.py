@@ -85,11 +85,20 @@ class MapWorker:
         self.generation += 1
         self._stale = True
 
-    def reload_if_stale(self) -> None:
-        """Back to what the database holds after a failed write (caller holds ``lock``)."""
+    def begin(self) -> int:
+        """Start a registration (caller holds ``lock``): back to what the database holds if a write failed
+        (reloaded under ``commit_lock``, so no write is in flight meanwhile), and the generation to check before
+        its write (a failure after this point makes the registration's write void)."""
+        generation = self.generation
         if self._stale:
-            log.warning("map %d: reloading the engine from the database after a failed write", self.map_id)
-            self._load()
+            with self.commit_lock:
+                self._reload()
+            generation = self.generation
+        return generation
+
+    def _reload(self) -> None:
+        log.warning("map %d: reloading the engine from the database after a failed write", self.map_id)
+        self._load()
 
     def prepare_writes(self, events: list[LandmarkEvent]) -> list[EventWrite]:
         """What ``events`` write, with the registrar's records as they are now (caller holds ``lock``)."""
@@ -130,8 +139,11 @@ class MapWorker:
         return [event_json(e, self.db_ids.get(e.landmark.id), self.map_id) for e in events]
 
     def flush_all(self) -> None:
-        """Save every landmark's current fused points (at shutdown)."""
+        """Save every landmark's current fused points (at shutdown; not after a failed write, whose
+        registrar is ahead of the database)."""
         with self.lock, self.commit_lock, self.service.sessions.begin() as db:
+            if self._stale:
+                return
             self.service.leases.fence(db, self.lease)
             lms = self.registrar.landmarks(include_retired=True)
             writes = [
@@ -152,22 +164,22 @@ class MapWorker:
         """Apply an operator correction to the registrar and the database, atomically for both views; ``also``
         writes more in the same transaction (the operator's notes). An ``action`` that raises has changed
         nothing (corrections find their landmark before they change it)."""
-        with self.lock:
-            self.reload_if_stale()
+        with self.lock, self.commit_lock:  # no frame's write in flight: the correction sees the stored state
+            if self._stale:
+                self._reload()
             events = action(self.registrar)
-            writes = self.prepare_writes(events)
-            with self.commit_lock:
-                try:
-                    with self.service.sessions.begin() as db:
-                        out = self.commit_writes(db, events, writes, None, actor)
-                        if also is not None:
-                            also(db)
-                except Exception:
-                    self.invalidate()
-                    self.reload_if_stale()
-                    raise
-                for e in out:
-                    self.service.bus.publish({"type": "landmark", **e})
+            try:
+                writes = self.prepare_writes(events)
+                with self.service.sessions.begin() as db:
+                    out = self.commit_writes(db, events, writes, None, actor)
+                    if also is not None:
+                        also(db)
+            except Exception:
+                self.invalidate()
+                self._reload()
+                raise
+            for e in out:
+                self.service.bus.publish({"type": "landmark", **e})
         return out
 
 
