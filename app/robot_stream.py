@@ -492,7 +492,14 @@ class RobotStream:
         if bus.has_listeners:
             self._publish_view(frame, T, [o.points_map for o in result.observations], tentative)
         bus.publish(
-            {"type": "robot", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose, **st.summary()}
+            {
+                "type": "robot",
+                "robot_id": self.robot_id,
+                "map_id": self.map_id,
+                "session_id": self.session_id,
+                "connected": True,
+                **st.summary(),
+            }
             if st.processed % 10 == 1
             else {"type": "pose", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose}
         )

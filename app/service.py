@@ -335,8 +335,14 @@ class Service:
         finally:
             with self._streams_lock:
                 self._ended[stream.robot_id] = _EndedStream(stream.map_id, stream.session_id, stream.stats)
-                if self._streams.get(stream.robot_id) is stream:
+                replaced = self._streams.get(stream.robot_id) is not stream
+                if not replaced:
                     del self._streams[stream.robot_id]
+            if not replaced:  # dashboards see it leave (a reconnect's new stream goes on as the robot)
+                self.bus.publish(
+                    {"type": "robot", "robot_id": stream.robot_id, "map_id": stream.map_id,
+                     "session_id": stream.session_id, "connected": False, **stream.stats.summary()}
+                )  # fmt: skip
 
     def frame_counts(self) -> Iterator[tuple[str, dict[str, int]]]:
         """Each robot's frames by outcome (:meth:`StreamStats.frame_counts`): a connected robot's session

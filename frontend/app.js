@@ -7,8 +7,9 @@ const state = {
   hidden: new Set(), search: "", selected: null,
   robots: [], trails: {}, goal: null, path: null,
   view: { scale: 40, tx: 40, ty: 400, fitted: false },
-  series: [], hover: null, start: null,
+  series: [], hover: null, start: null, page: 0, sessionDetections: {},
 };
+const PAGE = 100;  // landmark table rows per page: a building's thousands stay quick to draw
 
 // ------------------------------------------------------------------ API
 async function api(path, opts = {}) {
@@ -53,7 +54,7 @@ async function loadMaps() {
 
 async function selectMap(id) {
   state.map = state.maps.find((m) => m.id === Number(id)) || null;
-  state.grid = null; state.selected = null; state.trails = {}; state.view.fitted = false;
+  state.grid = null; state.selected = null; state.trails = {}; state.view.fitted = false; state.sessionDetections = {};
   $("#details").hidden = true;
   if (!state.map) return;
   if (state.map.has_grid) {
@@ -98,7 +99,7 @@ function renderFilters() {
     const label = document.createElement("label");
     const cb = document.createElement("input");
     cb.type = "checkbox"; cb.checked = !state.hidden.has(c.name); cb.dataset.class = c.name;
-    cb.onchange = () => { cb.checked ? state.hidden.delete(c.name) : state.hidden.add(c.name); renderTable(); draw(); };
+    cb.onchange = () => { cb.checked ? state.hidden.delete(c.name) : state.hidden.add(c.name); state.page = 0; renderTable(); draw(); };
     label.append(cb, Object.assign(document.createElement("i"), { style: `background:${c.color}` }), `${c.name} `,
       Object.assign(document.createElement("b"), { textContent: counts[c.name] || 0, className: "count" }));
     box.appendChild(label);
@@ -106,17 +107,24 @@ function renderFilters() {
   $("#legend").innerHTML = state.classes.map((c) => `<span><i style="background:${c.color}"></i>${c.name}</span>`).join("");
 }
 
+// "seen" as a relative time; the absolute time goes in the cell's title. Stamps far from now (a replayed bag, a
+// simulator's clock) are shown as the time of day they carry.
 function ago(ns) {
   if (!ns) return "–";
   const s = Date.now() / 1000 - ns / 1e9;
   if (s < 0 || s > 1e8) return new Date(ns / 1e6).toISOString().slice(11, 19);
   return s < 60 ? `${s.toFixed(0)} s ago` : s < 3600 ? `${(s / 60).toFixed(0)} min ago` : `${(s / 3600).toFixed(1)} h ago`;
 }
+const when = (ns) => (ns ? new Date(ns / 1e6).toISOString().replace("T", " ").slice(0, 23) + " UTC" : "");
 
 function renderTable() {
   const body = $("#landmarks tbody");
-  body.innerHTML = "";
-  for (const l of visible()) {
+  const rows = visible();
+  const pages = Math.max(1, Math.ceil(rows.length / PAGE));
+  state.page = Math.min(Math.max(0, state.page), pages - 1);
+  const first = state.page * PAGE;
+  const frag = document.createDocumentFragment();
+  for (const l of rows.slice(first, first + PAGE)) {
     const tr = document.createElement("tr");
     tr.dataset.id = l.id;
     if (l.id === state.selected) tr.classList.add("selected");
@@ -124,18 +132,30 @@ function renderTable() {
     const f = l.footprint;
     tr.innerHTML = `<td>${l.id}</td><td><i style="display:inline-block;width:9px;height:9px;background:${state.colors[l.class_name]}"></i> ${l.class_name}</td>` +
       `<td>${f.cx.toFixed(2)}, ${f.cy.toFixed(2)}</td><td>${f.length.toFixed(2)} × ${f.width.toFixed(2)} × ${l.height.toFixed(2)}</td>` +
-      `<td>${l.confidence.toFixed(2)}</td><td>${ago(l.last_seen_ns)}</td>`;
-    tr.onclick = () => select(l.id);
-    body.appendChild(tr);
+      `<td>${l.confidence.toFixed(2)}</td><td title="${when(l.last_seen_ns)}">${ago(l.last_seen_ns)}</td>`;
+    tr.onclick = (ev) => {
+      // shift-click: the other landmark of a merge into the selected one
+      if (ev.shiftKey && state.selected && state.selected !== l.id) { $("#merge-other").value = l.id; return; }
+      select(l.id);
+    };
+    frag.appendChild(tr);
   }
+  body.replaceChildren(frag);
+  $("#pager-info").textContent = rows.length ? `${first + 1}–${Math.min(first + PAGE, rows.length)} of ${rows.length}` : "none";
+  $("#pager-prev").disabled = state.page === 0;
+  $("#pager-next").disabled = state.page >= pages - 1;
   $("#status [data-k=landmarks] b").textContent = state.landmarks.length;
 }
+
+function turnPage(step) { state.page += step; renderTable(); }
 
 // Text from the server (notes, actors, reasons) goes into HTML only escaped.
 const esc = (v) => String(v).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
 
 async function select(id) {
   state.selected = id;
+  const at = visible().findIndex((l) => l.id === id);
+  if (at >= 0) state.page = Math.floor(at / PAGE);  // the selected landmark's row is on the page shown
   renderTable(); draw();
   const l = await api(`/api/v1/landmarks/${id}`);
   $("#details").hidden = false;
@@ -148,9 +168,19 @@ async function select(id) {
     observations: l.n_observations, "mean score": l.mean_score.toFixed(2), notes: l.notes || "–",
   };
   $("#details-fields").innerHTML = Object.entries(fields).map(([k, v]) => `<dt>${k}</dt><dd data-field="${k}">${esc(v)}</dd>`).join("");
-  $("#history").innerHTML = l.history.map((h) => `<li>${esc(h.at.slice(0, 19).replace("T", " "))} · ${esc(h.kind)} · ${esc(h.actor)}${h.detail && h.detail.reason ? " · " + esc(h.detail.reason) : ""}</li>`).join("");
+  $("#history").innerHTML = l.history.map((h) => {
+    const d = h.detail || {};
+    const why = h.kind === "note" ? `“${d.note}”` : h.kind === "notes" ? `notes: “${(d.after || {}).notes || ""}”` : d.reason;
+    return `<li>${esc(h.at.slice(0, 19).replace("T", " "))} · ${esc(h.kind)} · ${esc(h.actor)}${why ? " · " + esc(why) : ""}</li>`;
+  }).join("");
+  $("#merge-other").value = "";
   const sel = $("#relabel");
   sel.innerHTML = state.classes.map((c) => `<option ${c.name === l.class_name ? "selected" : ""}>${c.name}</option>`).join("");
+  // The side panel scrolls so the details (pictures and actions) are in view, the table's selected row above them.
+  const aside = $("aside"), details = $("#details");
+  if (details.offsetTop + details.offsetHeight > aside.scrollTop + aside.clientHeight) {
+    aside.scrollTop = Math.max(0, details.offsetTop - aside.offsetTop - 90);
+  }
   await loadEvidence(id);
 }
 
@@ -204,13 +234,27 @@ function nextUnverified(from = state.selected) {
   return after || null;
 }
 
+// Every correction carries the operator's optional note on why (kept in the landmark's history).
 async function correct(kind) {
   const id = state.selected;
   if (!id) return;
+  const note = $("#note").value.trim() || undefined;
+  const q = note ? `?${new URLSearchParams({ note })}` : "";
   try {
-    if (kind === "relabel") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { class_name: $("#relabel").value } });
-    if (kind === "verify") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { verified: true } });
-    if (kind === "delete") { await api(`/api/v1/landmarks/${id}`, { method: "DELETE" }); state.selected = null; $("#details").hidden = true; }
+    if (kind === "relabel") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { class_name: $("#relabel").value, note } });
+    if (kind === "verify") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { verified: true, note } });
+    if (kind === "delete") { await api(`/api/v1/landmarks/${id}${q}`, { method: "DELETE" }); state.selected = null; $("#details").hidden = true; }
+    if (kind === "merge") {
+      const other = Number($("#merge-other").value);
+      if (!other || other === id) throw new Error("give the id of the other landmark (or shift-click its row)");
+      await api(`/api/v1/landmarks/${id}/merge`, { method: "POST", json: { other, note } });
+    }
+    if (kind === "split") {
+      const parts = await api(`/api/v1/landmarks/${id}/split${q}`, { method: "POST" });
+      state.selected = parts.length ? parts[0].id : null;
+      if (!state.selected) $("#details").hidden = true;
+    }
+    $("#note").value = "";
     await refreshLandmarks();
     if (state.selected) await select(state.selected);
     return true;
@@ -433,27 +477,54 @@ function showAnswer(out) {
 }
 
 // ------------------------------------------------------------------ live status
+// Robot status comes pushed with the events (a robot's numbers every 10th frame, and when it leaves); the REST
+// poll behind it is slow (every 10 s) and fills in what was missed.
 async function refreshRobots() {
   state.robots = await api("/api/v1/robots");
+  if (state.map) {
+    const sessions = await api(`/api/v1/sessions?map_id=${state.map.id}`);
+    state.sessionDetections = Object.fromEntries(sessions.map((s) => [s.id, s.detections]));
+  }
+  for (const r of state.robots) if (r.connected && r.pose && state.map && r.map_id === state.map.id) addPose(r.id, r.pose);
+  renderStatus();
+}
+
+function onRobotEvent(msg) {
+  if (state.map && msg.map_id === state.map.id && msg.session_id) {
+    // the stream counts since its connection; the session's stored count may be higher after a reconnect
+    state.sessionDetections[msg.session_id] = Math.max(state.sessionDetections[msg.session_id] || 0, msg.detections || 0);
+  }
+  const r = state.robots.find((x) => x.id === msg.robot_id);
+  const fresh = { ...msg, id: msg.robot_id, last_seen_at: new Date().toISOString() };
+  if (r) Object.assign(r, fresh); else state.robots.push(fresh);
+  renderStatus();
+}
+
+function renderStatus() {
   const mine = state.robots.filter((r) => r.connected && (!state.map || r.map_id === state.map.id));
   const sum = (k) => mine.reduce((a, r) => a + (r[k] || 0), 0);
   const set = (k, v) => { $(`#status [data-k=${k}] b`).textContent = v; };
   set("robots", mine.length);
   set("fps", mine.length ? sum("fps").toFixed(1) : "–");
   set("dropped", sum("frames_dropped"));
-  let detections = 0;
-  if (state.map) {
-    const sessions = await api(`/api/v1/sessions?map_id=${state.map.id}`);
-    detections = sessions.reduce((a, s) => a + s.detections, 0);
-  }
+  const detections = Object.values(state.sessionDetections).reduce((a, d) => a + (d || 0), 0);
   set("detections", detections);
   set("rer", detections ? (1 - state.landmarks.length / detections).toFixed(3) : "–");
   const lat = mine.find((r) => r.latency_ms && r.latency_ms.p50 !== null);
   set("latency", lat ? `${lat.latency_ms.p50.toFixed(0)} / ${lat.latency_ms.p95.toFixed(0)} ms` : "–");
-  for (const r of mine) if (r.pose) addPose(r.id, r.pose);
-  state.series.push({ t: Date.now(), landmarks: state.landmarks.length, detections });
-  if (state.series.length > 180) state.series.shift();
-  drawChart();
+  const onMap = state.robots.filter((r) => !state.map || r.map_id === state.map.id);
+  $("#robots tbody").innerHTML = onMap.map((r) => {
+    const seen = r.last_frame_at ? r.last_frame_at * 1e9 : null;
+    return `<tr data-robot="${esc(r.id)}"><td>${esc(r.id)}</td><td>${r.connected ? "streaming" : "gone"}</td>` +
+      `<td>${r.connected ? (r.fps || 0).toFixed(1) : "–"}</td><td>${r.frames_dropped || 0}</td>` +
+      `<td title="${when(seen)}">${ago(seen)}</td></tr>`;
+  }).join("") || `<tr><td colspan="5" class="none">no robot on this map yet</td></tr>`;
+  const last = state.series[state.series.length - 1];
+  if (!last || Date.now() - last.t >= 2000) {
+    state.series.push({ t: Date.now(), landmarks: state.landmarks.length, detections });
+    if (state.series.length > 180) state.series.shift();
+    drawChart();
+  }
 }
 
 function addPose(rid, pose) {
@@ -465,6 +536,7 @@ function addPose(rid, pose) {
   }
 }
 
+// Both lines on one count axis (labelled), against time.
 function drawChart() {
   const c = $("#chart"), g = c.getContext("2d");
   const w = (c.width = c.clientWidth), h = c.height;
@@ -472,12 +544,18 @@ function drawChart() {
   const s = state.series;
   if (s.length < 2) return;
   const lines = [["landmarks", "#1565c0"], ["detections", "#ef6c00"]];
+  const max = Math.max(1, ...s.map((p) => Math.max(p.landmarks, p.detections)));
+  const left = 8 + 7 * String(max).length, top = 6, bottom = h - 26, t0 = s[0].t, span = Math.max(1, s[s.length - 1].t - t0);
+  const X = (t) => left + ((t - t0) / span) * (w - left - 4), Y = (v) => bottom - (v / max) * (bottom - top);
+  g.strokeStyle = "#c5ccd3"; g.lineWidth = 1; g.beginPath(); g.moveTo(left, top); g.lineTo(left, bottom); g.lineTo(w - 2, bottom); g.stroke();
+  g.fillStyle = "#6b7680"; g.font = "10px system-ui";
+  g.fillText(String(max), 2, top + 8); g.fillText("0", left - 9, bottom);
+  g.fillText(`${((s[s.length - 1].t - t0) / 60000).toFixed(1)} min`, w - 44, bottom + 10);
   lines.forEach(([k, color], i) => {
-    const max = Math.max(1, ...s.map((p) => p[k]));
     g.beginPath();
-    s.forEach((p, j) => { const x = (j / (s.length - 1)) * (w - 4) + 2, y = h - 14 - (p[k] / max) * (h - 22); j ? g.lineTo(x, y) : g.moveTo(x, y); });
+    s.forEach((p, j) => (j ? g.lineTo(X(p.t), Y(p[k])) : g.moveTo(X(p.t), Y(p[k]))));
     g.strokeStyle = color; g.lineWidth = 1.5; g.stroke();
-    g.fillStyle = color; g.font = "11px system-ui"; g.fillText(`${k} ${s[s.length - 1][k]}`, 4 + i * 120, h - 2);
+    g.fillStyle = color; g.font = "11px system-ui"; g.fillText(`${k} ${s[s.length - 1][k]}`, left + i * 120, h - 2);
   });
 }
 
@@ -497,6 +575,7 @@ function connectEvents() {
     if (msg.type === "query" && state.map && msg.map_id === state.map.id) {
       state.goal = msg.goal; state.path = msg.path; draw();
     }
+    if (msg.type === "robot") onRobotEvent(msg);
     if ((msg.type === "pose" || msg.type === "robot") && msg.pose && state.map && msg.map_id === state.map.id) {
       addPose(msg.robot_id, msg.pose);
       draw();
@@ -523,7 +602,11 @@ async function setupViewer() {
 async function main() {
   state.classes = await api("/api/v1/classes");
   for (const c of state.classes) state.colors[c.name] = c.color;
-  $("#search").oninput = (ev) => { state.search = ev.target.value.trim(); renderTable(); draw(); };
+  $("#search").oninput = (ev) => { state.search = ev.target.value.trim(); state.page = 0; renderTable(); draw(); };
+  $("#pager-prev").onclick = () => turnPage(-1);
+  $("#pager-next").onclick = () => turnPage(1);
+  $("#btn-merge").onclick = () => correct("merge");
+  $("#btn-split").onclick = () => correct("split");
   $("#map-select").onchange = (ev) => { selectMap(ev.target.value).catch(notify); };
   $("#btn-relabel").onclick = () => correct("relabel");
   $("#btn-verify").onclick = () => correct("verify");
@@ -535,7 +618,7 @@ async function main() {
   await setupViewer();
   connectEvents();
   await refreshRobots();
-  setInterval(() => refreshRobots().catch(notify), 2000);
+  setInterval(() => refreshRobots().catch(notify), 10000);
   setInterval(() => { if (!state.map) loadMaps().catch(notify); }, 3000);
   document.body.dataset.ready = "1";
 }

@@ -151,12 +151,16 @@ class LandmarkPatch(BaseModel):
     class_name: str | None = Field(default=None, description="relabel: one of the known classes")
     verified: bool | None = Field(default=None, description="pin as verified (never retired automatically)")
     notes: str | None = Field(default=None, max_length=2000)
+    note: str | None = Field(
+        default=None, max_length=2000, description="why this correction is made (kept in the landmark's history)"
+    )
 
 
 class MergeIn(BaseModel):
     model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
 
     other: int = Field(ge=1, le=2**63 - 1, description="id of the landmark to merge into this one (it leaves the map)")
+    note: str | None = Field(default=None, max_length=2000, description="why (kept in the landmark's history)")
 
 
 class EventOut(BaseModel):

@@ -356,6 +356,12 @@ def set_landmark_notes(row: LandmarkRow, notes: str, actor: str) -> None:
     row.notes = notes
 
 
+def add_correction_note(row: LandmarkRow, note: str, actor: str) -> None:
+    """Why an operator corrected the landmark: a ``note`` history row beside the correction's own (the caller
+    commits, in the correction's transaction)."""
+    row.history.append(HistoryRow(kind="note", actor=actor[:120], detail={"note": note}))
+
+
 # ------------------------------------------------------------------ evidence (camera crops)
 def list_evidence(db: Session, landmark_id: int) -> list[EvidenceRow]:
     """A landmark's crops, best (highest weight) first, without loading their JPEG bytes."""

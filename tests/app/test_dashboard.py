@@ -253,6 +253,94 @@ def test_details_show_what_the_robot_saw_and_keys_walk_the_unverified(
     page.close()
 
 
+def _seed_building(db_url: str, n: int) -> dict[str, int]:
+    """A map with ``n`` confirmed landmarks on a grid (as an import stores them), two bins side by side to
+    merge and a long bench to split; returns their ids."""
+    from app.db.core import make_engine, prepare, session_factory
+    from app.db.models import MapRow
+    from app.db.store import EventWrite, persist_events
+    from engine.classes import CLASSES
+    from engine.footprint import Footprint
+    from engine.registration import Registrar
+    from engine.registration.landmark import Landmark, LandmarkState
+
+    def landmark(i: int, cls: str, x: float, y: float, length: float = 0.4) -> Landmark:
+        fp = Footprint(x, y, length, 0.4, 0.0)
+        return Landmark(i, cls, LandmarkState.CONFIRMED, fp, 0.0, 0.8, (x, y, 0.4), 0.9, 12, 0, 1, 2, 0.8)
+
+    lms = [landmark(i + 1, CLASSES[i % len(CLASSES)], (i % 50) * 1.5, (i // 50) * 1.5) for i in range(n - 3)]
+    lms += [landmark(n - 2, "rubbish_bin", -5.0, -5.0), landmark(n - 1, "rubbish_bin", -5.1, -5.0)]
+    lms += [landmark(n, "bench", -10.0, -5.0, length=1.8)]
+    engine = make_engine(db_url)
+    prepare(engine)
+    reg = Registrar()
+    reg.seed(lms)
+    with session_factory(engine).begin() as db:
+        row = MapRow(name="big-building")
+        db.add(row)
+        db.flush()
+        writes = [EventWrite("created", lm, "imported", 0, reg.landmark_record(lm.id)) for lm in reg.landmarks()]
+        persist_events(db, row.id, None, writes, actor="test")
+    engine.dispose()
+    return {"bin_a": n - 2, "bin_b": n - 1, "bench": n}
+
+
+def test_dashboard_holds_a_building_and_takes_corrections_with_notes(
+    server_factory: Any, tmp_path: Path, browser: Any
+) -> None:
+    db = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    seeded = _seed_building(db, 2000)
+    server = server_factory(db).start()
+    by_engine = {lm["engine_id"]: lm["id"] for lm in rest(server.http, "GET", "/api/v1/maps/big-building/landmarks")}
+    assert len(by_engine) == 2000
+    bin_a, bin_b, bench = (by_engine[seeded[k]] for k in ("bin_a", "bin_b", "bench"))
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    paint_ms = page.evaluate("performance.now()")
+    print(f"2000 landmarks: dashboard ready {paint_ms:.0f} ms after navigation")
+    # One page of rows, not 2,000; the pager walks the rest.
+    assert page.locator("#landmarks tbody tr").count() == 100
+    assert page.locator("#pager-info").text_content() == "1–100 of 2000"
+    page.locator("#pager-next").click()
+    assert page.locator("#pager-info").text_content() == "101–200 of 2000"
+    assert page.locator("#landmarks tbody tr").count() == 100
+    # "seen" is relative, with the absolute time on hover.
+    title = page.locator("#landmarks tbody tr td").nth(5).get_attribute("title") or ""
+    assert title.endswith("UTC"), title
+    assert "no robot on this map yet" in (page.locator("#robots tbody").text_content() or "")
+
+    # Merge from the UI: select one bin, shift-click the other's row, say why, merge.
+    page.locator("#search").fill(str(bin_a))
+    page.locator(f"#landmarks tbody tr[data-id='{bin_a}']").click()
+    page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{bin_a}')")
+    page.locator("#search").fill(str(bin_b))
+    page.locator(f"#landmarks tbody tr[data-id='{bin_b}']").click(modifiers=["Shift"])
+    assert page.locator("#merge-other").input_value() == str(bin_b)
+    page.locator("#note").fill("one bin seen twice")
+    page.locator("#btn-merge").click()
+    page.wait_for_function(f"!document.querySelector(\"#landmarks tbody tr[data-id='{bin_b}']\")", timeout=20000)
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{bin_b}")["state"] != "confirmed"
+    history = rest(server.http, "GET", f"/api/v1/landmarks/{bin_a}")["history"]
+    assert any(h["kind"] == "note" and h["detail"]["note"] == "one bin seen twice" for h in history), history
+    page.wait_for_function("document.querySelector('#history').textContent.includes('one bin seen twice')")
+
+    # Split from the UI: the long bench becomes two.
+    page.locator("#search").fill(str(bench))
+    page.locator(f"#landmarks tbody tr[data-id='{bench}']").click()
+    page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{bench}')")
+    page.locator("#note").fill("two benches end to end")
+    page.locator("#btn-split").click()
+    page.wait_for_function(f"!document.querySelector(\"#landmarks tbody tr[data-id='{bench}']\")", timeout=20000)
+    assert rest(server.http, "GET", f"/api/v1/landmarks/{bench}")["state"] != "confirmed"
+    benches = rest(server.http, "GET", "/api/v1/maps/big-building/landmarks?class=bench")
+    assert len([b for b in benches if b["footprint"]["cx"] < -8]) == 2
+    notes = rest(server.http, "GET", f"/api/v1/landmarks/{bench}")["history"]
+    assert any(h["kind"] == "note" and h["detail"]["note"] == "two benches end to end" for h in notes)
+    _no_js_errors(errors)
+    page.close()
+
+
 def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixtures: Path, browser: Any) -> None:
     db = f"sqlite:///{tmp_path / 'db.sqlite'}"
     paper = fixtures / "paper-map1"

@@ -57,6 +57,9 @@ StateFilter = Annotated[
     str | None, Query(pattern=STATE_PATTERN, description="confirmed (default), retired, deleted or all")
 ]
 STATES = ("confirmed", "retired", "deleted", "all")
+NoteQuery = Annotated[
+    str | None, Query(max_length=2000, description="why this correction is made (kept in the landmark's history)")
+]
 
 
 # ------------------------------------------------------------------ reading
@@ -205,27 +208,33 @@ def _engine_id(svc: Service, map_id: int, landmark_id: int) -> int:
         raise ApiError(404, "not_found", f"landmark {landmark_id} is not in map {map_id}'s engine") from exc
 
 
-def _correct(svc: Service, map_id: int, landmark_id: int, actor: str, edit: Edit) -> list[dict[str, Any]]:
-    """Apply ``edit`` through the map's worker (one transaction); returns the events as JSON."""
-    eid = _engine_id(svc, map_id, landmark_id)
-    try:
-        events: list[dict[str, Any]] = svc.map_worker(map_id).correct(lambda reg: edit(reg, eid), actor)
-    except SemmapError as exc:
-        raise ApiError(400, "invalid_input", str(exc)) from exc
-    return events
+def _correct(
+    svc: Service, map_id: int, landmark_id: int, actor: str, edit: Edit, note: str | None = None
+) -> list[dict[str, Any]]:
+    """Apply ``edit`` through the map's worker (one transaction, with the operator's ``note`` on why in the
+    landmark's history); returns the events as JSON."""
+    return _correct_with_notes(svc, map_id, landmark_id, actor, edit, None, note)
 
 
 def _correct_with_notes(
-    svc: Service, map_id: int, landmark_id: int, actor: str, edit: Edit, notes: str | None
+    svc: Service,
+    map_id: int,
+    landmark_id: int,
+    actor: str,
+    edit: Edit,
+    notes: str | None,
+    note: str | None = None,
 ) -> list[dict[str, Any]]:
-    """:func:`_correct` with the operator's notes written in the same transaction as the edit's events: both
-    are stored or neither is (``MapWorker.correct`` commits on its own, so the steps are spelled out here)."""
+    """:func:`_correct` with the operator's notes (the landmark's) and ``note`` (why this correction) written
+    in the same transaction as the edit's events: all are stored or none is."""
     worker = svc.map_worker(map_id)
     eid = _engine_id(svc, map_id, landmark_id)
 
     def also(db: Session) -> None:
         if notes is not None:
             store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
+        if note:
+            store.add_correction_note(find_landmark(db, landmark_id), note, actor)
 
     try:
         # Relabel and verify find the landmark before they change it, so an edit that raises has changed
@@ -280,10 +289,14 @@ async def patch_landmark(
             return events
 
         if class_name is not None or verified is not None:
-            _correct_with_notes(svc, map_id, landmark_id, actor, edit, body.notes)
-        elif body.notes is not None:  # notes alone do not touch the registrar
+            _correct_with_notes(svc, map_id, landmark_id, actor, edit, body.notes, body.note)
+        elif body.notes is not None or body.note:  # notes alone do not touch the registrar
             with svc.sessions.begin() as db:
-                store.set_landmark_notes(find_landmark(db, landmark_id), body.notes, actor)
+                row = find_landmark(db, landmark_id)
+                if body.notes is not None:
+                    store.set_landmark_notes(row, body.notes, actor)
+                if body.note:
+                    store.add_correction_note(row, body.note, actor)
         return _detail(svc, landmark_id)
 
     result: dict[str, Any] = await owned(request, work)
@@ -296,12 +309,14 @@ async def patch_landmark(
     responses=error_responses(404),
     summary="Delete a false positive (the same object is not registered again)",
 )
-async def delete_landmark(landmark_id: Id, svc: ServiceDep, p: Operator, request: Request) -> Response:
+async def delete_landmark(
+    landmark_id: Id, svc: ServiceDep, p: Operator, request: Request, note: NoteQuery = None
+) -> Response:
     def work() -> None:
         map_id, state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
         if state != "deleted":
-            _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: [reg.delete(eid)])
+            _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: [reg.delete(eid)], note)
 
     forwarded = await owned(request, work)
     return forwarded if isinstance(forwarded, Response) else Response(status_code=204)
@@ -327,7 +342,7 @@ async def merge_landmarks(
                 raise ApiError(400, "invalid_input", f"landmarks {a.id} and {b.id} are on different maps")
             map_id = a.map_id
         other = _engine_id(svc, map_id, body.other)
-        _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other))
+        _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.merge(eid, other), body.note)
         return _detail(svc, landmark_id)
 
     merged: dict[str, Any] = await owned(request, work)
@@ -340,11 +355,13 @@ async def merge_landmarks(
     responses=error_responses(400, 404),
     summary="Split a landmark that is two objects side by side (along its long side); returns the two new ones",
 )
-async def split_landmark(landmark_id: Id, svc: ServiceDep, p: Operator, request: Request) -> list[dict[str, Any]]:
+async def split_landmark(
+    landmark_id: Id, svc: ServiceDep, p: Operator, request: Request, note: NoteQuery = None
+) -> list[dict[str, Any]]:
     def work() -> list[dict[str, Any]]:
         map_id, _state = _map_and_state(svc, landmark_id)
         check_map_access(p, map_id)
-        events = _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.split(eid))
+        events = _correct(svc, map_id, landmark_id, f"operator:{p.name}", lambda reg, eid: reg.split(eid), note)
         ids = [e["id"] for e in events if e["kind"] == "created"]
         with svc.sessions() as db:
             return [store.landmark_json(find_landmark(db, i)) for i in ids]
