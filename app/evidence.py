@@ -234,7 +234,11 @@ class Evidence:
         jpeg = encode(img)
         try:
             with self.sessions.begin() as db:
-                state = db.scalar(select(LandmarkRow.state).where(LandmarkRow.id == crop.landmark_id))
+                # The landmark's row is locked until this commit: a deletion (which takes the landmark's crops
+                # with it, in its own transaction) waits for it, or went first and is seen here.
+                state = db.scalar(
+                    select(LandmarkRow.state).where(LandmarkRow.id == crop.landmark_id).with_for_update(read=True)
+                )
                 if state is None or state == "deleted":
                     self.forget(crop.landmark_id)
                     return

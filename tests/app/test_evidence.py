@@ -193,3 +193,69 @@ def _stream(url: str, hello: dict[str, Any], frames: list[dict[str, Any]], key: 
             return await stream_frames(client, frames, window=4)
 
     return asyncio.run(go())
+
+
+def test_a_crop_never_outlives_a_landmark_deleted_meanwhile(pg_url: str) -> None:
+    """The writer stores a crop while an operator's deletion of its landmark is still uncommitted: the crop's
+    transaction waits for the deletion and then sees it, so no picture is left of a deleted landmark."""
+    import threading
+    import time
+
+    import numpy as np
+    from sqlalchemy import func, select, text
+
+    from app.db.core import make_engine, prepare, session_factory
+    from app.db.models import EvidenceRow, LandmarkRow, MapRow
+    from app.db.store import EventWrite, delete_evidence, persist_events
+    from app.evidence import Crop, Evidence
+    from engine.footprint import Footprint
+    from engine.registration import Registrar
+    from engine.registration.landmark import Landmark, LandmarkState
+
+    engine = make_engine(pg_url)
+    prepare(engine)
+    sessions = session_factory(engine)
+    reg = Registrar()
+    reg.seed([Landmark(1, "rubbish_bin", LandmarkState.CONFIRMED, Footprint(1, 1, 0.4, 0.4, 0), 0, 0.8,
+                       (1, 1, 0.4), 0.9, 10, 0, 1, 2, 0.8)])  # fmt: skip
+    with sessions.begin() as db:
+        m = MapRow(name="floor")
+        db.add(m)
+        db.flush()
+        rows = persist_events(db, m.id, None, [EventWrite("created", lm, "imported", 0, reg.landmark_record(lm.id))
+                                              for lm in reg.landmarks()])  # fmt: skip
+        db.flush()
+        lid = rows[1].id
+    evidence = Evidence(sessions)
+    crop = Crop(lid, 1, "r1", 0.9, 0.9, np.full((40, 40, 3), 128, np.uint8), np.ones((40, 40), bool))
+    try:
+        deleting = sessions()
+        deleting.begin()
+        row = deleting.get(LandmarkRow, lid)
+        assert row is not None
+        row.state = "deleted"
+        delete_evidence(deleting, lid)
+        deleting.flush()  # the landmark's row is now locked by the uncommitted deletion
+        storing = threading.Thread(target=evidence._store, args=(crop,))
+        storing.start()
+        deadline = time.monotonic() + 60
+        with engine.connect() as c:  # wait until the crop's transaction waits on the deletion's lock
+            while time.monotonic() < deadline:
+                waiting = c.execute(
+                    text(
+                        "SELECT count(*) FROM pg_stat_activity "
+                        "WHERE wait_event_type = 'Lock' AND datname = current_database()"
+                    )
+                ).scalar()
+                c.rollback()  # pg_stat_activity is read once per transaction
+                if waiting or not storing.is_alive():
+                    break
+                time.sleep(0.02)
+        deleting.commit()
+        deleting.close()
+        storing.join(60)
+        with sessions() as db:
+            assert db.scalar(select(func.count()).select_from(EvidenceRow).where(EvidenceRow.landmark_id == lid)) == 0
+    finally:
+        evidence.close()
+        engine.dispose()
