@@ -55,6 +55,7 @@ async function loadMaps() {
 async function selectMap(id) {
   state.map = state.maps.find((m) => m.id === Number(id)) || null;
   state.grid = null; state.selected = null; state.trails = {}; state.view.fitted = false; state.sessionDetections = {};
+  state.page = 0;
   $("#details").hidden = true;
   if (!state.map) return;
   if (state.map.has_grid) {
@@ -153,6 +154,7 @@ function turnPage(step) { state.page += step; renderTable(); }
 const esc = (v) => String(v).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
 
 async function select(id) {
+  if (state.selected !== id) $("#note").value = "";  // a note is about the landmark it was typed for
   state.selected = id;
   const at = visible().findIndex((l) => l.id === id);
   if (at >= 0) state.page = Math.floor(at / PAGE);  // the selected landmark's row is on the page shown
@@ -480,7 +482,10 @@ function showAnswer(out) {
 // Robot status comes pushed with the events (a robot's numbers every 10th frame, and when it leaves); the REST
 // poll behind it is slow (every 10 s) and fills in what was missed.
 async function refreshRobots() {
-  state.robots = await api("/api/v1/robots");
+  // Rows a recent event brought (a robot on another replica, or newer than this poll) are kept as the events say.
+  const fresh = new Map(state.robots.filter((r) => r.event_at && Date.now() - r.event_at < 15000).map((r) => [r.id, r]));
+  state.robots = (await api("/api/v1/robots")).map((r) => fresh.get(r.id) || r);
+  for (const [id, r] of fresh) if (!state.robots.find((x) => x.id === id)) state.robots.push(r);
   if (state.map) {
     const sessions = await api(`/api/v1/sessions?map_id=${state.map.id}`);
     state.sessionDetections = Object.fromEntries(sessions.map((s) => [s.id, s.detections]));
@@ -495,7 +500,7 @@ function onRobotEvent(msg) {
     state.sessionDetections[msg.session_id] = Math.max(state.sessionDetections[msg.session_id] || 0, msg.detections || 0);
   }
   const r = state.robots.find((x) => x.id === msg.robot_id);
-  const fresh = { ...msg, id: msg.robot_id, last_seen_at: new Date().toISOString() };
+  const fresh = { ...msg, id: msg.robot_id, last_seen_at: new Date().toISOString(), event_at: Date.now() };
   if (r) Object.assign(r, fresh); else state.robots.push(fresh);
   renderStatus();
 }

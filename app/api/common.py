@@ -203,6 +203,9 @@ class RobotOut(BaseModel):
     latency_ms: LatencyOut | None = None
     stage_ms_p50: dict[str, float] = {}
     pose: list[float] | None = Field(default=None, description="[x, y, yaw] of the camera, map frame")
+    last_frame_at: float | None = Field(
+        default=None, description="when its last frame was mapped, seconds since the epoch (server clock)"
+    )
 
 
 class SessionOut(BaseModel):

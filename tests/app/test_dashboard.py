@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -157,7 +158,7 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
     page.locator(f"#landmarks tbody tr[data-id='{target['id']}']").click()
     page.wait_for_function(
-        "(t) => document.querySelector('#details-fields [data-field=notes]').textContent === t", arg=hostile
+        "(t) => document.querySelector('#details-fields [data-field=notes]')?.textContent === t", arg=hostile
     )
     assert page.locator("#details-fields [data-field=notes] img").count() == 0
     assert page.evaluate("window.__injected === undefined")
@@ -264,9 +265,11 @@ def _seed_building(db_url: str, n: int) -> dict[str, int]:
     from engine.registration import Registrar
     from engine.registration.landmark import Landmark, LandmarkState
 
+    seen = time.time_ns() - 30_000_000_000  # seen half a minute ago
+
     def landmark(i: int, cls: str, x: float, y: float, length: float = 0.4) -> Landmark:
         fp = Footprint(x, y, length, 0.4, 0.0)
-        return Landmark(i, cls, LandmarkState.CONFIRMED, fp, 0.0, 0.8, (x, y, 0.4), 0.9, 12, 0, 1, 2, 0.8)
+        return Landmark(i, cls, LandmarkState.CONFIRMED, fp, 0.0, 0.8, (x, y, 0.4), 0.9, 12, 0, seen, seen, 0.8)
 
     lms = [landmark(i + 1, CLASSES[i % len(CLASSES)], (i % 50) * 1.5, (i // 50) * 1.5) for i in range(n - 3)]
     lms += [landmark(n - 2, "rubbish_bin", -5.0, -5.0), landmark(n - 1, "rubbish_bin", -5.1, -5.0)]
@@ -306,8 +309,9 @@ def test_dashboard_holds_a_building_and_takes_corrections_with_notes(
     assert page.locator("#pager-info").text_content() == "101–200 of 2000"
     assert page.locator("#landmarks tbody tr").count() == 100
     # "seen" is relative, with the absolute time on hover.
-    title = page.locator("#landmarks tbody tr td").nth(5).get_attribute("title") or ""
-    assert title.endswith("UTC"), title
+    cell = page.locator("#landmarks tbody tr td").nth(5)
+    title = cell.get_attribute("title") or ""
+    assert (cell.text_content() or "").endswith(" ago") and title.startswith(time.strftime("%Y-%m-%d", time.gmtime()))
     assert "no robot on this map yet" in (page.locator("#robots tbody").text_content() or "")
 
     # Merge from the UI: select one bin, shift-click the other's row, say why, merge.

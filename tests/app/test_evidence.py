@@ -236,7 +236,15 @@ def test_a_crop_never_outlives_a_landmark_deleted_meanwhile(pg_url: str) -> None
         row.state = "deleted"
         delete_evidence(deleting, lid)
         deleting.flush()  # the landmark's row is now locked by the uncommitted deletion
-        storing = threading.Thread(target=evidence._store, args=(crop,))
+        failures: list[BaseException] = []
+
+        def store() -> None:
+            try:
+                evidence._store(crop)
+            except BaseException as exc:  # reported by the test below
+                failures.append(exc)
+
+        storing = threading.Thread(target=store)
         storing.start()
         deadline = time.monotonic() + 60
         with engine.connect() as c:  # wait until the crop's transaction waits on the deletion's lock
@@ -251,9 +259,11 @@ def test_a_crop_never_outlives_a_landmark_deleted_meanwhile(pg_url: str) -> None
                 if waiting or not storing.is_alive():
                     break
                 time.sleep(0.02)
+        assert waiting, "the crop's transaction never waited on the deletion's lock"
         deleting.commit()
         deleting.close()
         storing.join(60)
+        assert not storing.is_alive() and not failures, failures
         with sessions() as db:
             assert db.scalar(select(func.count()).select_from(EvidenceRow).where(EvidenceRow.landmark_id == lid)) == 0
     finally:

@@ -58,7 +58,7 @@ StateFilter = Annotated[
 ]
 STATES = ("confirmed", "retired", "deleted", "all")
 NoteQuery = Annotated[
-    str | None, Query(max_length=2000, description="why this correction is made (kept in the landmark's history)")
+    str | None, Query(max_length=500, description="why this correction is made (kept in the landmark's history)")
 ]
 
 
