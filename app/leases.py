@@ -170,6 +170,18 @@ class Leases:
             url = c.execute(text("SELECT url FROM map_leases WHERE map_id = :m"), {"m": map_id}).scalar()
         return None if url is None else str(url)
 
+    def still_held(self, lease: Lease) -> bool:
+        """Whether ``lease`` is still this replica's in the database (after a write failed: a write cut off by a
+        takeover, e.g. its transaction ended by the server while this replica was paused, is no data error)."""
+        if not self.enabled:
+            return True
+        with self.engine.connect() as c:
+            row = c.execute(
+                text("SELECT 1 FROM map_leases WHERE map_id = :m AND owner = :o AND token = :t"),
+                {"m": lease.map_id, "o": self.replica_id, "t": lease.token},
+            ).first()
+        return row is not None
+
     def owner_url(self, map_id: int) -> str | None:
         """The URL of the live replica that owns the map, if another one does."""
         if not self.enabled or map_id in self._held:

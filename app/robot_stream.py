@@ -19,14 +19,14 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 from sqlalchemy import case, update
 from sqlalchemy.orm import Session
 
 from app.db.models import SessionRow
-from app.leases import LeaseLost
+from app.leases import Lease, LeaseLost
 from app.protocol import (
     CLOSE_MOVED,
     Ack,
@@ -48,7 +48,7 @@ from engine.registration import Landmark
 from engine.tf import TransformBuffer
 
 if TYPE_CHECKING:
-    from app.service import Service
+    from app.service import MapWorker, Service
 
 log = logging.getLogger("semmap.service")
 
@@ -359,6 +359,20 @@ class RobotStream:
             self.service.metrics.latency.observe(latency_ms / 1000.0)
             self._send(ack.timed(latency_ms))
 
+    def _lease_held(self, worker: MapWorker) -> bool:
+        try:
+            return self.service.leases.still_held(worker.lease)
+        except Exception:  # the database is away: a plain failed write
+            return True
+
+    def _moved(self, lease: Lease, item: _Queued) -> NoReturn:
+        """The map's lease is gone: the frame is left unacked (the robot sends it again to the new owner) and
+        the robot's connection is closed (4409)."""
+        log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
+        self.service.lease_lost(lease)
+        self.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
+        raise _Abandoned()
+
     def _reject(self, item: _Queued, code: str, message: str) -> Ack:
         self.stats.rejected += 1
         self._send(ErrorMsg(code, message, item.seq))
@@ -457,13 +471,12 @@ class RobotStream:
                             created=sum(e["kind"] == "created" for e in events),
                         )
                 except LeaseLost as lost:
-                    log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
-                    self.service.lease_lost(lost.lease)
-                    self.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
-                    raise _Abandoned() from None
+                    self._moved(lost.lease, item)
                 except Exception as exc:
-                    log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
                     worker.invalidate()
+                    if not self._lease_held(worker):  # cut off by a takeover: the new owner maps the frame
+                        self._moved(worker.lease, item)
+                    log.exception("robot %s frame %d: database write failed", self.robot_id, item.seq)
                     failure = ("database_error", f"the frame could not be stored: {exc.__class__.__name__}")
                 else:
                     for e in events:  # in commit order
