@@ -7,12 +7,14 @@ Roles nest: ``admin`` may do what ``operator`` may, ``operator`` what ``read`` m
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Iterator
 from typing import Annotated, Any
 
 from fastapi import Depends, Request, Security
 from fastapi import Path as PathParam
 from fastapi.security import APIKeyHeader, HTTPBearer
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
 from app.api.common import ApiError, api_key_of
@@ -20,6 +22,8 @@ from app.auth import LOCKED, Principal
 from app.db.models import LandmarkRow, MapRow
 from app.db.store import map_by_ref, map_names
 from app.service import Service
+
+log = logging.getLogger("semmap.api")
 
 API = "/api/v1"
 """Where the REST API lives; every router's prefix starts with it."""
@@ -39,9 +43,17 @@ ServiceDep = Annotated[Service, Depends(get_service)]
 
 
 def get_db(svc: ServiceDep) -> Iterator[Session]:
-    """A session for the request, closed after the response (a route that writes commits itself)."""
-    with svc.sessions() as db:
+    """A session for the request, closed after the response (a route that writes commits itself). A connection
+    the database ended meanwhile (idle_in_transaction_session_timeout while this replica was paused) has nothing
+    left to roll back: that is logged, not raised."""
+    db = svc.sessions()
+    try:
         yield db
+    finally:
+        try:
+            db.close()
+        except DBAPIError as exc:
+            log.warning("a request's database session could not be closed cleanly: %s", exc.orig)
 
 
 SessionDep = Annotated[Session, Depends(get_db)]

@@ -375,7 +375,8 @@ def test_a_paused_owner_cannot_write_after_its_lease_was_taken(
     robot.check_exactly_once()
     assert robot.stats is not None and robot.stats.reconnects >= 1
     # a resumed with frames of its stale engine queued: none was written, and the correction made on b survives.
-    assert "lease lost" in a.log() or "the map's lease was lost" in a.log(), a.log()
+    whole = a.log_path.read_text(errors="replace")
+    assert "lease lost" in whole or "the map's lease was lost" in whole, a.log()
     for s in (a, b):
         assert _get(f"{s.http}/api/v1/landmarks/{taken[0]}")["verified"] is True
     sessions = _get(f"{b.http}/api/v1/sessions?robot_id=r1")
