@@ -75,6 +75,10 @@ class Close:
     reason: str
 
 
+LEASE_LOST = Close(CLOSE_MOVED, "this server lost the map's lease: reconnect")
+"""How a replica that lost a map's lease closes its robots' connections."""
+
+
 class ProtocolError(SemmapError):
     """A message the server cannot use. ``code`` is machine-readable; the message says what to fix."""
 

@@ -28,7 +28,7 @@ from sqlalchemy.orm import Session
 from app.db.models import SessionRow
 from app.leases import Lease, LeaseLost
 from app.protocol import (
-    CLOSE_MOVED,
+    LEASE_LOST,
     Ack,
     Close,
     ErrorMsg,
@@ -370,7 +370,7 @@ class RobotStream:
         the robot's connection is closed (4409)."""
         log.warning("robot %s frame %d: not stored, the map's lease was lost", self.robot_id, item.seq)
         self.service.lease_lost(lease)
-        self.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
+        self.close_connection(LEASE_LOST)
         raise _Abandoned()
 
     def _reject(self, item: _Queued, code: str, message: str) -> Ack:

@@ -24,7 +24,7 @@ from app.events import EventBus, event_json
 from app.evidence import Evidence
 from app.leases import Lease, LeaseLost, Leases, MapMissing, SqliteLock
 from app.metrics import Metrics
-from app.protocol import CLOSE_MOVED, Close, Hello, Limits, Reply, Welcome
+from app.protocol import LEASE_LOST, Close, Hello, Limits, Reply, Welcome
 from app.relay import PgRelay
 from app.robot_stream import RobotStream, _EndedStream
 from app.settings import Settings
@@ -261,7 +261,7 @@ class Service:
         if moved:
             log.warning("map %d: lease lost; closing %d robot connection(s)", lease.map_id, len(moved))
         for stream in moved:
-            stream.close_connection(Close(CLOSE_MOVED, "this server lost the map's lease: reconnect"))
+            stream.close_connection(LEASE_LOST)
 
     def doorways(self, grid: OccupancyMap | None) -> Doorways | None:
         """Door placement on a map's grid (None without a grid, or with ``registrar_doorways`` off)."""

@@ -310,7 +310,7 @@ def test_replicas_survive_a_sigkilled_owner(pg_url: str, server_factory: Any, se
 
     # The single-server run of the same frames.
     single = _replicas(server_factory, pg_url, 1)
-    base_robots, _ = fleet(single, kill=False)
+    fleet(single, kill=False)
     expected = {f: _landmark_set(single[0], f) for f in ("floor-a", "floor-b")}
     single[0].stop()
 
@@ -336,7 +336,6 @@ def test_replicas_survive_a_sigkilled_owner(pg_url: str, server_factory: Any, se
         for s in alive:
             assert _get(f"{s.http}/api/v1/landmarks/{lid}")["verified"] is True, f"verify of {lid} lost"
     _clean_logs(alive)
-    del base_robots
 
 
 @pytest.mark.slow
