@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from app.viewer_layout import Camera, Label, em_px, framing, layout, scene_height
 from engine.classes import CLASS_COLORS, CLASSES
 from engine.occupancy.mapio import MapMode, cells_to_image
 
@@ -116,12 +117,25 @@ class Viewer:
         self._points: deque[np.ndarray] = deque(maxlen=40)
         self._goal: dict[str, Any] | None = None
         self._goal_shown: Any = None
+        self.selected: int | None = None  # the highlighted landmark (REST id)
+        self._selection_shown: Any = None
+        # Labels are laid out per browser (app.viewer_layout): what each one shows, by client id.
+        self._labels: list[Label] = []
+        self._client_labels: dict[int, dict[str, tuple[Label, Any]]] = {}
+        self.label_layouts: dict[int, dict[str, tuple[float, float, float, float]]] = {}
+        self.label_canvas: dict[int, tuple[int, int]] = {}  # the canvas (px) each layout is for
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._grid_key: Any = None
+        self._floor: tuple[float, float, float, float] | None = None  # the grid's centre and size (metres)
+        self._framed: dict[int, tuple[float, np.ndarray]] = {}  # per browser: the canvas aspect and the camera
+        # position it was framed for
         self._dirty = threading.Event()
         self._dirty.set()
+        self._labels_dirty = threading.Event()
+        self._restyle = threading.Event()  # a filter changed: draw the landmarks afresh
         self._build_gui()
+        self.server.on_client_connect(self._on_client)
         service.bus.listen(self._on_event)
         self._thread = threading.Thread(target=self._loop, name="viewer", daemon=True)
         self._thread.start()
@@ -134,28 +148,51 @@ class Viewer:
     # ------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
         gui = self.server.gui
+        # A sidebar beside the canvas, not a panel over it (labels under it would be hidden); no share
+        # button (it tunnels the view to viser's public relay).
+        gui.configure_theme(control_width="small", show_share_button=False)
+        gui.main_panel.dock_right()
         names = list(self._maps().values())
         self.gui_map = gui.add_dropdown("Map", options=tuple(names) or ("(no maps)",))
         self.gui_follow = gui.add_checkbox("Follow robot", initial_value=False)
         self.gui_points = gui.add_checkbox("Show points", initial_value=True)
         self.gui_tracks = gui.add_checkbox("Show tentative", initial_value=True)
+        self.gui_labels = gui.add_checkbox("Show labels", initial_value=True)
+        gui.add_markdown(
+            "Boxes: confirmed landmarks (faint: tentative; outlined: the one selected here or on the dashboard). "
+            "Yellow: each connected robot's camera, its last image and its path. Labels that would overlap are "
+            "left out: zoom in to see them. Click a box to select it."
+        )
         self.gui_classes = {}
         with gui.add_folder("Classes"):
             for name in CLASSES:
                 self.gui_classes[name] = gui.add_checkbox(name, initial_value=True)
 
+        # The callbacks run in viser's threads: they only flag what the drawing thread is to do (another map
+        # is noticed by _refresh itself).
         @self.gui_map.on_update
         def _(_: Any) -> None:
-            self._clear_scene()
             self._dirty.set()
 
         for cb in (*self.gui_classes.values(), self.gui_tracks, self.gui_points):
 
             @cb.on_update
             def _(_: Any) -> None:
-                self._shown.clear()
-                self._clear_landmarks()
+                self._restyle.set()
                 self._dirty.set()
+
+        @self.gui_labels.on_update
+        def _(_: Any) -> None:
+            self._labels_dirty.set()
+
+    def _on_client(self, client: Any) -> None:
+        """A browser connected: lay its labels out again whenever its camera moves."""
+
+        @client.camera.on_update
+        def _(_: Any) -> None:
+            self._labels_dirty.set()
+
+        self._labels_dirty.set()
 
     def _maps(self) -> dict[int, str]:
         """The maps' names by id, from the database."""
@@ -190,18 +227,38 @@ class Viewer:
         self._points.clear()
         self._grid_key = None
         self._goal_shown = None
+        self._selection_shown = None
+        self._labels = []
+        self._clear_client_labels()
+
+    def _clear_client_labels(self) -> None:
+        for shown in self._client_labels.values():
+            for _, handle in shown.values():
+                _remove_handle(handle)
+        self._client_labels.clear()
+        self.label_layouts.clear()
 
     def _remove(self, key: str) -> None:
         h = self._handles.pop(key, None)
         if h is not None:
-            try:
-                h.remove()
-            except Exception:
-                log.debug("could not remove %s", key)
+            _remove_handle(h)
 
     # ------------------------------------------------------------ inputs
     def notify(self) -> None:
         """Something changed: redraw soon (the bus's events do this by themselves)."""
+        self._dirty.set()
+
+    def focus(self, map_id: int, landmark_id: int | None) -> None:
+        """Show a map and highlight one of its landmarks (REST id; None: none), as the dashboard asks when
+        its operator selects one. The 3D view is one scene for everyone watching it: the last choice,
+        made here or by clicking a box, holds."""
+        name = self._maps().get(map_id)
+        if name is not None and self.gui_map.value != name:
+            if name not in self.gui_map.options:
+                self.gui_map.options = (*self.gui_map.options, name)
+            self.gui_map.value = name
+        with self._lock:
+            self.selected = landmark_id
         self._dirty.set()
 
     def set_goal(self, map_id: int, goal: dict[str, Any] | None, path: list[list[float]] | None) -> None:
@@ -227,6 +284,9 @@ class Viewer:
             self._on_view(event)
         elif kind == "query" and event.get("goal"):
             self.set_goal(event["map_id"], event["goal"], event.get("path"))
+        elif kind == "robot" and event.get("connected") is False:
+            with self._lock:  # a robot that left is not drawn where it last was
+                self._robots.pop(str(event.get("robot_id")), None)
         else:
             return
         self._dirty.set()
@@ -265,6 +325,9 @@ class Viewer:
                 if self._dirty.is_set():
                     self._dirty.clear()
                     self._refresh()
+                if self._labels_dirty.is_set():
+                    self._labels_dirty.clear()
+                    self._draw_labels()
             except Exception:
                 log.exception("viewer refresh failed")
 
@@ -292,15 +355,21 @@ class Viewer:
             return
         if row.id != self.map_id:
             self._select(row.id)
+        if self._restyle.is_set():
+            self._restyle.clear()
+            self._shown.clear()
+            self._clear_landmarks()
         self._draw_grid(row)
         with self._lock:
             lms = list(self._landmarks.values())
             tentative = list(self._tentative.get(row.id, ())) if self.gui_tracks.value else []
             robots = {rid: v for rid, v in self._robots.items() if v.map_id == row.id}
         self._draw_landmarks(lms, tentative)
+        self._draw_selection(lms)
         self._draw_robots(robots)
         self._draw_points()
         self._draw_goal(row.id)
+        self._set_labels(lms)
 
     def _draw_grid(self, row: Any) -> None:
         key = (row.id, row.updated_at, row.width, row.height)
@@ -320,15 +389,33 @@ class Viewer:
             "/map/grid", rgb, w, h, format="png", position=(ox + w / 2, oy + h / 2, -0.01), cast_shadow=False
         )
         self._grid_key = key
-        # Look at the floor from above and to the south, the whole map in view.
-        cx, cy, span = ox + w / 2, oy + h / 2, max(w, h)
+        # Look at the floor from above and to the south: a browser's first view (before its canvas is known)
+        # for a square canvas, then each browser's framed for its own canvas (_frame).
+        self._floor = (ox + w / 2, oy + h / 2, w, h)
+        self._framed.clear()
+        position, look_at = framing(*self._floor, math.radians(75), 1.0)
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
-        self.server.initial_camera.position = (cx, cy - 0.4 * span, 0.45 * span)
-        self.server.initial_camera.look_at = (cx, cy, 0.0)
-        for client in self.server.get_clients().values():
-            client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = (cx, cy - 0.4 * span, 0.45 * span)
-            client.camera.look_at = (cx, cy, 0.0)
+        self.server.initial_camera.position = position
+        self.server.initial_camera.look_at = look_at
+        self._labels_dirty.set()
+
+    def _frame(self, client: Any, camera: Camera) -> None:
+        """Show a browser the whole floor, framed for its canvas: once per map shown, and again when its canvas
+        changes shape (the control panel docks, the window is resized) while the camera is still where it was
+        put."""
+        if self._floor is None:
+            return
+        aspect = camera.width / camera.height
+        done = self._framed.get(client.client_id)
+        if done is not None:
+            framed_aspect, put = done
+            if abs(aspect / framed_aspect - 1) < 0.05 or float(np.linalg.norm(camera.t - put)) > 0.05:
+                return
+        position, look_at = framing(*self._floor, camera.fov_y, aspect)
+        self._framed[client.client_id] = (aspect, np.asarray(position))
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+        client.camera.position = position
+        client.camera.look_at = look_at
 
     def _draw_landmarks(self, lms: Iterable[_Box], tentative: Iterable[_Box]) -> None:
         scene = self.server.scene
@@ -345,9 +432,8 @@ class Viewer:
             if self._shown.get(hash(key)) == sig:
                 continue
             h = max(lm.z_max - lm.z_min, 0.05)
-            self._remove(key + "/label")  # the label first: removing the box removes its label with it
             self._remove(key)
-            self._handles[key] = scene.add_box(
+            handle = self._handles[key] = scene.add_box(
                 key,
                 color=CLASS_COLORS[lm.class_name],
                 dimensions=(max(lm.length, 0.05), max(lm.width, 0.05), h),
@@ -355,22 +441,102 @@ class Viewer:
                 wxyz=_yaw_wxyz(lm.yaw),
                 position=(lm.cx, lm.cy, lm.z_min + h / 2),
             )
-            if prefix == "/landmarks/":
-                label = f"{lm.class_name} #{lm.label_id if lm.label_id is not None else lm.key}"
-                self._handles[key + "/label"] = scene.add_label(
-                    key + "/label", label, position=(0.0, 0.0, h / 2 + 0.15)
-                )
+            if prefix == "/landmarks/" and lm.label_id is not None:
+                handle.on_click(self._clicked(lm.label_id))
             self._shown[hash(key)] = sig
-        # Labels before their boxes: removing a box removes its label with it.
-        stale = [k for k in self._handles if k.startswith(("/landmarks/", "/tentative/"))]
-        for key in sorted(stale, reverse=True):
-            base = key[: -len("/label")] if key.endswith("/label") else key
-            if base not in wanted:
+        for key in [k for k in self._handles if k.startswith(("/landmarks/", "/tentative/"))]:
+            if key not in wanted:
                 self._remove(key)
-                self._shown.pop(hash(base), None)
+                self._shown.pop(hash(key), None)
+
+    def _clicked(self, landmark_id: int) -> Any:
+        def on_click(_: Any) -> None:
+            with self._lock:
+                self.selected = landmark_id
+            self._dirty.set()
+
+        return on_click
+
+    def _draw_selection(self, lms: Iterable[_Box]) -> None:
+        """The selected landmark's outline: a dark wireframe a little larger than its box."""
+        lm = next((x for x in lms if self.selected is not None and x.label_id == self.selected), None)
+        sig = None if lm is None else (lm.cx, lm.cy, lm.length, lm.width, lm.yaw, lm.z_min, lm.z_max)
+        if sig == self._selection_shown:
+            return
+        self._selection_shown = sig
+        self._remove("/selection")
+        if lm is None:
+            return
+        h = max(lm.z_max - lm.z_min, 0.05)
+        self._handles["/selection"] = self.server.scene.add_box(
+            "/selection", color=(20, 20, 20), wireframe=True,
+            dimensions=(max(lm.length, 0.05) + 0.12, max(lm.width, 0.05) + 0.12, h + 0.12),
+            wxyz=_yaw_wxyz(lm.yaw), position=(lm.cx, lm.cy, lm.z_min + h / 2),
+        )  # fmt: skip
+
+    # ------------------------------------------------------------ labels
+    def _set_labels(self, lms: Iterable[_Box]) -> None:
+        """What may be labelled, most important first: the selected landmark, then by id."""
+        shown = [x for x in lms if self.gui_classes[x.class_name].value]
+        shown.sort(key=lambda x: (x.label_id != self.selected, x.label_id if x.label_id is not None else x.key))
+        labels = [Label(_label_key(x), _label_text(x), (x.cx, x.cy, x.z_max + 0.1)) for x in shown]
+        if labels != self._labels:
+            self._labels = labels
+            self._labels_dirty.set()
+
+    def _draw_labels(self) -> None:
+        """Each browser's labels, laid out for its camera (:func:`app.viewer_layout.layout`) and sized so that
+        each is drawn as large as the layout assumed: a scene-sized label whose world height gives the em at
+        its depth, resized whenever the camera moves."""
+        clients = self.server.get_clients()
+        for cid in [c for c in self._client_labels if c not in clients]:
+            self._client_labels.pop(cid)
+            self.label_layouts.pop(cid, None)
+        labels = self._labels if self.gui_labels.value else []
+        for cid, client in clients.items():
+            try:
+                self._draw_client_labels(cid, client, labels)
+            except Exception:  # one browser leaving mid-way leaves the others' labels drawn
+                log.debug("labels for browser %d not drawn", cid, exc_info=True)
+
+    def _draw_client_labels(self, cid: int, client: Any, labels: list[Label]) -> None:
+        cam = client.camera
+        try:
+            if not cam.image_height or not cam.image_width:
+                return
+            camera = Camera.from_wxyz(cam.wxyz, cam.position, cam.fov, cam.image_width, cam.image_height)
+        except AssertionError:  # viser has not heard this browser's camera yet
+            return
+        self._frame(client, camera)
+        em = em_px(camera)
+        placed = layout(labels, camera, em)
+        shown = self._client_labels.setdefault(cid, {})
+        by_key = {lb.key: lb for lb in labels}
+        for key in [k for k in shown if k not in placed or shown[k][0] != by_key[k]]:
+            _remove_handle(shown.pop(key)[1])
+        for key, at in placed.items():
+            height = scene_height(camera, at.depth, em)
+            if key in shown:
+                handle = shown[key][1]
+                if abs(handle.font_scene_height - height) > 0.02 * height:
+                    handle.font_scene_height = height
+                continue
+            lb = by_key[key]
+            handle = client.scene.add_label(
+                f"/labels/{key}", lb.text, position=lb.anchor, anchor="bottom-center",
+                font_size_mode="scene", font_scene_height=height,
+            )  # fmt: skip
+            shown[key] = (lb, handle)
+        self.label_layouts[cid] = {k: at.rect for k, at in placed.items()}
+        self.label_canvas[cid] = (camera.width, camera.height)
 
     def _draw_robots(self, robots: Mapping[str, _RobotView]) -> None:
         scene = self.server.scene
+        for key in [k for k in self._handles if k.startswith("/robots/")]:
+            rid = key[len("/robots/") :].removesuffix("-trail")
+            if rid not in robots:
+                self._remove(key)
+                self._trails.pop(rid, None)
         for rid, view in robots.items():
             T, thumb, K = view.T_map_camera, view.thumbnail, view.intrinsics
             fov = 2 * math.atan(K.height / (2 * K.fy))
@@ -440,6 +606,22 @@ class Viewer:
             self.server.stop()
         except Exception:
             log.debug("viser stop failed")
+
+
+def _label_key(b: _Box) -> str:
+    """A label's key: the landmark's REST id (what ``label_layouts`` and the dashboard speak of)."""
+    return str(b.label_id) if b.label_id is not None else f"engine-{b.key}"
+
+
+def _label_text(b: _Box) -> str:
+    return f"{b.class_name} #{b.key if b.label_id is None else b.label_id}"
+
+
+def _remove_handle(handle: Any) -> None:
+    try:
+        handle.remove()
+    except Exception:
+        log.debug("could not remove %r", handle)
 
 
 def _sample(points: list[np.ndarray]) -> np.ndarray | None:

@@ -67,6 +67,7 @@ async function selectMap(id) {
   }
   await refreshLandmarks();
   fit();
+  focusViewer();
 }
 
 // ------------------------------------------------------------------ landmarks
@@ -156,6 +157,7 @@ const esc = (v) => String(v).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&
 async function select(id) {
   if (state.selected !== id) $("#note").value = "";  // a note is about the landmark it was typed for
   state.selected = id;
+  focusViewer();
   const at = visible().findIndex((l) => l.id === id);
   if (at >= 0) state.page = Math.floor(at / PAGE);  // the selected landmark's row is on the page shown
   renderTable(); draw();
@@ -245,7 +247,7 @@ async function correct(kind) {
   try {
     if (kind === "relabel") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { class_name: $("#relabel").value, note } });
     if (kind === "verify") await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { verified: true, note } });
-    if (kind === "delete") { await api(`/api/v1/landmarks/${id}${q}`, { method: "DELETE" }); state.selected = null; $("#details").hidden = true; }
+    if (kind === "delete") { await api(`/api/v1/landmarks/${id}${q}`, { method: "DELETE" }); state.selected = null; $("#details").hidden = true; focusViewer(); }
     if (kind === "merge") {
       const other = Number($("#merge-other").value);
       if (!other || other === id) throw new Error("give the id of the other landmark (or shift-click its row)");
@@ -595,12 +597,33 @@ function connectEvents() {
 }
 
 // ------------------------------------------------------------------ 3D view
+// The 3D view shares the map panel with the 2D map (a tab), so it is as large as the map and its controls fit.
+// It loads when first shown, and follows the dashboard: the map and the selected landmark are sent to it.
+let viewer = null;  // {url} once the service says the 3D view is on
 async function setupViewer() {
   const v = await api("/api/v1/viewer");
+  $("#tab-2d").onclick = () => showTab("2d");
+  $("#tab-3d").onclick = () => showTab("3d");
   if (!v.enabled) { $("#viewer").hidden = true; $("#viewer-off").hidden = false; return; }
-  const url = v.url;  // on this origin, behind the dashboard's key (a token for it)
-  $("#viewer").src = url;
-  $("#viewer-link").href = url;
+  viewer = { url: v.url };  // on this origin, behind the dashboard's key (a token for it)
+  $("#viewer-link").href = v.url;
+  $("#viewer-link").hidden = false;
+  focusViewer();
+}
+
+function showTab(which) {
+  const three = which === "3d";
+  $("#tab-3d").classList.toggle("on", three); $("#tab-3d").setAttribute("aria-selected", String(three));
+  $("#tab-2d").classList.toggle("on", !three); $("#tab-2d").setAttribute("aria-selected", String(!three));
+  $("#viewer-pane").hidden = !three;
+  for (const el of [$("#map"), $("#legend"), document.querySelector(".hint")]) el.hidden = three;
+  if (three && viewer && !$("#viewer").src) $("#viewer").src = viewer.url;
+  if (!three) draw();
+}
+
+function focusViewer() {
+  if (!viewer || !state.map) return;
+  api("/api/v1/viewer/focus", { method: "PUT", json: { map: String(state.map.id), landmark_id: state.selected } }).catch(notify);
 }
 
 // ------------------------------------------------------------------ start

@@ -271,6 +271,17 @@ class ViewerOut(BaseModel):
     enabled: bool
     url: str | None
     port: int | None
+    map_id: int | None = Field(default=None, description="the map the 3D view shows")
+    landmark_id: int | None = Field(default=None, description="the landmark it highlights")
+
+
+class ViewerFocusIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    map: str = Field(min_length=1, max_length=200, description="the map to show (id or name)")
+    landmark_id: int | None = Field(
+        default=None, ge=1, le=2**63 - 1, description="the landmark to highlight (one of the map's); null for none"
+    )
 
 
 # ------------------------------------------------------------------ request helpers

@@ -112,12 +112,22 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     assert page.locator("#map").get_attribute("data-footprints") == str(n - counts[cls])
     page.locator(f"#class-filters input[data-class={cls}]").check()
 
-    # The 3D view is embedded and draws into a canvas.
+    # The 3D view is a tab of the map panel, as large as the 2D map; it loads when first shown and draws
+    # into a canvas.
     viewer = rest(server.http, "GET", "/api/v1/viewer")
-    assert viewer["enabled"] and page.locator("#viewer").get_attribute("src").startswith("/viewer/?token=")
+    assert viewer["enabled"] and not page.locator("#viewer").get_attribute("src")
+    panel = page.locator("#map-panel").bounding_box()
+    page.click("#tab-3d")
+    assert page.locator("#viewer").get_attribute("src").startswith("/viewer/?token=")
+    assert page.locator("#map").is_hidden()
     page.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=60000)
+    pane = page.locator("#viewer").bounding_box()
+    assert pane["height"] >= 0.85 * panel["height"] and pane["width"] >= 0.95 * panel["width"], (pane, panel)
+    assert pane["y"] + pane["height"] <= 1000, "the 3D view reaches below the fold"
     page.wait_for_timeout(1500)
-    page.screenshot(path=str(ARTIFACTS / "dashboard.png"), full_page=True)
+    page.screenshot(path=str(ARTIFACTS / "dashboard-3d.png"))
+    page.click("#tab-2d")
+    assert page.locator("#map").is_visible() and page.locator("#viewer-pane").is_hidden()
     v = browser.new_page(viewport={"width": 1200, "height": 800})
     v.goto(server.http + viewer["url"])  # the 3D view, through the service
     v.locator("canvas").first.wait_for(timeout=60000)
@@ -130,6 +140,12 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     page.locator(f"#landmarks tbody tr[data-id='{target['id']}']").click()
     page.wait_for_function(f"document.querySelector('#details-title').textContent.includes('#{target['id']}')")
     assert page.locator("#history li").count() >= 1
+    # ... and the 3D view highlights it (PUT /api/v1/viewer/focus).
+    deadline = time.monotonic() + 60
+    while rest(server.http, "GET", "/api/v1/viewer")["landmark_id"] != target["id"]:
+        assert time.monotonic() < deadline, "the 3D view never highlighted the selected landmark"
+        time.sleep(0.1)
+    assert rest(server.http, "GET", "/api/v1/viewer")["map_id"] == target["map_id"]
     # ... and by clicking its footprint on the 2D map.
     other = api[0]
     sx, sy = page.evaluate(

@@ -7,8 +7,8 @@ from typing import Any
 
 from fastapi import APIRouter, Request, Response
 
-from app.api.common import ApiError, Health, Ready, ViewerOut, api_key_of, error_responses
-from app.api.deps import API, Reader, ServiceDep
+from app.api.common import ApiError, Health, Ready, ViewerFocusIn, ViewerOut, api_key_of, error_responses
+from app.api.deps import API, Reader, ServiceDep, SessionDep, find_landmark, find_map
 from app.auth import hash_key
 from app.db.core import check_ready
 from engine.classes import CLASSES, class_color_hex
@@ -54,7 +54,29 @@ def viewer(request: Request, svc: ServiceDep, p: Reader) -> ViewerOut:
         raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
     key = api_key_of(request.headers, request.query_params)
     token = issue_token(request, None if svc.keys.dev_mode or not key else hash_key(key))
-    return ViewerOut(enabled=True, url=f"/viewer/?token={token}", port=v.port)
+    return ViewerOut(enabled=True, url=f"/viewer/?token={token}", port=v.port, map_id=v.map_id, landmark_id=v.selected)
+
+
+@router.put(
+    "/viewer/focus", status_code=204, summary="Show a map and highlight a landmark in the 3D view",
+    responses=error_responses(403, 404, 409),
+)  # fmt: skip
+def viewer_focus(body: ViewerFocusIn, svc: ServiceDep, db: SessionDep, p: Reader) -> Response:
+    """What the dashboard sends when its operator selects a map or a landmark: the 3D view shows that map with
+    the landmark outlined and its label placed first. The 3D view is one scene for everyone watching it, so
+    the last choice holds (clicking a box there selects it too)."""
+    from app.api.viewer_proxy import may_open
+
+    v = getattr(svc, "viewer", None)
+    if v is None:
+        raise ApiError(409, "conflict", "the 3D view is off (start the service with SEMMAP_VIEWER=1)")
+    if not may_open(p):
+        raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
+    m = find_map(db, body.map)
+    if body.landmark_id is not None and find_landmark(db, body.landmark_id).map_id != m.id:
+        raise ApiError(404, "not_found", f"map {m.name!r} has no landmark {body.landmark_id}")
+    v.focus(m.id, body.landmark_id)
+    return Response(status_code=204)
 
 
 @router.get("/classes", summary="The landmark classes and their display colours")
