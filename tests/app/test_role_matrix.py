@@ -22,6 +22,7 @@ ROUTES = {
     ("get", "/api/v1/ready"): PUBLIC,
     ("get", "/api/v1/classes"): PUBLIC,
     ("get", "/api/v1/viewer"): READ,
+    ("put", "/api/v1/viewer/focus"): READ,
     ("get", "/api/v1/maps"): READ,
     ("post", "/api/v1/maps"): ADMIN,
     ("post", "/api/v1/maps/import"): ADMIN,
@@ -50,6 +51,7 @@ ROUTES = {
 }
 BODIES: dict[tuple[str, str], Any] = {
     ("post", "/api/v1/maps"): {"name": "made-by-the-matrix"},
+    ("put", "/api/v1/viewer/focus"): {"map": "mine"},
     ("post", "/api/v1/keys"): {"name": "k", "role": "operator"},
     ("patch", "/api/v1/landmarks/{landmark_id}"): {"notes": "n"},
     ("post", "/api/v1/landmarks/{landmark_id}/merge"): {"other": 999999},

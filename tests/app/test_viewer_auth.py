@@ -85,6 +85,20 @@ def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path:
     scoped = rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "bob", "role": "operator", "map_id": 1})
     with pytest.raises(ClientError, match="403"):
         rest(server.http, "GET", "/api/v1/viewer", scoped["key"])
+    with pytest.raises(ClientError, match="403"):  # nor choose what everyone watching it sees
+        rest(server.http, "PUT", "/api/v1/viewer/focus", scoped["key"], body={"map": "lobby"})
+
+    # What the dashboard sends when its operator selects: the map shown; an unknown map or a landmark that is
+    # not the map's is a 404 that changes nothing.
+    rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby"})
+    _wait_for("the 3D view to show the map", lambda: rest(server.http, "GET", "/api/v1/viewer", admin)["map_id"] == 1)
+    with pytest.raises(ClientError, match="404"):
+        rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "nowhere"})
+    with pytest.raises(ClientError, match="404"):
+        rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby", "landmark_id": 7})
+    with pytest.raises(ClientError, match="422"):
+        rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby", "landmark": 7})
+    assert rest(server.http, "GET", "/api/v1/viewer", admin)["landmark_id"] is None
 
     # Revoke the key: its token opens nothing any more, and a view open at that moment is closed.
     mine = next(k for k in rest(server.http, "GET", "/api/v1/keys", admin) if k["name"] == "ops")
