@@ -9,8 +9,10 @@ What it draws comes from two places only, so it never reaches into the engines o
 database (committed state: the maps, their grids, a map's landmarks when it is selected) and the
 service's event bus (:class:`app.events.EventBus`), which it listens to: ``landmark`` events (each
 committed change) keep the selected map's landmarks current, ``query`` events give the goal and path,
-and the in-process ``view`` event of each mapped frame gives the robot's pose, image and points and the
-map's tentative tracks.
+``robot`` events say when a robot left, and the in-process ``view`` event of each mapped frame gives the
+robot's pose, image and points and the map's tentative tracks. What it shows and highlights follows
+:meth:`Viewer.focus` (the dashboard's ``PUT /api/v1/viewer/focus``) and clicks on its boxes. Labels are
+laid out per browser (:mod:`app.viewer_layout`).
 
 The scene is state, not a log of events: the listener only records the latest of each, and a daemon
 thread at ``rate_hz`` draws it, sending only what changed. A 30 Hz robot stream therefore costs browsers
@@ -118,6 +120,8 @@ class Viewer:
         self._goal: dict[str, Any] | None = None
         self._goal_shown: Any = None
         self.selected: int | None = None  # the highlighted landmark (REST id)
+        self._focus: tuple[int, int | None] | None = None  # a focus() not yet applied: (map id, landmark id)
+        self._focus_map: int | None = None  # the map the last applied focus() switched to
         self._selection_shown: Any = None
         # Labels are laid out per browser (app.viewer_layout): what each one shows, by client id.
         self._labels: list[Label] = []
@@ -229,6 +233,8 @@ class Viewer:
         self._goal_shown = None
         self._selection_shown = None
         self._labels = []
+        self._floor = None
+        self._framed.clear()
         self._clear_client_labels()
 
     def _clear_client_labels(self) -> None:
@@ -252,14 +258,24 @@ class Viewer:
         """Show a map and highlight one of its landmarks (REST id; None: none), as the dashboard asks when
         its operator selects one. The 3D view is one scene for everyone watching it: the last choice,
         made here or by clicking a box, holds."""
-        name = self._maps().get(map_id)
-        if name is not None and self.gui_map.value != name:
+        with self._lock:  # applied by the drawing thread (_apply_focus), which alone sets viser's GUI
+            self._focus = (map_id, landmark_id)
+            self.selected = landmark_id
+        self._dirty.set()
+
+    def _apply_focus(self, maps: dict[int, str]) -> None:
+        with self._lock:
+            focus, self._focus = self._focus, None
+        if focus is None or focus[0] not in maps:
+            return
+        name = maps[focus[0]]
+        with self._lock:
+            self.selected = focus[1]  # again: a map switch under way when focus() was called reset it
+        self._focus_map = focus[0]  # a switch to it keeps the highlight (_select)
+        if self.gui_map.value != name:
             if name not in self.gui_map.options:
                 self.gui_map.options = (*self.gui_map.options, name)
             self.gui_map.value = name
-        with self._lock:
-            self.selected = landmark_id
-        self._dirty.set()
 
     def set_goal(self, map_id: int, goal: dict[str, Any] | None, path: list[list[float]] | None) -> None:
         """Show a query's goal (a Nav2 goal pose, map frame) and path ([x, y] metres); the bus's ``query``
@@ -322,6 +338,8 @@ class Viewer:
                             self.gui_map.value = self._active_map_name(maps) or names[0]
                     self._dirty.set()
                     last = maps
+                if self._focus is not None:
+                    self._apply_focus(self._maps())
                 if self._dirty.is_set():
                     self._dirty.clear()
                     self._refresh()
@@ -344,6 +362,9 @@ class Viewer:
             self.map_id = map_id
             self._landmarks = {}
             self._points.clear()
+            if self._focus_map != map_id:  # switched in viser's own menu: the dashboard's highlight is another map's
+                self.selected = None
+            self._focus_map = None
         stored = self._stored_landmarks(map_id)
         with self._lock:
             if self.map_id == map_id:
@@ -489,15 +510,16 @@ class Viewer:
         each is drawn as large as the layout assumed: a scene-sized label whose world height gives the em at
         its depth, resized whenever the camera moves."""
         clients = self.server.get_clients()
-        for cid in [c for c in self._client_labels if c not in clients]:
-            self._client_labels.pop(cid)
-            self.label_layouts.pop(cid, None)
+        for per_browser in (self._client_labels, self.label_layouts, self.label_canvas, self._framed):
+            for cid in [c for c in per_browser if c not in clients]:
+                per_browser.pop(cid)
         labels = self._labels if self.gui_labels.value else []
         for cid, client in clients.items():
             try:
                 self._draw_client_labels(cid, client, labels)
             except Exception:  # one browser leaving mid-way leaves the others' labels drawn
-                log.debug("labels for browser %d not drawn", cid, exc_info=True)
+                if cid in self.server.get_clients():
+                    log.warning("labels for browser %d not drawn", cid, exc_info=True)
 
     def _draw_client_labels(self, cid: int, client: Any, labels: list[Label]) -> None:
         cam = client.camera

@@ -149,6 +149,8 @@ def look_at_matrix(position: tuple[float, float, float], target: tuple[float, fl
     f = np.asarray(target, dtype=float) - np.asarray(position, dtype=float)
     f /= np.linalg.norm(f)
     right = np.cross(f, (0.0, 0.0, 1.0))
+    if np.linalg.norm(right) < 1e-9:  # straight down or up: image up is +y
+        right = np.array([1.0, 0.0, 0.0]) if f[2] < 0 else np.array([-1.0, 0.0, 0.0])
     right /= np.linalg.norm(right)
     return np.stack([right, np.cross(f, right), f], axis=1)
 

@@ -298,6 +298,8 @@ const toWorld = (sx, sy) => [(sx - state.view.tx) / state.view.scale, (state.vie
 
 function fit() {
   const r = canvas.getBoundingClientRect();
+  if (!r.width || !r.height) { state.view.needsFit = true; return; }  // hidden (the 3D tab): fit when shown
+  state.view.needsFit = false;
   let x0, y0, x1, y1;
   if (state.grid) {
     const g = state.grid;
@@ -599,31 +601,44 @@ function connectEvents() {
 // ------------------------------------------------------------------ 3D view
 // The 3D view shares the map panel with the 2D map (a tab), so it is as large as the map and its controls fit.
 // It loads when first shown, and follows the dashboard: the map and the selected landmark are sent to it.
-let viewer = null;  // {url} once the service says the 3D view is on
+let viewer = null;  // {url} once the service says the 3D view is on and this key may open it
+let focusing = Promise.resolve();  // the focus requests, one after another (the last selection wins)
 async function setupViewer() {
-  const v = await api("/api/v1/viewer");
   $("#tab-2d").onclick = () => showTab("2d");
-  $("#tab-3d").onclick = () => showTab("3d");
+  $("#tab-3d").onclick = () => showTab("3d").catch(notify);
+  let v;
+  try {
+    v = await api("/api/v1/viewer");
+  } catch (err) {  // a key limited to one map may not open a view of every map: the rest works on
+    $("#viewer").hidden = true; $("#viewer-off").hidden = false;
+    $("#viewer-off").textContent = `The 3D view is not available to this key (${err.message}).`;
+    return;
+  }
   if (!v.enabled) { $("#viewer").hidden = true; $("#viewer-off").hidden = false; return; }
-  viewer = { url: v.url };  // on this origin, behind the dashboard's key (a token for it)
+  viewer = { url: v.url, loaded: false };  // on this origin, behind the dashboard's key (a token for it)
   $("#viewer-link").href = v.url;
   $("#viewer-link").hidden = false;
   focusViewer();
 }
 
-function showTab(which) {
+async function showTab(which) {
   const three = which === "3d";
   $("#tab-3d").classList.toggle("on", three); $("#tab-3d").setAttribute("aria-selected", String(three));
   $("#tab-2d").classList.toggle("on", !three); $("#tab-2d").setAttribute("aria-selected", String(!three));
   $("#viewer-pane").hidden = !three;
   for (const el of [$("#map"), $("#legend"), document.querySelector(".hint")]) el.hidden = three;
-  if (three && viewer && !$("#viewer").src) $("#viewer").src = viewer.url;
-  if (!three) draw();
+  if (!three) { if (state.view.needsFit) fit(); draw(); return; }
+  if (viewer && !viewer.loaded) {  // a fresh token: the page may have been open longer than a token lives
+    viewer.loaded = true;
+    const v = await api("/api/v1/viewer");
+    if (v.enabled) { viewer.url = v.url; $("#viewer-link").href = v.url; $("#viewer").src = v.url; }
+  }
 }
 
 function focusViewer() {
   if (!viewer || !state.map) return;
-  api("/api/v1/viewer/focus", { method: "PUT", json: { map: String(state.map.id), landmark_id: state.selected } }).catch(notify);
+  const body = { map: String(state.map.id), landmark_id: state.selected };
+  focusing = focusing.then(() => api("/api/v1/viewer/focus", { method: "PUT", json: body })).catch(notify);
 }
 
 // ------------------------------------------------------------------ start

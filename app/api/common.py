@@ -278,7 +278,9 @@ class ViewerOut(BaseModel):
 class ViewerFocusIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    map: str = Field(min_length=1, max_length=200, description="the map to show (id or name)")
+    map: Annotated[str, Field(min_length=1, max_length=200)] | Annotated[int, Field(ge=1, le=2**63 - 1)] = Field(
+        description="the map to show: its id, or its name"
+    )
     landmark_id: int | None = Field(
         default=None, ge=1, le=2**63 - 1, description="the landmark to highlight (one of the map's); null for none"
     )

@@ -118,7 +118,7 @@ def test_dashboard_follows_a_live_robot_and_keeps_corrections(
     assert viewer["enabled"] and not page.locator("#viewer").get_attribute("src")
     panel = page.locator("#map-panel").bounding_box()
     page.click("#tab-3d")
-    assert page.locator("#viewer").get_attribute("src").startswith("/viewer/?token=")
+    page.wait_for_function("document.querySelector('#viewer').getAttribute('src')?.startsWith('/viewer/?token=')")
     assert page.locator("#map").is_hidden()
     page.frame_locator("#viewer").locator("canvas").first.wait_for(timeout=60000)
     pane = page.locator("#viewer").bounding_box()

@@ -16,6 +16,7 @@ import websockets
 
 from app.client import ClientError, rest
 from tests.app.conftest import free_port
+from tests.app.helpers import cli
 
 
 def _get(url: str, cookie: str | None = None) -> tuple[int, bytes, str | None]:
@@ -56,10 +57,13 @@ def _wait_for(what: str, cond: Callable[[], bool], timeout: float = 60.0) -> Non
 
 
 @pytest.mark.slow
-def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path: Path) -> None:
-    server = server_factory(
-        f"sqlite:///{tmp_path / 'semmap.db'}", SEMMAP_VIEWER="1", SEMMAP_VIEWER_PORT=str(free_port())
-    ).start()
+def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path: Path, fixtures: Path) -> None:
+    db = f"sqlite:///{tmp_path / 'semmap.db'}"
+    paper = fixtures / "paper-map1"  # a map with landmarks (the source paper's), for the focus checks below
+    imported = cli(db, "map", "import", str(paper / "map.yaml"), "--name", "paper",
+                   "--landmarks", str(paper / "semantic_rectangles.yaml"))  # fmt: skip
+    assert imported.returncode == 0, imported.stderr
+    server = server_factory(db, SEMMAP_VIEWER="1", SEMMAP_VIEWER_PORT=str(free_port())).start()
     admin = rest(server.http, "POST", "/api/v1/keys", body={"name": "ops", "role": "admin"})["key"]
     ws_url = server.http.replace("http://", "ws://") + "/viewer"
 
@@ -82,7 +86,7 @@ def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path:
 
     # A key limited to one map cannot open a view of every map.
     rest(server.http, "POST", "/api/v1/maps", admin, body={"name": "lobby"})
-    scoped = rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "bob", "role": "operator", "map_id": 1})
+    scoped = rest(server.http, "POST", "/api/v1/keys", admin, body={"name": "bob", "role": "operator", "map_id": 2})
     with pytest.raises(ClientError, match="403"):
         rest(server.http, "GET", "/api/v1/viewer", scoped["key"])
     with pytest.raises(ClientError, match="403"):  # nor choose what everyone watching it sees
@@ -90,15 +94,25 @@ def test_the_3d_view_needs_a_key_and_dies_with_it(server_factory: Any, tmp_path:
 
     # What the dashboard sends when its operator selects: the map shown; an unknown map or a landmark that is
     # not the map's is a 404 that changes nothing.
-    rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby"})
-    _wait_for("the 3D view to show the map", lambda: rest(server.http, "GET", "/api/v1/viewer", admin)["map_id"] == 1)
-    with pytest.raises(ClientError, match="404"):
-        rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "nowhere"})
-    with pytest.raises(ClientError, match="404"):
-        rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby", "landmark_id": 7})
-    with pytest.raises(ClientError, match="422"):
-        rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby", "landmark": 7})
-    assert rest(server.http, "GET", "/api/v1/viewer", admin)["landmark_id"] is None
+    paper_lm = rest(server.http, "GET", "/api/v1/maps/paper/landmarks", admin)[0]
+    rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "paper", "landmark_id": paper_lm["id"]})
+
+    def shown() -> tuple[int | None, int | None]:
+        v = rest(server.http, "GET", "/api/v1/viewer", admin)
+        return v["map_id"], v["landmark_id"]
+
+    _wait_for("the 3D view to show the map", lambda: shown() == (paper_lm["map_id"], paper_lm["id"]))
+    for body, status in [
+        ({"map": "nowhere"}, "404"),
+        ({"map": "lobby", "landmark_id": paper_lm["id"]}, "404"),  # another map's landmark
+        ({"map": "paper", "landmark_id": 999999}, "404"),
+        ({"map": "paper", "landmark": 7}, "422"),
+    ]:
+        with pytest.raises(ClientError, match=status):
+            rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body=body)
+    assert shown() == (paper_lm["map_id"], paper_lm["id"]), "a refused focus changed what the 3D view shows"
+    rest(server.http, "PUT", "/api/v1/viewer/focus", admin, body={"map": "lobby"})  # by name; ids work too
+    _wait_for("the 3D view to show the other map", lambda: shown()[0] != paper_lm["map_id"])
 
     # Revoke the key: its token opens nothing any more, and a view open at that moment is closed.
     mine = next(k for k in rest(server.http, "GET", "/api/v1/keys", admin) if k["name"] == "ops")

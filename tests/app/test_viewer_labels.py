@@ -140,7 +140,11 @@ def _check_drawn_labels(page: Any, viewer: Viewer, cid: int, name: str) -> dict[
         _labels_shown(viewer, cid, False)
         off = _canvas_shot(page)
         again = _labels_shown(viewer, cid, True)
-        return (placed, on, off) if again == placed and np.array_equal(_canvas_shot(page), on) else None
+        # The browser may not have drawn a change yet when a capture settles: a cycle whose render without
+        # labels equals the one with them, or whose two renders with labels differ, is done again.
+        if np.array_equal(off, on) or again != placed or not np.array_equal(_canvas_shot(page), on):
+            return None
+        return placed, on, off
 
     in_canvas_px, on, off = _wait("two identical renders with labels", cycle)
     # The layout is in the canvas's drawing-buffer pixels; the screenshot in the page's.
@@ -209,8 +213,8 @@ def test_labels_never_overlap_and_come_back_when_zoomed(building: Any, browser: 
 
         # Zoom onto another landmark whose label was left out: it comes back.
         _, cx, cy = ids[left_out[1]]
-        client.camera.look_at = (cx, cy, 0.5)
-        client.camera.position = (cx, cy - 2.5, 3.5)
+        client.camera.position = (cx, cy - 2.5, 3.5)  # viser's position moves the look-at point with it:
+        client.camera.look_at = (cx, cy, 0.5)  # so the look-at point second
         _wait("the zoomed view's layout", lambda: str(left_out[1]) in viewer.label_layouts.get(cid, {}))
         _check_drawn_labels(page, viewer, cid, "zoomed")
     finally:

@@ -72,9 +72,11 @@ def viewer_focus(body: ViewerFocusIn, svc: ServiceDep, db: SessionDep, p: Reader
         raise ApiError(409, "conflict", "the 3D view is off (start the service with SEMMAP_VIEWER=1)")
     if not may_open(p):
         raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
-    m = find_map(db, body.map)
-    if body.landmark_id is not None and find_landmark(db, body.landmark_id).map_id != m.id:
-        raise ApiError(404, "not_found", f"map {m.name!r} has no landmark {body.landmark_id}")
+    m = find_map(db, str(body.map))
+    if body.landmark_id is not None:
+        lm = find_landmark(db, body.landmark_id)
+        if lm.map_id != m.id or lm.state != "confirmed":  # only confirmed landmarks are drawn
+            raise ApiError(404, "not_found", f"map {m.name!r} has no confirmed landmark {body.landmark_id}")
     v.focus(m.id, body.landmark_id)
     return Response(status_code=204)
 
