@@ -392,6 +392,38 @@ def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixt
     page.close()
 
 
+def test_a_map_scoped_key_gets_the_dashboard_without_the_3d_view(
+    server_factory: Any, tmp_path: Path, fixtures: Path, browser: Any
+) -> None:
+    """The 3D view shows every map, so a key limited to one map may not open it; the rest of the dashboard works
+    for that key (live, its map, the 2D map fitted after the 3D tab was visited)."""
+    db = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    paper = fixtures / "paper-map1"
+    r = cli(db, "map", "import", str(paper / "map.yaml"), "--landmarks", str(paper / "semantic_rectangles.yaml"),
+            "--name", "paper")  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    server = server_factory(db, SEMMAP_VIEWER="1", SEMMAP_VIEWER_PORT=str(free_port())).start()
+    admin = rest(server.http, "POST", "/api/v1/keys", body={"name": "admin", "role": "admin"})["key"]
+    scoped = rest(server.http, "POST", "/api/v1/keys", admin, {"name": "ward", "role": "operator", "map_id": 1})
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.evaluate("(k) => localStorage.setItem('semmap.key', k)", scoped["key"])
+    page.reload()
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    page.wait_for_function("document.querySelectorAll('#landmarks tbody tr').length === 6")
+    page.wait_for_function("document.querySelector('#conn').textContent === 'live'", timeout=60000)
+    page.click("#tab-3d")
+    assert "not available to this key" in (page.locator("#viewer-off").text_content() or "")
+    assert not page.locator("#viewer").get_attribute("src")
+    page.set_viewport_size({"width": 1200, "height": 900})  # a resize while the 2D map is hidden
+    page.click("#tab-2d")
+    sx, sy = page.evaluate("([x, y]) => window.semmapView.toScreen(x, y)", [0.0, 0.0])
+    box = page.locator("#map").bounding_box()
+    assert 0 < sx < box["width"] and 0 < sy < box["height"], "the 2D map was not fitted again"
+    _no_js_errors(errors)
+    page.close()
+
+
 def test_js_errors_fail_the_test_with_a_readable_message(server_factory: Any, tmp_path: Path, browser: Any) -> None:
     """The guard above is real: a page that throws is caught and reported."""
     server = server_factory(f"sqlite:///{tmp_path / 'db.sqlite'}").start()
