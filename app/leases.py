@@ -184,13 +184,18 @@ class Leases:
 
     def owner_url(self, map_id: int) -> str | None:
         """The URL of the live replica that owns the map, if another one does."""
+        other = self.other_owner(map_id)
+        return None if other is None else other[1]
+
+    def other_owner(self, map_id: int) -> tuple[str, str] | None:
+        """(replica id, URL) of the live replica that owns the map, if another one does."""
         if not self.enabled or map_id in self._held:
             return None
         with self.engine.connect() as c:
             row = c.execute(
                 text(f"SELECT owner, url FROM map_leases WHERE map_id = :m AND expires_at > {_NOW}"), {"m": map_id}
             ).first()
-        return None if row is None or row.owner == self.replica_id else str(row.url)
+        return None if row is None or row.owner == self.replica_id else (str(row.owner), str(row.url))
 
     def fence(self, db: Session, lease: Lease) -> None:
         """In a transaction that writes the map: renew ``lease`` if it is still this replica's, with the same

@@ -22,7 +22,7 @@ from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.events import EventBus, event_json
 from app.evidence import Evidence
-from app.leases import Lease, LeaseLost, Leases, MapMissing, SqliteLock
+from app.leases import Lease, LeaseLost, Leases, MapMissing, NotOwner, SqliteLock
 from app.metrics import Metrics
 from app.protocol import LEASE_LOST, Close, Hello, Limits, Reply, Welcome
 from app.relay import PgRelay
@@ -355,14 +355,15 @@ class Service:
 
     def delete_map(self, map_id: int) -> list[str]:
         """Delete the map with everything on it, unless robots are streaming to it: then nothing is
-        deleted and their ids are returned."""
+        deleted and their ids are returned. Raises NotOwner when another replica owns the map's engine (the
+        deletion is that replica's: it knows its robots)."""
         with self.map_gate(map_id):
             busy = sorted(s.robot_id for s in list(self._streams.values()) if s.map_id == map_id)
             if busy:
                 return busy
-            owner = self.leases.owner_url(map_id)
-            if owner is not None:
-                return [f"(robots of the replica at {owner})"]
+            other = self.leases.other_owner(map_id)
+            if other is not None:
+                raise NotOwner(map_id, *other)
             with self.sessions.begin() as db:
                 row = db.get(MapRow, map_id)
                 if row is not None:

@@ -249,6 +249,17 @@ def test_a_robot_is_sent_to_the_owner_and_events_reach_every_replica(
     for s in (a, b):
         assert _get(f"{s.http}/api/v1/landmarks/{lm['id']}")["verified"] is True
     assert "forwarded to map" in b.log()
+
+    # The map's robots have left, its owner (a) still holds the lease: a deletion through b is a's to make
+    # (forwarded: a knows its robots), and the map is gone through both.
+    assert _owner([a, b], info["id"]) is a
+    req = urllib.request.Request(f"{b.http}/api/v1/maps/{src.map_name}", method="DELETE")
+    with urllib.request.urlopen(req, timeout=60) as r:
+        assert r.status == 204
+    for s in (a, b):
+        with pytest.raises(urllib.error.HTTPError, match="404"):
+            _get(f"{s.http}/api/v1/maps/{src.map_name}")
+    assert "DELETE /api/v1/maps/" in b.log() and "forwarded to map" in b.log()
     stop.set()
     watcher.join(30)
     _clean_logs([a, b])

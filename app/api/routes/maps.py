@@ -7,11 +7,12 @@ from pathlib import Path
 from typing import Annotated
 
 import cv2
-from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from sqlalchemy.orm import Session
 
 from app.api.common import ApiError, MapCreate, MapOut, error_responses
 from app.api.deps import API, Admin, Reader, ServiceDep, SessionDep, check_map_access, find_map, scope_map_id
+from app.api.forward import owned
 from app.auth import Principal
 from app.db import store
 from app.db.models import MapRow
@@ -116,16 +117,22 @@ def get_map(map_ref: str, db: SessionDep, p: Reader) -> MapOut:
     return map_out(db, row)
 
 
-@router.delete("/{map_ref}", status_code=204, responses=error_responses(404, 409))
-def delete_map(map_ref: str, db: SessionDep, svc: ServiceDep, _p: Admin) -> Response:
-    row = find_map(db, map_ref)
-    map_id, name = row.id, row.name
-    db.rollback()  # the deletion is the service's, under the map's gate (exclusive of a robot's hello)
-    busy = svc.delete_map(map_id)
-    if busy:
-        raise ApiError(409, "conflict", f"robots {busy} are streaming to map {name!r}; stop them first")
-    svc.keys.invalidate()  # its map-scoped keys went with it
-    return Response(status_code=204)
+@router.delete("/{map_ref}", status_code=204, responses=error_responses(404, 409, 503))
+async def delete_map(map_ref: str, svc: ServiceDep, _p: Admin, request: Request) -> Response:
+    """Delete a map with everything on it, unless robots stream to it (409). A map whose engine another replica
+    owns is deleted by that replica (the request is forwarded): it knows its robots."""
+
+    def work() -> None:
+        with svc.sessions() as db:
+            row = find_map(db, map_ref)
+            map_id, name = row.id, row.name
+        busy = svc.delete_map(map_id)  # under the map's gate (exclusive of a robot's hello)
+        if busy:
+            raise ApiError(409, "conflict", f"robots {busy} are streaming to map {name!r}; stop them first")
+        svc.keys.invalidate()  # its map-scoped keys went with it
+
+    forwarded = await owned(request, work)
+    return forwarded if isinstance(forwarded, Response) else Response(status_code=204)
 
 
 def _grid(row: MapRow) -> OccupancyMap:
