@@ -15,6 +15,7 @@ import json
 import logging
 import queue
 import threading
+from collections.abc import Callable
 from typing import Any
 
 from sqlalchemy import Engine
@@ -24,15 +25,19 @@ from app.events import EventBus
 log = logging.getLogger("semmap.relay")
 CHANNEL = "semmap_events"
 MAX_PAYLOAD = 7900
-RELAYED = ("landmark", "robot", "pose", "query")
+RELAYED = ("landmark", "robot", "pose", "query", "grid")
 """The event types sent to the other replicas (the in-process ``view`` events stay in their process)."""
 
 
 class PgRelay:
-    def __init__(self, engine: Engine, bus: EventBus, origin: str) -> None:
+    def __init__(
+        self, engine: Engine, bus: EventBus, origin: str, on_grid: Callable[[int], None] | None = None
+    ) -> None:
         self.conninfo = engine.url.set(drivername="postgresql").render_as_string(hide_password=False)
         self.bus = bus
         self.origin = origin
+        self.on_grid = on_grid
+        """Called (in the relay's listening thread) with the map id of another replica's ``grid`` event."""
         self._out: queue.Queue[dict[str, Any] | None] = queue.Queue(maxsize=10_000)
         self._stop = threading.Event()
         self._ready = threading.Event()
@@ -117,6 +122,11 @@ class PgRelay:
             return
         for event in body.get("e", []):
             if isinstance(event, dict):
+                if event.get("type") == "grid" and self.on_grid is not None and isinstance(event.get("map_id"), int):
+                    try:
+                        self.on_grid(event["map_id"])
+                    except Exception:
+                        log.exception("map %s: another replica's new grid could not be applied", event.get("map_id"))
                 self.bus.publish(event)
 
     def close(self) -> None:

@@ -210,7 +210,7 @@ class Service:
         self.leases = Leases(self.engine, settings.public_url(), settings.lease_s, self.lease_lost)
         self.relay: PgRelay | None = None
         if self.engine.dialect.name == "postgresql":  # events of robots on other replicas (app.relay)
-            self.relay = PgRelay(self.engine, self.bus, self.leases.replica_id)
+            self.relay = PgRelay(self.engine, self.bus, self.leases.replica_id, self.grid_changed_elsewhere)
             if not self.relay.wait_listening(10.0):
                 log.warning("not yet listening for other replicas' events (still trying)")
         self.keys = Keys(self.sessions, settings.host, settings.allow_dev_mode)
@@ -268,7 +268,26 @@ class Service:
         return Doorways(grid) if grid is not None and self.settings.registrar_doorways else None
 
     def map_grid_changed(self, map_id: int, grid: OccupancyMap) -> None:
-        """A map's occupancy grid was replaced: its live registrar places doors on the new one."""
+        """A map's occupancy grid was replaced here: its live registrar places doors on the new one, and the
+        dashboards, the 3D views and the other replicas are told (a ``grid`` event; the map's owner, if another
+        replica, reloads it: :meth:`grid_changed_elsewhere`)."""
+        self._apply_grid(map_id, grid)
+        self.bus.publish({"type": "grid", "map_id": map_id})
+
+    def grid_changed_elsewhere(self, map_id: int) -> None:
+        """Another replica replaced the map's grid: the engine loaded here (if any) takes it from the database."""
+        with self._maps_lock:
+            held = map_id in self._maps
+        if not held:
+            return
+        with self.sessions() as db:
+            row = db.get(MapRow, map_id)
+            grid = map_from_row(row) if row is not None else None
+        if grid is not None:
+            self._apply_grid(map_id, grid)
+            log.info("map %d: a grid uploaded through another replica now places its doors", map_id)
+
+    def _apply_grid(self, map_id: int, grid: OccupancyMap) -> None:
         with self._maps_lock:
             worker = self._maps.get(map_id)
         if worker is not None:

@@ -300,6 +300,8 @@ class Viewer:
             self._on_view(event)
         elif kind == "query" and event.get("goal"):
             self.set_goal(event["map_id"], event["goal"], event.get("path"))
+        elif kind == "grid":
+            pass  # redrawn from the database (_draw_grid sees the map's new updated_at)
         elif kind == "robot" and event.get("connected") is False:
             with self._lock:  # a robot that left is not drawn where it last was
                 self._robots.pop(str(event.get("robot_id")), None)

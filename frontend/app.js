@@ -58,16 +58,33 @@ async function selectMap(id) {
   state.page = 0;
   $("#details").hidden = true;
   if (!state.map) return;
-  if (state.map.has_grid) {
-    const blob = await api(`/api/v1/maps/${state.map.id}/occupancy.png`);
-    const img = new Image();
-    img.src = URL.createObjectURL(blob);
-    await img.decode();
-    state.grid = { img, res: state.map.resolution, ox: state.map.origin[0], oy: state.map.origin[1], w: state.map.width, h: state.map.height };
-  }
+  await loadGrid();
   await refreshLandmarks();
   fit();
   focusViewer();
+}
+
+async function loadGrid() {
+  const m = state.map;
+  if (!m || !m.has_grid) return;
+  const blob = await api(`/api/v1/maps/${m.id}/occupancy.png`);
+  const img = new Image();
+  img.src = URL.createObjectURL(blob);
+  await img.decode();
+  if (state.map !== m) { URL.revokeObjectURL(img.src); return; }  // another map was chosen meanwhile
+  if (state.grid) URL.revokeObjectURL(state.grid.img.src);
+  state.grid = { img, res: m.resolution, ox: m.origin[0], oy: m.origin[1], w: m.width, h: m.height };
+}
+
+// A map's grid was replaced (imported again): its new size and origin, then its picture.
+async function reloadGrid() {
+  const id = state.map && state.map.id;
+  state.maps = await api("/api/v1/maps");
+  const m = state.maps.find((x) => x.id === id);
+  if (!m || !state.map || state.map.id !== id) return;
+  state.map = m;
+  await loadGrid();
+  fit(); draw();
 }
 
 // ------------------------------------------------------------------ landmarks
@@ -585,6 +602,7 @@ function connectEvents() {
       state.goal = msg.goal; state.path = msg.path; draw();
     }
     if (msg.type === "robot") onRobotEvent(msg);
+    if (msg.type === "grid" && state.map && msg.map_id === state.map.id) reloadGrid().catch(notify);
     if ((msg.type === "pose" || msg.type === "robot") && msg.pose && state.map && msg.map_id === state.map.id) {
       addPose(msg.robot_id, msg.pose);
       draw();

@@ -12,6 +12,7 @@ import random
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import urllib.error
@@ -21,7 +22,7 @@ from typing import Any
 
 import pytest
 
-from app.client import ClientStats, RobotClient, stream_frames
+from app.client import ClientStats, RobotClient, rest, stream_frames
 from app.protocol import Ack
 from app.simrobot import ensure_map
 from tests.app.conftest import ROOT, free_port
@@ -249,6 +250,15 @@ def test_a_robot_is_sent_to_the_owner_and_events_reach_every_replica(
     for s in (a, b):
         assert _get(f"{s.http}/api/v1/landmarks/{lm['id']}")["verified"] is True
     assert "forwarded to map" in b.log()
+
+    # A grid uploaded through b reaches the engine a loaded (its doors are placed on the new grid), and the
+    # dashboards of both replicas hear of it.
+    with tempfile.TemporaryDirectory() as tmp:
+        y = src.world.occupancy().save(Path(tmp) / "map")
+        files = {"yaml": ("map.yaml", y.read_bytes()), "image": ("map.pgm", (Path(tmp) / "map.pgm").read_bytes())}
+        rest(b.http, "POST", "/api/v1/maps/import", files=files, fields={"name": src.map_name})
+    _wait(lambda: "a grid uploaded through another replica" in a.log(), 30, "the owner to take the new grid")
+    _wait(lambda: any(e.get("type") == "grid" and e.get("map_id") == info["id"] for e in seen_b), 30, "a grid event")
 
     # The map's robots have left, its owner (a) still holds the lease: a deletion through b is a's to make
     # (forwarded: a knows its robots), and the map is gone through both.
