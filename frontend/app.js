@@ -310,7 +310,10 @@ function onKey(ev) {
 const canvas = $("#map");
 const ctx = canvas.getContext("2d");
 const toScreen = (x, y) => [state.view.tx + x * state.view.scale, state.view.ty - y * state.view.scale];
-window.semmapView = { toScreen: (x, y) => toScreen(x, y) };  // for tests and the console
+window.semmapView = {  // for tests and the console
+  toScreen: (x, y) => toScreen(x, y),
+  grid: () => (state.grid ? { w: state.grid.w, h: state.grid.h, ox: state.grid.ox, oy: state.grid.oy } : null),
+};
 const toWorld = (sx, sy) => [(sx - state.view.tx) / state.view.scale, (state.view.ty - sy) / state.view.scale];
 
 function fit() {

@@ -388,8 +388,24 @@ def test_query_box_draws_goal_and_path(server_factory: Any, tmp_path: Path, fixt
     page.wait_for_function("document.querySelector('#answer').classList.contains('error')")
     assert "known classes" in (page.locator("#answer").text_content() or "")
     page.screenshot(path=str(ARTIFACTS / "dashboard-query.png"))
+
+    # The map's grid is replaced (imported again through the API): the open page draws the new one.
+    before = page.evaluate("window.semmapView.grid()")
+    files = {"yaml": ("map.yaml", (paper / "map.yaml").read_bytes()), "image": ("map.pgm", _cropped_pgm(paper))}
+    rest(server.http, "POST", "/api/v1/maps/import", files=files, fields={"name": "paper"})
+    page.wait_for_function(f"window.semmapView.grid().w !== {before['w']}", timeout=30000)
     _no_js_errors(errors)
     page.close()
+
+
+def _cropped_pgm(paper: Path) -> bytes:
+    """The paper map's image without its last 20 columns (a grid of another size, same origin)."""
+    import cv2
+
+    img = cv2.imread(str(paper / "map.pgm"), cv2.IMREAD_UNCHANGED)
+    ok, buf = cv2.imencode(".pgm", img[:, :-20])
+    assert ok
+    return buf.tobytes()
 
 
 def test_a_map_scoped_key_gets_the_dashboard_without_the_3d_view(
