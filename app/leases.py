@@ -182,11 +182,6 @@ class Leases:
             ).first()
         return row is not None
 
-    def owner_url(self, map_id: int) -> str | None:
-        """The URL of the live replica that owns the map, if another one does."""
-        other = self.other_owner(map_id)
-        return None if other is None else other[1]
-
     def other_owner(self, map_id: int) -> tuple[str, str] | None:
         """(replica id, URL) of the live replica that owns the map, if another one does."""
         if not self.enabled or map_id in self._held:

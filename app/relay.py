@@ -1,5 +1,5 @@
 """Live events across replicas: on PostgreSQL, every JSON event this replica publishes (landmark changes,
-robot status and poses, query goals) is also sent with ``NOTIFY semmap_events``, and the events other
+robot status and poses, query goals, new grids) is also sent with ``NOTIFY semmap_events``, and the events other
 replicas send are published on this replica's bus, so every dashboard and 3D view sees every robot
 whichever server it streams to. PostgreSQL is the only broker a deployment needs.
 

@@ -22,7 +22,7 @@ from app.db.models import MapRow, RobotRow, SessionRow, utcnow
 from app.db.store import EventWrite, load_map_landmarks, map_from_row, persist_events, registrar_state
 from app.events import EventBus, event_json
 from app.evidence import Evidence
-from app.leases import Lease, LeaseLost, Leases, MapMissing, NotOwner, SqliteLock
+from app.leases import Lease, LeaseLost, Leases, MapMissing, SqliteLock
 from app.metrics import Metrics
 from app.protocol import LEASE_LOST, Close, Hello, Limits, Reply, Welcome
 from app.relay import PgRelay
@@ -203,6 +203,7 @@ class Service:
         self._maps_lock = threading.Lock()
         self._map_gates: dict[int, threading.Lock] = {}
         self._map_loading: dict[int, threading.Lock] = {}
+        self._grids_pending: set[int] = set()  # maps whose grid another replica replaced while they loaded here
         self._streams: dict[str, RobotStream] = {}
         self._ended: dict[str, _EndedStream] = {}
         self._streams_lock = threading.Lock()
@@ -230,6 +231,7 @@ class Service:
             if worker is not None:
                 return worker
             loading = self._map_loading.setdefault(map_id, threading.Lock())
+            self._grids_pending.discard(map_id)
         with loading:  # one load per map; other maps (and hellos on them) do not wait for it
             with self._maps_lock:
                 worker = self._maps.get(map_id)
@@ -246,6 +248,9 @@ class Service:
                 raise
             with self._maps_lock:
                 self._maps[map_id] = worker
+            if map_id in self._grids_pending:  # replaced elsewhere while it loaded (grid_changed_elsewhere)
+                self._grids_pending.discard(map_id)
+                self.grid_changed_elsewhere(map_id)
             return worker
 
     def lease_lost(self, lease: Lease) -> None:
@@ -278,6 +283,8 @@ class Service:
         """Another replica replaced the map's grid: the engine loaded here (if any) takes it from the database."""
         with self._maps_lock:
             held = map_id in self._maps
+            if not held and map_id in self._map_loading:  # loading now: applied once it is in (map_worker)
+                self._grids_pending.add(map_id)
         if not held:
             return
         with self.sessions() as db:
@@ -374,16 +381,19 @@ class Service:
 
     def delete_map(self, map_id: int) -> list[str]:
         """Delete the map with everything on it, unless robots are streaming to it: then nothing is
-        deleted and their ids are returned. Raises NotOwner when another replica owns the map's engine (the
-        deletion is that replica's: it knows its robots)."""
+        deleted and their ids are returned. The map's lease is taken first (so no robot can start on it at another
+        replica meanwhile); NotOwner when another replica owns it (the deletion is that replica's: it knows its
+        robots)."""
         with self.map_gate(map_id):
             busy = sorted(s.robot_id for s in list(self._streams.values()) if s.map_id == map_id)
             if busy:
                 return busy
-            other = self.leases.other_owner(map_id)
-            if other is not None:
-                raise NotOwner(map_id, *other)
+            try:  # the lease first, so no other replica can take the map (and a robot to it) meanwhile
+                lease = self.leases.acquire(map_id)  # NotOwner: the deletion is the owner's
+            except MapMissing:
+                return []
             with self.sessions.begin() as db:
+                self.leases.fence(db, lease)
                 row = db.get(MapRow, map_id)
                 if row is not None:
                     db.delete(row)

@@ -606,6 +606,7 @@ function connectEvents() {
     }
     if (msg.type === "robot") onRobotEvent(msg);
     if (msg.type === "grid" && state.map && msg.map_id === state.map.id) reloadGrid().catch(notify);
+    if (msg.type === "grid" && (!state.map || msg.map_id !== state.map.id)) loadMaps().catch(notify);  // a new map
     if ((msg.type === "pose" || msg.type === "robot") && msg.pose && state.map && msg.map_id === state.map.id) {
       addPose(msg.robot_id, msg.pose);
       draw();
@@ -650,9 +651,11 @@ async function showTab(which) {
   for (const el of [$("#map"), $("#legend"), document.querySelector(".hint")]) el.hidden = three;
   if (!three) { if (state.view.needsFit) fit(); draw(); return; }
   if (viewer && !viewer.loaded) {  // a fresh token: the page may have been open longer than a token lives
-    viewer.loaded = true;
     const v = await api("/api/v1/viewer");
-    if (v.enabled) { viewer.url = v.url; $("#viewer-link").href = v.url; $("#viewer").src = v.url; }
+    if (v.enabled && !viewer.loaded) {
+      viewer.loaded = true;
+      viewer.url = v.url; $("#viewer-link").href = v.url; $("#viewer").src = v.url;
+    }
   }
 }
 

@@ -4,8 +4,10 @@ its next frame and no observation can overwrite it. The owner's answer is return
 
 from __future__ import annotations
 
+import http.client
 import logging
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Callable
 from typing import Any
@@ -41,7 +43,8 @@ async def owned(request: Request, work: Callable[[], Any]) -> Any:
 
 def _forward(request: Request, body: bytes, exc: NotOwner) -> Response:
     svc = request.app.state.service
-    url = exc.url.rstrip("/") + request.url.path + (f"?{request.url.query}" if request.url.query else "")
+    path = request.scope.get("raw_path") or urllib.parse.quote(request.url.path).encode()  # as the caller spelt it
+    url = exc.url.rstrip("/") + path.decode("latin-1") + (f"?{request.url.query}" if request.url.query else "")
     headers = {k: v for k, v in request.headers.items() if k.lower() in _PASSED}
     headers[FORWARDED] = svc.leases.replica_id
     req = urllib.request.Request(url, data=body or None, method=request.method, headers=headers)
@@ -50,7 +53,7 @@ def _forward(request: Request, body: bytes, exc: NotOwner) -> Response:
             status, data, ctype = r.status, r.read(), r.headers.get("content-type")
     except urllib.error.HTTPError as err:
         status, data, ctype = err.code, err.read(), err.headers.get("content-type")
-    except OSError as err:
+    except (OSError, ValueError, http.client.HTTPException) as err:
         raise ApiError(
             503, "owner_unreachable", f"map {exc.map_id}'s owner at {exc.url} cannot be reached ({err}): try again"
         ) from None

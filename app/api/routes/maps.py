@@ -132,7 +132,11 @@ async def delete_map(map_ref: str, svc: ServiceDep, _p: Admin, request: Request)
         svc.keys.invalidate()  # its map-scoped keys went with it
 
     forwarded = await owned(request, work)
-    return forwarded if isinstance(forwarded, Response) else Response(status_code=204)
+    if isinstance(forwarded, Response):  # the owner's answer
+        if forwarded.status_code == 204:
+            svc.keys.invalidate()  # here too: the map's scoped keys went with it
+        return forwarded
+    return Response(status_code=204)
 
 
 def _grid(row: MapRow) -> OccupancyMap:
