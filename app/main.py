@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
+import re
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -12,11 +14,11 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from fastapi.routing import APIRoute
 from fastapi_offline import FastAPIOffline
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.common import ApiError
+from app.api.deps import API
 from app.api.routes import health, keys, landmarks, maps, query, robots
 from app.api.routes.health import VERSION
 from app.api.stream import router as stream_router
@@ -48,6 +50,28 @@ def refuse_unprotected(service: Service, settings: Settings) -> None:
 
 def _error(status: int, code: str, message: str, detail: Any = None) -> JSONResponse:
     return JSONResponse({"error": {"code": code, "message": message, "detail": detail}}, status_code=status)
+
+
+def allowed_methods(app: Any, scope: Any) -> set[str]:
+    """The methods the API documents at ``scope``'s path (its OpenAPI document): those of the most literal path
+    template that matches (``/maps/import`` rather than ``/maps/{map_ref}``); empty off the API."""
+    path = scope.get("path", "")
+    best: tuple[int, set[str]] | None = None
+    for template, ops in app.openapi()["paths"].items():
+        if not _template_regex(template).fullmatch(path):
+            continue
+        params = template.count("{")
+        methods = {m.upper() for m in ops if m in ("get", "post", "put", "patch", "delete")}
+        if best is None or params < best[0]:
+            best = (params, methods)
+        elif params == best[0]:
+            best[1].update(methods)
+    return best[1] if best else set()
+
+
+@functools.lru_cache(maxsize=256)
+def _template_regex(template: str) -> re.Pattern[str]:
+    return re.compile(re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template)))
 
 
 def create_app(settings: Settings | None = None, service: Service | None = None) -> FastAPI:
@@ -103,12 +127,7 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
         for name, value in (exc.headers or {}).items():
             out.headers[name] = value
         if exc.status_code == 405:  # every method of every route at this path, not only the one matched
-            methods = {
-                m
-                for r in request.app.router.routes
-                if isinstance(r, APIRoute) and r.path_regex.match(request.url.path)
-                for m in r.methods
-            }
+            methods = allowed_methods(request.app, request.scope) or {"GET", "HEAD"}  # else the dashboard's files
             out.headers["Allow"] = ", ".join(sorted(methods))
         return out
 
@@ -134,5 +153,18 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
     if (FRONTEND / "index.html").exists():
         from fastapi.staticfiles import StaticFiles
 
-        app.mount("/", StaticFiles(directory=FRONTEND, html=True), name="dashboard")
+        class Dashboard(StaticFiles):
+            """The dashboard's files at ``/``; a path under the API is never one of them: a method the API does
+            not have there is a 405 naming those it has (the mount would have answered 404), else a 404."""
+
+            async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+                path = scope.get("path", "")
+                if scope["type"] == "http" and path.startswith(API + "/"):
+                    methods = allowed_methods(app, scope)
+                    if methods:
+                        raise StarletteHTTPException(405, headers={"Allow": ", ".join(sorted(methods))})
+                    raise StarletteHTTPException(404, f"no such API path: {path}")
+                await super().__call__(scope, receive, send)
+
+        app.mount("/", Dashboard(directory=FRONTEND, html=True), name="dashboard")
     return app

@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.parse
 import urllib.request
 from pathlib import Path
@@ -52,6 +53,27 @@ def test_a_map_reference_in_unicode_digits_is_a_404_not_a_500(server: Any) -> No
         assert _status(server.http, "GET", path + "/landmarks") == 404, ref
         assert _status(server.http, "GET", path + "/query?q=nearest%20door") == 404, ref
     assert rest(server.http, "GET", "/api/v1/maps/1")["name"] == "lobby"
+
+
+def test_a_method_the_api_lacks_is_a_405_naming_those_it_has(server: Any) -> None:
+    """Under /api/ the dashboard's files never answer: a path the API has with another method is a 405 with the
+    documented methods in Allow (the most literal path: /maps/import is POST, not the GET of /maps/{map_ref}); a
+    path it does not have is a 404; the dashboard's own files are GET only."""
+
+    def allow(method: str, path: str) -> tuple[int, str | None]:
+        req = urllib.request.Request(server.http + path, method=method)
+        try:
+            with urllib.request.urlopen(req, timeout=30) as r:
+                return r.status, r.headers.get("Allow")
+        except urllib.error.HTTPError as err:
+            return err.code, err.headers.get("Allow")
+
+    assert allow("GET", "/api/v1/viewer/focus") == (405, "PUT")
+    assert allow("GET", "/api/v1/landmarks/7/merge") == (405, "POST")
+    assert allow("OPTIONS", "/api/v1/maps/import") == (405, "POST")
+    assert allow("PUT", "/api/v1/maps") == (405, "GET, POST")
+    assert allow("GET", "/api/v1/no-such-thing")[0] == 404
+    assert allow("POST", "/index.html") == (405, "GET, HEAD")
 
 
 def test_unknown_fields_in_a_body_are_refused(server: Any) -> None:
