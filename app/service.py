@@ -159,11 +159,11 @@ class MapWorker:
         self,
         action: Callable[[Registrar], list[LandmarkEvent]],
         actor: str,
-        also: Callable[[Session], None] | None = None,
+        also: Callable[[Session, list[dict[str, Any]]], None] | None = None,
     ) -> list[dict[str, Any]]:
         """Apply an operator correction to the registrar and the database, atomically for both views; ``also``
-        writes more in the same transaction (the operator's notes). An ``action`` that raises has changed
-        nothing (corrections find their landmark before they change it)."""
+        writes more in the same transaction (the operator's notes), given the correction's events. An ``action``
+        that raises has changed nothing (corrections find their landmark before they change it)."""
         with self.lock, self.commit_lock:  # no frame's write in flight: the correction sees the stored state
             if self._stale:
                 self._reload()
@@ -173,7 +173,7 @@ class MapWorker:
                 with self.service.sessions.begin() as db:
                     out = self.commit_writes(db, events, writes, None, actor)
                     if also is not None:
-                        also(db)
+                        also(db, out)
             except Exception:
                 self.invalidate()
                 self._reload()

@@ -75,8 +75,11 @@ def test_corrections_persist_and_hold(db_url: str, server_factory: Any, sequence
     assert merged["history"][-1]["kind"] == "merged"
     live = {lm["id"] for lm in rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")}
     assert b["id"] not in live and a["id"] in live
-    parts = rest(server.http, "POST", f"/api/v1/landmarks/{a['id']}/split")
+    parts = rest(server.http, "POST", f"/api/v1/landmarks/{a['id']}/split?note=two%20bins%20side%20by%20side")
     assert len(parts) == 2 and all(p["class_name"] == merged["class_name"] for p in parts)
+    for part in parts:  # the parts' history says why they were made
+        history = rest(server.http, "GET", f"/api/v1/landmarks/{part['id']}")["history"]
+        assert any(h["kind"] == "note" and h["detail"]["note"] == "two bins side by side" for h in history), history
     live = {lm["id"] for lm in rest(server.http, "GET", f"/api/v1/maps/{name}/landmarks")}
     assert a["id"] not in live and {p["id"] for p in parts} <= live
 

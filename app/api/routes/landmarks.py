@@ -230,11 +230,13 @@ def _correct_with_notes(
     worker = svc.map_worker(map_id)
     eid = _engine_id(svc, map_id, landmark_id)
 
-    def also(db: Session) -> None:
+    def also(db: Session, events: list[dict[str, Any]]) -> None:
         if notes is not None:
             store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
-        if note:
-            store.add_correction_note(find_landmark(db, landmark_id), note, actor)
+        if note:  # on the landmark corrected and on any it made (a split's parts), so their history says why
+            made = [e["id"] for e in events if e.get("kind") == "created" and e.get("id") not in (None, landmark_id)]
+            for i in [landmark_id, *made]:
+                store.add_correction_note(find_landmark(db, i), note, actor)
 
     try:
         # Relabel and verify find the landmark before they change it, so an edit that raises has changed
