@@ -160,9 +160,8 @@ def create_app(settings: Settings | None = None, service: Service | None = None)
             async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
                 path = scope.get("path", "")
                 if scope["type"] == "http" and path.startswith(API + "/"):
-                    methods = allowed_methods(app, scope)
-                    if methods:
-                        raise StarletteHTTPException(405, headers={"Allow": ", ".join(sorted(methods))})
+                    if allowed_methods(app, scope):  # the handler above names them in Allow
+                        raise StarletteHTTPException(405)
                     raise StarletteHTTPException(404, f"no such API path: {path}")
                 await super().__call__(scope, receive, send)
 

@@ -283,7 +283,7 @@ class Service:
         """Another replica replaced the map's grid: the engine loaded here (if any) takes it from the database."""
         with self._maps_lock:
             held = map_id in self._maps
-            if not held and map_id in self._map_loading:  # loading now: applied once it is in (map_worker)
+            if not held and map_id in self._map_loading:  # loading now (or before): applied once it is in
                 self._grids_pending.add(map_id)
         if not held:
             return

@@ -454,15 +454,9 @@ class Viewer:
             wanted[key] = sig
             if self._shown.get(hash(key)) == sig:
                 continue
-            h = max(lm.z_max - lm.z_min, 0.05)
             self._remove(key)
             handle = self._handles[key] = scene.add_box(
-                key,
-                color=CLASS_COLORS[lm.class_name],
-                dimensions=(max(lm.length, 0.05), max(lm.width, 0.05), h),
-                opacity=opacity,
-                wxyz=_yaw_wxyz(lm.yaw),
-                position=(lm.cx, lm.cy, lm.z_min + h / 2),
+                key, color=CLASS_COLORS[lm.class_name], opacity=opacity, **_box_pose(lm)
             )
             if prefix == "/landmarks/" and lm.label_id is not None:
                 handle.on_click(self._clicked(lm.label_id))
@@ -490,12 +484,9 @@ class Viewer:
         self._remove("/selection")
         if lm is None:
             return
-        h = max(lm.z_max - lm.z_min, 0.05)
         self._handles["/selection"] = self.server.scene.add_box(
-            "/selection", color=(20, 20, 20), wireframe=True,
-            dimensions=(max(lm.length, 0.05) + 0.12, max(lm.width, 0.05) + 0.12, h + 0.12),
-            wxyz=_yaw_wxyz(lm.yaw), position=(lm.cx, lm.cy, lm.z_min + h / 2),
-        )  # fmt: skip
+            "/selection", color=(20, 20, 20), wireframe=True, **_box_pose(lm, grow=0.12)
+        )
 
     # ------------------------------------------------------------ labels
     def _set_labels(self, lms: Iterable[_Box]) -> None:
@@ -630,6 +621,16 @@ class Viewer:
             self.server.stop()
         except Exception:
             log.debug("viser stop failed")
+
+
+def _box_pose(b: _Box, grow: float = 0.0) -> dict[str, Any]:
+    """viser's ``add_box`` size and pose of a landmark's box (at least 5 cm each way), ``grow`` metres larger."""
+    h = max(b.z_max - b.z_min, 0.05)
+    return {
+        "dimensions": (max(b.length, 0.05) + grow, max(b.width, 0.05) + grow, h + grow),
+        "wxyz": _yaw_wxyz(b.yaw),
+        "position": (b.cx, b.cy, b.z_min + h / 2),
+    }
 
 
 def _label_key(b: _Box) -> str:

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -90,3 +91,15 @@ def cli(db: str, *args: str) -> subprocess.CompletedProcess[str]:
         [sys.executable, "-m", "app.cli", *args], cwd=ROOT, env={**os.environ, "SEMMAP_DATABASE_URL": db},
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
+
+
+def wait_until(what: str, check: Callable[[], Any], timeout: float = 60.0, poll: float = 0.1) -> Any:
+    """The first truthy ``check()``, polled every ``poll`` s; after ``timeout`` an AssertionError naming ``what``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        got = check()
+        if got:
+            return got
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(poll)

@@ -4,7 +4,6 @@ real service with a fresh database and a simulated robot streaming to it."""
 from __future__ import annotations
 
 import asyncio
-import os
 import threading
 import time
 from pathlib import Path
@@ -19,24 +18,7 @@ from tests.app.helpers import cli, messages
 
 pytestmark = pytest.mark.slow
 
-CHROMIUM = os.environ.get("SEMMAP_CHROMIUM", "/usr/bin/chromium")
 ARTIFACTS = ROOT / "out" / "test-artifacts"
-CHROMIUM_ARGS = [
-    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-    "--disable-component-update", "--disable-sync", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def browser() -> Any:
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"Chromium not found at {CHROMIUM}: `apt-get install chromium` (.ci/run does)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
 
 
 def _page(browser: Any) -> tuple[Any, list[str]]:

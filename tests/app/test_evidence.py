@@ -19,7 +19,7 @@ from app.client import ClientError, RobotClient, rest, stream_frames
 from app.db.models import EvidenceRow
 from app.evidence import KEEP, MAX_SIDE, MIN_CONTEXT, MIN_GAP_NS, Kept, cut, encode, keep, render
 from app.simrobot import ensure_map, frame_messages, recorded_source
-from tests.app.helpers import messages, stream
+from tests.app.helpers import messages, stream, wait_until
 
 JPEG = b"\xff\xd8"
 
@@ -62,16 +62,6 @@ def test_crop_is_bounded_and_outlined() -> None:
 
 
 # ------------------------------------------------------------------ the service
-def _wait(what: str, check: Any, timeout: float = 60.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        got = check()
-        if got:
-            return got
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.2)
-
-
 def _get(url: str, key: str | None = None) -> tuple[int, str, bytes]:
     req = urllib.request.Request(url, headers={"Authorization": f"Bearer {key}"} if key else {})
     try:
@@ -106,7 +96,7 @@ def test_streamed_landmarks_get_bounded_crops_that_go_with_them(
         got = {lm["id"]: rest(server.http, "GET", f"/api/v1/landmarks/{lm['id']}/evidence") for lm in landmarks}
         return got if all(got.values()) else {}
 
-    by_landmark = _wait("a crop for every confirmed landmark", crops)
+    by_landmark = wait_until("a crop for every confirmed landmark", crops)
     sizes = []
     for lid, items in by_landmark.items():
         assert 1 <= len(items) <= KEEP
@@ -167,7 +157,7 @@ def test_crops_are_read_with_the_landmark_keys(server_factory: Any, tmp_path: Pa
                 return lm["id"], items[0]["url"]
         return None
 
-    lid, url = _wait("a crop", first)
+    lid, url = wait_until("a crop", first)
     assert _get(server.http + url, operator)[0] == 200
     for path in (f"/api/v1/landmarks/{lid}/evidence", url):
         assert _get(server.http + path, robot)[0] == 403, "a robot key reads no map data"
@@ -199,7 +189,6 @@ def test_a_crop_never_outlives_a_landmark_deleted_meanwhile(pg_url: str) -> None
     """The writer stores a crop while an operator's deletion of its landmark is still uncommitted: the crop's
     transaction waits for the deletion and then sees it, so no picture is left of a deleted landmark."""
     import threading
-    import time
 
     import numpy as np
     from sqlalchemy import func, select, text

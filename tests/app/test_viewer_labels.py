@@ -26,7 +26,7 @@ from app.viewer import Viewer
 from engine.classes import CLASSES
 from engine.sim.world import generate_world
 from tests.app.conftest import ROOT, free_port
-from tests.app.test_dashboard import CHROMIUM, CHROMIUM_ARGS
+from tests.app.helpers import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -34,27 +34,8 @@ ARTIFACTS = ROOT / "out" / "test-artifacts"
 Rect = tuple[float, float, float, float]
 
 
-def _wait(what: str, check: Callable[[], Any], timeout: float = 120.0) -> Any:
-    end = time.monotonic() + timeout
-    while True:
-        got = check()
-        if got:
-            return got
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.1)
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"Chromium not found at {CHROMIUM}: `apt-get install chromium` (.ci/run does)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-        yield b
-        b.close()
+def _wait(what: str, check: Callable[[], Any]) -> Any:
+    return wait_until(what, check, timeout=120.0)
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Request, Response
 
 from app.api.common import ApiError, Health, Ready, ViewerFocusIn, ViewerOut, api_key_of, error_responses
 from app.api.deps import API, Reader, ServiceDep, SessionDep, find_landmark, find_map
-from app.auth import hash_key
+from app.auth import Principal, hash_key
 from app.db.core import check_ready
 from engine.classes import CLASSES, class_color_hex
 
@@ -45,13 +45,12 @@ def ready(request: Request, response: Response, svc: ServiceDep) -> Ready:
 @router.get("/viewer", response_model=ViewerOut, summary="Where the 3D view runs", responses=error_responses())
 def viewer(request: Request, svc: ServiceDep, p: Reader) -> ViewerOut:
     """The 3D view's address on this origin, with a token for the caller's key (``app.api.viewer_proxy``)."""
-    from app.api.viewer_proxy import issue_token, may_open
+    from app.api.viewer_proxy import issue_token
 
-    v = getattr(svc, "viewer", None)
+    v = svc.viewer
     if v is None:
         return ViewerOut(enabled=False, url=None, port=None)
-    if not may_open(p):
-        raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
+    _may_open_viewer(p)
     key = api_key_of(request.headers, request.query_params)
     token = issue_token(request, None if svc.keys.dev_mode or not key else hash_key(key))
     return ViewerOut(enabled=True, url=f"/viewer/?token={token}", port=v.port, map_id=v.map_id, landmark_id=v.selected)
@@ -65,13 +64,10 @@ def viewer_focus(body: ViewerFocusIn, svc: ServiceDep, db: SessionDep, p: Reader
     """What the dashboard sends when its operator selects a map or a landmark: the 3D view shows that map with
     the landmark outlined and its label placed first. The 3D view is one scene for everyone watching it, so
     the last choice holds (clicking a box there selects it too)."""
-    from app.api.viewer_proxy import may_open
-
-    v = getattr(svc, "viewer", None)
+    v = svc.viewer
     if v is None:
         raise ApiError(409, "conflict", "the 3D view is off (start the service with SEMMAP_VIEWER=1)")
-    if not may_open(p):
-        raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
+    _may_open_viewer(p)
     m = find_map(db, str(body.map))
     if body.landmark_id is not None:
         lm = find_landmark(db, body.landmark_id)
@@ -79,6 +75,14 @@ def viewer_focus(body: ViewerFocusIn, svc: ServiceDep, db: SessionDep, p: Reader
             raise ApiError(404, "not_found", f"map {m.name!r} has no confirmed landmark {body.landmark_id}")
     v.focus(m.id, body.landmark_id)
     return Response(status_code=204)
+
+
+def _may_open_viewer(p: Principal) -> None:
+    """A 403 for a key that may not open the 3D view (:func:`app.api.viewer_proxy.may_open`)."""
+    from app.api.viewer_proxy import may_open
+
+    if not may_open(p):
+        raise ApiError(403, "forbidden", "the 3D view shows every map: a key limited to one map cannot open it")
 
 
 @router.get("/classes", summary="The landmark classes and their display colours")
