@@ -111,6 +111,7 @@ class LandmarkOut(BaseModel):
     detected_class: str
     state: str
     verified: bool
+    drawn: bool = Field(description="the box is the one an operator drew (added or reshaped), not fitted to points")
     footprint: Footprint
     z_min: float
     z_max: float
@@ -150,10 +151,28 @@ class LandmarkPatch(BaseModel):
 
     class_name: str | None = Field(default=None, description="relabel: one of the known classes")
     verified: bool | None = Field(default=None, description="pin as verified (never retired automatically)")
+    footprint: Footprint | None = Field(
+        default=None, description="move or resize: the box's rectangle as drawn (it stands until redrawn)"
+    )
+    z_min: float | None = Field(default=None, ge=-5, le=10, description="with a new box: its bottom (default: kept)")
+    z_max: float | None = Field(default=None, ge=-5, le=10, description="with a new box: its top (default: kept)")
     notes: str | None = Field(default=None, max_length=2000)
     note: str | None = Field(
         default=None, max_length=2000, description="why this correction is made (kept in the landmark's history)"
     )
+
+
+class LandmarkCreate(BaseModel):
+    """An object the detector missed, drawn by an operator: a verified landmark with this box."""
+
+    model_config = ConfigDict(extra="forbid")  # a misspelt field is an error, not a no-op
+
+    class_name: str = Field(description="one of the known classes")
+    footprint: Footprint = Field(description="the rectangle on the map (metres, radians, map frame)")
+    z_min: float = Field(default=0.0, ge=-5, le=10, description="bottom of the box, metres above the floor")
+    z_max: float = Field(ge=-5, le=10, description="top of the box, metres above the floor")
+    notes: str | None = Field(default=None, max_length=2000)
+    note: str | None = Field(default=None, max_length=2000, description="why (kept in the landmark's history)")
 
 
 class MergeIn(BaseModel):

@@ -23,6 +23,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -110,6 +111,8 @@ class LandmarkRow(Base):
     state: Mapped[str] = mapped_column(String(16), default="confirmed")
     """confirmed | retired | deleted"""
     verified: Mapped[bool] = mapped_column(Boolean, default=False)
+    drawn: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    """The box (cx .. z_max) is the one an operator drew, and stays so: the registrar does not refit it."""
     cx: Mapped[float] = mapped_column(Float)
     cy: Mapped[float] = mapped_column(Float)
     length: Mapped[float] = mapped_column(Float)

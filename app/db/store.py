@@ -117,6 +117,7 @@ def apply_snapshot(row: LandmarkRow, lm: Landmark) -> None:
     row.detected_class = lm.detected_class or lm.class_name
     row.state = lm.state.value
     row.verified = lm.verified
+    row.drawn = lm.drawn
     row.z_min, row.z_max = float(lm.z_min), float(lm.z_max)
     row.confidence = float(lm.confidence)
     row.mean_score = float(lm.mean_score)
@@ -156,6 +157,7 @@ def registrar_state(rows: Iterable[LandmarkRow]) -> dict[str, Any]:
                 "weights": np.frombuffer(r.weights, "<f4").astype(np.float64),
                 "label": r.class_name if r.class_name != r.detected_class else None,
                 "pinned": r.verified,
+                "drawn": [r.cx, r.cy, r.length, r.width, r.yaw, r.z_min, r.z_max] if r.drawn else None,
             }
         )
     return {"version": STATE_VERSION, "next_landmark_id": top + 1, "landmarks": items}
@@ -230,7 +232,7 @@ def persist_events(
 
 
 def _history_kind(kind: str, reason: str) -> str:
-    if reason in ("relabelled", "verified", "deleted", "split"):
+    if reason in ("relabelled", "verified", "deleted", "split", "added", "reshaped"):
         return reason
     if reason.startswith("merged"):
         return "merged"
@@ -286,6 +288,7 @@ def landmark_json(row: LandmarkRow, map_name: str | None = None) -> dict[str, An
         "engine_id": row.engine_id,
         "detected_class": row.detected_class,
         "verified": row.verified,
+        "drawn": row.drawn,
         "height": row.z_max - row.z_min,
         "mean_score": row.mean_score,
         "n_observations": row.n_observations,

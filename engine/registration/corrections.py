@@ -1,4 +1,5 @@
-"""Operator corrections: relabel, verify, delete, merge and split; the registrar respects them afterwards."""
+"""Operator corrections: relabel, verify, delete, merge, split, add and reshape; the registrar respects them
+afterwards."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import numpy as np
 
 from engine.classes import CLASSES
 from engine.errors import InputError
+from engine.footprint import Footprint
 from engine.registration.base import TrackLists
-from engine.registration.landmark import EventKind, LandmarkEvent, LandmarkState, Track
+from engine.registration.landmark import EventKind, LandmarkEvent, LandmarkState, Track, box_points
+from engine.registration.persistence import drawn_box
 
 
 class Corrections(TrackLists):
@@ -110,3 +113,44 @@ class Corrections(TrackLists):
         self._retired.append(track)
         events.append(LandmarkEvent(EventKind.RETIRED, self._snapshot(track), stamp_ns, self.frame_index, "split"))
         return events
+
+    def add(
+        self, class_name: str, footprint: Footprint, z_min: float, z_max: float, stamp_ns: int = 0
+    ) -> LandmarkEvent:
+        """The operator adds an object the detector missed, as a box: a verified landmark (new id) whose geometry
+        is the box as drawn. Sightings of the object later join it (association sees the box), none retires it."""
+        if class_name not in CLASSES:
+            raise InputError(f"unknown class {class_name!r}; known classes: {', '.join(CLASSES)}")
+        box = drawn_box(footprint, z_min, z_max)
+        cfg = self.config
+        track = Track(self._next_track_id, class_name, self.frame_index, stamp_ns)
+        self._next_track_id += 1
+        track.state = LandmarkState.CONFIRMED
+        track.landmark_id = self._next_landmark_id
+        self._next_landmark_id += 1
+        track.logodds = cfg.max_logodds
+        track.pinned = True
+        track.min_width = cfg.policy(class_name).depth_prior_m
+        track.drawn = box
+        track.add_points(box_points(*box), 1.0, cfg.voxel_m, cfg.max_points)
+        self._tracks.append(track)
+        return LandmarkEvent(EventKind.CREATED, self._snapshot(track), stamp_ns, self.frame_index, "added")
+
+    def reshape(
+        self, landmark_id: int, footprint: Footprint, z_min: float, z_max: float, stamp_ns: int = 0
+    ) -> LandmarkEvent:
+        """The operator moves or resizes a landmark's box: the box stands as drawn from now on. Its fused points
+        outside the new box (with a margin of two voxels) are dropped, so association follows the object to
+        where the operator says it is."""
+        track = self._find(landmark_id)
+        box = drawn_box(footprint, z_min, z_max)
+        cfg = self.config
+        fp, z0, z1 = box
+        margin = 2 * cfg.voxel_m
+        grown = Footprint(fp.cx, fp.cy, fp.length + 2 * margin, fp.width + 2 * margin, fp.yaw)
+        pts = track.points()
+        keep = grown.contains(pts[:, :2]) & (pts[:, 2] >= z0 - margin) & (pts[:, 2] <= z1 + margin)
+        track.keys, track.sums, track.counts = track.keys[keep], track.sums[keep], track.counts[keep]
+        track.drawn = box
+        track.add_points(box_points(*box), 1.0, cfg.voxel_m, cfg.max_points)
+        return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "reshaped")

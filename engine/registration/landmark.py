@@ -60,6 +60,8 @@ class Landmark:
     """The class the detector sees it as (``class_name`` is the operator's label where one was given)."""
     verified: bool = False
     """Pinned by an operator: never retired by negative evidence."""
+    drawn: bool = False
+    """Its box is the one an operator drew (added or reshaped), not the fit to its points."""
 
     @property
     def height(self) -> float:
@@ -124,6 +126,20 @@ def _robust_rect(xy: NDArray[np.float64]) -> Footprint:
     return Footprint(float(cx), float(cy), length, width, fp.yaw)
 
 
+def box_points(fp: Footprint, z_min: float, z_max: float) -> F64:
+    """The 8 corners (8, 3) of a footprint's box from ``z_min`` to ``z_max``."""
+    c = fp.corners()
+    return np.concatenate([np.column_stack([c, np.full(4, z_min)]), np.column_stack([c, np.full(4, z_max)])])
+
+
+def drawn_state(drawn: tuple[Footprint, float, float] | None) -> list[float] | None:
+    """An operator's box as stored: [cx, cy, length, width, yaw, z_min, z_max] (None: not drawn)."""
+    if drawn is None:
+        return None
+    fp, z0, z1 = drawn
+    return [round(float(v), 5) for v in (fp.cx, fp.cy, fp.length, fp.width, fp.yaw, z0, z1)]
+
+
 class Track:
     """Mutable registration state of one tentative or confirmed object (internal to the registrar)."""
 
@@ -131,6 +147,7 @@ class Track:
         "centroid",
         "class_name",
         "counts",
+        "drawn",
         "first_seen_ns",
         "footprint",
         "gate_fp",
@@ -193,6 +210,9 @@ class Track:
         self.held = False
         """The confirmation rule (N of M) was met, but a 3D rule held the track back: it lives longer, to be seen
         from another standpoint or in full (``Registrar`` keeps it ``HELD_WINDOWS`` windows)."""
+        self.drawn: tuple[Footprint, float, float] | None = None
+        """The box an operator drew (footprint, z_min, z_max): it is the landmark's geometry until redrawn, whatever
+        the fused points say; the points still grow with new sightings, for association."""
         self.view_first: tuple[float, float, float, float] | None = None
         """The first observation's camera x, y and unit direction to the object (for ``spread``)."""
         self.spread = (0.0, 1.0)
@@ -298,6 +318,10 @@ class Track:
         self.centroid = (self.sums.sum(axis=0) / w.sum()).astype(np.float64)
         # Association keeps the full extent: a door seen piecewise must still meet its pieces.
         self.gate_fp = self.completed(Footprint.from_points_xy(_outline_sample(pts[:, :2])))
+        if self.drawn is not None:
+            self.footprint, self.z_min, self.z_max = self.drawn
+            self.centroid = np.array([self.footprint.cx, self.footprint.cy, (self.z_min + self.z_max) / 2])
+            return
         # The robust fit settles after a few views; refreshing it on every 4th one keeps the
         # per-frame cost flat (``full`` forces it: restore, merge).
         if not (full or self.n_observations <= 8 or self.n_observations % 4 == 0):
@@ -365,6 +389,7 @@ class Track:
             mean_score=self.score_sum / max(self.n_observations, 1),
             detected_class=self.class_name,
             verified=self.pinned,
+            drawn=self.drawn is not None,
         )
 
     def visibility_samples(self) -> F64:
@@ -393,4 +418,5 @@ class Track:
             "weights": self.counts.round(4).tolist(),
             "label": self.label,
             "pinned": self.pinned,
+            "drawn": drawn_state(self.drawn),
         }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from typing import Any
 
@@ -9,11 +10,37 @@ import numpy as np
 
 from engine.classes import CLASSES
 from engine.errors import InputError
+from engine.footprint import Footprint
 from engine.observation import voxel_keys
 from engine.registration.base import TrackLists
-from engine.registration.landmark import Landmark, LandmarkState, Track
+from engine.registration.landmark import Landmark, LandmarkState, Track, drawn_state
 
 STATE_VERSION = 1
+
+
+def drawn_box(footprint: Footprint, z_min: float, z_max: float) -> tuple[Footprint, float, float]:
+    """An operator's box, checked (finite, positive sides up to 20 m, ``z_min < z_max`` within -5..10 m) and
+    with ``length >= width`` (a box drawn the other way round is turned, not refused)."""
+    fp = footprint
+    values = (fp.cx, fp.cy, fp.length, fp.width, fp.yaw, z_min, z_max)
+    if not all(math.isfinite(v) for v in values):
+        raise InputError(f"a box needs finite numbers, got {values}")
+    if not (0.0 < fp.length <= 20.0 and 0.0 < fp.width <= 20.0):
+        raise InputError(f"a box's sides must be in (0, 20] m, got {fp.length} x {fp.width}")
+    if not -5.0 <= z_min < z_max <= 10.0:
+        raise InputError(f"a box needs -5 <= z_min < z_max <= 10 m, got {z_min} .. {z_max}")
+    turned = Footprint.from_cv(fp.cx, fp.cy, fp.length, fp.width, math.degrees(fp.yaw))
+    return turned, float(z_min), float(z_max)
+
+
+def _drawn(raw: Any, landmark_id: Any) -> tuple[Footprint, float, float] | None:
+    if raw is None:
+        return None
+    try:
+        cx, cy, length, width, yaw, z0, z1 = (float(v) for v in raw)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"landmark {landmark_id}: drawn box must be 7 numbers, got {raw!r}") from exc
+    return drawn_box(Footprint(cx, cy, length, width, yaw), z0, z1)
 
 
 class Persistence(TrackLists):
@@ -37,6 +64,7 @@ class Persistence(TrackLists):
             "weights": t.counts.copy(),
             "label": t.label,
             "pinned": t.pinned,
+            "drawn": drawn_state(t.drawn),
         }
 
     def export_state(self) -> dict[str, Any]:
@@ -75,6 +103,7 @@ class Persistence(TrackLists):
             raise InputError(f"landmark {item.get('id')}: unknown label {label!r}")
         track.label = label
         track.pinned = bool(item.get("pinned", False))
+        track.drawn = _drawn(item.get("drawn"), item.get("id"))
         keys = voxel_keys(pts, self.config.voxel_m)
         uniq, inverse = np.unique(keys, return_inverse=True)
         track.keys = uniq.astype(np.int64)

@@ -237,9 +237,13 @@ class Registrar(Corrections, Persistence):
             else:
                 pol = cfg.policy(track.class_name)
                 if (
-                    track.hits_in_window(clocks, pol.confirm_window) >= pol.confirm_hits
-                    or 0 < pol.confirm_total <= track.n_observations
-                ) and self._long_enough(track, pol.min_length_m) and self._plausible(track, pol):
+                    (
+                        track.hits_in_window(clocks, pol.confirm_window) >= pol.confirm_hits
+                        or 0 < pol.confirm_total <= track.n_observations
+                    )
+                    and self._long_enough(track, pol.min_length_m)
+                    and self._plausible(track, pol)
+                ):
                     event = self._confirm(track, stamp_ns, frame)
                     if event is not None:
                         events.append(event)
@@ -290,9 +294,7 @@ class Registrar(Corrections, Persistence):
         }
         return events
 
-    def _weak_sightings(
-        self, weak: Sequence[Observation | WeakDetection], source: str, mine: int, frame: int
-    ) -> None:
+    def _weak_sightings(self, weak: Sequence[Observation | WeakDetection], source: str, mine: int, frame: int) -> None:
         """Weak sightings of tentative tracks: under sparse confirmation a weakly seen track lives on, and a weak
         sighting is also a standpoint the object was seen from (``min_baseline_m``)."""
         cfg = self.config
@@ -396,8 +398,12 @@ class Registrar(Corrections, Persistence):
             rule = "held_off_floor"
         elif pol.min_top_m > 0 and track.z_max < pol.min_top_m:
             rule = "held_too_low"
-        elif pol.max_wall_m > 0 and self.doorways is not None and (
-            (self.doorways.wall_distance(track.footprint) or 0.0) > pol.max_wall_m  # None: the map cannot tell
+        elif (
+            pol.max_wall_m > 0
+            and self.doorways is not None
+            and (
+                (self.doorways.wall_distance(track.footprint) or 0.0) > pol.max_wall_m  # None: the map cannot tell
+            )
         ):
             rule = "held_off_wall"
         elif cfg.min_baseline_m > 0:
@@ -539,8 +545,8 @@ class Registrar(Corrections, Persistence):
         return replace(lm, footprint=place, centroid=(place.cx, place.cy, lm.centroid[2]))
 
     def _doorway(self, track: Track) -> Footprint | None:
-        if self.doorways is None or (track.label or track.class_name) != "door":
-            return None
+        if self.doorways is None or (track.label or track.class_name) != "door" or track.drawn is not None:
+            return None  # an operator's box stands where it was drawn
         # Looked up again only once the door's footprint has moved (a lookup costs milliseconds, and a
         # confirmed door's footprint barely changes from frame to frame).
         fp = track.footprint

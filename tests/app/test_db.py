@@ -15,13 +15,13 @@ from tests.engine.scene import WALL, arc, bin_at, drive
 def test_first_start_creates_the_schema(db_url: str) -> None:
     engine = make_engine(db_url)
     assert current_revision(engine) is None
-    assert prepare(engine) == head_revision() == "0004"
+    assert prepare(engine) == head_revision() == "0005"
     tables = set(inspect(engine).get_table_names())
     want = {"maps", "robots", "mapping_sessions", "landmarks", "landmark_history", "api_keys", "landmark_evidence"}
     assert want <= tables
     indexes = {ix["name"] for ix in inspect(engine).get_indexes("landmarks")}
     assert "ix_landmarks_map_id_class_name_state" in indexes and "ix_landmarks_map_id_state_cx_cy" in indexes
-    assert prepare(engine) == "0004"  # idempotent
+    assert prepare(engine) == "0005"  # idempotent
     if engine.dialect.name == "sqlite":
         with engine.connect() as conn:
             assert conn.execute(text("PRAGMA journal_mode")).scalar() == "wal"

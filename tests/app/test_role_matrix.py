@@ -32,6 +32,7 @@ ROUTES = {
     ("get", "/api/v1/maps/{map_ref}/export/map.yaml"): READ,
     ("get", "/api/v1/maps/{map_ref}/export/map.pgm"): READ,
     ("get", "/api/v1/maps/{map_ref}/landmarks"): READ,
+    ("post", "/api/v1/maps/{map_ref}/landmarks"): OPERATOR,
     ("get", "/api/v1/maps/{map_ref}/landmarks.geojson"): READ,
     ("get", "/api/v1/maps/{map_ref}/query"): READ,
     ("get", "/api/v1/landmarks/{landmark_id}"): READ,
@@ -55,6 +56,11 @@ BODIES: dict[tuple[str, str], Any] = {
     ("post", "/api/v1/keys"): {"name": "k", "role": "operator"},
     ("patch", "/api/v1/landmarks/{landmark_id}"): {"notes": "n"},
     ("post", "/api/v1/landmarks/{landmark_id}/merge"): {"other": 999999},
+    ("post", "/api/v1/maps/{map_ref}/landmarks"): {
+        "class_name": "bench",
+        "footprint": {"cx": 1.0, "cy": 1.0, "length": 1.2, "width": 0.4, "yaw": 0.0},
+        "z_max": 0.5,
+    },
 }
 
 

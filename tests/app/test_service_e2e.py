@@ -177,7 +177,7 @@ def test_rest_maps_and_exports(server_factory: Any, tmp_path: Path, fixtures: Pa
     metrics = urllib.request.urlopen(f"{server.http}/metrics").read().decode()
     assert 'semmap_frames_total{robot="r1",status="processed"} 120.0' in metrics
     ready = rest(server.http, "GET", "/api/v1/ready")
-    assert ready["ready"] and ready["schema_revision"] == "0004" and ready["dev_mode"]
+    assert ready["ready"] and ready["schema_revision"] == "0005" and ready["dev_mode"]
     openapi = rest(server.http, "GET", "/openapi.json")
     assert "ErrorOut" in openapi["components"]["schemas"]
     for path, ops in openapi["paths"].items():

@@ -6,6 +6,7 @@ import pytest
 
 from engine import Registrar
 from engine.errors import InputError
+from engine.footprint import Footprint
 from engine.synthetic import Box
 from tests.engine.scene import WALL, arc, bin_at, drive
 
@@ -66,3 +67,50 @@ def test_merge_and_split() -> None:
     assert ys[0] == pytest.approx(-0.6, abs=0.15) and ys[1] == pytest.approx(0.6, abs=0.15)
     with pytest.raises(InputError, match="not on this map"):
         reg.merge(1, 99)
+
+
+def test_added_landmark_keeps_its_box_and_absorbs_sightings() -> None:
+    """What the detector missed, drawn by the operator: sightings join it (no second landmark), its box stands,
+    and both hold across a restart."""
+    world = [WALL, bin_at(3.0, -0.6, 1)]
+    reg = Registrar()
+    drawn = Footprint(3.02, -0.58, 0.42, 0.41, 0.0)
+    event = reg.add("rubbish_bin", drawn, 0.0, 0.72)
+    assert event.reason == "added" and event.landmark.verified and event.landmark.drawn
+    lid = event.landmark.id
+    drive(reg, world, arc(12))
+    (lm,) = reg.landmarks()
+    assert lm.id == lid and lm.n_observations > 0, "the object was registered beside the operator's box"
+    assert (lm.footprint.cx, lm.footprint.cy, lm.z_max) == pytest.approx((3.02, -0.58, 0.72))
+    again = Registrar.from_state(reg.export_state())
+    drive(again, world, arc(12), start_ns=2 * 10**9)
+    (after,) = again.landmarks()
+    assert after.id == lid and after.drawn and after.footprint.cx == pytest.approx(3.02)
+
+
+def test_added_landmark_is_never_retired_where_nothing_is_seen() -> None:
+    reg = Registrar()
+    lid = reg.add("bench", Footprint(3.0, 0.0, 1.2, 0.4, 0.0), 0.0, 0.5).landmark.id
+    drive(reg, [WALL], arc(25))  # the camera looks at the place and sees no bench
+    assert [lm.id for lm in reg.landmarks()] == [lid]
+
+
+def test_reshape_moves_a_landmark_and_association_follows() -> None:
+    """A landmark fused at the wrong place is redrawn where the object is: its box is the drawn one, and the
+    object seen there joins it instead of becoming a second landmark."""
+    reg, world = _two_bins()
+    ev = reg.reshape(1, Footprint(3.0, -0.6, 0.4, 0.4, 0.0), 0.0, 0.9)
+    assert ev.reason == "reshaped" and ev.landmark.drawn and ev.landmark.z_max == pytest.approx(0.9)
+    drive(reg, world, arc(12), start_ns=10**9)
+    lms = {lm.id: lm for lm in reg.landmarks()}
+    assert set(lms) == {1, 2}
+    assert lms[1].z_max == pytest.approx(0.9) and lms[1].footprint.cy == pytest.approx(-0.6)
+    # a box drawn across (width > length) is turned, not refused; a degenerate one is refused
+    turned = reg.reshape(2, Footprint(3.0, 0.6, 0.3, 0.5, 0.0), 0.0, 0.7).landmark.footprint
+    assert turned.length == pytest.approx(0.5) and turned.width == pytest.approx(0.3)
+    with pytest.raises(InputError, match="z_min < z_max"):
+        reg.reshape(2, Footprint(3.0, 0.6, 0.3, 0.5, 0.0), 0.7, 0.7)
+    with pytest.raises(InputError, match="sides"):
+        reg.add("rubbish_bin", Footprint(3.0, 0.6, 0.0, 0.5, 0.0), 0.0, 0.7)
+    with pytest.raises(InputError, match="unknown class"):
+        reg.add("sofa", Footprint(3.0, 0.6, 0.3, 0.5, 0.0), 0.0, 0.7)

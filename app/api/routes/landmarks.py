@@ -1,5 +1,5 @@
 """Landmarks: a map's landmarks (filtered, or as GeoJSON), one landmark with its history, and the operator's
-corrections (relabel, verify, notes, delete, merge, split).
+corrections (add, relabel, verify, move or resize, notes, delete, merge, split).
 
 A correction changes the map's registrar and the database together, under the map's lock: the registrar
 applies it, the events are stored in one transaction, and only then are they published; a failed write
@@ -21,6 +21,7 @@ from app.api.common import (
     STATE_PATTERN,
     ApiError,
     EvidenceOut,
+    LandmarkCreate,
     LandmarkDetail,
     LandmarkOut,
     LandmarkPatch,
@@ -46,6 +47,7 @@ from app.db.models import EvidenceRow, LandmarkRow
 from app.service import Service
 from engine.classes import CLASSES
 from engine.errors import SemmapError
+from engine.footprint import Footprint
 from engine.registration import LandmarkEvent, Registrar
 
 router = APIRouter(prefix=API, tags=["landmarks"])
@@ -261,11 +263,61 @@ def _map_and_state(svc: Service, landmark_id: int) -> tuple[int, str]:
         return row.map_id, row.state
 
 
+def _new_box(svc: Service, landmark_id: int, body: LandmarkPatch) -> tuple[Footprint, float, float] | None:
+    """The box a patch draws (its footprint and heights; what it leaves out stays as it is), or None."""
+    if body.footprint is None and body.z_min is None and body.z_max is None:
+        return None
+    with svc.sessions() as db:
+        row = find_landmark(db, landmark_id)
+        fp = row.footprint if body.footprint is None else Footprint(**body.footprint.model_dump())
+        z_min = row.z_min if body.z_min is None else body.z_min
+        z_max = row.z_max if body.z_max is None else body.z_max
+    return fp, z_min, z_max
+
+
+@router.post(
+    "/maps/{map_ref}/landmarks",
+    status_code=201,
+    response_model=LandmarkDetail,
+    responses=error_responses(400, 404),
+    summary="Add an object the detector missed, as a box: a verified landmark that later sightings join",
+)
+async def add_landmark(map_ref: str, body: LandmarkCreate, svc: ServiceDep, p: Operator, request: Request) -> Any:
+    def work() -> dict[str, Any]:
+        with svc.sessions() as db:
+            m = find_map(db, map_ref)
+            check_map_access(p, m.id)
+            map_id = m.id
+        if body.class_name not in CLASSES:
+            raise ApiError(400, "invalid_input", f"unknown class {body.class_name!r}; known: {', '.join(CLASSES)}")
+        actor = f"operator:{p.name}"
+        fp = Footprint(**body.footprint.model_dump())
+
+        def also(db: Session, events: list[dict[str, Any]]) -> None:
+            row = find_landmark(db, events[0]["id"])
+            if body.notes is not None:
+                store.set_landmark_notes(row, body.notes, actor)
+            if body.note:
+                store.add_correction_note(row, body.note, actor)
+
+        try:
+            out = svc.map_worker(map_id).correct(
+                lambda reg: [reg.add(body.class_name, fp, body.z_min, body.z_max)], actor, also
+            )
+        except SemmapError as exc:
+            raise ApiError(400, "invalid_input", str(exc)) from exc
+        if svc.viewer is not None:
+            svc.viewer.notify()
+        return _detail(svc, out[0]["id"])
+
+    return await owned(request, work)
+
+
 @router.patch(
     "/landmarks/{landmark_id}",
     response_model=LandmarkDetail,
     responses=error_responses(400, 404, 409),
-    summary="Operator corrections: relabel, pin as verified, notes",
+    summary="Operator corrections: relabel, pin as verified, move or resize (footprint, heights), notes",
 )
 async def patch_landmark(
     landmark_id: Id, body: LandmarkPatch, svc: ServiceDep, p: Operator, request: Request
@@ -281,16 +333,19 @@ async def patch_landmark(
             raise ApiError(400, "invalid_input", f"unknown class {body.class_name!r}; known: {', '.join(CLASSES)}")
         actor = f"operator:{p.name}"
         class_name, verified = body.class_name, body.verified
+        box = _new_box(svc, landmark_id, body)
 
         def edit(reg: Registrar, eid: int) -> list[LandmarkEvent]:
             events = []
+            if box is not None:  # first: it is the step that may refuse its input, before anything changed
+                events.append(reg.reshape(eid, *box))
             if class_name is not None:
                 events.append(reg.relabel(eid, class_name))
             if verified is not None:
                 events.append(reg.verify(eid, verified))
             return events
 
-        if class_name is not None or verified is not None:
+        if class_name is not None or verified is not None or box is not None:
             _correct_with_notes(svc, map_id, landmark_id, actor, edit, body.notes, body.note)
         elif body.notes is not None or body.note:  # notes alone do not touch the registrar
             with svc.sessions.begin() as db:
