@@ -13,6 +13,7 @@ class Progress:
         self.label, self.total, self.enabled = label, max(total, 1), enabled
         self.start = time.perf_counter()
         self._last = 0.0
+        self._open = False
 
     def __call__(self, done: int, total: int | None = None) -> None:
         if not self.enabled:
@@ -30,6 +31,14 @@ class Progress:
         filled = int(width * done / self.total)
         bar = "#" * filled + "." * (width - filled)
         sys.stderr.write(f"\r{self.label} [{bar}] {done}/{self.total} {rate:6.1f}/s ETA {eta:4.0f}s")
-        if done >= self.total:
+        self._open = done < self.total
+        if not self._open:
             sys.stderr.write("\n")
         sys.stderr.flush()
+
+    def close(self) -> None:
+        """End the line where the work stopped short of its total (frames left out, an error)."""
+        if self.enabled and self._open:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+            self._open = False

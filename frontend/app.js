@@ -8,6 +8,12 @@ const state = {
   robots: [], trails: {}, goal: null, path: null,
   view: { scale: 40, tx: 40, ty: 400, fitted: false },
   series: [], hover: null, start: null, page: 0, sessionDetections: {},
+  drawing: null,  // an operator's box being drawn: { mode: "add" | "reshape", id, start: [x, y], end: [x, y] }
+};
+// A new box's default heights per class (metres above the floor); the operator can change them.
+const HEIGHTS = {
+  door: [0, 2.1], rubbish_bin: [0, 0.7], bench: [0, 0.5], fire_extinguisher: [0.2, 0.9],
+  fire_hydrant: [0.2, 1.6], evacuation_box: [0.9, 1.3],
 };
 const PAGE = 100;  // landmark table rows per page: a building's thousands stay quick to draw
 
@@ -285,6 +291,7 @@ async function correct(kind) {
 let reviewBusy = false;  // one keyboard correction at a time: a held or doubled key must not act on the next one
 function onKey(ev) {
   if (ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat) return;
+  if (ev.key === "Escape" && state.drawing) { ev.preventDefault(); stopDrawing(); return; }
   const t = ev.target;
   if (t === $("#relabel") && ev.key === "Enter") {
     ev.preventDefault(); $("#relabel").blur(); correct("relabel").catch(notify); return;
@@ -381,6 +388,14 @@ function draw() {
     drawn += 1;
   }
   canvas.dataset.footprints = String(drawn);
+  const box = drawnFootprint();
+  if (box) {
+    const pts = corners(box).map(([x, y]) => toScreen(x, y));
+    ctx.beginPath();
+    pts.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+    ctx.closePath();
+    ctx.setLineDash([6, 4]); ctx.lineWidth = 2; ctx.strokeStyle = "#1565c0"; ctx.stroke(); ctx.setLineDash([]);
+  }
   canvas.dataset.goal = state.goal ? "1" : "0";
   if (state.path && state.path.length > 1) {
     ctx.beginPath();
@@ -428,10 +443,95 @@ function hit(ev) {
   return visible().find((l) => inside(l, x, y)) || null;
 }
 
+// ------------------------------------------------------------------ an operator's box
+function worldAt(ev) {
+  const r = canvas.getBoundingClientRect();
+  return toWorld(ev.clientX - r.left, ev.clientY - r.top);
+}
+
+function startDrawing(mode) {
+  if (!state.map) return;
+  const l = mode === "reshape" ? state.landmarks.find((x) => x.id === state.selected) : null;
+  if (mode === "reshape" && !l) return;
+  state.drawing = { mode, id: l ? l.id : null, start: null, end: null };
+  canvas.classList.add("drawing");
+  const cls = $("#draw-class");
+  cls.innerHTML = state.classes.map((c) => `<option>${c.name}</option>`).join("");
+  cls.disabled = Boolean(l);
+  if (l) {
+    cls.value = l.class_name;
+    $("#draw-zmin").value = l.z_min.toFixed(2); $("#draw-zmax").value = l.z_max.toFixed(2);
+  } else setHeights();
+  $("#draw-ok").textContent = l ? "save box" : "add";
+  $("#draw-ok").disabled = true;
+  $("#draw-note").value = "";
+  $("#draw-what").textContent = l ? `drag the new rectangle of #${l.id}` : "drag a rectangle on the map";
+  $("#draw-form").hidden = false;
+}
+
+function setHeights() {
+  const [z0, z1] = HEIGHTS[$("#draw-class").value] || [0, 1];
+  $("#draw-zmin").value = String(z0); $("#draw-zmax").value = String(z1);
+}
+
+function stopDrawing() {
+  state.drawing = null;
+  canvas.classList.remove("drawing");
+  $("#draw-form").hidden = true;
+  draw();
+}
+
+function drawnFootprint() {  // the rectangle dragged so far, axis-aligned on the map (the server orders its sides)
+  const d = state.drawing;
+  if (!d || !d.start || !d.end) return null;
+  const [x0, y0] = d.start, [x1, y1] = d.end;
+  const lx = Math.abs(x1 - x0), ly = Math.abs(y1 - y0);
+  if (lx < 0.02 || ly < 0.02) return null;
+  return { cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, length: lx, width: ly, yaw: 0 };
+}
+
+async function submitDrawing(ev) {
+  ev.preventDefault();
+  const d = state.drawing, footprint = drawnFootprint();
+  if (!d || !footprint) return;
+  const z_min = Number($("#draw-zmin").value), z_max = Number($("#draw-zmax").value);
+  const note = $("#draw-note").value.trim() || undefined;
+  try {
+    let id = d.id;
+    if (d.mode === "add") {
+      const body = { class_name: $("#draw-class").value, footprint, z_min, z_max, note };
+      id = (await api(`/api/v1/maps/${encodeURIComponent(state.map.name)}/landmarks`, { method: "POST", json: body })).id;
+    } else {
+      await api(`/api/v1/landmarks/${id}`, { method: "PATCH", json: { footprint, z_min, z_max, note } });
+    }
+    stopDrawing();
+    $("#draw-note").value = "";
+    await refreshLandmarks();
+    await select(id);
+  } catch (e) { notify(e); alert(`the box was not saved: ${e.message}`); }
+}
+
 let drag = null;
-canvas.addEventListener("mousedown", (ev) => { drag = { x: ev.clientX, y: ev.clientY, moved: false }; canvas.classList.add("dragging"); });
-window.addEventListener("mouseup", () => { canvas.classList.remove("dragging"); setTimeout(() => { drag = null; }, 0); });
+canvas.addEventListener("mousedown", (ev) => {
+  if (state.drawing) {
+    const at = worldAt(ev);
+    state.drawing.start = at; state.drawing.end = at;
+    drag = { drawing: true, moved: true };
+    return;
+  }
+  drag = { x: ev.clientX, y: ev.clientY, moved: false }; canvas.classList.add("dragging");
+});
+window.addEventListener("mouseup", () => {
+  canvas.classList.remove("dragging");
+  if (drag && drag.drawing && state.drawing) $("#draw-ok").disabled = !drawnFootprint();
+  setTimeout(() => { drag = null; }, 0);
+});
 canvas.addEventListener("mousemove", (ev) => {
+  if (drag && drag.drawing && state.drawing && (ev.buttons & 1)) {
+    state.drawing.end = worldAt(ev);
+    draw();
+    return;
+  }
   if (drag && (ev.buttons & 1)) {
     const dx = ev.clientX - drag.x, dy = ev.clientY - drag.y;
     if (Math.abs(dx) + Math.abs(dy) > 2) drag.moved = true;
@@ -449,7 +549,7 @@ canvas.addEventListener("mousemove", (ev) => {
 });
 canvas.addEventListener("mouseleave", () => { $("#tooltip").hidden = true; });
 canvas.addEventListener("click", (ev) => {
-  if (drag && drag.moved) return;
+  if (state.drawing || (drag && drag.moved)) return;
   const l = hit(ev);
   if (l) { select(l.id).catch(notify); return; }
   const r = canvas.getBoundingClientRect();
@@ -674,6 +774,11 @@ async function main() {
   $("#pager-next").onclick = () => turnPage(1);
   $("#btn-merge").onclick = () => correct("merge");
   $("#btn-split").onclick = () => correct("split");
+  $("#btn-draw").onclick = () => startDrawing("add");
+  $("#btn-redraw").onclick = () => startDrawing("reshape");
+  $("#draw-form").onsubmit = submitDrawing;
+  $("#draw-cancel").onclick = stopDrawing;
+  $("#draw-class").onchange = setHeights;
   $("#map-select").onchange = (ev) => { selectMap(ev.target.value).catch(notify); };
   $("#btn-relabel").onclick = () => correct("relabel");
   $("#btn-verify").onclick = () => correct("verify");

@@ -278,7 +278,7 @@ def cmd_dataset_pack(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------------- parsers
 def register(sub: Any) -> None:
-    model = sub.add_parser("model", help="the MS-YOLO detector: info, train, export, eval, bench, dataset")
+    model = sub.add_parser("model", help="the MS-YOLO detector: info, train, export, eval, bench, autolabel, dataset")
     actions = model.add_subparsers(dest="model_command", required=True, metavar="ACTION")
     helps = {
         "info": "parameters and GFLOPs (640/320) of MS-YOLO and YOLOv8n-seg next to the paper's [training env]",
@@ -305,15 +305,27 @@ def register(sub: Any) -> None:
     )
     b.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     b.add_argument("--rounds", type=int, default=50)
-    b.add_argument("--spin", action="store_true",
-                   help="let onnxruntime's worker threads busy-wait (faster with --threads 2, burns the cores)")
-    b.add_argument("--period-ms", type=float, default=0.0, metavar="MS",
-                   help="time a paced stream: idle between calls to fill this period (33 = 30 Hz; default 0: "
-                        "back to back)")
+    b.add_argument(
+        "--spin",
+        action="store_true",
+        help="let onnxruntime's worker threads busy-wait (faster with --threads 2, burns the cores)",
+    )
+    b.add_argument(
+        "--period-ms",
+        type=float,
+        default=0.0,
+        metavar="MS",
+        help="time a paced stream: idle between calls to fill this period (33 = 30 Hz; default 0: back to back)",
+    )
     b.add_argument("--frame", default=None, help="RGB image to run the detector on (default: a shipped val frame)")
-    b.add_argument("--slices", nargs="+", default=[], metavar="GRIDxTILE",
-                   help="also time each model run sliced (e.g. 2x0.6: the frame whole and in 2x2 tiles, 5 passes; "
-                        "named NAME+2x0.6; its whole-detector time holds every pass)")
+    b.add_argument(
+        "--slices",
+        nargs="+",
+        default=[],
+        metavar="GRIDxTILE",
+        help="also time each model run sliced (e.g. 2x0.6: the frame whole and in 2x2 tiles, 5 passes; "
+        "named NAME+2x0.6; its whole-detector time holds every pass)",
+    )
     add_json(b, "the timings")
     b.set_defaults(func=cmd_bench)
 
@@ -363,6 +375,10 @@ def register(sub: Any) -> None:
     )  # fmt: skip
     ap.set_defaults(func=cmd_apply_sweep)
 
+    from app.cli.autolabel import register as register_autolabel
+
+    register_autolabel(actions)
+
     d = actions.add_parser("dataset", help="check a YOLO-seg dataset; convert Labelme annotations; pack a copy")
     dsub = d.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
     v = dsub.add_parser("validate", help="bad polygons, class ids out of range, labels without images, class names")
@@ -374,13 +390,20 @@ def register(sub: Any) -> None:
     lm.add_argument("src", help="folder of Labelme .json files")
     lm.add_argument("--out", required=True, help="labels folder to write (one .txt per image)")
     lm.set_defaults(func=cmd_dataset_labelme)
-    pk = dsub.add_parser("pack", help="a shrunk copy (images at the training size) to carry to another machine",
-                         description="Copy a valid dataset with its images shrunk to --imgsz on the long side (the "
-                         "size the trainer letterboxes them to anyway) and re-encoded as JPEG; labels unchanged; "
-                         "the new data.yaml resolves its splits beside itself. See models/train_gpu.sh.")
+    pk = dsub.add_parser(
+        "pack",
+        help="a shrunk copy (images at the training size) to carry to another machine",
+        description="Copy a valid dataset with its images shrunk to --imgsz on the long side (the "
+        "size the trainer letterboxes them to anyway) and re-encoded as JPEG; labels unchanged; "
+        "the new data.yaml resolves its splits beside itself. See models/train_gpu.sh.",
+    )
     pk.add_argument("src", help="dataset folder holding data.yaml")
     pk.add_argument("--out", required=True, help="new folder to write")
-    pk.add_argument("--imgsz", type=int, default=320,
-                    help="long side in pixels (default 320; at least the size you will train at); never enlarged")
+    pk.add_argument(
+        "--imgsz",
+        type=int,
+        default=320,
+        help="long side in pixels (default 320; at least the size you will train at); never enlarged",
+    )
     pk.add_argument("--quality", type=int, default=85, help="JPEG quality 1-100 (default 85)")
     pk.set_defaults(func=cmd_dataset_pack)

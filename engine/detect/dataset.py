@@ -18,8 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
 from engine.classes import CLASSES, canonical_class
 from engine.errors import InputError
@@ -42,8 +44,65 @@ class DatasetReport:
         return not self.errors
 
     def as_dict(self) -> dict[str, Any]:
-        return {"root": self.root, "names": self.names, "images": self.images, "instances": self.instances,
-                "errors": self.errors, "ok": self.ok}
+        return {
+            "root": self.root,
+            "names": self.names,
+            "images": self.images,
+            "instances": self.instances,
+            "errors": self.errors,
+            "ok": self.ok,
+        }
+
+
+def mask_polygon(
+    mask: NDArray[np.bool_], epsilon_px: float = 1.0, min_part_area: float = 20.0, max_parts: int = 50
+) -> NDArray[np.float64] | None:
+    """The outer contour of ``mask`` as one (N, 2) polygon of pixel coordinates, simplified; None if < 3 points.
+
+    An instance seen in pieces (an open door's two jambs when its lintel is out of view, a bin behind a
+    chair leg) keeps its pieces (the ``max_parts`` largest whose contour area, ``cv2.contourArea``, is at least
+    ``min_part_area``; the largest always): they are joined into one polygon by bridges between their nearest
+    points, drawn there and back, as Ultralytics' own COCO converter does (``merge_multi_segment``). Filled
+    (``cv2.fillPoly``), the polygon covers every piece; each bridge adds a 1-pixel line. The label then covers the
+    whole instance rather than its largest piece.
+    """
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    parts: list[NDArray[np.float64]] = []
+    for k, c in enumerate(sorted(contours, key=cv2.contourArea, reverse=True)):
+        if len(parts) == max_parts or (k > 0 and cv2.contourArea(c) < min_part_area):
+            break
+        c = cv2.approxPolyDP(c, epsilon_px, True).reshape(-1, 2)
+        if len(c) >= 3:
+            parts.append(c.astype(np.float64))
+    if not parts:
+        return None
+    return parts[0] if len(parts) == 1 else _bridge(parts)
+
+
+def _bridge(parts: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """Closed polygons -> one polygon: each piece in turn (the nearest next), entered and left at the point
+    nearest the next piece; the way back runs over the same bridges, so even-odd filling cancels them out."""
+    order, rest = [parts[0]], parts[1:]
+    while rest:
+        last = order[-1]
+        k = min(range(len(rest)), key=lambda i: float(np.min(np.linalg.norm(last[:, None] - rest[i][None], axis=2))))
+        order.append(rest.pop(k))
+    out: list[NDArray[np.float64]] = []
+    back: list[list[NDArray[np.float64]]] = []
+    entry = 0
+    for k, piece in enumerate(order):
+        ring = np.roll(piece, -entry, axis=0)
+        if k + 1 == len(order):
+            out += [ring, ring[:1]]
+            break
+        d = np.linalg.norm(ring[:, None] - order[k + 1][None], axis=2)
+        x, e = np.unravel_index(int(np.argmin(d)), d.shape)
+        out.append(ring[: x + 1])  # to the bridge, across it into the next piece ...
+        back.append([ring[x:], ring[:1]])  # ... and, once every later piece is drawn, the rest of this one
+        entry = int(e)
+    for tail in reversed(back):
+        out += tail
+    return np.concatenate(out)
 
 
 def dataset_names(data: dict[str, Any], path: Path) -> list[str]:
@@ -248,8 +307,9 @@ def pack_dataset(
         raise InputError(f"quality must be in 1..100, got {quality}")
     report = validate_dataset(src, expect_classes=None)
     if not report.ok:
-        raise InputError(f"{src}: {len(report.errors)} problem(s), first: {report.errors[0]} "
-                         "(see `semmap model dataset validate`)")
+        raise InputError(
+            f"{src}: {len(report.errors)} problem(s), first: {report.errors[0]} (see `semmap model dataset validate`)"
+        )
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(f"{out} exists and is not empty; choose another --out")
@@ -290,5 +350,11 @@ def pack_dataset(
             progress(k, len(jobs))
     data_out = {"train": "images/train", "val": "images/val", "names": dict(enumerate(report.names))}
     (out / "data.yaml").write_text(yaml.safe_dump(data_out, sort_keys=False))
-    return {"images": written, "instances": report.instances, "imgsz": imgsz, "quality": quality,
-            "bytes": nbytes, "out": str(out)}
+    return {
+        "images": written,
+        "instances": report.instances,
+        "imgsz": imgsz,
+        "quality": quality,
+        "bytes": nbytes,
+        "out": str(out),
+    }

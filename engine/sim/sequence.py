@@ -22,9 +22,12 @@ from typing import Any
 
 import numpy as np
 
+from engine.autolabel import PosedFrame
+from engine.camera import CameraIntrinsics
 from engine.depth import DepthEncoding, decode_depth, encode_depth
 from engine.errors import InputError
 from engine.sim.run import SimFrame, SimRun, TFEdge
+from engine.tf import TransformBuffer
 
 FORMAT = "semmap-sim-sequence"
 VERSION = 1
@@ -134,3 +137,23 @@ def replay(path: str | Path) -> Iterator[SimFrame]:
             z["T_map_camera_true"],
             edges,
         )
+
+
+def posed_frames(path: str | Path) -> tuple[int, Iterator[PosedFrame]]:
+    """The recorded frames as a robot's recording: colour, depth, and the camera's pose looked up in the
+    recorded TF (map -> odom -> base_link, then ``T_base_camera``) at each frame's stamp, as the service would
+    have it (never the simulator's true pose). Returns the frame count and the frames."""
+    meta = load_meta(path)
+    K = CameraIntrinsics.from_camera_info(meta["camera_info"])
+    T_base_camera = np.asarray(meta["T_base_camera"], dtype=np.float64)
+
+    def frames() -> Iterator[PosedFrame]:
+        tf = TransformBuffer(cache_ns=30_000_000_000)
+        tf.add("base_link", "camera", 0, T_base_camera, static=True)
+        for f in replay(path):
+            for e in f.tf:
+                tf.add(e.parent, e.child, e.stamp_ns, e.T)
+            if tf.can_transform("map", "camera", f.stamp_ns):
+                yield PosedFrame(f.index, f.stamp_ns, f.color, f.depth_m, tf.lookup("map", "camera", f.stamp_ns), K)
+
+    return int(meta["frames"]), frames()

@@ -453,3 +453,57 @@ def test_readme_screenshot_is_current() -> None:
     cols = np.r_[0:300, 990:1400]
     diff = np.abs(shot[:40][:, cols].astype(np.int16) - fresh[:40][:, cols].astype(np.int16)).mean()
     assert diff < 3.0, f"the dashboard's top bar changed (mean difference {diff:.1f}): copy {ARTIFACTS} again"
+
+
+def test_operator_draws_a_missed_landmark_and_redraws_a_box(server_factory: Any, tmp_path: Path, browser: Any) -> None:
+    db = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    _seed_building(db, 12)
+    server = server_factory(db).start()
+    page, errors = _page(browser)
+    page.goto(server.http + "/")
+    page.wait_for_function("document.body.dataset.ready === '1'", timeout=30000)
+    box = page.locator("#map").bounding_box()
+
+    def drag(x0: float, y0: float, x1: float, y1: float) -> None:  # map metres -> a mouse drag on the canvas
+        (a, b), (c, d) = (page.evaluate(f"window.semmapView.toScreen({x}, {y})") for x, y in ((x0, y0), (x1, y1)))
+        page.mouse.move(box["x"] + a, box["y"] + b)
+        page.mouse.down()
+        page.mouse.move(box["x"] + (a + c) / 2, box["y"] + (b + d) / 2)
+        page.mouse.move(box["x"] + c, box["y"] + d)
+        page.mouse.up()
+
+    before = {lm["id"] for lm in rest(server.http, "GET", "/api/v1/maps/big-building/landmarks")}
+    page.locator("#btn-draw").click()
+    assert page.locator("#draw-ok").is_disabled()  # nothing drawn yet
+    page.locator("#draw-class").select_option("fire_extinguisher")
+    assert page.locator("#draw-zmax").input_value() == "0.9"  # the class's usual height
+    drag(4.0, 2.0, 4.3, 2.2)
+    page.locator("#draw-note").fill("behind the pillar, the robot never saw it")
+    page.locator("#draw-ok").click()
+    page.wait_for_function("document.querySelector('#details-title').textContent.startsWith('fire_extinguisher')")
+    lms = rest(server.http, "GET", "/api/v1/maps/big-building/landmarks")
+    (new,) = [lm for lm in lms if lm["id"] not in before]
+    fp = new["footprint"]
+    assert new["verified"] and new["drawn"] and new["class_name"] == "fire_extinguisher"
+    assert fp["cx"] == pytest.approx(4.15, abs=0.05) and fp["cy"] == pytest.approx(2.1, abs=0.05)
+    assert fp["length"] == pytest.approx(0.3, abs=0.05) and fp["width"] == pytest.approx(0.2, abs=0.05)
+    assert (new["z_min"], new["z_max"]) == (pytest.approx(0.2), pytest.approx(0.9))
+    history = rest(server.http, "GET", f"/api/v1/landmarks/{new['id']}")["history"]
+    assert [h["kind"] for h in history] == ["added", "note"]
+    assert page.locator("#draw-form").is_hidden()
+
+    # The same landmark, its box redrawn a metre further on and taller.
+    page.locator("#btn-redraw").click()
+    drag(5.0, 2.0, 5.4, 2.3)
+    page.locator("#draw-zmax").fill("1.1")
+    page.locator("#draw-ok").click()
+    page.wait_for_function("document.querySelector('#history').textContent.includes('reshaped')", timeout=20000)
+    moved = rest(server.http, "GET", f"/api/v1/landmarks/{new['id']}")
+    assert moved["footprint"]["cx"] == pytest.approx(5.2, abs=0.05) and moved["z_max"] == pytest.approx(1.1)
+    # Escape gives up a drawing without a request.
+    page.locator("#btn-draw").click()
+    page.keyboard.press("Escape")
+    assert page.locator("#draw-form").is_hidden()
+    assert len(rest(server.http, "GET", "/api/v1/maps/big-building/landmarks")) == len(before) + 1
+    _no_js_errors(errors)
+    page.close()

@@ -102,7 +102,7 @@ def test_an_instance_seen_in_pieces_is_labelled_whole() -> None:
     import cv2
     import numpy as np
 
-    from engine.sim.dataset import mask_polygon
+    from engine.detect.dataset import mask_polygon
 
     mask = np.zeros((120, 160), bool)
     mask[10:100, 20:32] = True  # left jamb
