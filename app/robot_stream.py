@@ -19,13 +19,14 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 from sqlalchemy import case, update
 from sqlalchemy.orm import Session
 
-from app.db.models import SessionRow
+from app.db.models import MapRow, SessionRow
 from app.leases import Lease, LeaseLost
 from app.protocol import (
     LEASE_LOST,
@@ -41,6 +42,8 @@ from app.protocol import (
     frame_seq,
     parse_tf_edges,
 )
+from app.recorder import Recorder, wanted
+from app.settings import default_record_dir
 from engine.detections import Detections
 from engine.errors import ExtrapolationError, InputError, SemmapError, TransformLookupError
 from engine.pipeline import map_frame
@@ -208,10 +211,34 @@ class RobotStream:
             threading.Thread(target=self._prepare_loop, name=f"robot-{robot_id}-detect-{k}", daemon=True)
             for k in range(self._workers)
         ]
+        self.recorder = self._recorder(session)
         self._thread = threading.Thread(target=self._run, name=f"robot-{robot_id}", daemon=True)
         for t in self._prep_threads:
             t.start()
         self._thread.start()
+
+    def _recorder(self, session: SessionRow) -> Recorder | None:
+        """A recording of this session's mapped frames, where ``SEMMAP_RECORD`` asks for one (app/recorder.py)."""
+        cfg = self.service.settings
+        if cfg.record.strip().lower() in ("", "off"):
+            return None
+        with self.service.sessions() as db:
+            m = db.get(MapRow, session.map_id)
+            name = m.name if m is not None else str(session.map_id)
+        if not wanted(cfg.record, name, self.robot_id):
+            return None
+        h = self.hello
+        return Recorder(
+            Path(cfg.record_dir) if cfg.record_dir else default_record_dir(),
+            name,
+            self.robot_id,
+            session.id,
+            h.intrinsics.to_camera_info(),
+            h.T_base_camera,
+            (h.fixed_frame, h.base_frame, h.camera_frame),
+            int(cfg.record_max_mb * 1e6),
+            cfg.record_chunk_frames,
+        )
 
     # ----------------------------------------------------------- event-loop side
     def add_tf(self, edges: list[TFEdge], seq: int | None = None) -> None:
@@ -292,6 +319,8 @@ class RobotStream:
         deadline = time.monotonic() + timeout
         for t in [*self._prep_threads, self._thread]:
             t.join(max(0.0, deadline - time.monotonic()))
+        if self.recorder is not None:
+            self.recorder.close(max(1.0, deadline - time.monotonic()))
 
     # ----------------------------------------------------------- worker side
     def _prepare_loop(self) -> None:
@@ -516,6 +545,8 @@ class RobotStream:
             if st.processed % 10 == 1
             else {"type": "pose", "robot_id": self.robot_id, "map_id": self.map_id, "pose": st.last_pose}
         )
+        if self.recorder is not None:
+            self.recorder.add(frame.stamp_ns, frame.depth_m, frame.color, T)
         if evidence_ids:  # camera crops for the landmarks whose evidence they improve (encoded elsewhere)
             try:
                 self.service.evidence.offer(

@@ -17,6 +17,12 @@ def default_database_url() -> str:
     return f"sqlite:///{platformdirs.user_data_path('semmap') / 'semmap.db'}"
 
 
+def default_record_dir() -> Path:
+    import platformdirs
+
+    return Path(platformdirs.user_data_path("semmap")) / "recordings"
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SEMMAP_", env_file=".env", extra="ignore")
 
@@ -126,6 +132,27 @@ class Settings(BaseSettings):
         description="PostgreSQL with several replicas: how long a map's lease outlives its owner's last "
         "heartbeat (renewed every third of it); after a replica dies, another takes its maps over this long "
         "after its last renewal at most",
+    )
+    record: str = Field(
+        default="off",
+        description="keep the frames robots map as ROS 2 bags (MCAP), for `semmap model autolabel` and `semmap "
+        "replay`: 'off', 'all', or map names and robot ids, comma-separated (app/recorder.py)",
+    )
+    record_dir: str | None = Field(
+        default=None,
+        description="where recordings go: RECORD_DIR/<map>/<robot>-session<id>/chunk-NNNNN/ (default: recordings/ "
+        "in the user's data directory, beside the default database)",
+    )
+    record_max_mb: float = Field(
+        default=20000.0,
+        gt=0,
+        description="the most the recordings may take on disk, MB; past it the oldest closed chunks are deleted "
+        "first (measured 173 kB a frame at 320x240; 640x480 at 10 Hz is about 25 GB an hour)",
+    )
+    record_chunk_frames: int = Field(
+        default=300,
+        ge=1,
+        description="frames per recorded bag: a chunk is complete once closed, so a crash loses at most this many",
     )
     log_level: str = "info"
 

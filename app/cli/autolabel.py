@@ -1,9 +1,9 @@
 """``semmap model autolabel``: a map's verified landmarks projected into a recording's frames, as a YOLO-seg
 training set for this building (``engine.autolabel``).
 
-Recordings: a directory written by ``semmap sim record`` (its ``meta.json``), or a ROS 2 bag (a rosbag2
-directory, ``.mcap`` or ``.db3``: the bags ``semmap replay`` reads, with colour, depth, camera info and TF to the
-map frame). The landmarks come from the service's database (``SEMMAP_DATABASE_URL`` or ``--database-url``) or
+Recordings: a session folder the service kept (``SEMMAP_RECORD``, ``app/recorder.py``: its bags in order), a ROS 2
+bag (a rosbag2 directory, ``.mcap`` or ``.db3``: the bags ``semmap replay`` reads, with colour, depth, camera info
+and TF to the map frame), or a directory written by ``semmap sim record`` (its ``meta.json``). The landmarks come from the service's database (``SEMMAP_DATABASE_URL`` or ``--database-url``) or
 from a running service (``--url``).
 """
 
@@ -19,8 +19,17 @@ from app.cli.args import add_database_url, add_json
 from app.cli.output import write_json
 
 
+def bag_paths(path: Path) -> list[Path]:
+    """The bags of a recording: ``path`` itself (a rosbag2 directory, .mcap or .db3), or the rosbag2 directories
+    under it in name order (a recording the service kept: ``<robot>-session<id>/chunk-NNNNN``)."""
+    if path.is_file() or (path / "metadata.yaml").is_file():
+        return [path]
+    return sorted(m.parent for m in path.rglob("metadata.yaml"))
+
+
 def open_recording(path: Path, fixed_frame: str = "map") -> tuple[int, Iterator[Any]]:
-    """(frames in it, its :class:`~engine.autolabel.PosedFrame` s): frames without colour or pose are left out."""
+    """(frames in it, its :class:`~engine.autolabel.PosedFrame` s numbered from 0 across its bags): frames without
+    colour or pose are left out."""
     from engine.errors import InputError
 
     if not path.exists():
@@ -34,19 +43,26 @@ def open_recording(path: Path, fixed_frame: str = "map") -> tuple[int, Iterator[
     from app.ros._bag import RosBag
     from engine.autolabel import PosedFrame
 
-    bag = RosBag(path, fixed_frame=fixed_frame)
-    if not bag.plan.color:
-        raise InputError(f"{path}: the bag has no colour images; labels need them")
+    paths = bag_paths(path)
+    if not paths:
+        raise InputError(f"{path}: neither a bag nor a folder of bags (a recording) nor a `semmap sim record` folder")
+    bags = [RosBag(p, fixed_frame=fixed_frame) for p in paths]
+    for p, bag in zip(paths, bags, strict=True):
+        if not bag.plan.color:
+            raise InputError(f"{p}: the bag has no colour images; labels need them")
 
     def frames() -> Iterator[PosedFrame]:
-        with bag:
-            for f in bag.frames():
-                if f.T_map_camera is None or f.color is None:
-                    continue
-                rgb = cv2.cvtColor(f.color, cv2.COLOR_BGR2RGB)
-                yield PosedFrame(f.index, f.stamp_ns, rgb, f.depth_m, f.T_map_camera, bag.intrinsics)
+        k = 0
+        for bag in bags:
+            with bag:
+                for f in bag.frames():
+                    if f.T_map_camera is None or f.color is None:
+                        continue
+                    rgb = cv2.cvtColor(f.color, cv2.COLOR_BGR2RGB)
+                    yield PosedFrame(k, f.stamp_ns, rgb, f.depth_m, f.T_map_camera, bag.intrinsics)
+                    k += 1
 
-    return bag.n_depth, frames()
+    return sum(b.n_depth for b in bags), frames()
 
 
 def map_boxes(args: argparse.Namespace) -> list[Any]:
@@ -124,7 +140,8 @@ def register(actions: Any) -> None:
     )
     p.add_argument("--map", required=True, metavar="NAME", help="the map whose landmarks label the frames")
     p.add_argument("--recording", required=True, metavar="PATH",
-                   help="a `semmap sim record` directory or a ROS 2 bag (directory, .mcap, .db3)")  # fmt: skip
+                   help="a session folder the service recorded (SEMMAP_RECORD), a ROS 2 bag (directory, .mcap, "
+                   ".db3) or a `semmap sim record` directory")  # fmt: skip
     p.add_argument("--out", required=True, metavar="DIR", help="the dataset folder to write (must not hold one)")
     p.add_argument("--every", type=int, default=5, metavar="K", help="label every K-th frame (default 5)")
     p.add_argument("--val-fraction", type=float, default=0.2, help="the recording's last part kept for val (0.2)")
