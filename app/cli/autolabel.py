@@ -3,8 +3,8 @@ training set for this building (``engine.autolabel``).
 
 Recordings: a session folder the service kept (``SEMMAP_RECORD``, ``app/recorder.py``: its bags in order), a ROS 2
 bag (a rosbag2 directory, ``.mcap`` or ``.db3``: the bags ``semmap replay`` reads, with colour, depth, camera info
-and TF to the map frame), or a directory written by ``semmap sim record`` (its ``meta.json``). The landmarks come from the service's database (``SEMMAP_DATABASE_URL`` or ``--database-url``) or
-from a running service (``--url``).
+and TF to the map frame), or a directory written by ``semmap sim record`` (its ``meta.json``). The landmarks come
+from the service's database (``SEMMAP_DATABASE_URL`` or ``--database-url``) or from a running service (``--url``).
 """
 
 from __future__ import annotations
