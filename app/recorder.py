@@ -13,6 +13,7 @@ bounded queue: a slow disk drops recorded frames (counted), never mapped ones.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import re
@@ -135,6 +136,9 @@ class Recorder:
         self._in_chunk = 0
         self._conns: dict[str, Any] = {}
         self._failed = False
+        numbers = [int(p.name.split("-")[1]) for p in self.dir.glob("chunk-*") if p.name.split("-")[1].isdigit()]
+        self._next_chunk = max(numbers, default=0) + 1
+        """Chunks are numbered on from the highest there (older ones may have been deleted for space)."""
         self._thread = threading.Thread(target=self._run, name=f"record-{robot_id}", daemon=True)
         self._thread.start()
 
@@ -149,9 +153,13 @@ class Recorder:
             self.dropped += 1
 
     def close(self, timeout: float = 30.0) -> None:
-        """Write what is queued and close the open chunk."""
-        self._queue.put(None)
+        """Write what is queued and close the open chunk (within ``timeout``; a writer that has failed is gone)."""
+        if self._thread.is_alive():
+            with contextlib.suppress(queue.Full):
+                self._queue.put(None, timeout=timeout)
         self._thread.join(timeout)
+        if self.written or self.dropped:
+            log.info("recorded %d frames to %s (%d dropped)", self.written, self.dir, self.dropped)
 
     # ------------------------------------------------------------------ writer thread
     def _run(self) -> None:
@@ -168,15 +176,18 @@ class Recorder:
             if self.on_error is not None:
                 self.on_error(exc)
         finally:
-            self._close_chunk()
+            try:
+                self._close_chunk()
+            except Exception:
+                log.exception("recording to %s: the last chunk could not be closed", self.dir)
 
     def _open_chunk(self) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         from app.ros import typestore
 
-        n = len(list(self.dir.glob("chunk-*"))) + 1
-        self._chunk = self.dir / f"chunk-{n:05d}"
+        self._chunk = self.dir / f"chunk-{self._next_chunk:05d}"
+        self._next_chunk += 1
         self._store = typestore()
         self._writer = Writer(self._chunk, version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()

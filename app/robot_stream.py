@@ -228,17 +228,21 @@ class RobotStream:
         if not wanted(cfg.record, name, self.robot_id):
             return None
         h = self.hello
-        return Recorder(
-            Path(cfg.record_dir) if cfg.record_dir else default_record_dir(),
-            name,
-            self.robot_id,
-            session.id,
-            h.intrinsics.to_camera_info(),
-            h.T_base_camera,
-            (h.fixed_frame, h.base_frame, h.camera_frame),
-            int(cfg.record_max_mb * 1e6),
-            cfg.record_chunk_frames,
-        )
+        try:
+            return Recorder(
+                Path(cfg.record_dir) if cfg.record_dir else default_record_dir(),
+                name,
+                self.robot_id,
+                session.id,
+                h.intrinsics.to_camera_info(),
+                h.T_base_camera,
+                (h.fixed_frame, h.base_frame, h.camera_frame),
+                int(cfg.record_max_mb * 1e6),
+                cfg.record_chunk_frames,
+            )
+        except OSError:  # mapping goes on without the recording
+            log.exception("robot %s: cannot record to %s", self.robot_id, cfg.record_dir or default_record_dir())
+            return None
 
     # ----------------------------------------------------------- event-loop side
     def add_tf(self, edges: list[TFEdge], seq: int | None = None) -> None:

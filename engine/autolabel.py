@@ -28,6 +28,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
 from engine.camera import CameraIntrinsics, check_depth_shape
@@ -69,8 +70,6 @@ class LabelConfig:
     """Skip an instance when less than this fraction of its silhouette (where depth reads) is unoccluded."""
     min_piece: float = 0.05
     """Mask pieces smaller than this fraction of the mask are specks, dropped."""
-    pad: float = 0.5
-    """The silhouette is traced this fraction of the image beyond each border, to measure truncation."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,17 +146,15 @@ def label_box(
     empty = np.zeros((H, W), bool)
     if (cam[:, 2] <= 0.05).any():  # the camera is beside or inside the box: no whole view of it
         return InstanceLabel(box.landmark_id, box.class_name, empty, 0, 0.0, 1.0, 0.0, "behind")
+    # The whole silhouette's area: every corner is in front, so it is the hull of the projected corners (pinhole).
+    pin = np.stack([intrinsics.fx * cam[:, 0] / cam[:, 2] + intrinsics.cx,
+                    intrinsics.fy * cam[:, 1] / cam[:, 2] + intrinsics.cy], axis=1).astype(np.float32)  # fmt: skip
+    total = float(cv2.contourArea(cv2.convexHull(pin)))
     u, v, _ = intrinsics.project(cam)
-    px, py = config.pad * W, config.pad * H
-    u0, u1 = max(math.floor(u.min()), -px), min(math.ceil(u.max()) + 1, W + px)
-    v0, v1 = max(math.floor(v.min()), -py), min(math.ceil(v.max()) + 1, H + py)
-    if u0 >= W or v0 >= H or u1 <= 0 or v1 <= 0:
-        return None
-    # The silhouette over the padded window, pinhole rays (truncation only needs its area).
-    uu, vv = np.meshgrid(np.arange(u0, u1, dtype=np.float64), np.arange(v0, v1, dtype=np.float64))
-    hit_all, _, _ = _slab((uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, box, T_map_camera)
-    total = int(np.count_nonzero(hit_all))
-    if total == 0:
+    bow = 0.05 * max(float(u.max() - u.min()), float(v.max() - v.min())) + 2  # edges a lens bows outward
+    u0, u1 = math.floor(u.min() - bow), math.ceil(u.max() + bow) + 1
+    v0, v1 = math.floor(v.min() - bow), math.ceil(v.max() + bow) + 1
+    if u0 >= W or v0 >= H or u1 <= 0 or v1 <= 0 or total <= 0:
         return None
     # Inside the image: the camera's own (undistorted) rays.
     iu0, iu1, iv0, iv1 = max(int(u0), 0), min(int(u1), W), max(int(v0), 0), min(int(v1), H)
@@ -166,7 +163,7 @@ def label_box(
     yn = yn_map[iv0:iv1, iu0:iu1].astype(np.float64)
     hit, t_near, t_far = _slab(xn, yn, box, T_map_camera)
     inside = int(np.count_nonzero(hit))
-    truncation = 1.0 - min(inside / total, 1.0)
+    truncation = max(0.0, 1.0 - inside / total)
     if inside == 0:
         return None
     d = depth_m[iv0:iv1, iu0:iu1].astype(np.float64)
@@ -284,6 +281,8 @@ def write_dataset(
     out = Path(out_dir)
     if (out / "data.yaml").exists():
         raise InputError(f"{out} already holds a dataset; choose another --out")
+    if out.exists() and any(out.iterdir()):
+        raise InputError(f"{out} is not empty (an interrupted run?); choose another --out or empty it")
     for split in ("train", "val"):
         (out / "images" / split).mkdir(parents=True, exist_ok=True)
         (out / "labels" / split).mkdir(parents=True, exist_ok=True)
@@ -308,6 +307,11 @@ def write_dataset(
         if f.index % every:
             continue
         split = "val" if f.index >= first_val else "train"
+        if f.color.shape[:2] != f.depth_m.shape:
+            raise InputError(
+                f"frame {f.index}: colour {f.color.shape[1]}x{f.color.shape[0]} and depth "
+                f"{f.depth_m.shape[1]}x{f.depth_m.shape[0]} differ; labels need colour registered to depth"
+            )
         labels = label_frame(boxes, f.intrinsics, f.T_map_camera, f.depth_m, config)
         H, W = f.depth_m.shape
         lines, items = [], []
@@ -348,8 +352,8 @@ def write_dataset(
         raise InputError("the recording has no usable frames (colour, depth and a pose at each stamp)")
     if sum(manifest["images"].values()) and not manifest["images"]["val"] and val_fraction > 0:
         manifest["warning"] = "too few frames for a val split: every image is in train"
-    names = "\n".join(f"  {i}: {c}" for i, c in enumerate(CLASSES))
-    (out / "data.yaml").write_text(f"path: {out.resolve()}\ntrain: images/train\nval: images/val\nnames:\n{names}\n")
+    data = {"path": str(out.resolve()), "train": "images/train", "val": "images/val", "names": dict(enumerate(CLASSES))}
+    (out / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     # Every landmark once before any twice: the operator looks each one over.
     rounds = [[mine[k][2] for _, mine in sorted(tiles.items()) if len(mine) > k] for k in range(TILES_PER_LANDMARK)]

@@ -59,6 +59,7 @@ async function loadMaps() {
 }
 
 async function selectMap(id) {
+  if (state.drawing) stopDrawing();
   state.map = state.maps.find((m) => m.id === Number(id)) || null;
   state.grid = null; state.selected = null; state.trails = {}; state.view.fitted = false; state.sessionDetections = {};
   state.page = 0;
@@ -291,7 +292,10 @@ async function correct(kind) {
 let reviewBusy = false;  // one keyboard correction at a time: a held or doubled key must not act on the next one
 function onKey(ev) {
   if (ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat) return;
-  if (ev.key === "Escape" && state.drawing) { ev.preventDefault(); stopDrawing(); return; }
+  if (state.drawing) {  // while a box is drawn, the review keys do nothing; Escape gives the drawing up
+    if (ev.key === "Escape") { ev.preventDefault(); stopDrawing(); }
+    return;
+  }
   const t = ev.target;
   if (t === $("#relabel") && ev.key === "Enter") {
     ev.preventDefault(); $("#relabel").blur(); correct("relabel").catch(notify); return;
@@ -453,7 +457,7 @@ function startDrawing(mode) {
   if (!state.map) return;
   const l = mode === "reshape" ? state.landmarks.find((x) => x.id === state.selected) : null;
   if (mode === "reshape" && !l) return;
-  state.drawing = { mode, id: l ? l.id : null, start: null, end: null };
+  state.drawing = { mode, id: l ? l.id : null, mapId: state.map.id, yaw: l ? l.footprint.yaw : 0, start: null, end: null };
   canvas.classList.add("drawing");
   const cls = $("#draw-class");
   cls.innerHTML = state.classes.map((c) => `<option>${c.name}</option>`).join("");
@@ -481,19 +485,24 @@ function stopDrawing() {
   draw();
 }
 
-function drawnFootprint() {  // the rectangle dragged so far, axis-aligned on the map (the server orders its sides)
+function drawnFootprint() {
+  // The rectangle dragged so far: along the map's axes for a new landmark, along the landmark's own for a redrawn
+  // box (a door keeps the direction of its wall). The server orders the sides.
   const d = state.drawing;
   if (!d || !d.start || !d.end) return null;
-  const [x0, y0] = d.start, [x1, y1] = d.end;
-  const lx = Math.abs(x1 - x0), ly = Math.abs(y1 - y0);
-  if (lx < 0.02 || ly < 0.02) return null;
-  return { cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, length: lx, width: ly, yaw: 0 };
+  const yaw = d.yaw || 0, c = Math.cos(yaw), s = Math.sin(yaw);
+  const dx = d.end[0] - d.start[0], dy = d.end[1] - d.start[1];
+  const a = dx * c + dy * s, b = -dx * s + dy * c;  // the drag in the box's frame
+  if (Math.abs(a) < 0.02 || Math.abs(b) < 0.02) return null;
+  const cx = d.start[0] + (c * a - s * b) / 2, cy = d.start[1] + (s * a + c * b) / 2;
+  return { cx, cy, length: Math.abs(a), width: Math.abs(b), yaw };
 }
 
 async function submitDrawing(ev) {
   ev.preventDefault();
   const d = state.drawing, footprint = drawnFootprint();
   if (!d || !footprint) return;
+  if (!state.map || state.map.id !== d.mapId) { stopDrawing(); return; }  // drawn on another map
   const z_min = Number($("#draw-zmin").value), z_max = Number($("#draw-zmax").value);
   const note = $("#draw-note").value.trim() || undefined;
   try {
@@ -513,7 +522,7 @@ async function submitDrawing(ev) {
 
 let drag = null;
 canvas.addEventListener("mousedown", (ev) => {
-  if (state.drawing) {
+  if (state.drawing && ev.button === 0) {
     const at = worldAt(ev);
     state.drawing.start = at; state.drawing.end = at;
     drag = { drawing: true, moved: true };

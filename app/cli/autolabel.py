@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,8 +29,8 @@ def bag_paths(path: Path) -> list[Path]:
 
 
 def open_recording(path: Path, fixed_frame: str = "map") -> tuple[int, Iterator[Any]]:
-    """(frames in it, its :class:`~engine.autolabel.PosedFrame` s numbered from 0 across its bags): frames without
-    colour or pose are left out."""
+    """(depth images in it, its :class:`~engine.autolabel.PosedFrame` s numbered across its bags): frames without
+    colour or pose are left out (their numbers too)."""
     from engine.errors import InputError
 
     if not path.exists():
@@ -52,15 +53,15 @@ def open_recording(path: Path, fixed_frame: str = "map") -> tuple[int, Iterator[
             raise InputError(f"{p}: the bag has no colour images; labels need them")
 
     def frames() -> Iterator[PosedFrame]:
-        k = 0
+        k = -1  # every depth image counts, used or not: the val split is the recording's last part in time
         for bag in bags:
             with bag:
                 for f in bag.frames():
+                    k += 1
                     if f.T_map_camera is None or f.color is None:
                         continue
                     rgb = cv2.cvtColor(f.color, cv2.COLOR_BGR2RGB)
                     yield PosedFrame(k, f.stamp_ns, rgb, f.depth_m, f.T_map_camera, bag.intrinsics)
-                    k += 1
 
     return sum(b.n_depth for b in bags), frames()
 
@@ -75,7 +76,8 @@ def map_boxes(args: argparse.Namespace) -> list[Any]:
         from app.client import ClientError, rest
 
         try:
-            rows = rest(args.url, "GET", f"/api/v1/maps/{args.map}/landmarks", args.api_key)
+            ref = urllib.parse.quote(args.map, safe="")
+            rows = rest(args.url, "GET", f"/api/v1/maps/{ref}/landmarks", args.api_key)
         except ClientError as exc:
             raise InputError(f"{args.url}: {exc}") from exc
         items = [(r["id"], r["class_name"], r["footprint"], r["z_min"], r["z_max"], r["verified"]) for r in rows]

@@ -61,6 +61,8 @@ class Corrections(TrackLists):
         keep.first_seen_ns = min(keep.first_seen_ns, other.first_seen_ns)
         keep.last_seen_ns = max(keep.last_seen_ns, other.last_seen_ns)
         keep.view_sum += other.view_sum
+        if keep.drawn is None and other.drawn is not None:  # the operator's box stands for the object
+            keep.drawn = other.drawn
         keep.refit(full=True)
         self._list_for(other.state).remove(other)
         other.state = LandmarkState.RETIRED
@@ -90,7 +92,10 @@ class Corrections(TrackLists):
         if int(side.sum()) < 4 or int((~side).sum()) < 4:
             raise InputError(f"landmark {landmark_id} has too few points ({len(pts)}) to split")
         events: list[LandmarkEvent] = []
-        for part in (~side, side):
+        halves = (
+            _split_box(track.drawn, (lo + hi) / 2 - float(np.array([fp.cx, fp.cy]) @ axis)) if track.drawn else None
+        )
+        for k, part in enumerate((~side, side)):
             new = Track(self._next_track_id, track.class_name, self.frame_index, track.first_seen_ns)
             self._next_track_id += 1
             new.label, new.pinned = track.label, track.pinned
@@ -105,6 +110,7 @@ class Corrections(TrackLists):
             new.view_sum = track.view_sum.copy()
             # The voxel store is sorted by key, so any subset of it still is.
             new.keys, new.sums, new.counts = track.keys[part].copy(), track.sums[part].copy(), w[part].copy()
+            new.drawn = halves[k] if halves is not None else None
             new.refit(full=True)
             self._tracks.append(new)
             events.append(LandmarkEvent(EventKind.CREATED, self._snapshot(new), stamp_ns, self.frame_index, "split"))
@@ -139,9 +145,10 @@ class Corrections(TrackLists):
     def reshape(
         self, landmark_id: int, footprint: Footprint, z_min: float, z_max: float, stamp_ns: int = 0
     ) -> LandmarkEvent:
-        """The operator moves or resizes a landmark's box: the box stands as drawn from now on. Its fused points
-        outside the new box (with a margin of two voxels) are dropped, so association follows the object to
-        where the operator says it is."""
+        """The operator moves or resizes a landmark's box: the box stands as drawn from now on, and the landmark is
+        verified (the operator has looked at it; no automatic rule retires or merges it away). Its fused points
+        outside the new box (with a margin of two voxels) are dropped, so association follows the object to where
+        the operator says it is."""
         track = self._find(landmark_id)
         box = drawn_box(footprint, z_min, z_max)
         cfg = self.config
@@ -152,5 +159,24 @@ class Corrections(TrackLists):
         keep = grown.contains(pts[:, :2]) & (pts[:, 2] >= z0 - margin) & (pts[:, 2] <= z1 + margin)
         track.keys, track.sums, track.counts = track.keys[keep], track.sums[keep], track.counts[keep]
         track.drawn = box
+        track.pinned = True
         track.add_points(box_points(*box), 1.0, cfg.voxel_m, cfg.max_points)
         return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "reshaped")
+
+
+def _split_box(
+    drawn: tuple[Footprint, float, float], at: float
+) -> tuple[tuple[Footprint, float, float], tuple[Footprint, float, float]]:
+    """An operator's box cut across its long axis ``at`` metres from its centre (kept 0.02 m inside its ends):
+    the near half first (the side ``split`` lists first: its points project below the cut)."""
+    fp, z0, z1 = drawn
+    half = fp.length / 2
+    cut = min(max(at, -half + 0.02), half - 0.02)
+    c, s = math.cos(fp.yaw), math.sin(fp.yaw)
+    parts = []
+    for a, b in ((-half, cut), (cut, half)):
+        mid = (a + b) / 2
+        parts.append(
+            (Footprint.from_cv(fp.cx + c * mid, fp.cy + s * mid, b - a, fp.width, math.degrees(fp.yaw)), z0, z1)
+        )
+    return parts[0], parts[1]

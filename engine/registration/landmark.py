@@ -137,7 +137,7 @@ def drawn_state(drawn: tuple[Footprint, float, float] | None) -> list[float] | N
     if drawn is None:
         return None
     fp, z0, z1 = drawn
-    return [round(float(v), 5) for v in (fp.cx, fp.cy, fp.length, fp.width, fp.yaw, z0, z1)]
+    return [float(v) for v in (fp.cx, fp.cy, fp.length, fp.width, fp.yaw, z0, z1)]
 
 
 class Track:

@@ -18,17 +18,24 @@ from engine.registration.landmark import Landmark, LandmarkState, Track, drawn_s
 STATE_VERSION = 1
 
 
+MIN_SIDE_M = 0.02
+"""The thinnest side (and height) an operator's box may have."""
+
+
 def drawn_box(footprint: Footprint, z_min: float, z_max: float) -> tuple[Footprint, float, float]:
-    """An operator's box, checked (finite, positive sides up to 20 m, ``z_min < z_max`` within -5..10 m) and
-    with ``length >= width`` (a box drawn the other way round is turned, not refused)."""
+    """An operator's box, checked (finite, its centre within 10 km of the origin, sides of 0.02 to 20 m, a height of
+    at least 0.02 m with ``z_min < z_max`` within -5..10 m) and with ``length >= width`` (a box drawn the other way
+    round is turned, not refused)."""
     fp = footprint
     values = (fp.cx, fp.cy, fp.length, fp.width, fp.yaw, z_min, z_max)
     if not all(math.isfinite(v) for v in values):
         raise InputError(f"a box needs finite numbers, got {values}")
-    if not (0.0 < fp.length <= 20.0 and 0.0 < fp.width <= 20.0):
-        raise InputError(f"a box's sides must be in (0, 20] m, got {fp.length} x {fp.width}")
-    if not -5.0 <= z_min < z_max <= 10.0:
-        raise InputError(f"a box needs -5 <= z_min < z_max <= 10 m, got {z_min} .. {z_max}")
+    if abs(fp.cx) > 10_000 or abs(fp.cy) > 10_000:
+        raise InputError(f"a box's centre must lie within 10 km of the map's origin, got ({fp.cx}, {fp.cy})")
+    if not (MIN_SIDE_M <= fp.length <= 20.0 and MIN_SIDE_M <= fp.width <= 20.0):
+        raise InputError(f"a box's sides must be {MIN_SIDE_M} to 20 m, got {fp.length} x {fp.width}")
+    if not (z_min >= -5.0 and z_min + MIN_SIDE_M <= z_max <= 10.0):
+        raise InputError(f"a box needs -5 <= z_min < z_max <= 10 m, {MIN_SIDE_M} m apart, got {z_min} .. {z_max}")
     turned = Footprint.from_cv(fp.cx, fp.cy, fp.length, fp.width, math.degrees(fp.yaw))
     return turned, float(z_min), float(z_max)
 

@@ -146,6 +146,11 @@ def posed_frames(path: str | Path) -> tuple[int, Iterator[PosedFrame]]:
     meta = load_meta(path)
     K = CameraIntrinsics.from_camera_info(meta["camera_info"])
     T_base_camera = np.asarray(meta["T_base_camera"], dtype=np.float64)
+    first = Path(path) / "frames" / "000000.npz"
+    if first.is_file():
+        with np.load(first) as z:
+            if "color" not in z.files:
+                raise InputError(f"{path}: recorded without colour (--no-color); labels need colour images")
 
     def frames() -> Iterator[PosedFrame]:
         tf = TransformBuffer(cache_ns=30_000_000_000)

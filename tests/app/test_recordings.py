@@ -38,6 +38,25 @@ def test_the_oldest_closed_chunks_go_first(tmp_path: Path) -> None:
     assert enforce_limit(tmp_path, 10**6) == []
 
 
+def test_a_recording_goes_on_past_its_disk_limit(tmp_path: Path) -> None:
+    """Chunks deleted for space never stop the recording: the next chunk is numbered on, not over a live one."""
+    from app.recorder import Recorder
+    from engine.camera import CameraIntrinsics
+
+    K = CameraIntrinsics.from_fov(64, 48, 1.0)
+    depth = np.full((48, 64), 2.0, np.float32)
+    color = np.full((48, 64, 3), 120, np.uint8)
+    rec = Recorder(tmp_path, "ward 3", "r1", 7, K.to_camera_info(), np.eye(4), ("map", "base_link", "cam"),
+                   max_bytes=80_000, chunk_frames=2)  # fmt: skip
+    for k in range(10):
+        rec.add(k * 100_000_000, depth, color, np.eye(4))
+    rec.close()
+    assert (rec.written, rec.dropped) == (10, 0)
+    names = sorted(p.name for p in (tmp_path / "ward_3" / "r1-session7").iterdir())
+    assert names == ["chunk-00003", "chunk-00004", "chunk-00005"], names  # 25.6 kB each: the oldest two went
+    assert disk_usage(tmp_path) <= 80_000
+
+
 @pytest.mark.slow
 def test_the_service_records_and_the_recording_labels(server_factory: Any, sequence_dir: Path, tmp_path: Path) -> None:
     record = tmp_path / "recordings"

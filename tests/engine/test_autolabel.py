@@ -91,8 +91,8 @@ def test_write_dataset_is_a_valid_yolo_seg_folder(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_labels_from_ground_truth_boxes_match_the_simulators_instances() -> None:
     """A simulated patrol (building 2, 640x480, default noise, every 5th of its first 900 frames), the camera pose
-    from the recorded TF (not the true pose). Measured: median mask IoU 0.821, precision 0.974 (a label's pixels
-    mostly on its object; the misses are doorway reveals inside door boxes), recall 0.897 of the visible instances
+    from the recorded TF (not the true pose). Measured: median mask IoU 0.827, precision 0.973 (a label's pixels
+    mostly on its object; the misses are doorway reveals inside door boxes), recall 0.896 of the visible instances
     (at least 150 pixels, half of the box unoccluded and in the image as the true pose shows it) matched at IoU
     0.5. The bounds leave room for rendering differences between machines, not for a worse labeller."""
     from engine.sim.noise import noise_preset

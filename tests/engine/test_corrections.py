@@ -96,15 +96,16 @@ def test_added_landmark_is_never_retired_where_nothing_is_seen() -> None:
 
 
 def test_reshape_moves_a_landmark_and_association_follows() -> None:
-    """A landmark fused at the wrong place is redrawn where the object is: its box is the drawn one, and the
-    object seen there joins it instead of becoming a second landmark."""
+    """A landmark redrawn 0.2 m off its fused points, larger: its box is the drawn one, and the object seen again
+    joins it instead of becoming a second landmark."""
     reg, world = _two_bins()
-    ev = reg.reshape(1, Footprint(3.0, -0.6, 0.4, 0.4, 0.0), 0.0, 0.9)
+    ev = reg.reshape(1, Footprint(3.0, -0.75, 0.5, 0.6, 0.0), 0.0, 0.9)
     assert ev.reason == "reshaped" and ev.landmark.drawn and ev.landmark.z_max == pytest.approx(0.9)
     drive(reg, world, arc(12), start_ns=10**9)
     lms = {lm.id: lm for lm in reg.landmarks()}
-    assert set(lms) == {1, 2}
-    assert lms[1].z_max == pytest.approx(0.9) and lms[1].footprint.cy == pytest.approx(-0.6)
+    assert set(lms) == {1, 2}, "the object was registered again beside its redrawn box"
+    assert lms[1].n_observations > ev.landmark.n_observations
+    assert lms[1].z_max == pytest.approx(0.9) and lms[1].footprint.cy == pytest.approx(-0.75)
     # a box drawn across (width > length) is turned, not refused; a degenerate one is refused
     turned = reg.reshape(2, Footprint(3.0, 0.6, 0.3, 0.5, 0.0), 0.0, 0.7).landmark.footprint
     assert turned.length == pytest.approx(0.5) and turned.width == pytest.approx(0.3)
@@ -114,3 +115,28 @@ def test_reshape_moves_a_landmark_and_association_follows() -> None:
         reg.add("rubbish_bin", Footprint(3.0, 0.6, 0.0, 0.5, 0.0), 0.0, 0.7)
     with pytest.raises(InputError, match="unknown class"):
         reg.add("sofa", Footprint(3.0, 0.6, 0.3, 0.5, 0.0), 0.0, 0.7)
+
+
+def test_a_drawn_box_survives_split_and_merge() -> None:
+    reg = Registrar()
+    bench = reg.add("bench", Footprint(3.0, 0.0, 1.2, 0.4, 0.0), 0.0, 0.5).landmark.id
+    events = reg.split(bench)
+    parts = sorted((e.landmark for e in events if e.reason == "split" and e.kind.value == "created"),
+                   key=lambda lm: lm.footprint.cx)  # fmt: skip
+    assert [p.drawn for p in parts] == [True, True]
+    assert [round(p.footprint.cx, 3) for p in parts] == [2.7, 3.3]
+    assert all(p.footprint.length == pytest.approx(0.6) and p.footprint.width == pytest.approx(0.4) for p in parts)
+    # Merged into a landmark without a box of its own, the operator's box stands for both.
+    world = [WALL, bin_at(3.0, -0.6, 1)]
+    reg = Registrar()
+    drive(reg, world, arc(8))
+    (seen,) = reg.landmarks()
+    drawn = reg.add("rubbish_bin", Footprint(3.0, -0.6, 0.45, 0.45, 0.0), 0.0, 0.75).landmark.id
+    reg.merge(seen.id, drawn)
+    (kept,) = reg.landmarks()
+    assert kept.id == seen.id and kept.drawn and kept.z_max == pytest.approx(0.75)
+    # A redrawn landmark is verified: it keeps its box through a restart (state rounded or not).
+    with pytest.raises(InputError, match="sides"):
+        reg.reshape(kept.id, Footprint(3.0, -0.6, 0.45, 1e-5, 0.0), 0.0, 0.75)
+    assert reg.reshape(kept.id, Footprint(3.0, -0.6, 0.45, 0.45, 0.0), 0.0, 0.8).landmark.verified
+    assert Registrar.from_state(reg.export_state()).landmarks()[0].z_max == pytest.approx(0.8)
