@@ -44,6 +44,11 @@ def test_occluded_truncated_and_absent_boxes_are_not_labels() -> None:
     edge = bin_at(2.0, 1.35, 3)  # mostly out of the image on the left
     depth, _ = render([WALL, edge], K_SMALL, T)
     assert label_box(_label_box(edge), K_SMALL, T, depth).skipped == "truncated"
+    # A 3.6 m bench whose larger part runs far out of the image on the right: truncated, however long it is.
+    for y, skipped in ((0.0, ""), (-2.0, "truncated")):
+        long = Box((3.0, y, 0.25), (0.4, 3.6, 0.5), 0.0, "bench", 6)
+        depth, _ = render([WALL, long], K_SMALL, T)
+        assert label_box(_label_box(long), K_SMALL, T, depth).skipped == skipped
     # A landmark where nothing stands: the camera sees the wall behind, through the box: no label on nothing.
     depth, _ = render([WALL], K_SMALL, T)
     ghost = label_box(_label_box(bin_at(3.0, 0.0, 4)), K_SMALL, T, depth)
