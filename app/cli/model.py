@@ -375,7 +375,7 @@ def register(sub: Any) -> None:
     )  # fmt: skip
     ap.set_defaults(func=cmd_apply_sweep)
 
-    from app.cli.autolabel import register as register_autolabel
+    from app.autolabel import register as register_autolabel
 
     register_autolabel(actions)
 

@@ -95,7 +95,7 @@ def test_the_service_records_and_the_recording_labels(server_factory: Any, seque
     got = summary["instances"]
     assert sum(got.values()) >= 20 and all(abs(got[c] - want[c]) <= max(2, 0.1 * want[c]) for c in want), (got, want)
     # Depth survives the recording exactly (16UC1 millimetres), colour as JPEG.
-    from app.cli.autolabel import open_recording
+    from app.autolabel import open_recording
 
     n, recorded = open_recording(session)
     first = next(recorded)

@@ -1,5 +1,5 @@
-"""``semmap model autolabel``: a map's verified landmarks projected into a recording's frames, as a YOLO-seg
-training set for this building (``engine.autolabel``).
+"""``semmap model autolabel`` (registered by ``app.cli.model``): a map's verified landmarks projected into a
+recording's frames, as a YOLO-seg training set for this building (``engine.autolabel``).
 
 Recordings: a session folder the service kept (``SEMMAP_RECORD``, ``app/recorder.py``: its bags in order), a ROS 2
 bag (a rosbag2 directory, ``.mcap`` or ``.db3``: the bags ``semmap replay`` reads, with colour, depth, camera info
