@@ -263,15 +263,15 @@ def _map_and_state(svc: Service, landmark_id: int) -> tuple[int, str]:
         return row.map_id, row.state
 
 
-def _new_box(svc: Service, landmark_id: int, body: LandmarkPatch) -> tuple[Footprint, float, float] | None:
-    """The box a patch draws (its footprint and heights; what it leaves out stays as it is), or None."""
-    if body.footprint is None and body.z_min is None and body.z_max is None:
-        return None
-    with svc.sessions() as db:
-        row = find_landmark(db, landmark_id)
-        fp = row.footprint if body.footprint is None else Footprint(**body.footprint.model_dump())
-        z_min = row.z_min if body.z_min is None else body.z_min
-        z_max = row.z_max if body.z_max is None else body.z_max
+def _new_box(reg: Registrar, eid: int, body: LandmarkPatch) -> tuple[Footprint, float, float]:
+    """The box a patch draws: its footprint and heights, and for what it leaves out the landmark's own as the
+    registrar has it now (read under the map's lock, so no frame moves it in between)."""
+    current = next((lm for lm in reg.landmarks(include_retired=True) if lm.id == eid), None)
+    if current is None:
+        raise SemmapError(f"landmark {eid} is not on this map")
+    fp = current.footprint if body.footprint is None else Footprint(**body.footprint.model_dump())
+    z_min = current.z_min if body.z_min is None else body.z_min
+    z_max = current.z_max if body.z_max is None else body.z_max
     return fp, z_min, z_max
 
 
@@ -333,19 +333,19 @@ async def patch_landmark(
             raise ApiError(400, "invalid_input", f"unknown class {body.class_name!r}; known: {', '.join(CLASSES)}")
         actor = f"operator:{p.name}"
         class_name, verified = body.class_name, body.verified
-        box = _new_box(svc, landmark_id, body)
+        box = body.footprint is not None or body.z_min is not None or body.z_max is not None
 
         def edit(reg: Registrar, eid: int) -> list[LandmarkEvent]:
             events = []
-            if box is not None:  # first: it is the step that may refuse its input, before anything changed
-                events.append(reg.reshape(eid, *box))
+            if box:  # first: it is the step that may refuse its input, before anything changed
+                events.append(reg.reshape(eid, *_new_box(reg, eid, body)))
             if class_name is not None:
                 events.append(reg.relabel(eid, class_name))
             if verified is not None:
                 events.append(reg.verify(eid, verified))
             return events
 
-        if class_name is not None or verified is not None or box is not None:
+        if class_name is not None or verified is not None or box:
             _correct_with_notes(svc, map_id, landmark_id, actor, edit, body.notes, body.note)
         elif body.notes is not None or body.note:  # notes alone do not touch the registrar
             with svc.sessions.begin() as db:
