@@ -66,32 +66,48 @@ def _tf(parent: str, child: str, stamp: int, T: F64) -> dict[str, Any]:
 
 
 def disk_usage(root: Path) -> int:
-    return sum(f.stat().st_size for f in root.rglob("*") if f.is_file())
+    total = 0
+    for f in root.rglob("*"):
+        with contextlib.suppress(OSError):  # gone meanwhile
+            if f.is_file():
+                total += f.stat().st_size
+    return total
+
+
+def _closed_at(chunk: Path) -> float:
+    try:
+        return (chunk / "metadata.yaml").stat().st_mtime
+    except OSError:
+        return float("inf")
+
+
+_LIMIT_LOCK = threading.Lock()
+"""One clean-up at a time: every robot's writer thread shares the directory."""
 
 
 def enforce_limit(root: Path, max_bytes: int, keep: Sequence[Path] = ()) -> list[Path]:
-    """Delete the oldest closed chunks under ``root`` (those with a ``metadata.yaml``, never one in ``keep``) until
-    the directory holds at most ``max_bytes``; returns what was deleted."""
-    total = disk_usage(root)
-    gone: list[Path] = []
-    if total <= max_bytes:
-        return gone
-    chunks = sorted(
-        (m.parent for m in root.rglob("metadata.yaml")), key=lambda p: (p / "metadata.yaml").stat().st_mtime
-    )
-    for chunk in chunks:
+    """Delete the oldest closed chunks under ``root`` (those with a ``metadata.yaml``: rosbags writes it on close,
+    so an open chunk is never taken; nor one in ``keep``) until the directory holds at most ``max_bytes``; returns
+    what was deleted."""
+    with _LIMIT_LOCK:
+        total = disk_usage(root)
+        gone: list[Path] = []
         if total <= max_bytes:
-            break
-        if chunk in keep:
-            continue
-        size = disk_usage(chunk)
-        shutil.rmtree(chunk, ignore_errors=True)
-        total -= size
-        gone.append(chunk)
-        parent = chunk.parent
-        if parent != root and not any(parent.iterdir()):
-            parent.rmdir()
-    return gone
+            return gone
+        for chunk in sorted((m.parent for m in root.rglob("metadata.yaml")), key=_closed_at):
+            if total <= max_bytes:
+                break
+            if chunk in keep:
+                continue
+            size = disk_usage(chunk)
+            shutil.rmtree(chunk, ignore_errors=True)
+            total -= size
+            gone.append(chunk)
+            parent = chunk.parent
+            with contextlib.suppress(OSError):  # a new chunk may appear in it meanwhile
+                if parent != root and not any(parent.iterdir()):
+                    parent.rmdir()
+        return gone
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +152,7 @@ class Recorder:
         self._in_chunk = 0
         self._conns: dict[str, Any] = {}
         self._failed = False
-        numbers = [int(p.name.split("-")[1]) for p in self.dir.glob("chunk-*") if p.name.split("-")[1].isdigit()]
+        numbers = [int(p.name[6:]) for p in self.dir.glob("chunk-*") if re.fullmatch(r"[0-9]+", p.name[6:])]
         self._next_chunk = max(numbers, default=0) + 1
         """Chunks are numbered on from the highest there (older ones may have been deleted for space)."""
         self._thread = threading.Thread(target=self._run, name=f"record-{robot_id}", daemon=True)

@@ -281,6 +281,8 @@ def write_dataset(
     out = Path(out_dir)
     if (out / "data.yaml").exists():
         raise InputError(f"{out} already holds a dataset; choose another --out")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out} is a file; --out names a folder to write")
     if out.exists() and any(out.iterdir()):
         raise InputError(f"{out} is not empty (an interrupted run?); choose another --out or empty it")
     for split in ("train", "val"):

@@ -12,7 +12,7 @@ from engine.errors import InputError
 from engine.footprint import Footprint
 from engine.registration.base import TrackLists
 from engine.registration.landmark import EventKind, LandmarkEvent, LandmarkState, Track, box_points
-from engine.registration.persistence import drawn_box
+from engine.registration.persistence import MIN_SIDE_M, drawn_box
 
 
 class Corrections(TrackLists):
@@ -159,24 +159,27 @@ class Corrections(TrackLists):
         keep = grown.contains(pts[:, :2]) & (pts[:, 2] >= z0 - margin) & (pts[:, 2] <= z1 + margin)
         track.keys, track.sums, track.counts = track.keys[keep], track.sums[keep], track.counts[keep]
         track.drawn = box
-        track.pinned = True
         track.add_points(box_points(*box), 1.0, cfg.voxel_m, cfg.max_points)
+        self.verify(landmark_id)  # pinned, and back on the map if it had been retired
         return LandmarkEvent(EventKind.UPDATED, self._snapshot(track), stamp_ns, self.frame_index, "reshaped")
 
 
 def _split_box(
     drawn: tuple[Footprint, float, float], at: float
 ) -> tuple[tuple[Footprint, float, float], tuple[Footprint, float, float]]:
-    """An operator's box cut across its long axis ``at`` metres from its centre (kept 0.02 m inside its ends):
-    the near half first (the side ``split`` lists first: its points project below the cut)."""
+    """An operator's box cut across its long axis ``at`` metres from its centre (each half keeps at least the
+    thinnest side a box may have): the near half first (the side ``split`` lists first: its points project below
+    the cut). Both halves are checked as drawn boxes, so a box too short to cut raises before anything changes."""
     fp, z0, z1 = drawn
     half = fp.length / 2
-    cut = min(max(at, -half + 0.02), half - 0.02)
+    if fp.length < 2 * MIN_SIDE_M + 2e-6:
+        raise InputError(f"a box {fp.length:.3f} m long is too short to split")
+    margin = MIN_SIDE_M + 1e-6
+    cut = min(max(at, -half + margin), half - margin)
     c, s = math.cos(fp.yaw), math.sin(fp.yaw)
     parts = []
     for a, b in ((-half, cut), (cut, half)):
         mid = (a + b) / 2
-        parts.append(
-            (Footprint.from_cv(fp.cx + c * mid, fp.cy + s * mid, b - a, fp.width, math.degrees(fp.yaw)), z0, z1)
-        )
+        box = Footprint(fp.cx + c * mid, fp.cy + s * mid, b - a, fp.width, fp.yaw)
+        parts.append(drawn_box(box, z0, z1))
     return parts[0], parts[1]
