@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from engine.depth import encode_depth
 from engine.stamps import to_ros_time
-from engine.transforms import F64, invert_transform, pq_from_transform
+from engine.transforms import F64, invert_transform
 
 log = logging.getLogger("semmap.recorder")
 
@@ -41,28 +41,25 @@ COLOR_TOPIC = "/camera/color/image_raw/compressed"
 INFO_TOPIC = "/camera/color/camera_info"
 
 
+def _names(spec: str) -> set[str]:
+    """``SEMMAP_RECORD``'s names; empty when it is off."""
+    names = {s.strip() for s in spec.split(",") if s.strip()}
+    return set() if names & {"off", "0", "false", "no"} else names
+
+
+def recording_on(spec: str) -> bool:
+    """Whether ``SEMMAP_RECORD`` asks for any recording at all."""
+    return bool(_names(spec))
+
+
 def wanted(spec: str, map_name: str, robot_id: str) -> bool:
     """Whether ``SEMMAP_RECORD`` (``off``, ``all``, or names) asks for this map's or robot's frames."""
-    names = {s.strip() for s in spec.split(",") if s.strip()}
-    if not names or names & {"off", "0", "false", "no"}:
-        return False
+    names = _names(spec)
     return "all" in names or map_name in names or robot_id in names
 
 
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "_"
-
-
-def _tf(parent: str, child: str, stamp: int, T: F64) -> dict[str, Any]:
-    p, q = pq_from_transform(T)
-    return {
-        "header": {"stamp": to_ros_time(stamp), "frame_id": parent},
-        "child_frame_id": child,
-        "transform": {
-            "translation": {"x": p[0], "y": p[1], "z": p[2]},
-            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
-        },
-    }
 
 
 def disk_usage(root: Path) -> int:
@@ -219,14 +216,16 @@ class Recorder:
         self._writer.write(self._conns[topic], int(stamp_ns), data)
 
     def _write(self, item: _Item) -> None:
+        from app.ros import transform_stamped
+
         if self._writer is None:
             self._open_chunk()
-            static = _tf(self.base, self.camera, item.stamp_ns, self.T_base_camera)
+            static = transform_stamped(self.base, self.camera, item.stamp_ns, self.T_base_camera)
             self._put("/tf_static", "tf2_msgs/msg/TFMessage", {"transforms": [static]}, max(item.stamp_ns - 1, 0))
         stamp = to_ros_time(item.stamp_ns)
         header = {"stamp": stamp, "frame_id": self.camera}
         T_map_base = item.T_map_camera @ self.T_camera_base
-        pose = {"transforms": [_tf(self.fixed, self.base, item.stamp_ns, T_map_base)]}
+        pose = {"transforms": [transform_stamped(self.fixed, self.base, item.stamp_ns, T_map_base)]}
         self._put("/tf", "tf2_msgs/msg/TFMessage", pose, item.stamp_ns)
         self._put(INFO_TOPIC, "sensor_msgs/msg/CameraInfo", {**self.camera_info, "header": header}, item.stamp_ns)
         mm = np.ascontiguousarray(encode_depth(item.depth_m, "16UC1"))

@@ -42,7 +42,7 @@ from app.protocol import (
     frame_seq,
     parse_tf_edges,
 )
-from app.recorder import Recorder, wanted
+from app.recorder import Recorder, recording_on, wanted
 from app.settings import default_record_dir
 from engine.detections import Detections
 from engine.errors import ExtrapolationError, InputError, SemmapError, TransformLookupError
@@ -220,7 +220,7 @@ class RobotStream:
     def _recorder(self, session: SessionRow) -> Recorder | None:
         """A recording of this session's mapped frames, where ``SEMMAP_RECORD`` asks for one (app/recorder.py)."""
         cfg = self.service.settings
-        if cfg.record.strip().lower() in ("", "off"):
+        if not recording_on(cfg.record):  # before the map's name is looked up
             return None
         with self.service.sessions() as db:
             m = db.get(MapRow, session.map_id)

@@ -16,6 +16,7 @@ from app.ros._convert import (
     intrinsics_from_camera_info,
     stamp_ns,
     tf_samples,
+    transform_stamped,
 )
 from app.ros._export import (
     DETECTIONS3D_TOPIC,
@@ -79,6 +80,7 @@ __all__ = [
     "tf_samples",
     "to_dict",
     "to_ros",
+    "transform_stamped",
     "typestore",
     "write_bag",
     "write_exports",

@@ -21,7 +21,8 @@ from engine.camera import CameraIntrinsics
 from engine.depth import decode_depth
 from engine.detections import Detections
 from engine.errors import SemmapError
-from engine.transforms import F64, transform_from_pq
+from engine.stamps import to_ros_time
+from engine.transforms import F64, pq_from_transform, transform_from_pq
 
 
 class RosConversionError(SemmapError):
@@ -210,6 +211,20 @@ def transform_of(translation: Any, rotation: Any) -> F64:
     if not (np.all(np.isfinite(t)) and 0.9 < norm < 1.1):
         raise RosConversionError(f"transform with translation {t.tolist()} and rotation {q.tolist()} is not rigid")
     return transform_from_pq(t, q / norm)
+
+
+def transform_stamped(parent: str, child: str, stamp_ns: int, T: F64) -> dict[str, Any]:
+    """A ``geometry_msgs/TransformStamped`` as fields (for :func:`~app.ros._types.to_ros`): ``T`` is
+    ``T_parent_child`` at ``stamp_ns``. The inverse of :func:`tf_samples`' reading of one."""
+    p, q = pq_from_transform(T)
+    return {
+        "header": {"stamp": to_ros_time(stamp_ns), "frame_id": parent},
+        "child_frame_id": child,
+        "transform": {
+            "translation": {"x": p[0], "y": p[1], "z": p[2]},
+            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
+        },
+    }
 
 
 def tf_samples(msg: Any, static: bool) -> list[TFSample]:

@@ -10,13 +10,13 @@ from typing import Any
 import numpy as np
 
 from app.protocol import detections_fields
-from app.ros import compressed_depth_data, detections_json, write_bag
+from app.ros import compressed_depth_data, detections_json, transform_stamped, write_bag
 from app.simrobot import frame_messages, recorded_source
 from engine.depth import encode_depth
 from engine.sim.noise import noise_preset, oracle_detect
 from engine.sim.sequence import replay
 from engine.stamps import to_ros_time
-from engine.transforms import F64, interpolate_transform, pq_from_transform
+from engine.transforms import F64, interpolate_transform
 
 CAMERA_FRAME = "camera_color_optical_frame"
 COLOR_RAW = "/camera/color/image_raw"
@@ -47,18 +47,6 @@ class BagSpec:
     world_up: str = "z"
     """The fixed frame's up axis: "y" or "-y" record the patrol in a vision-style world (the map turned on its side)."""
     frames: int | None = None
-
-
-def _tf(parent: str, child: str, stamp: int, T: F64) -> dict[str, Any]:
-    p, q = pq_from_transform(T)
-    return {
-        "header": {"stamp": to_ros_time(stamp), "frame_id": parent},
-        "child_frame_id": child,
-        "transform": {
-            "translation": {"x": p[0], "y": p[1], "z": p[2]},
-            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
-        },
-    }
 
 
 def _header(stamp: int) -> dict[str, Any]:
@@ -97,11 +85,11 @@ def write_sequence_bag(sequence: Path, out: Path, spec: BagSpec = BagSpec()) -> 
 
         T_base_link = src.T_base_camera @ invert_transform(T_LINK_OPTICAL)
         statics = [
-            _tf("base_link", "camera_link", t0, T_base_link),
-            _tf("camera_link", CAMERA_FRAME, t0, T_LINK_OPTICAL),
+            transform_stamped("base_link", "camera_link", t0, T_base_link),
+            transform_stamped("camera_link", CAMERA_FRAME, t0, T_LINK_OPTICAL),
         ]
     else:
-        statics = [_tf("base_link", CAMERA_FRAME, t0, src.T_base_camera)]
+        statics = [transform_stamped("base_link", CAMERA_FRAME, t0, src.T_base_camera)]
     msgs.append(("/tf_static", "tf2_msgs/msg/TFMessage", {"transforms": statics}, max(t0 - MS, 0)))
     samples: list[tuple[int, F64, F64]] = []
     for f in frames:
@@ -120,7 +108,10 @@ def write_sequence_bag(sequence: Path, out: Path, spec: BagSpec = BagSpec()) -> 
 
         T_world_map = np.linalg.inv(up_transform(spec.world_up))
         for s, T_map_odom, T_odom_base in samples:
-            tfs = [_tf(spec.map_frame, "odom", s, T_world_map @ T_map_odom), _tf("odom", "base_link", s, T_odom_base)]
+            tfs = [
+                transform_stamped(spec.map_frame, "odom", s, T_world_map @ T_map_odom),
+                transform_stamped("odom", "base_link", s, T_odom_base),
+            ]
             msgs.append(("/tf", "tf2_msgs/msg/TFMessage", {"transforms": tfs}, s))
     for f in frames:
         st, t_rec = f.stamp_ns, f.stamp_ns + spec.image_delay_ns

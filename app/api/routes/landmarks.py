@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request, Response
@@ -229,21 +229,40 @@ def _correct_with_notes(
 ) -> list[dict[str, Any]]:
     """:func:`_correct` with the operator's notes (the landmark's) and ``note`` (why this correction) written
     in the same transaction as the edit's events: all are stored or none is."""
-    worker = svc.map_worker(map_id)
     eid = _engine_id(svc, map_id, landmark_id)
 
     def also(db: Session, events: list[dict[str, Any]]) -> None:
-        if notes is not None:
-            store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
-        if note:  # on the landmark corrected and on any it made (a split's parts), so their history says why
-            made = [e["id"] for e in events if e.get("kind") == "created" and e.get("id") not in (None, landmark_id)]
-            for i in [landmark_id, *made]:
-                store.add_correction_note(find_landmark(db, i), note, actor)
+        # ``note`` also on any landmark the edit made (a split's parts), so their history says why.
+        made = [e["id"] for e in events if e.get("kind") == "created" and e.get("id") not in (None, landmark_id)]
+        _write_notes(db, actor, landmark_id, notes, note, made)
 
+    # Relabel and verify find the landmark before they change it, so an edit that raises has changed nothing: the
+    # second step cannot fail where the first found the landmark.
+    return _apply(svc, map_id, actor, lambda reg: edit(reg, eid), also)
+
+
+def _write_notes(
+    db: Session, actor: str, landmark_id: int, notes: str | None, note: str | None, also_on: Sequence[int] = ()
+) -> None:
+    """The landmark's ``notes`` (where given) and the correction's ``note`` on it and on ``also_on``."""
+    if notes is not None:
+        store.set_landmark_notes(find_landmark(db, landmark_id), notes, actor)
+    if note:
+        for i in [landmark_id, *also_on]:
+            store.add_correction_note(find_landmark(db, i), note, actor)
+
+
+def _apply(
+    svc: Service,
+    map_id: int,
+    actor: str,
+    action: Callable[[Registrar], list[LandmarkEvent]],
+    also: Callable[[Session, list[dict[str, Any]]], None],
+) -> list[dict[str, Any]]:
+    """Run a correction through the map's worker (events and ``also``'s writes in one transaction); the engine's
+    refusal is a 400; the 3D view is told."""
     try:
-        # Relabel and verify find the landmark before they change it, so an edit that raises has changed
-        # nothing: the second step cannot fail where the first found the landmark.
-        out = worker.correct(lambda reg: edit(reg, eid), actor, also)
+        out = svc.map_worker(map_id).correct(action, actor, also)
     except SemmapError as exc:
         raise ApiError(400, "invalid_input", str(exc)) from exc
     if svc.viewer is not None:
@@ -288,26 +307,14 @@ async def add_landmark(map_ref: str, body: LandmarkCreate, svc: ServiceDep, p: O
             m = find_map(db, map_ref)
             check_map_access(p, m.id)
             map_id = m.id
-        if body.class_name not in CLASSES:
-            raise ApiError(400, "invalid_input", f"unknown class {body.class_name!r}; known: {', '.join(CLASSES)}")
         actor = f"operator:{p.name}"
         fp = Footprint(**body.footprint.model_dump())
 
         def also(db: Session, events: list[dict[str, Any]]) -> None:
-            row = find_landmark(db, events[0]["id"])
-            if body.notes is not None:
-                store.set_landmark_notes(row, body.notes, actor)
-            if body.note:
-                store.add_correction_note(row, body.note, actor)
+            _write_notes(db, actor, events[0]["id"], body.notes, body.note)
 
-        try:
-            out = svc.map_worker(map_id).correct(
-                lambda reg: [reg.add(body.class_name, fp, body.z_min, body.z_max)], actor, also
-            )
-        except SemmapError as exc:
-            raise ApiError(400, "invalid_input", str(exc)) from exc
-        if svc.viewer is not None:
-            svc.viewer.notify()
+        # The engine refuses an unknown class or a bad box (a 400) before it changes anything.
+        out = _apply(svc, map_id, actor, lambda reg: [reg.add(body.class_name, fp, body.z_min, body.z_max)], also)
         return _detail(svc, out[0]["id"])
 
     return await owned(request, work)
