@@ -13,6 +13,7 @@ their order.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import logging
 import threading
 import time
@@ -226,6 +227,9 @@ class RobotStream:
             m = db.get(MapRow, session.map_id)
             name = m.name if m is not None else str(session.map_id)
         if not wanted(cfg.record, name, self.robot_id):
+            return None
+        if importlib.util.find_spec("rosbags") is None:
+            log.error("SEMMAP_RECORD is set, but recordings need rosbags: pip install 'semmap[ros]'; not recording")
             return None
         h = self.hello
         try:
